@@ -1,0 +1,2 @@
+//! stub: the drivers helper owns this file
+pub mod bridge;
