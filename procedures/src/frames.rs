@@ -99,7 +99,9 @@ pub fn platform_rate_radps(angles_deg: &AxisTriple, rates_dps: &AxisTriple) -> V
     let [d_inner, d_middle, d_outer] = rates_dps.map(f64::to_radians);
     let rx_t = rx(inner).inverse();
     let ry_t = ry(middle).inverse();
-    Vector3::x() * d_inner + rx_t * (Vector3::y() * d_middle) + rx_t * (ry_t * (Vector3::z() * d_outer))
+    Vector3::x() * d_inner
+        + rx_t * (Vector3::y() * d_middle)
+        + rx_t * (ry_t * (Vector3::z() * d_outer))
 }
 
 /// The true inputs an IMU sees at one instant.
@@ -112,12 +114,20 @@ pub struct ImuInputs {
 }
 
 /// Exact kinematics: the IMU inputs from the gimbal angles and rates.
-pub fn imu_inputs(site: &Site, mount: &Mount, angles_deg: &AxisTriple, rates_dps: &AxisTriple) -> ImuInputs {
+pub fn imu_inputs(
+    site: &Site,
+    mount: &Mount,
+    angles_deg: &AxisTriple,
+    rates_dps: &AxisTriple,
+) -> ImuInputs {
     let r_li = imu_in_level(site, mount, angles_deg);
     let f = r_li.inverse() * site.specific_force_enu_g();
     let w_earth = r_li.inverse() * site.earth_rate_enu_radps();
     let w_table = mount.rotation().inverse() * platform_rate_radps(angles_deg, rates_dps);
-    ImuInputs { specific_force_g: f, angular_rate_dps: (w_earth + w_table).map(f64::to_degrees) }
+    ImuInputs {
+        specific_force_g: f,
+        angular_rate_dps: (w_earth + w_table).map(f64::to_degrees),
+    }
 }
 
 /// Inner and middle angles (degrees, outer = 0) that point the IMU-frame direction `up_imu` straight up.
@@ -128,8 +138,34 @@ pub fn angles_pointing_up(mount: &Mount, up_imu: &Vector3<f64>) -> AxisTriple {
     let u = mount.rotation() * up_imu.normalize();
     // Up in P is Rx(i)ᵀ Ry(m)ᵀ z = (−sin m, sin i cos m, cos i cos m).
     let middle = (-u.x).clamp(-1.0, 1.0).asin();
-    let inner = if middle.cos().abs() < 1e-12 { 0.0 } else { u.y.atan2(u.z) };
-    [clean_deg(inner.to_degrees()), clean_deg(middle.to_degrees()), 0.0]
+    let inner = if middle.cos().abs() < 1e-12 {
+        0.0
+    } else {
+        u.y.atan2(u.z)
+    };
+    [
+        clean_deg(inner.to_degrees()),
+        clean_deg(middle.to_degrees()),
+        0.0,
+    ]
+}
+
+/// Like [`angles_pointing_up`], but of the two inner/middle solutions, the one nearest to `prev`, so that a
+/// sequence of orientations does not flip the inner axis by 180° between neighbouring steps.
+pub fn angles_pointing_up_near(
+    mount: &Mount,
+    up_imu: &Vector3<f64>,
+    prev: &AxisTriple,
+) -> AxisTriple {
+    let a = angles_pointing_up(mount, up_imu);
+    // (m, i) and (180° − m, i + 180°) point the same direction up.
+    let b = [wrap_deg(a[0] + 180.0), wrap_deg(180.0 - a[1]), 0.0].map(clean_deg);
+    let dist = |x: &AxisTriple| wrap_deg(x[0] - prev[0]).abs() + wrap_deg(x[1] - prev[1]).abs();
+    if dist(&b) + 1e-9 < dist(&a) {
+        b
+    } else {
+        a
+    }
 }
 
 /// Rounds away floating dust (1e-12 deg) so that plans print as the angles a person would type.
@@ -159,7 +195,12 @@ mod tests {
     const EPS: f64 = 1e-12;
 
     fn pole() -> Site {
-        Site { latitude_deg: 90.0, heading_deg: 0.0, height_m: 0.0, gravity_mps2: Some(crate::G0_MPS2) }
+        Site {
+            latitude_deg: 90.0,
+            heading_deg: 0.0,
+            height_m: 0.0,
+            gravity_mps2: Some(crate::G0_MPS2),
+        }
     }
 
     fn close(a: Vector3<f64>, b: Vector3<f64>, tol: f64) {
@@ -178,57 +219,117 @@ mod tests {
         let i = imu_inputs(&pole(), &Mount::default(), &[90.0, 0.0, 0.0], &[0.0; 3]);
         close(i.specific_force_g, Vector3::new(0.0, 1.0, 0.0), EPS);
         let i = imu_inputs(&pole(), &Mount::default(), &[30.0, 0.0, 0.0], &[0.0; 3]);
-        close(i.specific_force_g, Vector3::new(0.0, 0.5, 3f64.sqrt() / 2.0), EPS);
+        close(
+            i.specific_force_g,
+            Vector3::new(0.0, 0.5, 3f64.sqrt() / 2.0),
+            EPS,
+        );
         // A rate on the inner axis is a rate about IMU x, whatever the angle.
-        let i = imu_inputs(&pole(), &Mount::default(), &[30.0, 0.0, 0.0], &[10.0, 0.0, 0.0]);
+        let i = imu_inputs(
+            &pole(),
+            &Mount::default(),
+            &[30.0, 0.0, 0.0],
+            &[10.0, 0.0, 0.0],
+        );
         let earth = 90f64.to_radians().sin() * crate::site::EARTH_RATE_RADPS;
         let expect_earth = Vector3::new(0.0, 0.5, 3f64.sqrt() / 2.0) * earth.to_degrees();
-        close(i.angular_rate_dps, Vector3::new(10.0, 0.0, 0.0) + expect_earth, 1e-12);
+        close(
+            i.angular_rate_dps,
+            Vector3::new(10.0, 0.0, 0.0) + expect_earth,
+            1e-12,
+        );
     }
 
     #[test]
     fn middle_axis_alone_tilts_about_y() {
         // Middle +90°: Ry(90)ᵀ z = (−1, 0, 0): IMU x points down.
-        let i = imu_inputs(&pole(), &Mount::default(), &[0.0, 90.0, 0.0], &[0.0, 5.0, 0.0]);
+        let i = imu_inputs(
+            &pole(),
+            &Mount::default(),
+            &[0.0, 90.0, 0.0],
+            &[0.0, 5.0, 0.0],
+        );
         close(i.specific_force_g, Vector3::new(-1.0, 0.0, 0.0), EPS);
         let earth_dps = crate::site::EARTH_RATE_RADPS.to_degrees();
-        close(i.angular_rate_dps, Vector3::new(-earth_dps, 5.0, 0.0), 1e-12);
+        close(
+            i.angular_rate_dps,
+            Vector3::new(-earth_dps, 5.0, 0.0),
+            1e-12,
+        );
     }
 
     #[test]
     fn outer_axis_alone_turns_about_up() {
-        let i = imu_inputs(&pole(), &Mount::default(), &[0.0, 0.0, 123.0], &[0.0, 0.0, -20.0]);
+        let i = imu_inputs(
+            &pole(),
+            &Mount::default(),
+            &[0.0, 0.0, 123.0],
+            &[0.0, 0.0, -20.0],
+        );
         close(i.specific_force_g, Vector3::new(0.0, 0.0, 1.0), EPS);
         let earth_dps = crate::site::EARTH_RATE_RADPS.to_degrees();
-        close(i.angular_rate_dps, Vector3::new(0.0, 0.0, -20.0 + earth_dps), 1e-12);
+        close(
+            i.angular_rate_dps,
+            Vector3::new(0.0, 0.0, -20.0 + earth_dps),
+            1e-12,
+        );
     }
 
     #[test]
     fn outer_rate_is_about_vertical_after_the_middle_tilt() {
         // With the middle at 90°, the outer axis (vertical) is along IMU −x.
-        let i = imu_inputs(&pole(), &Mount::default(), &[0.0, 90.0, 0.0], &[0.0, 0.0, 7.0]);
+        let i = imu_inputs(
+            &pole(),
+            &Mount::default(),
+            &[0.0, 90.0, 0.0],
+            &[0.0, 0.0, 7.0],
+        );
         let earth_dps = crate::site::EARTH_RATE_RADPS.to_degrees();
-        close(i.angular_rate_dps, Vector3::new(-(7.0 + earth_dps), 0.0, 0.0), 1e-12);
+        close(
+            i.angular_rate_dps,
+            Vector3::new(-(7.0 + earth_dps), 0.0, 0.0),
+            1e-12,
+        );
     }
 
     #[test]
     fn earth_rate_at_known_latitude_and_heading() {
-        // At 45° N with the base x axis pointing East (heading 90°): North is base −y.
-        let site = Site { latitude_deg: 45.0, heading_deg: 90.0, height_m: 0.0, gravity_mps2: None };
+        // At 45° N with the base x axis pointing East (heading 90°): the base is ENU, North is base +y.
+        let site = Site {
+            latitude_deg: 45.0,
+            heading_deg: 90.0,
+            height_m: 0.0,
+            gravity_mps2: None,
+        };
         let i = imu_inputs(&site, &Mount::default(), &[0.0; 3], &[0.0; 3]);
         let w = crate::site::EARTH_RATE_RADPS.to_degrees() / 2f64.sqrt();
-        close(i.angular_rate_dps, Vector3::new(0.0, -w, w), 1e-15);
-        // Heading 0: North is base +y.
-        let site = Site { heading_deg: 0.0, ..site };
-        let i = imu_inputs(&site, &Mount::default(), &[0.0; 3], &[0.0; 3]);
         close(i.angular_rate_dps, Vector3::new(0.0, w, w), 1e-15);
+        // Heading 0: base x points North.
+        let site = Site {
+            heading_deg: 0.0,
+            ..site
+        };
+        let i = imu_inputs(&site, &Mount::default(), &[0.0; 3], &[0.0; 3]);
+        close(i.angular_rate_dps, Vector3::new(w, 0.0, w), 1e-15);
+        // Heading 180: base x points South, base y East... North is base −x.
+        let site = Site {
+            heading_deg: 180.0,
+            ..site
+        };
+        let i = imu_inputs(&site, &Mount::default(), &[0.0; 3], &[0.0; 3]);
+        close(i.angular_rate_dps, Vector3::new(-w, 0.0, w), 1e-15);
         // The magnitude of Earth rate is 15.041 deg/h.
         assert!((i.angular_rate_dps.norm() * 3600.0 - 15.041_067).abs() < 1e-5);
     }
 
     #[test]
     fn local_gravity_scales_the_specific_force() {
-        let site = Site { latitude_deg: 0.0, height_m: 0.0, heading_deg: 0.0, gravity_mps2: None };
+        let site = Site {
+            latitude_deg: 0.0,
+            height_m: 0.0,
+            heading_deg: 0.0,
+            gravity_mps2: None,
+        };
         let i = imu_inputs(&site, &Mount::default(), &[0.0; 3], &[0.0; 3]);
         assert!((i.specific_force_g.z - 9.780_325_335_9 / crate::G0_MPS2).abs() < 1e-12);
     }
@@ -236,18 +337,40 @@ mod tests {
     #[test]
     fn mount_rotation_is_applied_last() {
         // IMU yawed 90° on the platform: IMU x is platform y.
-        let mount = Mount { rpy_deg: [0.0, 0.0, 90.0] };
+        let mount = Mount {
+            rpy_deg: [0.0, 0.0, 90.0],
+        };
         let i = imu_inputs(&pole(), &mount, &[0.0; 3], &[10.0, 0.0, 0.0]);
         let earth_dps = crate::site::EARTH_RATE_RADPS.to_degrees();
         // Inner rate is about platform x, which is IMU −y.
-        close(i.angular_rate_dps, Vector3::new(0.0, -10.0, earth_dps), 1e-12);
+        close(
+            i.angular_rate_dps,
+            Vector3::new(0.0, -10.0, earth_dps),
+            1e-12,
+        );
     }
 
     #[test]
     fn pointing_up_solves_every_axis_and_mount() {
-        let mounts = [Mount::default(), Mount { rpy_deg: [10.0, -35.0, 120.0] }, Mount { rpy_deg: [180.0, 0.0, 90.0] }];
+        let mounts = [
+            Mount::default(),
+            Mount {
+                rpy_deg: [10.0, -35.0, 120.0],
+            },
+            Mount {
+                rpy_deg: [180.0, 0.0, 90.0],
+            },
+        ];
         for m in mounts {
-            for u in [Vector3::x(), -Vector3::x(), Vector3::y(), -Vector3::y(), Vector3::z(), -Vector3::z(), Vector3::new(1.0, 2.0, -3.0).normalize()] {
+            for u in [
+                Vector3::x(),
+                -Vector3::x(),
+                Vector3::y(),
+                -Vector3::y(),
+                Vector3::z(),
+                -Vector3::z(),
+                Vector3::new(1.0, 2.0, -3.0).normalize(),
+            ] {
                 let a = angles_pointing_up(&m, &u);
                 let i = imu_inputs(&pole(), &m, &a, &[0.0; 3]);
                 close(i.specific_force_g, u, 1e-9);
@@ -256,6 +379,18 @@ mod tests {
                 close(i2.angular_rate_dps - i.angular_rate_dps, u * 3.0, 1e-9);
             }
         }
+    }
+
+    #[test]
+    fn the_near_solution_points_the_same_way_and_moves_less() {
+        let m = Mount::default();
+        let u = Vector3::new(0.9, 0.0, -0.4).normalize();
+        let far = angles_pointing_up(&m, &u);
+        let near = angles_pointing_up_near(&m, &u, &[0.0, -90.0, 0.0]);
+        assert_ne!(far, near);
+        assert_eq!(near[0], 0.0);
+        let i = imu_inputs(&pole(), &m, &near, &[0.0; 3]);
+        close(i.specific_force_g, u, 1e-9);
     }
 
     #[test]

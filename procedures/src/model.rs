@@ -26,10 +26,19 @@ pub struct Misalignment {
 impl Misalignment {
     /// The matrix with these off-diagonal terms and a zero diagonal.
     pub fn matrix(&self) -> Matrix3<f64> {
-        Matrix3::new(0.0, self.xy, self.xz, self.yx, 0.0, self.yz, self.zx, self.zy, 0.0)
+        Matrix3::new(
+            0.0, self.xy, self.xz, self.yx, 0.0, self.yz, self.zx, self.zy, 0.0,
+        )
     }
     pub fn from_matrix(m: &Matrix3<f64>) -> Self {
-        Misalignment { xy: m[(0, 1)], xz: m[(0, 2)], yx: m[(1, 0)], yz: m[(1, 2)], zx: m[(2, 0)], zy: m[(2, 1)] }
+        Misalignment {
+            xy: m[(0, 1)],
+            xz: m[(0, 2)],
+            yx: m[(1, 0)],
+            yz: m[(1, 2)],
+            zx: m[(2, 0)],
+            zy: m[(2, 1)],
+        }
     }
     pub fn scaled(&self, k: f64) -> Self {
         Self::from_matrix(&(self.matrix() * k))
@@ -72,12 +81,26 @@ impl Calibration {
             accelerometer: AccelParams {
                 bias_mg: [349.66, 346.36, 250.18],
                 scale_factor_ppm: [3916.0, 3284.0, 4733.0],
-                misalignment_mrad: Misalignment { xy: 3.9824, xz: 0.6601, yx: 1.6875, yz: 0.8487, zx: 2.5776, zy: 2.7814 },
+                misalignment_mrad: Misalignment {
+                    xy: 3.9824,
+                    xz: 0.6601,
+                    yx: 1.6875,
+                    yz: 0.8487,
+                    zx: 2.5776,
+                    zy: 2.7814,
+                },
             },
             gyroscope: GyroParams {
                 bias_dps: [1.1464, 1.1241, 1.6820],
                 scale_factor_ppm: [10817.0, 9124.0, 15529.0],
-                misalignment_mrad: Misalignment { xy: 7.5879, xz: 3.3769, yx: 5.6617, yz: 6.3705, zx: 7.5009, zy: 3.8084 },
+                misalignment_mrad: Misalignment {
+                    xy: 7.5879,
+                    xz: 3.3769,
+                    yx: 5.6617,
+                    yz: 6.3705,
+                    zx: 7.5009,
+                    zy: 3.8084,
+                },
                 g_sensitivity_dps_per_g: [0.05, 0.05, 0.05],
             },
         }
@@ -87,7 +110,9 @@ impl Calibration {
         let a = &self.accelerometer;
         let g = &self.gyroscope;
         let k = |s: &[f64; 3], m: &Misalignment| {
-            Matrix3::identity() + Matrix3::from_diagonal(&Vector3::from(*s).scale(1e-6)) + m.matrix() * 1e-3
+            Matrix3::identity()
+                + Matrix3::from_diagonal(&Vector3::from(*s).scale(1e-6))
+                + m.matrix() * 1e-3
         };
         ErrorModel {
             accel_k: k(&a.scale_factor_ppm, &a.misalignment_mrad),
@@ -109,7 +134,10 @@ impl Calibration {
             out.push((format!("accelerometer.bias_mg.{n}"), a.bias_mg[i]));
         }
         for (i, n) in xyz.iter().enumerate() {
-            out.push((format!("accelerometer.scale_factor_ppm.{n}"), a.scale_factor_ppm[i]));
+            out.push((
+                format!("accelerometer.scale_factor_ppm.{n}"),
+                a.scale_factor_ppm[i],
+            ));
         }
         for (n, v) in mis.iter().zip(a.misalignment_mrad.values()) {
             out.push((format!("accelerometer.misalignment_mrad.{n}"), v));
@@ -118,13 +146,19 @@ impl Calibration {
             out.push((format!("gyroscope.bias_dps.{n}"), g.bias_dps[i]));
         }
         for (i, n) in xyz.iter().enumerate() {
-            out.push((format!("gyroscope.scale_factor_ppm.{n}"), g.scale_factor_ppm[i]));
+            out.push((
+                format!("gyroscope.scale_factor_ppm.{n}"),
+                g.scale_factor_ppm[i],
+            ));
         }
         for (n, v) in mis.iter().zip(g.misalignment_mrad.values()) {
             out.push((format!("gyroscope.misalignment_mrad.{n}"), v));
         }
         for (i, n) in xyz.iter().enumerate() {
-            out.push((format!("gyroscope.g_sensitivity_dps_per_g.{n}"), g.g_sensitivity_dps_per_g[i]));
+            out.push((
+                format!("gyroscope.g_sensitivity_dps_per_g.{n}"),
+                g.g_sensitivity_dps_per_g[i],
+            ));
         }
         out
     }
@@ -187,7 +221,11 @@ impl ErrorModel {
     }
 
     /// Thesis eq. 5.18, the exact inverse of eq. 4.7: g-sensitivity is removed with the compensated accel.
-    pub fn compensate_gyro_dps(&self, raw_dps: &Vector3<f64>, accel_comp_g: &Vector3<f64>) -> Vector3<f64> {
+    pub fn compensate_gyro_dps(
+        &self,
+        raw_dps: &Vector3<f64>,
+        accel_comp_g: &Vector3<f64>,
+    ) -> Vector3<f64> {
         let g_term = self.gyro_g_sens_dps_per_g.component_mul(accel_comp_g);
         solve(&self.gyro_k, &(raw_dps - self.gyro_bias_dps - g_term))
     }
@@ -205,11 +243,26 @@ mod tests {
     #[test]
     fn json_has_exactly_the_documented_shape() {
         let v = serde_json::to_value(Calibration::thesis_table6()).unwrap();
-        let keys = |o: &serde_json::Value| o.as_object().unwrap().keys().cloned().collect::<Vec<_>>();
+        let keys =
+            |o: &serde_json::Value| o.as_object().unwrap().keys().cloned().collect::<Vec<_>>();
         assert_eq!(keys(&v), ["accelerometer", "gyroscope"]);
-        assert_eq!(keys(&v["accelerometer"]), ["bias_mg", "misalignment_mrad", "scale_factor_ppm"]);
-        assert_eq!(keys(&v["gyroscope"]), ["bias_dps", "g_sensitivity_dps_per_g", "misalignment_mrad", "scale_factor_ppm"]);
-        assert_eq!(keys(&v["gyroscope"]["misalignment_mrad"]), ["xy", "xz", "yx", "yz", "zx", "zy"]);
+        assert_eq!(
+            keys(&v["accelerometer"]),
+            ["bias_mg", "misalignment_mrad", "scale_factor_ppm"]
+        );
+        assert_eq!(
+            keys(&v["gyroscope"]),
+            [
+                "bias_dps",
+                "g_sensitivity_dps_per_g",
+                "misalignment_mrad",
+                "scale_factor_ppm"
+            ]
+        );
+        assert_eq!(
+            keys(&v["gyroscope"]["misalignment_mrad"]),
+            ["xy", "xz", "yx", "yz", "zx", "zy"]
+        );
         assert_eq!(v["gyroscope"]["misalignment_mrad"]["xy"], 7.5879);
     }
 

@@ -25,7 +25,12 @@ pub struct Site {
 impl Default for Site {
     /// Ankara (METU), where the thesis was written.
     fn default() -> Self {
-        Site { latitude_deg: 39.89, height_m: 1000.0, heading_deg: 0.0, gravity_mps2: None }
+        Site {
+            latitude_deg: 39.89,
+            height_m: 1000.0,
+            heading_deg: 0.0,
+            gravity_mps2: None,
+        }
     }
 }
 
@@ -36,7 +41,8 @@ impl Site {
             return g;
         }
         let s2 = self.latitude_deg.to_radians().sin().powi(2);
-        let g0 = 9.780_325_335_9 * (1.0 + 0.001_931_852_652_41 * s2) / (1.0 - 0.006_694_379_990_13 * s2).sqrt();
+        let g0 = 9.780_325_335_9 * (1.0 + 0.001_931_852_652_41 * s2)
+            / (1.0 - 0.006_694_379_990_13 * s2).sqrt();
         g0 - 3.086e-6 * self.height_m
     }
 
@@ -54,14 +60,19 @@ impl Site {
     /// Checks the values are physical.
     pub fn validate(&self) -> Result<(), String> {
         if !(-90.0..=90.0).contains(&self.latitude_deg) {
-            return Err(format!("latitude_deg {} is outside -90..90", self.latitude_deg));
+            return Err(format!(
+                "latitude_deg {} is outside -90..90",
+                self.latitude_deg
+            ));
         }
         if !self.heading_deg.is_finite() || !self.height_m.is_finite() {
             return Err("heading_deg and height_m must be finite".into());
         }
         if let Some(g) = self.gravity_mps2 {
             if !(9.7..=9.9).contains(&g) {
-                return Err(format!("gravity_mps2 {g} is not an Earth gravity (9.7..9.9)"));
+                return Err(format!(
+                    "gravity_mps2 {g} is not an Earth gravity (9.7..9.9)"
+                ));
             }
         }
         Ok(())
@@ -75,15 +86,26 @@ mod tests {
     #[test]
     fn normal_gravity_matches_published_values() {
         // WGS 84 normal gravity on the ellipsoid: 9.7803253 at the equator, 9.8321849 at the poles.
-        let eq = Site { latitude_deg: 0.0, height_m: 0.0, ..Site::default() };
-        let pole = Site { latitude_deg: 90.0, height_m: 0.0, ..Site::default() };
+        let eq = Site {
+            latitude_deg: 0.0,
+            height_m: 0.0,
+            ..Site::default()
+        };
+        let pole = Site {
+            latitude_deg: 90.0,
+            height_m: 0.0,
+            ..Site::default()
+        };
         assert!((eq.gravity_mps2() - 9.780_325_3).abs() < 1e-6);
         assert!((pole.gravity_mps2() - 9.832_184_9).abs() < 1e-6);
     }
 
     #[test]
     fn earth_rate_splits_into_north_and_up() {
-        let s = Site { latitude_deg: 30.0, ..Site::default() };
+        let s = Site {
+            latitude_deg: 30.0,
+            ..Site::default()
+        };
         let w = s.earth_rate_enu_radps();
         assert_eq!(w.x, 0.0);
         assert!((w.y - EARTH_RATE_RADPS * 3f64.sqrt() / 2.0).abs() < 1e-15);

@@ -1,0 +1,558 @@
+//! Calibration procedures: the built-in thesis and six-position tests, and custom TOML scripts.
+//!
+//! A procedure is a list of steps. Each step says what the table does (per axis: a position or a rate), how
+//! long to settle and dwell (in IMU samples, never in wall time), and what the IMU should see meanwhile: the
+//! reference inputs in the IMU frame, Earth rate included, that the fit uses.
+//!
+//! Reference inputs of a rate step are the averages over one revolution of the turning axis. About a vertical
+//! axis (the built-in rate steps) that is exact for the specific force and for the vertical part of Earth rate;
+//! the horizontal part of Earth rate (Ω cos φ, ≤ 0.0042 deg/s) turns in the IMU frame and averages to zero over
+//! whole revolutions only, so it is left out of the reference (see README, "Reference inputs").
+
+use crate::frames::{self, AxisTriple, Mount};
+use crate::site::Site;
+use crate::{Error, Result};
+use nalgebra::Vector3;
+use serde::{Deserialize, Serialize};
+use std::path::Path;
+
+/// What a step measures.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum StepKind {
+    Static,
+    Rate,
+}
+
+/// What one gimbal axis does during a step.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum AxisDemand {
+    PositionDeg(f64),
+    RateDps(f64),
+}
+
+/// One step of a procedure.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Step {
+    /// 1-based.
+    pub index: u32,
+    pub kind: StepKind,
+    pub label: String,
+    /// Per axis, index 0 = ACL axis 1 = inner.
+    pub demand: [AxisDemand; 3],
+    /// Reference specific force in the IMU frame, g.
+    pub specific_force_g: Vector3<f64>,
+    /// Reference angular rate in the IMU frame, deg/s, Earth rate included.
+    pub angular_rate_dps: Vector3<f64>,
+    pub settle_samples: u64,
+    pub dwell_samples: u64,
+}
+
+impl Step {
+    /// The axis that turns in a rate step (0-based), if any.
+    pub fn rate_axis(&self) -> Option<usize> {
+        self.demand
+            .iter()
+            .position(|d| matches!(d, AxisDemand::RateDps(_)))
+    }
+}
+
+/// Where the procedure runs: the site and the IMU's mounting, which the reference inputs depend on.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct Context {
+    pub site: Site,
+    pub mount: Mount,
+}
+
+/// A whole procedure.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Procedure {
+    pub name: String,
+    pub sample_rate_hz: f64,
+    pub steps: Vec<Step>,
+}
+
+/// The built-in procedure names.
+pub const BUILTINS: [&str; 2] = ["thesis", "six-position"];
+
+/// Default sample counts: thesis chapter 5, 3 s at 1 kHz per step; half a second of settling.
+pub const DEFAULT_DWELL_SAMPLES: u64 = 3000;
+pub const DEFAULT_SETTLE_SAMPLES: u64 = 500;
+pub const DEFAULT_SAMPLE_RATE_HZ: f64 = 1000.0;
+
+/// Thesis chapter 5.1.4: the rates of the multi-rate dynamic test, each used with both signs.
+pub const THESIS_RATES_DPS: [f64; 10] =
+    [1.0, 5.0, 10.0, 15.0, 20.0, 50.0, 75.0, 100.0, 150.0, 200.0];
+
+struct Builder<'a> {
+    ctx: &'a Context,
+    steps: Vec<Step>,
+    prev: AxisTriple,
+}
+
+impl<'a> Builder<'a> {
+    fn new(ctx: &'a Context) -> Self {
+        Builder {
+            ctx,
+            steps: Vec::new(),
+            prev: [0.0; 3],
+        }
+    }
+
+    /// A static step that points the IMU-frame direction `up` straight up.
+    fn static_up(&mut self, label: String, up: Vector3<f64>) {
+        let angles = frames::angles_pointing_up_near(&self.ctx.mount, &up, &self.prev);
+        self.push(
+            label,
+            angles.map(AxisDemand::PositionDeg),
+            DEFAULT_SETTLE_SAMPLES,
+            DEFAULT_DWELL_SAMPLES,
+        );
+    }
+
+    /// A rate step about the IMU-frame axis `axis`, held vertical, turned by the outer axis.
+    fn rate_about(&mut self, label: String, axis: Vector3<f64>, rate_dps: f64) {
+        let a = frames::angles_pointing_up_near(&self.ctx.mount, &axis, &self.prev);
+        let demand = [
+            AxisDemand::PositionDeg(a[0]),
+            AxisDemand::PositionDeg(a[1]),
+            AxisDemand::RateDps(rate_dps),
+        ];
+        self.push(label, demand, DEFAULT_SETTLE_SAMPLES, DEFAULT_DWELL_SAMPLES);
+    }
+
+    fn push(
+        &mut self,
+        label: String,
+        demand: [AxisDemand; 3],
+        settle_samples: u64,
+        dwell_samples: u64,
+    ) {
+        for (p, d) in self.prev.iter_mut().zip(demand.iter()) {
+            if let AxisDemand::PositionDeg(v) = d {
+                *p = *v;
+            }
+        }
+        let (specific_force_g, angular_rate_dps) = reference_inputs(self.ctx, &demand);
+        let kind = if demand.iter().any(|d| matches!(d, AxisDemand::RateDps(_))) {
+            StepKind::Rate
+        } else {
+            StepKind::Static
+        };
+        let index = self.steps.len() as u32 + 1;
+        self.steps.push(Step {
+            index,
+            kind,
+            label,
+            demand,
+            specific_force_g,
+            angular_rate_dps,
+            settle_samples,
+            dwell_samples,
+        });
+    }
+
+    fn finish(self, name: &str) -> Procedure {
+        Procedure {
+            name: name.to_string(),
+            sample_rate_hz: DEFAULT_SAMPLE_RATE_HZ,
+            steps: self.steps,
+        }
+    }
+}
+
+/// The reference inputs of a step: exact for static steps, the revolution average for a turning axis.
+pub fn reference_inputs(ctx: &Context, demand: &[AxisDemand; 3]) -> (Vector3<f64>, Vector3<f64>) {
+    let mut angles = [0.0; 3];
+    let mut rates = [0.0; 3];
+    let mut turning = None;
+    for (i, d) in demand.iter().enumerate() {
+        match *d {
+            AxisDemand::PositionDeg(p) => angles[i] = p,
+            AxisDemand::RateDps(r) => {
+                rates[i] = r;
+                turning = Some(i);
+            }
+        }
+    }
+    let Some(axis) = turning else {
+        let inp = frames::imu_inputs(&ctx.site, &ctx.mount, &angles, &rates);
+        return (inp.specific_force_g, inp.angular_rate_dps);
+    };
+    // The inputs are first-order trigonometric in the turning angle, so a uniform average over N ≥ 3 points
+    // is their exact revolution average.
+    const N: usize = 36;
+    let (mut f, mut w) = (Vector3::zeros(), Vector3::zeros());
+    for k in 0..N {
+        angles[axis] = 360.0 * k as f64 / N as f64;
+        let inp = frames::imu_inputs(&ctx.site, &ctx.mount, &angles, &rates);
+        f += inp.specific_force_g;
+        w += inp.angular_rate_dps;
+    }
+    (f / N as f64, w / N as f64)
+}
+
+/// Thesis chapter 5.1.3 and 5.1.4: the 27-position static test, then the 60-rate dynamic test.
+pub fn thesis(ctx: &Context) -> Procedure {
+    let mut b = Builder::new(ctx);
+    let groups: [(&str, fn(f64, f64) -> Vector3<f64>); 3] = [
+        ("about z", |s, c| Vector3::new(s, -c, 0.0)),
+        ("about x", |s, c| Vector3::new(0.0, -s, c)),
+        ("about y", |s, c| Vector3::new(s, 0.0, c)),
+    ];
+    for (g, (about, dir)) in groups.iter().enumerate() {
+        for k in 0..9 {
+            let theta = 22.5 * k as f64;
+            let (s, c) = theta.to_radians().sin_cos();
+            b.static_up(format!("group {} ({about}) θ = {theta}°", g + 1), dir(s, c));
+        }
+    }
+    for (name, axis) in [
+        ("x", Vector3::x()),
+        ("y", Vector3::y()),
+        ("z", Vector3::z()),
+    ] {
+        for sign in [1.0, -1.0] {
+            for r in THESIS_RATES_DPS {
+                b.rate_about(format!("{name} at {:+} deg/s", sign * r), axis, sign * r);
+            }
+        }
+    }
+    b.finish("thesis")
+}
+
+/// Thesis section 5.1.1: each axis up and down, then ±10 deg/s about each axis (thesis Tables 10, 11).
+pub fn six_position(ctx: &Context) -> Procedure {
+    let mut b = Builder::new(ctx);
+    let axes = [
+        ("x", Vector3::x()),
+        ("y", Vector3::y()),
+        ("z", Vector3::z()),
+    ];
+    for (name, axis) in axes {
+        b.static_up(format!("{name} up"), axis);
+        b.static_up(format!("{name} down"), -axis);
+    }
+    for (name, axis) in axes {
+        for r in [10.0, -10.0] {
+            b.rate_about(format!("{name} at {r:+} deg/s"), axis, r);
+        }
+    }
+    b.finish("six-position")
+}
+
+/// A custom procedure file.
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct ProcedureFile {
+    name: Option<String>,
+    sample_rate_hz: Option<f64>,
+    dwell_samples: Option<u64>,
+    settle_samples: Option<u64>,
+    #[serde(default)]
+    step: Vec<StepFile>,
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct StepFile {
+    label: Option<String>,
+    /// Table angles `[inner, middle, outer]`, degrees.
+    position_deg: Option<[f64; 3]>,
+    /// Alternatively: the IMU-frame direction to point straight up (inner and middle are solved, outer = 0).
+    imu_up: Option<[f64; 3]>,
+    /// A rate on `rate_axis` (default 3 = outer), deg/s: makes the step a rate step.
+    rate_dps: Option<f64>,
+    rate_axis: Option<u8>,
+    dwell_samples: Option<u64>,
+    settle_samples: Option<u64>,
+}
+
+impl Procedure {
+    /// A built-in name, or a path to a TOML file.
+    pub fn load(name_or_path: &str, ctx: &Context) -> Result<Procedure> {
+        match name_or_path {
+            "thesis" => Ok(thesis(ctx)),
+            "six-position" => Ok(six_position(ctx)),
+            p if p.ends_with(".toml") || Path::new(p).exists() => {
+                Self::from_file(Path::new(p), ctx)
+            }
+            other => Err(Error::UnknownProcedure(other.to_string())),
+        }
+    }
+
+    pub fn from_file(path: &Path, ctx: &Context) -> Result<Procedure> {
+        let text =
+            std::fs::read_to_string(path).map_err(|e| Error::Io(path.display().to_string(), e))?;
+        Self::from_toml(&text, &path.display().to_string(), ctx)
+    }
+
+    /// Parses a procedure script; `origin` names it in error messages.
+    pub fn from_toml(text: &str, origin: &str, ctx: &Context) -> Result<Procedure> {
+        let err = |message: String| Error::Procedure {
+            path: origin.to_string(),
+            message,
+        };
+        let file: ProcedureFile =
+            toml::from_str(text).map_err(|e| err(e.to_string().trim_end().to_string()))?;
+        if file.step.is_empty() {
+            return Err(err(
+                "no [[step]] tables: a procedure needs at least one step".into(),
+            ));
+        }
+        let rate = file.sample_rate_hz.unwrap_or(DEFAULT_SAMPLE_RATE_HZ);
+        if !(rate.is_finite() && rate > 0.0) {
+            return Err(err(format!("sample_rate_hz must be positive, got {rate}")));
+        }
+        let mut b = Builder::new(ctx);
+        for (i, s) in file.step.iter().enumerate() {
+            let at = |m: String| err(format!("step {}: {m}", i + 1));
+            let mut angles = match (s.position_deg, s.imu_up) {
+                (Some(p), None) => p,
+                (None, Some(u)) => {
+                    let u = Vector3::from(u);
+                    if !(u.norm() > 1e-9) || u.iter().any(|v| !v.is_finite()) {
+                        return Err(at("imu_up must be a non-zero finite vector".into()));
+                    }
+                    frames::angles_pointing_up_near(&ctx.mount, &u, &b.prev)
+                }
+                (Some(_), Some(_)) => {
+                    return Err(at("give either position_deg or imu_up, not both".into()))
+                }
+                (None, None) => {
+                    return Err(at(
+                        "needs position_deg = [inner, middle, outer] or imu_up = [x, y, z]".into(),
+                    ))
+                }
+            };
+            if angles.iter().any(|v| !v.is_finite()) {
+                return Err(at("position_deg must be finite".into()));
+            }
+            angles = angles.map(frames::wrap_deg);
+            let mut demand = angles.map(AxisDemand::PositionDeg);
+            match (s.rate_dps, s.rate_axis) {
+                (Some(r), ax) => {
+                    let ax = ax.unwrap_or(3);
+                    if !(1..=3).contains(&ax) {
+                        return Err(at(format!(
+                            "rate_axis must be 1 (inner), 2 (middle) or 3 (outer), got {ax}"
+                        )));
+                    }
+                    if !r.is_finite() {
+                        return Err(at("rate_dps must be finite".into()));
+                    }
+                    demand[ax as usize - 1] = AxisDemand::RateDps(r);
+                }
+                (None, Some(_)) => return Err(at("rate_axis given without rate_dps".into())),
+                (None, None) => {}
+            }
+            let dwell = s
+                .dwell_samples
+                .or(file.dwell_samples)
+                .unwrap_or(DEFAULT_DWELL_SAMPLES);
+            let settle = s
+                .settle_samples
+                .or(file.settle_samples)
+                .unwrap_or(DEFAULT_SETTLE_SAMPLES);
+            if dwell == 0 {
+                return Err(at("dwell_samples must be at least 1".into()));
+            }
+            let label = s.label.clone().unwrap_or_else(|| format!("step {}", i + 1));
+            b.push(label, demand, settle, dwell);
+        }
+        let name = file.name.unwrap_or_else(|| {
+            Path::new(origin)
+                .file_stem()
+                .map(|s| s.to_string_lossy().into_owned())
+                .unwrap_or_default()
+        });
+        let mut p = b.finish(&name);
+        p.sample_rate_hz = rate;
+        Ok(p)
+    }
+
+    pub fn step(&self, index: u32) -> Option<&Step> {
+        index
+            .checked_sub(1)
+            .and_then(|i| self.steps.get(i as usize))
+    }
+
+    /// The `procedure show --json` document.
+    pub fn to_json(&self) -> serde_json::Value {
+        let steps: Vec<_> = self
+            .steps
+            .iter()
+            .map(|s| {
+                let table: Vec<_> = s
+                    .demand
+                    .iter()
+                    .enumerate()
+                    .map(|(i, d)| match d {
+                        AxisDemand::PositionDeg(p) => {
+                            serde_json::json!({"axis": i + 1, "name": frames::AXIS_NAMES[i], "mode": "Position", "position_deg": p})
+                        }
+                        AxisDemand::RateDps(r) => {
+                            serde_json::json!({"axis": i + 1, "name": frames::AXIS_NAMES[i], "mode": "Rate", "rate_dps": r})
+                        }
+                    })
+                    .collect();
+                serde_json::json!({
+                    "index": s.index,
+                    "kind": s.kind,
+                    "label": s.label,
+                    "specific_force_g": <[f64; 3]>::from(s.specific_force_g),
+                    "angular_rate_dps": <[f64; 3]>::from(s.angular_rate_dps),
+                    "dwell_samples": s.dwell_samples,
+                    "settle_samples": s.settle_samples,
+                    "table": table,
+                })
+            })
+            .collect();
+        serde_json::json!({"name": self.name, "sample_rate_hz": self.sample_rate_hz, "steps": steps})
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn ctx() -> Context {
+        Context::default()
+    }
+
+    #[test]
+    fn thesis_has_27_static_and_60_rate_steps_of_3000_samples() {
+        let p = thesis(&ctx());
+        assert_eq!(p.steps.len(), 87);
+        assert!(p.steps[..27].iter().all(|s| s.kind == StepKind::Static));
+        assert!(p.steps[27..].iter().all(|s| s.kind == StepKind::Rate));
+        assert!(p.steps.iter().all(|s| s.dwell_samples == 3000));
+        assert_eq!(
+            p.steps.iter().map(|s| s.index).collect::<Vec<_>>(),
+            (1..=87).collect::<Vec<_>>()
+        );
+    }
+
+    #[test]
+    fn static_groups_have_the_thesis_specific_force() {
+        let site = Site {
+            gravity_mps2: Some(crate::G0_MPS2),
+            ..Site::default()
+        };
+        let p = thesis(&Context {
+            site,
+            mount: Mount {
+                rpy_deg: [3.0, -20.0, 47.0],
+            },
+        });
+        for (k, s) in p.steps[..27].iter().enumerate() {
+            let theta = (22.5 * (k % 9) as f64).to_radians();
+            let (sn, c) = theta.sin_cos();
+            let expect = match k / 9 {
+                0 => Vector3::new(sn, -c, 0.0),
+                1 => Vector3::new(0.0, -sn, c),
+                _ => Vector3::new(sn, 0.0, c),
+            };
+            // Plans round angles to 1e-9 degrees, hence 1e-10.
+            assert!(
+                (s.specific_force_g - expect).norm() < 1e-10,
+                "step {}: {:?}",
+                s.index,
+                s.specific_force_g
+            );
+        }
+    }
+
+    #[test]
+    fn rate_steps_turn_about_the_vertical_imu_axis() {
+        let site = Site {
+            latitude_deg: 90.0,
+            ..Site::default()
+        };
+        let p = thesis(&Context {
+            site,
+            mount: Mount {
+                rpy_deg: [0.0, 90.0, 30.0],
+            },
+        });
+        let earth_dps = crate::site::EARTH_RATE_RADPS.to_degrees();
+        let g = site.gravity_mps2() / crate::G0_MPS2;
+        for (k, s) in p.steps[27..].iter().enumerate() {
+            let axis = Vector3::ith(k / 20, 1.0);
+            let r = THESIS_RATES_DPS[k % 10] * if k % 20 < 10 { 1.0 } else { -1.0 };
+            assert!(
+                (s.angular_rate_dps - axis * (r + earth_dps)).norm() < 1e-10,
+                "step {}",
+                s.index
+            );
+            assert!((s.specific_force_g - axis * g).norm() < 1e-10);
+            assert_eq!(s.rate_axis(), Some(2));
+        }
+    }
+
+    #[test]
+    fn rate_reference_drops_only_the_horizontal_earth_rate() {
+        let site = Site {
+            latitude_deg: 30.0,
+            ..Site::default()
+        };
+        let p = six_position(&Context {
+            site,
+            mount: Mount::default(),
+        });
+        let z_rate = p
+            .steps
+            .iter()
+            .find(|s| s.label == "z at +10 deg/s")
+            .unwrap();
+        let up_dps = crate::site::EARTH_RATE_RADPS.to_degrees() * 0.5;
+        assert!((z_rate.angular_rate_dps - Vector3::new(0.0, 0.0, 10.0 + up_dps)).norm() < 1e-12);
+    }
+
+    #[test]
+    fn toml_procedure_parses_and_reports_errors_with_position() {
+        let text = "name = \"mine\"\ndwell_samples = 100\n[[step]]\nimu_up = [0, 0, 1]\n[[step]]\nposition_deg = [0, 90, 0]\nrate_dps = 20\n";
+        let p = Procedure::from_toml(text, "mine.toml", &ctx()).unwrap();
+        assert_eq!(p.name, "mine");
+        assert_eq!(p.steps[1].kind, StepKind::Rate);
+        assert_eq!(p.steps[0].dwell_samples, 100);
+        let bad = "[[step]]\nposition_deg = [0, 90]\n";
+        let e = Procedure::from_toml(bad, "bad.toml", &ctx())
+            .unwrap_err()
+            .to_string();
+        assert!(e.starts_with("bad.toml: ") && e.contains("line 2"), "{e}");
+        let unknown = "[[step]]\nposition_deg = [0, 0, 0]\nspeed = 3\n";
+        let e = Procedure::from_toml(unknown, "u.toml", &ctx())
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("speed") && e.contains("line 3"), "{e}");
+        let e = Procedure::from_toml("[[step]]\nrate_dps = 3\n", "n.toml", &ctx())
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("step 1") && e.contains("position_deg"), "{e}");
+    }
+
+    #[test]
+    fn unknown_names_are_rejected_clearly() {
+        let e = Procedure::load("thesiss", &ctx()).unwrap_err().to_string();
+        assert!(
+            e.contains("thesiss") && e.contains("thesis, six-position"),
+            "{e}"
+        );
+    }
+
+    #[test]
+    fn show_json_has_the_documented_fields() {
+        let v = thesis(&ctx()).to_json();
+        assert_eq!(v["name"], "thesis");
+        assert_eq!(v["sample_rate_hz"], 1000.0);
+        let s = &v["steps"][27];
+        assert_eq!(s["index"], 28);
+        assert_eq!(s["kind"], "rate");
+        assert_eq!(s["dwell_samples"], 3000);
+        assert_eq!(s["specific_force_g"].as_array().unwrap().len(), 3);
+        assert_eq!(s["angular_rate_dps"].as_array().unwrap().len(), 3);
+        assert_eq!(v["steps"][0]["kind"], "static");
+    }
+}
