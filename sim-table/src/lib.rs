@@ -1,1 +1,34 @@
-//! stub
+//! sim-table: a simulated three-axis rate table with an IMU on it, for hardware-in-the-loop testing of
+//! ratectl without hardware.
+//!
+//! - [`table`]: gimbal physics (position and rate modes, limits, interlocks, faults, watchdog latch).
+//! - [`imu`]: the IMU model (exact kinematics, thesis error model, Gauss-Markov bias, white noise) and its
+//!   SPI-bridge frames.
+//! - [`acl`]: the ACL command parser and executor, on lines of text.
+//! - [`pty`]: pseudo-terminals in raw mode.
+//! - [`serve`]: [`start`] runs the physics thread and serves ACL and the IMU stream on ptys and TCP.
+
+pub mod acl;
+pub mod imu;
+pub mod pty;
+pub mod serve;
+pub mod table;
+
+pub use imu::ImuProfile;
+pub use serve::{start, ServeOptions, SimConfig, SimHandle};
+pub use table::{AxisSnapshot, Interlock, Mode, TableConfig};
+
+/// Errors of the simulator library.
+#[derive(Debug, thiserror::Error)]
+pub enum Error {
+    #[error("IMU profile: {0}")]
+    Profile(String),
+    #[error("configuration: {0}")]
+    Config(String),
+    #[error("pseudo-terminal: {0}")]
+    Pty(String),
+    #[error("{0}: {1}")]
+    Io(String, #[source] std::io::Error),
+}
+
+pub type Result<T, E = Error> = std::result::Result<T, E>;

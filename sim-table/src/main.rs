@@ -1,1 +1,146 @@
-fn main() {}
+//! `sim-table`: runs the simulated rate table and IMU until killed.
+//!
+//! Prints, one per line and flushed: `acl-pty <path>`, `imu-pty <path>`, `acl-tcp <addr>`, `imu-tcp <addr>`
+//! (those that apply), `truth <calibration JSON>`, then `ready`.
+
+use anyhow::Context;
+use clap::Parser;
+use ratectl_procedures::frames::Mount;
+use ratectl_procedures::site::Site;
+use sim_table::{ImuProfile, ServeOptions, SimConfig};
+use std::io::Write;
+use std::net::SocketAddr;
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+#[derive(Debug, Parser)]
+#[command(
+    name = "sim-table",
+    version,
+    about = "Simulated 3-axis rate table and IMU for ratectl"
+)]
+struct Args {
+    /// Seed of the IMU noise.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Physics and the sample stream run K times faster than wall time.
+    #[arg(long, value_name = "K", default_value_t = 1.0)]
+    time_scale: f64,
+    /// Serve ACL on TCP (port 0 picks a free port).
+    #[arg(long, value_name = "ADDR")]
+    acl_tcp: Option<SocketAddr>,
+    /// Serve the IMU frame stream on TCP.
+    #[arg(long, value_name = "ADDR")]
+    imu_tcp: Option<SocketAddr>,
+    /// Do not create pseudo-terminals.
+    #[arg(long)]
+    no_pty: bool,
+    /// IMU profile (TOML); default: thesis Tables 6 and 7.
+    #[arg(long, value_name = "FILE.toml")]
+    profile: Option<PathBuf>,
+    #[arg(long, value_name = "D", allow_negative_numbers = true)]
+    latitude_deg: Option<f64>,
+    #[arg(long, value_name = "D", allow_negative_numbers = true)]
+    heading_deg: Option<f64>,
+    #[arg(long, value_name = "M", allow_negative_numbers = true)]
+    height_m: Option<f64>,
+    /// IMU mounting on the inner platform, roll,pitch,yaw in degrees.
+    #[arg(long, value_name = "R,P,Y", allow_hyphen_values = true)]
+    mount_rpy_deg: Option<String>,
+}
+
+fn parse_mount(s: &str) -> anyhow::Result<Mount> {
+    let v: Vec<f64> = s
+        .split(',')
+        .map(|p| p.trim().parse::<f64>())
+        .collect::<Result<_, _>>()
+        .with_context(|| format!("--mount-rpy-deg `{s}`: expected three numbers R,P,Y"))?;
+    let rpy: [f64; 3] = v.try_into().map_err(|_| {
+        anyhow::anyhow!("--mount-rpy-deg `{s}`: expected exactly three numbers R,P,Y")
+    })?;
+    if rpy.iter().any(|a| !a.is_finite()) {
+        anyhow::bail!("--mount-rpy-deg `{s}`: angles must be finite");
+    }
+    Ok(Mount { rpy_deg: rpy })
+}
+
+fn config(args: &Args) -> anyhow::Result<SimConfig> {
+    let profile = match &args.profile {
+        Some(p) => ImuProfile::from_file(p)?,
+        None => ImuProfile::default(),
+    };
+    let mut site = Site::default();
+    if let Some(v) = args.latitude_deg {
+        site.latitude_deg = v;
+    }
+    if let Some(v) = args.heading_deg {
+        site.heading_deg = v;
+    }
+    if let Some(v) = args.height_m {
+        site.height_m = v;
+    }
+    let mount = match &args.mount_rpy_deg {
+        Some(s) => parse_mount(s)?,
+        None => Mount::default(),
+    };
+    let c = SimConfig {
+        site,
+        mount,
+        profile,
+        seed: args.seed,
+        time_scale: args.time_scale,
+        ..SimConfig::default()
+    };
+    c.validate()?;
+    Ok(c)
+}
+
+fn run(args: Args) -> anyhow::Result<()> {
+    let sim = sim_table::start(
+        config(&args)?,
+        ServeOptions {
+            ptys: !args.no_pty,
+            acl_tcp: args.acl_tcp,
+            imu_tcp: args.imu_tcp,
+        },
+    )?;
+    let mut out = std::io::stdout().lock();
+    if let Some(p) = sim.acl_pty() {
+        writeln!(out, "acl-pty {}", p.display())?;
+    }
+    if let Some(p) = sim.imu_pty() {
+        writeln!(out, "imu-pty {}", p.display())?;
+    }
+    if let Some(a) = sim.acl_tcp() {
+        writeln!(out, "acl-tcp {a}")?;
+    }
+    if let Some(a) = sim.imu_tcp() {
+        writeln!(out, "imu-tcp {a}")?;
+    }
+    writeln!(out, "truth {}", serde_json::to_string(&sim.truth())?)?;
+    writeln!(out, "ready")?;
+    out.flush()?;
+    drop(out);
+    // Runs until killed (SIGINT/SIGTERM end the process with the default action).
+    loop {
+        std::thread::park();
+    }
+}
+
+fn main() -> ExitCode {
+    tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env()
+                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("warn")),
+        )
+        .with_writer(std::io::stderr)
+        .init();
+    let args = Args::parse();
+    match run(args) {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("sim-table: error: {e:#}");
+            ExitCode::from(2)
+        }
+    }
+}

@@ -1,0 +1,602 @@
+//! The ACL (ACUTROL Command Language) subset the simulated table speaks: parser and executor on lines of
+//! text, so it is testable without I/O. [`crate::serve`] puts it on a pseudo-terminal and on TCP.
+//!
+//! Every message line gets exactly one reply line: `OK` when it held no query, otherwise the values of its
+//! queries joined by `;`. The first failing command stops the line; the reply is then `ERR <code>,"<text>"`
+//! and the error is also pushed on the (bounded) error queue.
+
+use crate::table::{LimitKind, LimitSet, Mode, Table, TableError};
+use std::collections::VecDeque;
+use std::time::{Duration, Instant};
+
+/// ACL error codes.
+pub mod codes {
+    pub const UNKNOWN_COMMAND: u16 = 100;
+    pub const SYNTAX: u16 = 101;
+    pub const BAD_AXIS: u16 = 102;
+    pub const OUT_OF_RANGE: u16 = 103;
+    pub const BEYOND_ABSOLUTE_LIMIT: u16 = 104;
+    pub const NOT_READY: u16 = 201;
+    pub const FAULT_LATCHED: u16 = 202;
+    pub const WATCHDOG_EXPIRED: u16 = 301;
+}
+
+/// Depth of the error queue; the oldest error is dropped when it overflows.
+pub const ERROR_QUEUE_LEN: usize = 16;
+
+/// Longest line accepted; a longer one is answered with a syntax error instead of growing memory.
+pub const MAX_LINE_LEN: usize = 4096;
+
+/// One ACL error: code and text.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("{code},\"{text}\"")]
+pub struct AclError {
+    pub code: u16,
+    pub text: String,
+}
+
+fn err(code: u16, text: impl Into<String>) -> AclError {
+    // Quotes inside the text would break `<code>,"<text>"` parsing on the host.
+    AclError {
+        code,
+        text: text.into().replace('"', "'"),
+    }
+}
+
+/// The header tree: root keywords and their sub-keywords, in canonical spelling.
+const ROOTS: &[(&str, &[&str])] = &[
+    ("INTERLOCK", &["CLOSE", "OPEN", "RESET"]),
+    ("MODE", &["POSITION", "RATE", "OFF"]),
+    ("DEMAND", &["POSITION", "RATE"]),
+    ("LIMIT", &["RATE", "ACCELERATION"]),
+    ("READ", &["POSITION", "RATE", "ACCELERATION", "VECTOR"]),
+    ("QUERY", &["ERROR"]),
+    ("CONFIGURE", &["WATCHDOG"]),
+];
+
+/// Resolves an abbreviation to the one keyword it is a prefix of (case-insensitive).
+fn resolve<'a>(word: &str, choices: impl IntoIterator<Item = &'a str>) -> Option<&'a str> {
+    if word.is_empty() {
+        return None;
+    }
+    let w = word.to_ascii_uppercase();
+    let mut found = None;
+    for c in choices {
+        if c == w {
+            return Some(c);
+        }
+        if c.starts_with(&w) {
+            if found.is_some() {
+                return None;
+            }
+            found = Some(c);
+        }
+    }
+    found
+}
+
+/// Which axes a command addresses.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Axes {
+    One(u8),
+    All,
+}
+
+impl Axes {
+    fn list(self) -> std::ops::RangeInclusive<u8> {
+        match self {
+            Axes::One(a) => a..=a,
+            Axes::All => 1..=3,
+        }
+    }
+}
+
+/// The ACL state shared by every connection: error queue and host watchdog.
+#[derive(Debug)]
+pub struct AclServer {
+    errors: VecDeque<AclError>,
+    watchdog: Option<Duration>,
+    last_feed: Instant,
+}
+
+impl Default for AclServer {
+    fn default() -> Self {
+        Self::new()
+    }
+}
+
+/// The parsed pieces of one command.
+struct Command<'a> {
+    text: &'a str,
+    path: Vec<&'static str>,
+    query: bool,
+    args: Vec<&'a str>,
+}
+
+impl AclServer {
+    pub fn new() -> Self {
+        AclServer {
+            errors: VecDeque::new(),
+            watchdog: None,
+            last_feed: Instant::now(),
+        }
+    }
+
+    pub fn error_queue_len(&self) -> usize {
+        self.errors.len()
+    }
+
+    /// Checks the host watchdog at wall-clock `now`; on expiry the table brakes and 301 latches.
+    /// Returns true when it expired on this call.
+    pub fn check_watchdog(&mut self, table: &mut Table, now: Instant) -> bool {
+        let Some(timeout) = self.watchdog else {
+            return false;
+        };
+        if table.watchdog_latched() || now.saturating_duration_since(self.last_feed) <= timeout {
+            return false;
+        }
+        tracing::warn!(
+            timeout_ms = timeout.as_millis() as u64,
+            "host watchdog expired: braking all axes"
+        );
+        table.watchdog_expire();
+        self.push(err(codes::WATCHDOG_EXPIRED, "host watchdog expired"));
+        true
+    }
+
+    fn push(&mut self, e: AclError) {
+        if self.errors.len() == ERROR_QUEUE_LEN {
+            self.errors.pop_front();
+        }
+        self.errors.push_back(e);
+    }
+
+    /// Executes one message line (without its line end) at wall-clock `now` and returns the reply line
+    /// (without CRLF).
+    pub fn handle_line(&mut self, table: &mut Table, line: &str, now: Instant) -> String {
+        match self.execute(table, line, now) {
+            Ok(values) if values.is_empty() => "OK".to_string(),
+            Ok(values) => values.join(";"),
+            Err(e) => {
+                tracing::debug!(line, code = e.code, text = %e.text, "ACL error");
+                let reply = format!("ERR {e}");
+                self.push(e);
+                reply
+            }
+        }
+    }
+
+    fn execute(
+        &mut self,
+        table: &mut Table,
+        line: &str,
+        now: Instant,
+    ) -> Result<Vec<String>, AclError> {
+        if line.len() > MAX_LINE_LEN || !line.is_ascii() {
+            return Err(err(codes::SYNTAX, "line too long or not ASCII"));
+        }
+        let mut values = Vec::new();
+        // Commands run in order; the first failure stops the rest (those before it stay done).
+        for text in line.split(';') {
+            let c = parse(text.trim())?;
+            // A well-formed command proves the host is alive, even if the table refuses it.
+            self.last_feed = now;
+            if let Some(v) = self.run(table, &c, now)? {
+                values.push(v);
+            }
+        }
+        Ok(values)
+    }
+
+    fn run(
+        &mut self,
+        table: &mut Table,
+        c: &Command<'_>,
+        now: Instant,
+    ) -> Result<Option<String>, AclError> {
+        let t = c.text;
+        let table_err = |e: TableError| err(e.code(), format!("{t}: {e}"));
+        let p: Vec<&str> = c.path.clone();
+        match (p.as_slice(), c.query) {
+            (["*IDN"], true) => {
+                args_n::<0>(c)?;
+                Ok(Some(format!(
+                    "ratectl,sim-table,SIM0001,{}",
+                    env!("CARGO_PKG_VERSION")
+                )))
+            }
+            (["*STB"], true) => {
+                args_n::<0>(c)?;
+                let mut stb = 0u8;
+                if !self.errors.is_empty() {
+                    stb |= 1;
+                }
+                if table.fault_latched() {
+                    stb |= 2;
+                }
+                if table.watchdog_latched() {
+                    stb |= 4;
+                }
+                if table.any_moving() {
+                    stb |= 8;
+                }
+                if table.all_at_target() {
+                    stb |= 16;
+                }
+                Ok(Some(stb.to_string()))
+            }
+            (["INTERLOCK", verb @ ("CLOSE" | "OPEN")], false) => {
+                let [ax] = args_n(c)?;
+                for a in axes(t, ax, true)?.list() {
+                    let r = if *verb == "CLOSE" {
+                        table.interlock_close(a)
+                    } else {
+                        table.interlock_open(a)
+                    };
+                    r.map_err(table_err)?;
+                }
+                Ok(None)
+            }
+            (["INTERLOCK", "RESET"], false) => {
+                args_n::<0>(c)?;
+                table.reset();
+                self.last_feed = now;
+                Ok(None)
+            }
+            (["INTERLOCK"], true) => {
+                let a = one_axis(c)?;
+                Ok(Some(snapshot(table, a)?.interlock.to_string()))
+            }
+            (["MODE"], false) => {
+                let [ax, m] = args_n(c)?;
+                let mode = mode_word(t, m)?;
+                for a in axes(t, ax, true)?.list() {
+                    table.set_mode(a, mode).map_err(table_err)?;
+                }
+                Ok(None)
+            }
+            (["MODE", m], false) => {
+                let [ax] = args_n(c)?;
+                let mode = mode_word(t, m)?;
+                for a in axes(t, ax, true)?.list() {
+                    table.set_mode(a, mode).map_err(table_err)?;
+                }
+                Ok(None)
+            }
+            (["MODE"], true) => {
+                let a = one_axis(c)?;
+                Ok(Some(snapshot(table, a)?.mode.to_string()))
+            }
+            (["DEMAND", what @ ("POSITION" | "RATE")], false) => {
+                let [ax, v] = args_n(c)?;
+                let sel = axes(t, ax, true)?;
+                let v = number(t, v)?;
+                for a in sel.list() {
+                    let r = if *what == "POSITION" {
+                        table.demand_position(a, v)
+                    } else {
+                        table.demand_rate(a, v)
+                    };
+                    r.map_err(table_err)?;
+                }
+                Ok(None)
+            }
+            (["LIMIT", kind @ ("RATE" | "ACCELERATION")], query) => {
+                let kind = if *kind == "RATE" {
+                    LimitKind::Rate
+                } else {
+                    LimitKind::Acceleration
+                };
+                if query {
+                    let [set, ax] = args_n(c)?;
+                    let set = limit_set(t, set)?;
+                    let a = query_axis(t, ax)?;
+                    let v = table
+                        .limit(a, set, kind)
+                        .ok_or_else(|| err(codes::BAD_AXIS, format!("{t}: bad axis")))?;
+                    Ok(Some(num(v)))
+                } else {
+                    let [set, ax, v] = args_n(c)?;
+                    let set = limit_set(t, set)?;
+                    let sel = axes(t, ax, true)?;
+                    let v = number(t, v)?;
+                    for a in sel.list() {
+                        table.set_limit(a, set, kind, v).map_err(table_err)?;
+                    }
+                    Ok(None)
+                }
+            }
+            (["READ", what], true) => {
+                let a = one_axis(c)?;
+                let s = snapshot(table, a)?;
+                Ok(Some(match *what {
+                    "POSITION" => num(s.position_deg),
+                    "RATE" => num(s.rate_dps),
+                    "ACCELERATION" => num(s.accel_dps2),
+                    _ => format!(
+                        "{};{};{}",
+                        num(s.position_deg),
+                        num(s.rate_dps),
+                        num(s.accel_dps2)
+                    ),
+                }))
+            }
+            (["QUERY", "ERROR"], true) => {
+                args_n::<0>(c)?;
+                Ok(Some(match self.errors.pop_front() {
+                    Some(e) => e.to_string(),
+                    None => "0,\"No error\"".to_string(),
+                }))
+            }
+            (["CONFIGURE", "WATCHDOG"], false) => {
+                let [ms] = args_n(c)?;
+                let ms = number(t, ms)?;
+                if !(0.0..=3_600_000.0).contains(&ms) {
+                    return Err(err(
+                        codes::OUT_OF_RANGE,
+                        format!("{t}: watchdog {ms} ms not in 0..3600000"),
+                    ));
+                }
+                self.watchdog = (ms > 0.0).then(|| Duration::from_secs_f64(ms / 1000.0));
+                self.last_feed = now;
+                tracing::info!(ms, "host watchdog configured");
+                Ok(None)
+            }
+            _ => Err(err(codes::UNKNOWN_COMMAND, format!("unknown command {t}"))),
+        }
+    }
+}
+
+/// Splits a command into header path, query flag and arguments; resolves abbreviations.
+fn parse(text: &str) -> Result<Command<'_>, AclError> {
+    if text.is_empty() {
+        return Err(err(codes::SYNTAX, "empty command"));
+    }
+    let (header, rest) = match text.find(|c: char| c.is_ascii_whitespace()) {
+        Some(i) => (&text[..i], text[i..].trim()),
+        None => (text, ""),
+    };
+    let (header, query) = match header.strip_suffix('?') {
+        Some(h) => (h, true),
+        None => (header, false),
+    };
+    let unknown = || err(codes::UNKNOWN_COMMAND, format!("unknown command {text}"));
+    let mut path = Vec::new();
+    if let Some(common) = header.strip_prefix('*') {
+        let name = resolve(common, ["IDN", "STB"]).ok_or_else(unknown)?;
+        path.push(if name == "IDN" { "*IDN" } else { "*STB" });
+    } else {
+        let words: Vec<&str> = header
+            .strip_prefix(':')
+            .unwrap_or(header)
+            .split(':')
+            .collect();
+        if words.len() > 2 {
+            return Err(unknown());
+        }
+        let root = resolve(words[0], ROOTS.iter().map(|r| r.0)).ok_or_else(unknown)?;
+        path.push(root);
+        if let Some(sub) = words.get(1) {
+            let subs = ROOTS
+                .iter()
+                .find(|r| r.0 == root)
+                .map(|r| r.1)
+                .unwrap_or(&[]);
+            path.push(resolve(sub, subs.iter().copied()).ok_or_else(unknown)?);
+        }
+    }
+    let args = if rest.is_empty() {
+        Vec::new()
+    } else {
+        rest.split(',').map(str::trim).collect()
+    };
+    Ok(Command {
+        text,
+        path,
+        query,
+        args,
+    })
+}
+
+fn args_n<'a, const N: usize>(c: &Command<'a>) -> Result<[&'a str; N], AclError> {
+    let got: Result<[&str; N], _> = c.args.clone().try_into();
+    match got {
+        Ok(a) if a.iter().all(|s| !s.is_empty()) => Ok(a),
+        _ => Err(err(
+            codes::SYNTAX,
+            format!("{}: expected {N} argument(s), got {}", c.text, c.args.len()),
+        )),
+    }
+}
+
+fn axes(t: &str, s: &str, allow_all: bool) -> Result<Axes, AclError> {
+    if s.eq_ignore_ascii_case("ALL") {
+        return if allow_all {
+            Ok(Axes::All)
+        } else {
+            Err(err(
+                codes::BAD_AXIS,
+                format!("{t}: ALL not allowed in a query"),
+            ))
+        };
+    }
+    match s.parse::<u8>() {
+        Ok(a @ 1..=3) => Ok(Axes::One(a)),
+        Ok(_) => Err(err(
+            codes::BAD_AXIS,
+            format!("{t}: bad axis {s}, expected 1..3 or ALL"),
+        )),
+        // Any other number is a bad axis; words are a syntax error.
+        Err(_) if s.parse::<f64>().is_ok() => Err(err(
+            codes::BAD_AXIS,
+            format!("{t}: bad axis {s}, expected 1..3 or ALL"),
+        )),
+        Err(_) => Err(err(
+            codes::SYNTAX,
+            format!("{t}: axis `{s}` is not a number"),
+        )),
+    }
+}
+
+fn query_axis(t: &str, s: &str) -> Result<u8, AclError> {
+    match axes(t, s, false)? {
+        Axes::One(a) => Ok(a),
+        Axes::All => Err(err(
+            codes::BAD_AXIS,
+            format!("{t}: ALL not allowed in a query"),
+        )),
+    }
+}
+
+fn one_axis(c: &Command<'_>) -> Result<u8, AclError> {
+    let [ax] = args_n(c)?;
+    query_axis(c.text, ax)
+}
+
+fn snapshot(table: &Table, a: u8) -> Result<crate::table::AxisSnapshot, AclError> {
+    table
+        .axis(a)
+        .ok_or_else(|| err(codes::BAD_AXIS, format!("bad axis {a}")))
+}
+
+fn number(t: &str, s: &str) -> Result<f64, AclError> {
+    let v: f64 = s
+        .parse()
+        .map_err(|_| err(codes::SYNTAX, format!("{t}: `{s}` is not a number")))?;
+    if v.is_nan() {
+        return Err(err(codes::OUT_OF_RANGE, format!("{t}: NaN")));
+    }
+    Ok(v)
+}
+
+fn mode_word(t: &str, s: &str) -> Result<Mode, AclError> {
+    match resolve(s, ["POSITION", "RATE", "OFF"]) {
+        Some("POSITION") => Ok(Mode::Position),
+        Some("RATE") => Ok(Mode::Rate),
+        Some(_) => Ok(Mode::Off),
+        None => Err(err(
+            codes::SYNTAX,
+            format!("{t}: mode `{s}` is not Position, Rate or Off"),
+        )),
+    }
+}
+
+fn limit_set(t: &str, s: &str) -> Result<LimitSet, AclError> {
+    match resolve(s, ["POSITION", "RATE"]) {
+        Some("POSITION") => Ok(LimitSet::Position),
+        Some(_) => Ok(LimitSet::Rate),
+        None => Err(err(
+            codes::SYNTAX,
+            format!("{t}: limit set `{s}` is not P or R"),
+        )),
+    }
+}
+
+/// Full precision: `{}` of f64 is the shortest text that parses back to the same value (never an
+/// exponent), which the calibration fit needs for exact static positions.
+fn num(v: f64) -> String {
+    // -0 would print as "-0".
+    if v == 0.0 {
+        "0".to_string()
+    } else {
+        format!("{v}")
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::table::TableConfig;
+
+    fn run(lines: &[&str]) -> Vec<String> {
+        let mut t = Table::new(&TableConfig::default());
+        let mut s = AclServer::new();
+        lines
+            .iter()
+            .map(|l| s.handle_line(&mut t, l, Instant::now()))
+            .collect()
+    }
+
+    #[test]
+    fn abbreviations_chains_and_case() {
+        let r = run(&[
+            ":I:C ALL",
+            ":M? 2",
+            ":mode:rate 1;:MODE? 1;:m 3,r;:Mo? 3",
+            ":D:P 2,10",
+            ":Demand:Position 2,10",
+            ":dem:pos 2,10.5",
+            ":L:R? P,1",
+            ":LIMIT:ACCELERATION R,ALL,50;:l:a? rate,3",
+            ":R:V? 1;:M? 2",
+            "*idn?",
+        ]);
+        assert_eq!(r[0], "OK");
+        assert_eq!(r[1], "Position");
+        assert_eq!(r[2], "Rate;Rate");
+        assert_eq!(r[3..6], ["OK", "OK", "OK"]);
+        assert_eq!(r[6], "100");
+        assert_eq!(r[7], "50");
+        assert_eq!(r[8], "0;0;0;Position");
+        assert!(r[9].starts_with("ratectl,sim-table,SIM0001,"));
+    }
+
+    #[test]
+    fn errors_stop_the_line_and_queue() {
+        let r = run(&[
+            ":I:C 1;:FOO 1;:I:O 1",
+            ":I? 1",
+            ":Q:E?",
+            ":Q:E?",
+            ":M? 4",
+            ":M? ALL",
+            ":M 1",
+            ":D:R 1,abc",
+            "*STB?",
+        ]);
+        assert!(r[0].starts_with("ERR 100,\""), "{}", r[0]);
+        assert_eq!(r[1], "Close");
+        assert!(r[2].starts_with("100,\""));
+        assert_eq!(r[3], "0,\"No error\"");
+        assert!(r[4].starts_with("ERR 102,"));
+        assert!(r[5].starts_with("ERR 102,"));
+        assert!(r[6].starts_with("ERR 101,"));
+        assert!(r[7].starts_with("ERR 101,"));
+        // Error queue not empty (bit 0), axis 1 at its target (bit 4).
+        assert_eq!(r[8], "17");
+    }
+
+    #[test]
+    fn error_queue_is_bounded() {
+        let lines: Vec<&str> = std::iter::repeat_n(":BAD", 20).chain([":Q:E?"]).collect();
+        let mut t = Table::new(&TableConfig::default());
+        let mut s = AclServer::new();
+        for l in &lines {
+            s.handle_line(&mut t, l, Instant::now());
+        }
+        assert_eq!(s.error_queue_len(), ERROR_QUEUE_LEN - 1);
+    }
+
+    #[test]
+    fn watchdog_expires_in_wall_time() {
+        let mut t = Table::new(&TableConfig::default());
+        let mut s = AclServer::new();
+        let t0 = Instant::now();
+        assert_eq!(
+            s.handle_line(&mut t, ":C:W 50;:I:C 1;:M:R 1;:D:R 1,10", t0),
+            "OK"
+        );
+        assert!(!s.check_watchdog(&mut t, t0 + Duration::from_millis(40)));
+        assert_eq!(
+            s.handle_line(&mut t, "*STB?", t0 + Duration::from_millis(40)),
+            "0"
+        );
+        assert!(!s.check_watchdog(&mut t, t0 + Duration::from_millis(80)));
+        assert!(s.check_watchdog(&mut t, t0 + Duration::from_millis(100)));
+        let now = t0 + Duration::from_millis(100);
+        assert!(s
+            .handle_line(&mut t, ":D:R 1,5", now)
+            .starts_with("ERR 301,"));
+        assert_eq!(s.handle_line(&mut t, ":I:R;:D:R 1,5", now), "OK");
+    }
+}

@@ -1,0 +1,512 @@
+//! The simulated IMU: exact kinematics, the thesis error model, stochastic errors, quantisation.
+//!
+//! Per sample (thesis eq. 4.5 and 4.7 plus the stochastic terms of section 4):
+//!
+//! ```text
+//! f, ω  = frames::imu_inputs(site, mount, angles, rates)          true inputs
+//! out   = ErrorModel::{accel_output_g, gyro_output_dps}(f, ω)     deterministic errors
+//!       + x_k    first-order Gauss-Markov bias, x_k = e^{−dt/T} x_{k−1} + w_k, σ_w = σ·sqrt(1 − e^{−2dt/T})
+//!       + n_k    white noise, σ_n = noise density · sqrt(sample rate)
+//! frame = Burst::from_si(out, temperature, counter = k mod 65536, diag 0).encode()
+//! ```
+//!
+//! The defaults of [`ImuProfile`] are thesis Tables 6 and 7. Everything is deterministic for a given seed.
+
+use crate::Error;
+use nalgebra::Vector3;
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use rand_distr::{Distribution, StandardNormal};
+use ratectl_drivers::bridge::{Burst, FRAME_LEN};
+use ratectl_procedures::frames::{imu_inputs, AxisTriple, Mount};
+use ratectl_procedures::model::{Calibration, ErrorModel};
+use ratectl_procedures::site::Site;
+use serde::{Deserialize, Deserializer, Serialize};
+use std::path::Path;
+
+/// Everything that describes the simulated IMU. Every field is optional in TOML; unknown keys are errors.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct ImuProfile {
+    pub sample_rate_hz: f64,
+    pub temperature_c: f64,
+    /// Thesis Table 6 by default. Keys given in TOML override the defaults one by one.
+    #[serde(deserialize_with = "deserialize_calibration")]
+    pub deterministic: Calibration,
+    pub stochastic: Stochastic,
+}
+
+/// Thesis Table 7: the stochastic errors.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct Stochastic {
+    pub gyro: GyroNoise,
+    pub accel: AccelNoise,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct GyroNoise {
+    /// Correlation time of the Gauss-Markov bias, s.
+    pub time_constant_s: [f64; 3],
+    /// Standard deviation of the Gauss-Markov bias, deg/s.
+    pub bias_instability_dps: [f64; 3],
+    /// White noise density, deg/s/√Hz.
+    pub noise_density_dps_per_rthz: [f64; 3],
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct AccelNoise {
+    pub time_constant_s: [f64; 3],
+    /// Standard deviation of the Gauss-Markov bias, mg.
+    pub bias_instability_mg: [f64; 3],
+    /// White noise density, g/√Hz.
+    pub noise_density_g_per_rthz: [f64; 3],
+}
+
+impl Default for GyroNoise {
+    fn default() -> Self {
+        GyroNoise {
+            time_constant_s: [15.0; 3],
+            bias_instability_dps: [0.005; 3],
+            noise_density_dps_per_rthz: [0.0015; 3],
+        }
+    }
+}
+
+impl Default for AccelNoise {
+    fn default() -> Self {
+        AccelNoise {
+            time_constant_s: [1.0; 3],
+            bias_instability_mg: [0.5; 3],
+            noise_density_g_per_rthz: [0.00027; 3],
+        }
+    }
+}
+
+impl Default for Stochastic {
+    fn default() -> Self {
+        Stochastic {
+            gyro: GyroNoise::default(),
+            accel: AccelNoise::default(),
+        }
+    }
+}
+
+impl Default for ImuProfile {
+    fn default() -> Self {
+        ImuProfile {
+            sample_rate_hz: 1000.0,
+            temperature_c: 25.0,
+            deterministic: Calibration::thesis_table6(),
+            stochastic: Stochastic::default(),
+        }
+    }
+}
+
+/// Deep-merges the TOML given for `[deterministic]` over thesis Table 6, so partial tables work and an
+/// unknown key anywhere is an error naming it (the `Calibration` type itself ignores unknown top keys).
+fn deserialize_calibration<'de, D: Deserializer<'de>>(d: D) -> Result<Calibration, D::Error> {
+    use serde::de::Error as _;
+    let given = toml::Value::deserialize(d)?;
+    let mut base = toml::Value::try_from(Calibration::thesis_table6()).map_err(D::Error::custom)?;
+    merge(&mut base, given, "deterministic").map_err(D::Error::custom)?;
+    Calibration::deserialize(base).map_err(D::Error::custom)
+}
+
+fn merge(base: &mut toml::Value, given: toml::Value, path: &str) -> Result<(), String> {
+    match (base, given) {
+        (toml::Value::Table(b), toml::Value::Table(g)) => {
+            for (k, v) in g {
+                let here = format!("{path}.{k}");
+                match b.get_mut(&k) {
+                    Some(slot) => merge(slot, v, &here)?,
+                    None => return Err(format!("unknown key `{here}`")),
+                }
+            }
+            Ok(())
+        }
+        (toml::Value::Table(_), _) => Err(format!("`{path}` must be a table")),
+        (b, g) => {
+            *b = g;
+            Ok(())
+        }
+    }
+}
+
+impl ImuProfile {
+    /// The default IMU with every stochastic error zero: outputs are the deterministic model exactly.
+    pub fn noise_free() -> Self {
+        let zero = [0.0; 3];
+        ImuProfile {
+            stochastic: Stochastic {
+                gyro: GyroNoise {
+                    time_constant_s: [15.0; 3],
+                    bias_instability_dps: zero,
+                    noise_density_dps_per_rthz: zero,
+                },
+                accel: AccelNoise {
+                    time_constant_s: [1.0; 3],
+                    bias_instability_mg: zero,
+                    noise_density_g_per_rthz: zero,
+                },
+            },
+            ..ImuProfile::default()
+        }
+    }
+
+    /// Parses a TOML profile; errors carry the TOML error text (with its line).
+    pub fn from_toml(text: &str) -> Result<Self, Error> {
+        let p: ImuProfile = toml::from_str(text).map_err(|e| Error::Profile(e.to_string()))?;
+        p.validate()?;
+        Ok(p)
+    }
+
+    pub fn from_file(path: &Path) -> Result<Self, Error> {
+        let text =
+            std::fs::read_to_string(path).map_err(|e| Error::Io(path.display().to_string(), e))?;
+        Self::from_toml(&text).map_err(|e| match e {
+            Error::Profile(m) => Error::Profile(format!("{}: {m}", path.display())),
+            other => other,
+        })
+    }
+
+    /// Checks the values are usable: a positive rate, finite non-negative noise, positive time constants.
+    pub fn validate(&self) -> Result<(), Error> {
+        let bad = |m: String| Err(Error::Profile(m));
+        if !(self.sample_rate_hz.is_finite()
+            && self.sample_rate_hz > 0.0
+            && self.sample_rate_hz <= 1e6)
+        {
+            return bad(format!(
+                "sample_rate_hz {} must be in (0, 1e6]",
+                self.sample_rate_hz
+            ));
+        }
+        if !self.temperature_c.is_finite() {
+            return bad("temperature_c must be finite".into());
+        }
+        if self
+            .deterministic
+            .named_values()
+            .iter()
+            .any(|(_, v)| !v.is_finite())
+        {
+            return bad("deterministic parameters must be finite".into());
+        }
+        let g = &self.stochastic.gyro;
+        let a = &self.stochastic.accel;
+        let groups = [
+            (
+                "stochastic.gyro",
+                g.time_constant_s,
+                g.bias_instability_dps,
+                g.noise_density_dps_per_rthz,
+            ),
+            (
+                "stochastic.accel",
+                a.time_constant_s,
+                a.bias_instability_mg,
+                a.noise_density_g_per_rthz,
+            ),
+        ];
+        for (name, tau, sigma, density) in groups {
+            for i in 0..3 {
+                if !(sigma[i].is_finite()
+                    && sigma[i] >= 0.0
+                    && density[i].is_finite()
+                    && density[i] >= 0.0)
+                {
+                    return bad(format!(
+                        "{name}: noise parameters must be finite and non-negative"
+                    ));
+                }
+                if sigma[i] > 0.0 && !(tau[i].is_finite() && tau[i] > 0.0) {
+                    return bad(format!("{name}.time_constant_s must be positive where the bias instability is not 0"));
+                }
+            }
+        }
+        Ok(())
+    }
+}
+
+/// One first-order Gauss-Markov process per channel.
+#[derive(Debug, Clone)]
+struct GaussMarkov {
+    phi: [f64; 3],
+    sigma_w: [f64; 3],
+    x: [f64; 3],
+}
+
+impl GaussMarkov {
+    fn new(tau_s: [f64; 3], sigma: [f64; 3], dt: f64, rng: &mut ChaCha8Rng) -> Self {
+        let mut gm = GaussMarkov {
+            phi: [0.0; 3],
+            sigma_w: [0.0; 3],
+            x: [0.0; 3],
+        };
+        for i in 0..3 {
+            if sigma[i] > 0.0 {
+                let phi = (-dt / tau_s[i]).exp();
+                gm.phi[i] = phi;
+                gm.sigma_w[i] = sigma[i] * (1.0 - phi * phi).sqrt();
+                // Stationary from the start: x_0 ~ N(0, σ²).
+                gm.x[i] = sigma[i] * normal(rng);
+            }
+        }
+        gm
+    }
+
+    fn step(&mut self, rng: &mut ChaCha8Rng) -> Vector3<f64> {
+        for i in 0..3 {
+            if self.sigma_w[i] > 0.0 {
+                self.x[i] = self.phi[i] * self.x[i] + self.sigma_w[i] * normal(rng);
+            }
+        }
+        Vector3::from(self.x)
+    }
+}
+
+fn normal(rng: &mut ChaCha8Rng) -> f64 {
+    StandardNormal.sample(rng)
+}
+
+/// The IMU: turns table kinematics into SPI-bridge frames, one per sample.
+#[derive(Debug, Clone)]
+pub struct Imu {
+    site: Site,
+    mount: Mount,
+    model: ErrorModel,
+    temperature_c: f64,
+    rng: ChaCha8Rng,
+    gyro_gm: GaussMarkov,
+    accel_gm: GaussMarkov,
+    gyro_white_dps: [f64; 3],
+    accel_white_g: [f64; 3],
+    index: u64,
+}
+
+/// One sample in engineering units before quantisation.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct RawSample {
+    pub index: u64,
+    pub gyro_dps: Vector3<f64>,
+    pub accel_g: Vector3<f64>,
+}
+
+impl Imu {
+    pub fn new(site: Site, mount: Mount, profile: &ImuProfile, seed: u64) -> Self {
+        let dt = 1.0 / profile.sample_rate_hz;
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let g = &profile.stochastic.gyro;
+        let a = &profile.stochastic.accel;
+        let gyro_gm = GaussMarkov::new(g.time_constant_s, g.bias_instability_dps, dt, &mut rng);
+        let accel_gm = GaussMarkov::new(
+            a.time_constant_s,
+            a.bias_instability_mg.map(|v| v * 1e-3),
+            dt,
+            &mut rng,
+        );
+        let rt = profile.sample_rate_hz.sqrt();
+        Imu {
+            site,
+            mount,
+            model: profile.deterministic.model(),
+            temperature_c: profile.temperature_c,
+            rng,
+            gyro_gm,
+            accel_gm,
+            gyro_white_dps: g.noise_density_dps_per_rthz.map(|d| d * rt),
+            accel_white_g: a.noise_density_g_per_rthz.map(|d| d * rt),
+            index: 0,
+        }
+    }
+
+    /// Index of the next sample.
+    pub fn index(&self) -> u64 {
+        self.index
+    }
+
+    /// The next sample for the table at `angles_deg` turning at `rates_dps`, in engineering units.
+    pub fn sample(&mut self, angles_deg: &AxisTriple, rates_dps: &AxisTriple) -> RawSample {
+        let inputs = imu_inputs(&self.site, &self.mount, angles_deg, rates_dps);
+        let f = inputs.specific_force_g;
+        let mut gyro = self.model.gyro_output_dps(&inputs.angular_rate_dps, &f)
+            + self.gyro_gm.step(&mut self.rng);
+        let mut accel = self.model.accel_output_g(&f) + self.accel_gm.step(&mut self.rng);
+        for i in 0..3 {
+            if self.gyro_white_dps[i] > 0.0 {
+                gyro[i] += self.gyro_white_dps[i] * normal(&mut self.rng);
+            }
+            if self.accel_white_g[i] > 0.0 {
+                accel[i] += self.accel_white_g[i] * normal(&mut self.rng);
+            }
+        }
+        let s = RawSample {
+            index: self.index,
+            gyro_dps: gyro,
+            accel_g: accel,
+        };
+        self.index += 1;
+        s
+    }
+
+    /// Quantises a sample into the 35-byte SPI-bridge frame.
+    pub fn frame(&self, s: &RawSample) -> [u8; FRAME_LEN] {
+        Burst::from_si(
+            s.gyro_dps.into(),
+            s.accel_g.into(),
+            self.temperature_c,
+            (s.index % 65536) as u16,
+            0,
+        )
+        .encode()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Sample mean, variance and lag-1 autocorrelation.
+    fn stats(x: &[f64]) -> (f64, f64, f64) {
+        let n = x.len() as f64;
+        let m = x.iter().sum::<f64>() / n;
+        let v = x.iter().map(|a| (a - m).powi(2)).sum::<f64>() / (n - 1.0);
+        let c = x.windows(2).map(|w| (w[0] - m) * (w[1] - m)).sum::<f64>() / ((n - 1.0) * v);
+        (m, v, c)
+    }
+
+    fn white_only() -> ImuProfile {
+        let mut p = ImuProfile::noise_free();
+        p.stochastic.gyro.noise_density_dps_per_rthz = [0.0015; 3];
+        p.stochastic.accel.noise_density_g_per_rthz = [0.00027; 3];
+        p
+    }
+
+    #[test]
+    fn noise_free_outputs_are_the_error_model_of_the_exact_inputs() {
+        let site = Site::default();
+        let mount = Mount {
+            rpy_deg: [1.0, 2.0, 3.0],
+        };
+        let p = ImuProfile::noise_free();
+        let mut imu = Imu::new(site, mount, &p, 7);
+        let angles = [30.0, -60.0, 100.0];
+        let rates = [0.0, 0.0, 45.0];
+        let s = imu.sample(&angles, &rates);
+        let i = imu_inputs(&site, &mount, &angles, &rates);
+        let m = p.deterministic.model();
+        assert_eq!(
+            s.gyro_dps,
+            m.gyro_output_dps(&i.angular_rate_dps, &i.specific_force_g)
+        );
+        assert_eq!(s.accel_g, m.accel_output_g(&i.specific_force_g));
+        let b = Burst::decode(&imu.frame(&s)).unwrap();
+        assert_eq!(b.counter, 0);
+        assert_eq!(b.temp, 250);
+        assert_eq!(imu.sample(&angles, &rates).index, 1);
+    }
+
+    #[test]
+    fn white_noise_std_is_density_times_root_rate() {
+        let p = white_only();
+        let mut imu = Imu::new(Site::default(), Mount::default(), &p, 1);
+        let n = 200_000;
+        let mut gx = Vec::with_capacity(n);
+        let mut az = Vec::with_capacity(n);
+        for _ in 0..n {
+            let s = imu.sample(&[0.0; 3], &[0.0; 3]);
+            gx.push(s.gyro_dps.x);
+            az.push(s.accel_g.z);
+        }
+        for (x, density) in [(&gx, 0.0015), (&az, 0.00027)] {
+            let (_, v, c) = stats(x);
+            let sigma = density * 1000f64.sqrt();
+            // The sample std of n normals has relative standard error 1/sqrt(2n); allow 5 of those.
+            let rel = 5.0 / (2.0 * n as f64).sqrt();
+            assert!(
+                (v.sqrt() / sigma - 1.0).abs() < rel,
+                "std {} vs {sigma}",
+                v.sqrt()
+            );
+            // White: lag-1 autocorrelation is 0 within 5/sqrt(n).
+            assert!(c.abs() < 5.0 / (n as f64).sqrt(), "autocorrelation {c}");
+        }
+    }
+
+    #[test]
+    fn gauss_markov_variance_and_correlation() {
+        // A short time constant so a long run holds many correlation times: T = 0.05 s = 50 samples.
+        let mut p = ImuProfile::noise_free();
+        p.stochastic.accel.time_constant_s = [0.05; 3];
+        p.stochastic.accel.bias_instability_mg = [0.5; 3];
+        let mut imu = Imu::new(Site::default(), Mount::default(), &p, 3);
+        let n = 400_000;
+        let base = imu.sample(&[0.0; 3], &[0.0; 3]).accel_g.x - imu.accel_gm.x[0];
+        let x: Vec<f64> = (0..n)
+            .map(|_| imu.sample(&[0.0; 3], &[0.0; 3]).accel_g.x - base)
+            .collect();
+        let (m, v, c) = stats(&x);
+        let sigma = 0.5e-3;
+        let phi = (-1e-3f64 / 0.05).exp();
+        // Effective sample count of an AR(1) series: n (1 − φ)/(1 + φ).
+        let n_eff = n as f64 * (1.0 - phi) / (1.0 + phi);
+        assert!(m.abs() < 5.0 * sigma / n_eff.sqrt(), "mean {m}");
+        assert!(
+            (v / (sigma * sigma) - 1.0).abs() < 5.0 * (2.0 / n_eff).sqrt(),
+            "variance {v}"
+        );
+        // Lag-1 estimate: standard error about sqrt((1 − φ²)/n).
+        assert!(
+            (c - phi).abs() < 5.0 * ((1.0 - phi * phi) / n as f64).sqrt() + 2.0 / n_eff,
+            "lag-1 {c} vs {phi}"
+        );
+    }
+
+    #[test]
+    fn same_seed_same_stream() {
+        let p = ImuProfile::default();
+        let mut a = Imu::new(Site::default(), Mount::default(), &p, 42);
+        let mut b = Imu::new(Site::default(), Mount::default(), &p, 42);
+        let mut c = Imu::new(Site::default(), Mount::default(), &p, 43);
+        let sa = a.sample(&[0.0; 3], &[0.0; 3]);
+        assert_eq!(sa, b.sample(&[0.0; 3], &[0.0; 3]));
+        assert_ne!(sa, c.sample(&[0.0; 3], &[0.0; 3]));
+    }
+
+    #[test]
+    fn profile_toml_defaults_overrides_and_unknown_keys() {
+        assert_eq!(ImuProfile::from_toml("").unwrap(), ImuProfile::default());
+        let p = ImuProfile::from_toml(
+            "sample_rate_hz = 2000\n[deterministic.gyroscope]\nbias_dps = [1, 2, 3]\n[stochastic.accel]\ntime_constant_s = [2, 2, 2]\n",
+        )
+        .unwrap();
+        assert_eq!(p.sample_rate_hz, 2000.0);
+        assert_eq!(p.deterministic.gyroscope.bias_dps, [1.0, 2.0, 3.0]);
+        assert_eq!(
+            p.deterministic.gyroscope.scale_factor_ppm,
+            Calibration::thesis_table6().gyroscope.scale_factor_ppm
+        );
+        assert_eq!(p.stochastic.accel.time_constant_s, [2.0; 3]);
+        assert_eq!(p.stochastic.gyro, GyroNoise::default());
+        for (text, key) in [
+            ("sample_rat_hz = 1", "sample_rat_hz"),
+            ("[stochastic.gyro]\nnoise = 1", "noise"),
+            ("[deterministic]\nfoo = 1", "deterministic.foo"),
+            (
+                "[deterministic.accelerometer]\nbias = [1,2,3]",
+                "deterministic.accelerometer.bias",
+            ),
+        ] {
+            let e = ImuProfile::from_toml(text).unwrap_err().to_string();
+            assert!(e.contains(key), "{text:?}: {e}");
+        }
+        let e = ImuProfile::from_toml("temperature_c = 25\nsample_rate_hz = \"fast\"\n")
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("line 2"), "{e}");
+        assert!(ImuProfile::from_toml("sample_rate_hz = -5").is_err());
+    }
+}

@@ -1,0 +1,584 @@
+//! Running the simulator: the paced physics thread and the ACL and IMU-stream transports.
+//!
+//! Plain OS threads, no async runtime, so [`start`] works the same from a plain `main` and from inside a
+//! tokio runtime. One mutex guards the table, the ACL state and the IMU model; the physics thread takes it
+//! once per batch of samples (about every millisecond), and ACL lines are executed between batches.
+//!
+//! A slow or absent reader never stalls the physics: each IMU output has a bounded queue, and when it is
+//! full the batch is dropped for that output only (the frame counter shows the gap to the reader).
+
+use crate::acl::{AclServer, MAX_LINE_LEN};
+use crate::imu::{Imu, ImuProfile};
+use crate::pty::Pty;
+use crate::table::{AxisSnapshot, Table, TableConfig};
+use crate::{Error, Result};
+use ratectl_procedures::frames::Mount;
+use ratectl_procedures::model::Calibration;
+use ratectl_procedures::site::Site;
+use std::io::{ErrorKind, Read, Write};
+use std::net::{SocketAddr, TcpListener, TcpStream};
+use std::path::Path;
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::mpsc::{sync_channel, Receiver, RecvTimeoutError, SyncSender, TrySendError};
+use std::sync::{Arc, Mutex, MutexGuard};
+use std::thread::JoinHandle;
+use std::time::{Duration, Instant};
+
+/// Everything the simulation needs.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SimConfig {
+    pub site: Site,
+    pub mount: Mount,
+    pub profile: ImuProfile,
+    pub seed: u64,
+    /// Physics and the sample stream run this many times faster than wall time.
+    pub time_scale: f64,
+    pub table: TableConfig,
+}
+
+impl Default for SimConfig {
+    fn default() -> Self {
+        SimConfig {
+            site: Site::default(),
+            mount: Mount::default(),
+            profile: ImuProfile::default(),
+            seed: 0,
+            time_scale: 1.0,
+            table: TableConfig::default(),
+        }
+    }
+}
+
+impl SimConfig {
+    pub fn validate(&self) -> Result<()> {
+        self.site.validate().map_err(Error::Config)?;
+        if self.mount.rpy_deg.iter().any(|v| !v.is_finite()) {
+            return Err(Error::Config("mount angles must be finite".into()));
+        }
+        self.profile.validate()?;
+        self.table.validate().map_err(Error::Config)?;
+        if !(self.time_scale.is_finite() && self.time_scale > 0.0 && self.time_scale <= 10_000.0) {
+            return Err(Error::Config(format!(
+                "time scale {} must be in (0, 10000]",
+                self.time_scale
+            )));
+        }
+        Ok(())
+    }
+}
+
+/// Where to serve.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct ServeOptions {
+    /// Serve ACL and the IMU stream on two pseudo-terminals.
+    pub ptys: bool,
+    pub acl_tcp: Option<SocketAddr>,
+    pub imu_tcp: Option<SocketAddr>,
+}
+
+/// Depth of each IMU output queue, in batches (a batch is one physics iteration, about 1 ms of wall time),
+/// so a reader may pause for about two seconds before frames are dropped.
+const IMU_QUEUE_BATCHES: usize = 2048;
+/// How long the physics thread sleeps between batches.
+const TICK: Duration = Duration::from_millis(1);
+/// How often blocking loops look at the stop flag.
+const POLL: Duration = Duration::from_millis(2);
+
+struct State {
+    table: Table,
+    acl: AclServer,
+    imu: Imu,
+}
+
+type Batch = Arc<[u8]>;
+
+struct Output {
+    name: String,
+    tx: SyncSender<Batch>,
+    dropped: u64,
+}
+
+struct Shared {
+    state: Mutex<State>,
+    stop: AtomicBool,
+    outputs: Mutex<Vec<Output>>,
+    samples: AtomicU64,
+}
+
+impl Shared {
+    /// The state, even if a thread panicked while holding it: the state itself stays consistent between
+    /// samples, and a simulator that keeps running is more useful than one that cascades panics.
+    fn lock(&self) -> MutexGuard<'_, State> {
+        self.state.lock().unwrap_or_else(|p| p.into_inner())
+    }
+
+    fn stopped(&self) -> bool {
+        self.stop.load(Ordering::Relaxed)
+    }
+
+    fn subscribe(&self, name: String) -> Receiver<Batch> {
+        let (tx, rx) = sync_channel(IMU_QUEUE_BATCHES);
+        self.outputs
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .push(Output {
+                name,
+                tx,
+                dropped: 0,
+            });
+        rx
+    }
+
+    fn publish(&self, batch: Batch) {
+        let mut outs = self.outputs.lock().unwrap_or_else(|p| p.into_inner());
+        outs.retain_mut(|o| match o.tx.try_send(batch.clone()) {
+            Ok(()) => true,
+            Err(TrySendError::Full(_)) => {
+                if o.dropped == 0 {
+                    tracing::warn!(output = %o.name, "IMU reader too slow: dropping frames");
+                }
+                o.dropped += 1;
+                true
+            }
+            Err(TrySendError::Disconnected(_)) => {
+                tracing::debug!(output = %o.name, dropped_batches = o.dropped, "IMU output closed");
+                false
+            }
+        });
+    }
+}
+
+/// A running simulator. Dropping it (or [`SimHandle::shutdown`]) stops every thread.
+pub struct SimHandle {
+    shared: Arc<Shared>,
+    threads: Vec<JoinHandle<()>>,
+    acl_pty: Option<Pty>,
+    imu_pty: Option<Pty>,
+    acl_tcp: Option<SocketAddr>,
+    imu_tcp: Option<SocketAddr>,
+    truth: Calibration,
+}
+
+impl std::fmt::Debug for SimHandle {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("SimHandle")
+            .field("acl_pty", &self.acl_pty())
+            .field("imu_pty", &self.imu_pty())
+            .field("acl_tcp", &self.acl_tcp)
+            .field("imu_tcp", &self.imu_tcp)
+            .finish()
+    }
+}
+
+impl SimHandle {
+    /// Slave path of the ACL pseudo-terminal.
+    pub fn acl_pty(&self) -> Option<&Path> {
+        self.acl_pty.as_ref().map(Pty::path)
+    }
+    /// Slave path of the IMU-stream pseudo-terminal.
+    pub fn imu_pty(&self) -> Option<&Path> {
+        self.imu_pty.as_ref().map(Pty::path)
+    }
+    /// The bound ACL TCP address (the real port when 0 was asked for).
+    pub fn acl_tcp(&self) -> Option<SocketAddr> {
+        self.acl_tcp
+    }
+    pub fn imu_tcp(&self) -> Option<SocketAddr> {
+        self.imu_tcp
+    }
+    /// The deterministic error parameters of the simulated IMU: what a calibration should find.
+    pub fn truth(&self) -> Calibration {
+        self.truth
+    }
+    /// Position, rate, acceleration, mode and interlock of every axis at one instant.
+    pub fn axes(&self) -> [AxisSnapshot; 3] {
+        self.shared.lock().table.snapshot()
+    }
+    /// Samples generated so far (the unwrapped frame counter of the next frame).
+    pub fn samples(&self) -> u64 {
+        self.shared.samples.load(Ordering::Relaxed)
+    }
+    /// Latches a fault on an axis (1..=3; others are ignored with a warning): it brakes to rest and goes
+    /// servo-off; motion commands on it answer 202 until `:Interlock:Reset`.
+    pub fn inject_fault(&self, axis: u8) {
+        if let Err(e) = self.shared.lock().table.inject_fault(axis) {
+            tracing::warn!(axis, error = %e, "inject_fault ignored");
+        }
+    }
+    /// Stops and joins every thread; the ptys close.
+    pub fn shutdown(mut self) {
+        self.stop_and_join();
+    }
+
+    fn stop_and_join(&mut self) {
+        self.shared.stop.store(true, Ordering::Relaxed);
+        for t in self.threads.drain(..) {
+            let _ = t.join();
+        }
+    }
+}
+
+impl Drop for SimHandle {
+    fn drop(&mut self) {
+        self.stop_and_join();
+    }
+}
+
+fn bind(addr: SocketAddr, what: &str) -> Result<(TcpListener, SocketAddr)> {
+    let io = |e| Error::Io(format!("{what} {addr}"), e);
+    let l = TcpListener::bind(addr).map_err(io)?;
+    // Non-blocking accept so the thread can see the stop flag.
+    l.set_nonblocking(true).map_err(io)?;
+    let local = l.local_addr().map_err(io)?;
+    Ok((l, local))
+}
+
+fn spawn(name: &str, f: impl FnOnce() + Send + 'static) -> Result<JoinHandle<()>> {
+    std::thread::Builder::new()
+        .name(name.to_string())
+        .spawn(f)
+        .map_err(|e| Error::Io(format!("spawn thread {name}"), e))
+}
+
+/// Starts the simulator: the physics thread and the requested transports.
+pub fn start(config: SimConfig, serve: ServeOptions) -> Result<SimHandle> {
+    config.validate()?;
+    let imu = Imu::new(config.site, config.mount, &config.profile, config.seed);
+    let shared = Arc::new(Shared {
+        state: Mutex::new(State {
+            table: Table::new(&config.table),
+            acl: AclServer::new(),
+            imu,
+        }),
+        stop: AtomicBool::new(false),
+        outputs: Mutex::new(Vec::new()),
+        samples: AtomicU64::new(0),
+    });
+    let mut handle = SimHandle {
+        shared: shared.clone(),
+        threads: Vec::new(),
+        acl_pty: None,
+        imu_pty: None,
+        acl_tcp: None,
+        imu_tcp: None,
+        truth: config.profile.deterministic,
+    };
+    // Transports first, so no frame is produced before its outputs exist; on error `handle` drops and
+    // stops whatever was started.
+    if serve.ptys {
+        let acl = Pty::open()?;
+        let master = acl.master()?;
+        let s = shared.clone();
+        handle
+            .threads
+            .push(spawn("acl-pty", move || serve_acl_pty(s, master))?);
+        handle.acl_pty = Some(acl);
+
+        let imu = Pty::open()?;
+        let master = imu.master()?;
+        let rx = shared.subscribe(format!("imu-pty {}", imu.path().display()));
+        let s = shared.clone();
+        handle
+            .threads
+            .push(spawn("imu-pty", move || write_imu(s, master, rx, true))?);
+        handle.imu_pty = Some(imu);
+    }
+    if let Some(addr) = serve.acl_tcp {
+        let (l, local) = bind(addr, "ACL TCP")?;
+        let s = shared.clone();
+        handle
+            .threads
+            .push(spawn("acl-tcp", move || serve_acl_tcp(s, l))?);
+        handle.acl_tcp = Some(local);
+    }
+    if let Some(addr) = serve.imu_tcp {
+        let (l, local) = bind(addr, "IMU TCP")?;
+        let s = shared.clone();
+        handle
+            .threads
+            .push(spawn("imu-tcp", move || serve_imu_tcp(s, l))?);
+        handle.imu_tcp = Some(local);
+    }
+    let rate = config.profile.sample_rate_hz;
+    let k = config.time_scale;
+    let s = shared.clone();
+    handle
+        .threads
+        .push(spawn("physics", move || physics(s, rate, k))?);
+    tracing::info!(
+        ?handle,
+        time_scale = k,
+        sample_rate_hz = rate,
+        seed = config.seed,
+        "simulator started"
+    );
+    Ok(handle)
+}
+
+/// Paces physics by the wall clock: every tick, steps all samples that are due (elapsed × K × rate).
+fn physics(shared: Arc<Shared>, rate_hz: f64, time_scale: f64) {
+    let dt = 1.0 / rate_hz;
+    let per_wall_s = rate_hz * time_scale;
+    // At most ~20 ms of simulated wall time per batch, so the lock is never held for long.
+    let cap = ((per_wall_s * 0.02) as u64).max(1);
+    // Falling further behind than this (a starved machine) rebases the schedule instead of racing.
+    let max_lag = ((per_wall_s * 0.5) as u64).max(cap * 4);
+    let mut epoch = Instant::now();
+    let mut done_since_epoch: u64 = 0;
+    let mut buf: Vec<u8> = Vec::new();
+    while !shared.stopped() {
+        let now = Instant::now();
+        let due = (now.duration_since(epoch).as_secs_f64() * per_wall_s) as u64;
+        let mut n = due.saturating_sub(done_since_epoch);
+        if n > max_lag {
+            tracing::warn!(
+                behind_samples = n,
+                "physics cannot keep up with the time scale: slipping"
+            );
+            epoch = now;
+            done_since_epoch = 0;
+            n = 0;
+        }
+        let n = n.min(cap);
+        {
+            let mut st = shared.lock();
+            let st = &mut *st;
+            st.acl.check_watchdog(&mut st.table, now);
+            buf.clear();
+            buf.reserve(n as usize * ratectl_drivers::bridge::FRAME_LEN);
+            for _ in 0..n {
+                // The sample shows the state at its instant; then physics advances to the next one.
+                let (angles, rates) = st.table.kinematics();
+                let s = st.imu.sample(&angles, &rates);
+                buf.extend_from_slice(&st.imu.frame(&s));
+                st.table.step(dt);
+            }
+            shared.samples.store(st.imu.index(), Ordering::Relaxed);
+        }
+        done_since_epoch += n;
+        if n > 0 {
+            shared.publish(Arc::from(buf.as_slice()));
+        }
+        std::thread::sleep(TICK);
+    }
+}
+
+/// Splits a byte stream into lines at CR, LF or CRLF; empty lines are skipped. An overlong line is cut
+/// to `MAX_LINE_LEN + 1` bytes, which the executor answers with a syntax error.
+#[derive(Default)]
+struct LineBuf {
+    buf: Vec<u8>,
+}
+
+impl LineBuf {
+    fn feed(&mut self, bytes: &[u8], mut line: impl FnMut(&str)) {
+        for &b in bytes {
+            if b == b'\r' || b == b'\n' {
+                if !self.buf.is_empty() {
+                    line(&String::from_utf8_lossy(&self.buf));
+                    self.buf.clear();
+                }
+            } else if self.buf.len() <= MAX_LINE_LEN {
+                self.buf.push(b);
+            }
+        }
+    }
+}
+
+/// Runs every complete line in `bytes` and collects the replies (each with CRLF).
+fn handle_bytes(shared: &Shared, lines: &mut LineBuf, bytes: &[u8]) -> Vec<u8> {
+    let mut out = Vec::new();
+    lines.feed(bytes, |l| {
+        let reply = {
+            let mut st = shared.lock();
+            let st = &mut *st;
+            st.acl.handle_line(&mut st.table, l, Instant::now())
+        };
+        tracing::trace!(line = l, reply = %reply, "ACL");
+        out.extend_from_slice(reply.as_bytes());
+        out.extend_from_slice(b"\r\n");
+    });
+    out
+}
+
+/// Writes all of `data` to a non-blocking writer, waiting while it is full; gives up after `patience`
+/// without progress or on stop. Returns how many bytes went out.
+fn write_patiently(
+    shared: &Shared,
+    w: &mut impl Write,
+    data: &[u8],
+    patience: Duration,
+) -> std::io::Result<usize> {
+    let mut off = 0;
+    let mut last_progress = Instant::now();
+    while off < data.len() {
+        match w.write(&data[off..]) {
+            Ok(0) => return Err(ErrorKind::WriteZero.into()),
+            Ok(n) => {
+                off += n;
+                last_progress = Instant::now();
+            }
+            Err(e) if e.kind() == ErrorKind::WouldBlock || e.kind() == ErrorKind::Interrupted => {
+                if shared.stopped() || last_progress.elapsed() > patience {
+                    break;
+                }
+                std::thread::sleep(POLL);
+            }
+            Err(e) => return Err(e),
+        }
+    }
+    Ok(off)
+}
+
+fn serve_acl_pty(shared: Arc<Shared>, mut master: std::fs::File) {
+    let mut lines = LineBuf::default();
+    let mut buf = [0u8; 1024];
+    while !shared.stopped() {
+        match master.read(&mut buf) {
+            Ok(0) => std::thread::sleep(POLL),
+            Ok(n) => {
+                let out = handle_bytes(&shared, &mut lines, &buf[..n]);
+                // With nobody reading the slave the reply sits in the pty buffer; a new client's driver
+                // flushes its input when it opens the port.
+                if let Err(e) = write_patiently(&shared, &mut master, &out, Duration::from_secs(1))
+                {
+                    tracing::warn!(error = %e, "ACL pty write failed");
+                }
+            }
+            Err(e) if e.kind() == ErrorKind::WouldBlock || e.kind() == ErrorKind::Interrupted => {
+                std::thread::sleep(POLL)
+            }
+            // EIO: no slave open at the moment (cannot happen while we hold it, but be calm about it).
+            Err(e) => {
+                tracing::debug!(error = %e, "ACL pty read");
+                std::thread::sleep(Duration::from_millis(20));
+            }
+        }
+    }
+}
+
+fn serve_acl_tcp(shared: Arc<Shared>, listener: TcpListener) {
+    // One client at a time: the next is accepted after the previous one drops.
+    while !shared.stopped() {
+        match listener.accept() {
+            Ok((stream, peer)) => {
+                tracing::info!(%peer, "ACL client connected");
+                if let Err(e) = acl_client(&shared, stream) {
+                    tracing::info!(%peer, error = %e, "ACL client error");
+                }
+                tracing::info!(%peer, "ACL client gone");
+            }
+            Err(e) if e.kind() == ErrorKind::WouldBlock || e.kind() == ErrorKind::Interrupted => {
+                std::thread::sleep(Duration::from_millis(5))
+            }
+            Err(e) => {
+                tracing::warn!(error = %e, "ACL accept");
+                std::thread::sleep(Duration::from_millis(50));
+            }
+        }
+    }
+}
+
+fn acl_client(shared: &Shared, mut stream: TcpStream) -> std::io::Result<()> {
+    stream.set_nonblocking(false)?;
+    stream.set_nodelay(true)?;
+    stream.set_read_timeout(Some(Duration::from_millis(50)))?;
+    stream.set_write_timeout(Some(Duration::from_secs(5)))?;
+    let mut lines = LineBuf::default();
+    let mut buf = [0u8; 1024];
+    while !shared.stopped() {
+        match stream.read(&mut buf) {
+            Ok(0) => return Ok(()),
+            Ok(n) => {
+                let out = handle_bytes(shared, &mut lines, &buf[..n]);
+                stream.write_all(&out)?;
+            }
+            Err(e)
+                if matches!(
+                    e.kind(),
+                    ErrorKind::WouldBlock | ErrorKind::TimedOut | ErrorKind::Interrupted
+                ) => {}
+            Err(e) => return Err(e),
+        }
+    }
+    Ok(())
+}
+
+/// Forwards IMU batches to one writer. `lossy`: a writer that is full right now loses the batch (the pty,
+/// where nobody may be reading); otherwise it blocks (its own thread; the queue absorbs, then drops).
+fn write_imu(shared: Arc<Shared>, mut w: impl Write, rx: Receiver<Batch>, lossy: bool) {
+    while !shared.stopped() {
+        let batch = match rx.recv_timeout(Duration::from_millis(50)) {
+            Ok(b) => b,
+            Err(RecvTimeoutError::Timeout) => continue,
+            Err(RecvTimeoutError::Disconnected) => return,
+        };
+        let r = if lossy {
+            // Keep frames whole: once part of a batch is out, wait for the rest.
+            match w.write(&batch) {
+                Ok(n) if n < batch.len() => {
+                    write_patiently(&shared, &mut w, &batch[n..], Duration::from_secs(1))
+                        .map(|m| m + n)
+                }
+                Err(e) if e.kind() == ErrorKind::WouldBlock => Ok(0),
+                r => r,
+            }
+        } else {
+            w.write_all(&batch).map(|()| batch.len())
+        };
+        if let Err(e) = r {
+            tracing::debug!(error = %e, "IMU output closed");
+            return;
+        }
+    }
+}
+
+fn serve_imu_tcp(shared: Arc<Shared>, listener: TcpListener) {
+    let mut writers: Vec<JoinHandle<()>> = Vec::new();
+    while !shared.stopped() {
+        match listener.accept() {
+            Ok((stream, peer)) => {
+                tracing::info!(%peer, "IMU client connected");
+                let setup = stream
+                    .set_nonblocking(false)
+                    .and_then(|()| stream.set_nodelay(true))
+                    .and_then(|()| stream.set_write_timeout(Some(Duration::from_secs(5))));
+                if let Err(e) = setup {
+                    tracing::warn!(%peer, error = %e, "IMU client setup");
+                    continue;
+                }
+                let rx = shared.subscribe(format!("imu-tcp {peer}"));
+                let s = shared.clone();
+                match spawn("imu-tcp-client", move || write_imu(s, stream, rx, false)) {
+                    Ok(h) => writers.push(h),
+                    Err(e) => tracing::warn!(error = %e, "IMU client thread"),
+                }
+                writers.retain(|h| !h.is_finished());
+            }
+            Err(e) if e.kind() == ErrorKind::WouldBlock || e.kind() == ErrorKind::Interrupted => {
+                std::thread::sleep(Duration::from_millis(5))
+            }
+            Err(e) => {
+                tracing::warn!(error = %e, "IMU accept");
+                std::thread::sleep(Duration::from_millis(50));
+            }
+        }
+    }
+    for h in writers {
+        let _ = h.join();
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn line_ends_cr_lf_crlf_and_empty_lines() {
+        let mut lb = LineBuf::default();
+        let mut got = Vec::new();
+        lb.feed(b"a\rb\nc\r\n\r\n\nd", |l| got.push(l.to_string()));
+        lb.feed(b"e\r", |l| got.push(l.to_string()));
+        assert_eq!(got, ["a", "b", "c", "de"]);
+    }
+}
