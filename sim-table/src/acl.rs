@@ -166,12 +166,7 @@ impl AclServer {
         }
     }
 
-    fn execute(
-        &mut self,
-        table: &mut Table,
-        line: &str,
-        now: Instant,
-    ) -> Result<Vec<String>, AclError> {
+    fn execute(&mut self, table: &mut Table, line: &str, now: Instant) -> Result<Vec<String>, AclError> {
         if line.len() > MAX_LINE_LEN || !line.is_ascii() {
             return Err(err(codes::SYNTAX, "line too long or not ASCII"));
         }
@@ -188,22 +183,14 @@ impl AclServer {
         Ok(values)
     }
 
-    fn run(
-        &mut self,
-        table: &mut Table,
-        c: &Command<'_>,
-        now: Instant,
-    ) -> Result<Option<String>, AclError> {
+    fn run(&mut self, table: &mut Table, c: &Command<'_>, now: Instant) -> Result<Option<String>, AclError> {
         let t = c.text;
         let table_err = |e: TableError| err(e.code(), format!("{t}: {e}"));
         let p: Vec<&str> = c.path.clone();
         match (p.as_slice(), c.query) {
             (["*IDN"], true) => {
                 args_n::<0>(c)?;
-                Ok(Some(format!(
-                    "ratectl,sim-table,SIM0001,{}",
-                    env!("CARGO_PKG_VERSION")
-                )))
+                Ok(Some(format!("ratectl,sim-table,SIM0001,{}", env!("CARGO_PKG_VERSION"))))
             }
             (["*STB"], true) => {
                 args_n::<0>(c)?;
@@ -313,12 +300,7 @@ impl AclServer {
                     "POSITION" => num(s.position_deg),
                     "RATE" => num(s.rate_dps),
                     "ACCELERATION" => num(s.accel_dps2),
-                    _ => format!(
-                        "{};{};{}",
-                        num(s.position_deg),
-                        num(s.rate_dps),
-                        num(s.accel_dps2)
-                    ),
+                    _ => format!("{};{};{}", num(s.position_deg), num(s.rate_dps), num(s.accel_dps2)),
                 }))
             }
             (["QUERY", "ERROR"], true) => {
@@ -366,22 +348,14 @@ fn parse(text: &str) -> Result<Command<'_>, AclError> {
         let name = resolve(common, ["IDN", "STB"]).ok_or_else(unknown)?;
         path.push(if name == "IDN" { "*IDN" } else { "*STB" });
     } else {
-        let words: Vec<&str> = header
-            .strip_prefix(':')
-            .unwrap_or(header)
-            .split(':')
-            .collect();
+        let words: Vec<&str> = header.strip_prefix(':').unwrap_or(header).split(':').collect();
         if words.len() > 2 {
             return Err(unknown());
         }
         let root = resolve(words[0], ROOTS.iter().map(|r| r.0)).ok_or_else(unknown)?;
         path.push(root);
         if let Some(sub) = words.get(1) {
-            let subs = ROOTS
-                .iter()
-                .find(|r| r.0 == root)
-                .map(|r| r.1)
-                .unwrap_or(&[]);
+            let subs = ROOTS.iter().find(|r| r.0 == root).map(|r| r.1).unwrap_or(&[]);
             path.push(resolve(sub, subs.iter().copied()).ok_or_else(unknown)?);
         }
     }
@@ -414,37 +388,24 @@ fn axes(t: &str, s: &str, allow_all: bool) -> Result<Axes, AclError> {
         return if allow_all {
             Ok(Axes::All)
         } else {
-            Err(err(
-                codes::BAD_AXIS,
-                format!("{t}: ALL not allowed in a query"),
-            ))
+            Err(err(codes::BAD_AXIS, format!("{t}: ALL not allowed in a query")))
         };
     }
     match s.parse::<u8>() {
         Ok(a @ 1..=3) => Ok(Axes::One(a)),
-        Ok(_) => Err(err(
-            codes::BAD_AXIS,
-            format!("{t}: bad axis {s}, expected 1..3 or ALL"),
-        )),
+        Ok(_) => Err(err(codes::BAD_AXIS, format!("{t}: bad axis {s}, expected 1..3 or ALL"))),
         // Any other number is a bad axis; words are a syntax error.
-        Err(_) if s.parse::<f64>().is_ok() => Err(err(
-            codes::BAD_AXIS,
-            format!("{t}: bad axis {s}, expected 1..3 or ALL"),
-        )),
-        Err(_) => Err(err(
-            codes::SYNTAX,
-            format!("{t}: axis `{s}` is not a number"),
-        )),
+        Err(_) if s.parse::<f64>().is_ok() => {
+            Err(err(codes::BAD_AXIS, format!("{t}: bad axis {s}, expected 1..3 or ALL")))
+        }
+        Err(_) => Err(err(codes::SYNTAX, format!("{t}: axis `{s}` is not a number"))),
     }
 }
 
 fn query_axis(t: &str, s: &str) -> Result<u8, AclError> {
     match axes(t, s, false)? {
         Axes::One(a) => Ok(a),
-        Axes::All => Err(err(
-            codes::BAD_AXIS,
-            format!("{t}: ALL not allowed in a query"),
-        )),
+        Axes::All => Err(err(codes::BAD_AXIS, format!("{t}: ALL not allowed in a query"))),
     }
 }
 
@@ -485,10 +446,7 @@ fn limit_set(t: &str, s: &str) -> Result<LimitSet, AclError> {
     match resolve(s, ["POSITION", "RATE"]) {
         Some("POSITION") => Ok(LimitSet::Position),
         Some(_) => Ok(LimitSet::Rate),
-        None => Err(err(
-            codes::SYNTAX,
-            format!("{t}: limit set `{s}` is not P or R"),
-        )),
+        None => Err(err(codes::SYNTAX, format!("{t}: limit set `{s}` is not P or R"))),
     }
 }
 
@@ -511,10 +469,7 @@ mod tests {
     fn run(lines: &[&str]) -> Vec<String> {
         let mut t = Table::new(&TableConfig::default());
         let mut s = AclServer::new();
-        lines
-            .iter()
-            .map(|l| s.handle_line(&mut t, l, Instant::now()))
-            .collect()
+        lines.iter().map(|l| s.handle_line(&mut t, l, Instant::now())).collect()
     }
 
     #[test]
@@ -582,21 +537,13 @@ mod tests {
         let mut t = Table::new(&TableConfig::default());
         let mut s = AclServer::new();
         let t0 = Instant::now();
-        assert_eq!(
-            s.handle_line(&mut t, ":C:W 50;:I:C 1;:M:R 1;:D:R 1,10", t0),
-            "OK"
-        );
+        assert_eq!(s.handle_line(&mut t, ":C:W 50;:I:C 1;:M:R 1;:D:R 1,10", t0), "OK");
         assert!(!s.check_watchdog(&mut t, t0 + Duration::from_millis(40)));
-        assert_eq!(
-            s.handle_line(&mut t, "*STB?", t0 + Duration::from_millis(40)),
-            "0"
-        );
+        assert_eq!(s.handle_line(&mut t, "*STB?", t0 + Duration::from_millis(40)), "0");
         assert!(!s.check_watchdog(&mut t, t0 + Duration::from_millis(80)));
         assert!(s.check_watchdog(&mut t, t0 + Duration::from_millis(100)));
         let now = t0 + Duration::from_millis(100);
-        assert!(s
-            .handle_line(&mut t, ":D:R 1,5", now)
-            .starts_with("ERR 301,"));
+        assert!(s.handle_line(&mut t, ":D:R 1,5", now).starts_with("ERR 301,"));
         assert_eq!(s.handle_line(&mut t, ":I:R;:D:R 1,5", now), "OK");
     }
 }

@@ -37,7 +37,7 @@ pub struct ImuProfile {
 }
 
 /// Thesis Table 7: the stochastic errors.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct Stochastic {
     pub gyro: GyroNoise,
@@ -81,15 +81,6 @@ impl Default for AccelNoise {
             time_constant_s: [1.0; 3],
             bias_instability_mg: [0.5; 3],
             noise_density_g_per_rthz: [0.00027; 3],
-        }
-    }
-}
-
-impl Default for Stochastic {
-    fn default() -> Self {
-        Stochastic {
-            gyro: GyroNoise::default(),
-            accel: AccelNoise::default(),
         }
     }
 }
@@ -164,8 +155,7 @@ impl ImuProfile {
     }
 
     pub fn from_file(path: &Path) -> Result<Self, Error> {
-        let text =
-            std::fs::read_to_string(path).map_err(|e| Error::Io(path.display().to_string(), e))?;
+        let text = std::fs::read_to_string(path).map_err(|e| Error::Io(path.display().to_string(), e))?;
         Self::from_toml(&text).map_err(|e| match e {
             Error::Profile(m) => Error::Profile(format!("{}: {m}", path.display())),
             other => other,
@@ -175,24 +165,13 @@ impl ImuProfile {
     /// Checks the values are usable: a positive rate, finite non-negative noise, positive time constants.
     pub fn validate(&self) -> Result<(), Error> {
         let bad = |m: String| Err(Error::Profile(m));
-        if !(self.sample_rate_hz.is_finite()
-            && self.sample_rate_hz > 0.0
-            && self.sample_rate_hz <= 1e6)
-        {
-            return bad(format!(
-                "sample_rate_hz {} must be in (0, 1e6]",
-                self.sample_rate_hz
-            ));
+        if !(self.sample_rate_hz.is_finite() && self.sample_rate_hz > 0.0 && self.sample_rate_hz <= 1e6) {
+            return bad(format!("sample_rate_hz {} must be in (0, 1e6]", self.sample_rate_hz));
         }
         if !self.temperature_c.is_finite() {
             return bad("temperature_c must be finite".into());
         }
-        if self
-            .deterministic
-            .named_values()
-            .iter()
-            .any(|(_, v)| !v.is_finite())
-        {
+        if self.deterministic.named_values().iter().any(|(_, v)| !v.is_finite()) {
             return bad("deterministic parameters must be finite".into());
         }
         let g = &self.stochastic.gyro;
@@ -213,17 +192,13 @@ impl ImuProfile {
         ];
         for (name, tau, sigma, density) in groups {
             for i in 0..3 {
-                if !(sigma[i].is_finite()
-                    && sigma[i] >= 0.0
-                    && density[i].is_finite()
-                    && density[i] >= 0.0)
-                {
-                    return bad(format!(
-                        "{name}: noise parameters must be finite and non-negative"
-                    ));
+                if !(sigma[i].is_finite() && sigma[i] >= 0.0 && density[i].is_finite() && density[i] >= 0.0) {
+                    return bad(format!("{name}: noise parameters must be finite and non-negative"));
                 }
                 if sigma[i] > 0.0 && !(tau[i].is_finite() && tau[i] > 0.0) {
-                    return bad(format!("{name}.time_constant_s must be positive where the bias instability is not 0"));
+                    return bad(format!(
+                        "{name}.time_constant_s must be positive where the bias instability is not 0"
+                    ));
                 }
             }
         }
@@ -302,12 +277,7 @@ impl Imu {
         let g = &profile.stochastic.gyro;
         let a = &profile.stochastic.accel;
         let gyro_gm = GaussMarkov::new(g.time_constant_s, g.bias_instability_dps, dt, &mut rng);
-        let accel_gm = GaussMarkov::new(
-            a.time_constant_s,
-            a.bias_instability_mg.map(|v| v * 1e-3),
-            dt,
-            &mut rng,
-        );
+        let accel_gm = GaussMarkov::new(a.time_constant_s, a.bias_instability_mg.map(|v| v * 1e-3), dt, &mut rng);
         let rt = profile.sample_rate_hz.sqrt();
         Imu {
             site,
@@ -332,8 +302,7 @@ impl Imu {
     pub fn sample(&mut self, angles_deg: &AxisTriple, rates_dps: &AxisTriple) -> RawSample {
         let inputs = imu_inputs(&self.site, &self.mount, angles_deg, rates_dps);
         let f = inputs.specific_force_g;
-        let mut gyro = self.model.gyro_output_dps(&inputs.angular_rate_dps, &f)
-            + self.gyro_gm.step(&mut self.rng);
+        let mut gyro = self.model.gyro_output_dps(&inputs.angular_rate_dps, &f) + self.gyro_gm.step(&mut self.rng);
         let mut accel = self.model.accel_output_g(&f) + self.accel_gm.step(&mut self.rng);
         for i in 0..3 {
             if self.gyro_white_dps[i] > 0.0 {
@@ -398,10 +367,7 @@ mod tests {
         let s = imu.sample(&angles, &rates);
         let i = imu_inputs(&site, &mount, &angles, &rates);
         let m = p.deterministic.model();
-        assert_eq!(
-            s.gyro_dps,
-            m.gyro_output_dps(&i.angular_rate_dps, &i.specific_force_g)
-        );
+        assert_eq!(s.gyro_dps, m.gyro_output_dps(&i.angular_rate_dps, &i.specific_force_g));
         assert_eq!(s.accel_g, m.accel_output_g(&i.specific_force_g));
         let b = Burst::decode(&imu.frame(&s)).unwrap();
         assert_eq!(b.counter, 0);
@@ -426,11 +392,7 @@ mod tests {
             let sigma = density * 1000f64.sqrt();
             // The sample std of n normals has relative standard error 1/sqrt(2n); allow 5 of those.
             let rel = 5.0 / (2.0 * n as f64).sqrt();
-            assert!(
-                (v.sqrt() / sigma - 1.0).abs() < rel,
-                "std {} vs {sigma}",
-                v.sqrt()
-            );
+            assert!((v.sqrt() / sigma - 1.0).abs() < rel, "std {} vs {sigma}", v.sqrt());
             // White: lag-1 autocorrelation is 0 within 5/sqrt(n).
             assert!(c.abs() < 5.0 / (n as f64).sqrt(), "autocorrelation {c}");
         }

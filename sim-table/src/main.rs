@@ -24,7 +24,7 @@ struct Args {
     #[arg(long, default_value_t = 0)]
     seed: u64,
     /// Physics and the sample stream run K times faster than wall time.
-    #[arg(long, value_name = "K", default_value_t = 1.0)]
+    #[arg(long, value_name = "K", default_value_t = 1.0, allow_negative_numbers = true)]
     time_scale: f64,
     /// Serve ACL on TCP (port 0 picks a free port).
     #[arg(long, value_name = "ADDR")]
@@ -55,9 +55,9 @@ fn parse_mount(s: &str) -> anyhow::Result<Mount> {
         .map(|p| p.trim().parse::<f64>())
         .collect::<Result<_, _>>()
         .with_context(|| format!("--mount-rpy-deg `{s}`: expected three numbers R,P,Y"))?;
-    let rpy: [f64; 3] = v.try_into().map_err(|_| {
-        anyhow::anyhow!("--mount-rpy-deg `{s}`: expected exactly three numbers R,P,Y")
-    })?;
+    let rpy: [f64; 3] = v
+        .try_into()
+        .map_err(|_| anyhow::anyhow!("--mount-rpy-deg `{s}`: expected exactly three numbers R,P,Y"))?;
     if rpy.iter().any(|a| !a.is_finite()) {
         anyhow::bail!("--mount-rpy-deg `{s}`: angles must be finite");
     }

@@ -121,11 +121,7 @@ impl Shared {
         self.outputs
             .lock()
             .unwrap_or_else(|p| p.into_inner())
-            .push(Output {
-                name,
-                tx,
-                dropped: 0,
-            });
+            .push(Output { name, tx, dropped: 0 });
         rx
     }
 
@@ -269,9 +265,7 @@ pub fn start(config: SimConfig, serve: ServeOptions) -> Result<SimHandle> {
         let acl = Pty::open()?;
         let master = acl.master()?;
         let s = shared.clone();
-        handle
-            .threads
-            .push(spawn("acl-pty", move || serve_acl_pty(s, master))?);
+        handle.threads.push(spawn("acl-pty", move || serve_acl_pty(s, master))?);
         handle.acl_pty = Some(acl);
 
         let imu = Pty::open()?;
@@ -286,25 +280,19 @@ pub fn start(config: SimConfig, serve: ServeOptions) -> Result<SimHandle> {
     if let Some(addr) = serve.acl_tcp {
         let (l, local) = bind(addr, "ACL TCP")?;
         let s = shared.clone();
-        handle
-            .threads
-            .push(spawn("acl-tcp", move || serve_acl_tcp(s, l))?);
+        handle.threads.push(spawn("acl-tcp", move || serve_acl_tcp(s, l))?);
         handle.acl_tcp = Some(local);
     }
     if let Some(addr) = serve.imu_tcp {
         let (l, local) = bind(addr, "IMU TCP")?;
         let s = shared.clone();
-        handle
-            .threads
-            .push(spawn("imu-tcp", move || serve_imu_tcp(s, l))?);
+        handle.threads.push(spawn("imu-tcp", move || serve_imu_tcp(s, l))?);
         handle.imu_tcp = Some(local);
     }
     let rate = config.profile.sample_rate_hz;
     let k = config.time_scale;
     let s = shared.clone();
-    handle
-        .threads
-        .push(spawn("physics", move || physics(s, rate, k))?);
+    handle.threads.push(spawn("physics", move || physics(s, rate, k))?);
     tracing::info!(
         ?handle,
         time_scale = k,
@@ -403,12 +391,7 @@ fn handle_bytes(shared: &Shared, lines: &mut LineBuf, bytes: &[u8]) -> Vec<u8> {
 
 /// Writes all of `data` to a non-blocking writer, waiting while it is full; gives up after `patience`
 /// without progress or on stop. Returns how many bytes went out.
-fn write_patiently(
-    shared: &Shared,
-    w: &mut impl Write,
-    data: &[u8],
-    patience: Duration,
-) -> std::io::Result<usize> {
+fn write_patiently(shared: &Shared, w: &mut impl Write, data: &[u8], patience: Duration) -> std::io::Result<usize> {
     let mut off = 0;
     let mut last_progress = Instant::now();
     while off < data.len() {
@@ -440,8 +423,7 @@ fn serve_acl_pty(shared: Arc<Shared>, mut master: std::fs::File) {
                 let out = handle_bytes(&shared, &mut lines, &buf[..n]);
                 // With nobody reading the slave the reply sits in the pty buffer; a new client's driver
                 // flushes its input when it opens the port.
-                if let Err(e) = write_patiently(&shared, &mut master, &out, Duration::from_secs(1))
-                {
+                if let Err(e) = write_patiently(&shared, &mut master, &out, Duration::from_secs(1)) {
                     tracing::warn!(error = %e, "ACL pty write failed");
                 }
             }
@@ -517,8 +499,7 @@ fn write_imu(shared: Arc<Shared>, mut w: impl Write, rx: Receiver<Batch>, lossy:
             // Keep frames whole: once part of a batch is out, wait for the rest.
             match w.write(&batch) {
                 Ok(n) if n < batch.len() => {
-                    write_patiently(&shared, &mut w, &batch[n..], Duration::from_secs(1))
-                        .map(|m| m + n)
+                    write_patiently(&shared, &mut w, &batch[n..], Duration::from_secs(1)).map(|m| m + n)
                 }
                 Err(e) if e.kind() == ErrorKind::WouldBlock => Ok(0),
                 r => r,

@@ -110,20 +110,13 @@ impl TableConfig {
             let abs = self.absolute[ax];
             let ok = |v: f64| v.is_finite() && v > 0.0;
             if !ok(abs.rate_dps) || !ok(abs.accel_dps2) {
-                return Err(format!(
-                    "axis {}: absolute limits must be positive and finite",
-                    ax + 1
-                ));
+                return Err(format!("axis {}: absolute limits must be positive and finite", ax + 1));
             }
             for (name, l) in [
                 ("position-mode", self.position_mode[ax]),
                 ("rate-mode", self.rate_mode[ax]),
             ] {
-                if !ok(l.rate_dps)
-                    || !ok(l.accel_dps2)
-                    || l.rate_dps > abs.rate_dps
-                    || l.accel_dps2 > abs.accel_dps2
-                {
+                if !ok(l.rate_dps) || !ok(l.accel_dps2) || l.rate_dps > abs.rate_dps || l.accel_dps2 > abs.accel_dps2 {
                     return Err(format!(
                         "axis {}: {name} limits must be positive and within the absolute limits",
                         ax + 1
@@ -569,13 +562,7 @@ impl Table {
     }
 
     /// Sets a rate (deg/s) or acceleration (deg/s²) limit: positive, finite, within the absolute limit.
-    pub fn set_limit(
-        &mut self,
-        axis: u8,
-        set: LimitSet,
-        kind: LimitKind,
-        value: f64,
-    ) -> Result<(), TableError> {
+    pub fn set_limit(&mut self, axis: u8, set: LimitSet, kind: LimitKind, value: f64) -> Result<(), TableError> {
         let i = Self::index(axis)?;
         let a = &mut self.axes[i];
         let (abs, what) = match kind {
@@ -587,9 +574,7 @@ impl Table {
             return Err(TableError::OutOfRange(format!("{what} {value}")));
         }
         if value > abs {
-            return Err(TableError::BeyondAbsolute(format!(
-                "{what} {value} (absolute {abs})"
-            )));
+            return Err(TableError::BeyondAbsolute(format!("{what} {value} (absolute {abs})")));
         }
         let l = &mut a.limits[set as usize];
         match kind {
@@ -654,10 +639,7 @@ mod tests {
             // One more step: still exactly there with zero acceleration.
             t.step(DT);
             let s = t.axis(1).unwrap();
-            assert_eq!(
-                (s.position_deg, s.rate_dps, s.accel_dps2),
-                (target, 0.0, 0.0)
-            );
+            assert_eq!((s.position_deg, s.rate_dps, s.accel_dps2), (target, 0.0, 0.0));
             // Time-optimal-ish: a bang-bang (trapezoid) move takes |d|/v + v/a (or 2·sqrt(|d|/a)).
             let d = target.abs();
             let t_opt = if d > lim.rate_dps.powi(2) / lim.accel_dps2 {
@@ -756,10 +738,7 @@ mod tests {
         );
         // Brakes from 50 at 100 deg/s²: 12.5 deg further.
         let s = t.axis(1).unwrap();
-        assert!(
-            (wrap_deg(s.position_deg - p0) - 12.5).abs() < 0.01,
-            "{s:?} from {p0}"
-        );
+        assert!((wrap_deg(s.position_deg - p0) - 12.5).abs() < 0.01, "{s:?} from {p0}");
         assert_eq!(s.mode, Mode::Position);
     }
 
@@ -812,10 +791,7 @@ mod tests {
         );
         t.set_limit(1, LimitSet::Position, LimitKind::Acceleration, 1000.0)
             .unwrap();
-        assert_eq!(
-            t.limit(1, LimitSet::Position, LimitKind::Acceleration),
-            Some(1000.0)
-        );
+        assert_eq!(t.limit(1, LimitSet::Position, LimitKind::Acceleration), Some(1000.0));
         t.set_mode(1, Mode::Rate).unwrap();
         assert_eq!(t.demand_rate(1, 400.0).unwrap_err().code(), 103);
         assert_eq!(t.demand_rate(1, -501.0).unwrap_err().code(), 104);
