@@ -563,3 +563,41 @@ mod tests {
         assert_eq!(got, ["a", "b", "c", "de"]);
     }
 }
+
+#[cfg(test)]
+mod throughput {
+    use super::*;
+
+    /// The per-sample path of the physics thread, timed. Run in release:
+    /// `cargo test --release -p sim-table --lib -- --ignored --nocapture per_sample`.
+    #[test]
+    #[ignore = "timing measurement, run in release"]
+    fn per_sample_cost() {
+        let mut table = Table::new(&TableConfig::default());
+        for ax in 1..=3 {
+            table.interlock_close(ax).unwrap();
+            table.set_mode(ax, crate::table::Mode::Rate).unwrap();
+            table.demand_rate(ax, 10.0 * f64::from(ax)).unwrap();
+        }
+        let mut imu = Imu::new(Site::default(), Mount::default(), &ImuProfile::default(), 1);
+        let n = 2_000_000u64;
+        let mut buf = Vec::with_capacity(2000 * 35);
+        let t0 = Instant::now();
+        for k in 0..n {
+            if k % 2000 == 0 {
+                buf.clear();
+            }
+            let (angles, rates) = table.kinematics();
+            let s = imu.sample(&angles, &rates);
+            buf.extend_from_slice(&imu.frame(&s));
+            table.step(1e-3);
+        }
+        let per = t0.elapsed().as_secs_f64() / n as f64;
+        println!(
+            "{:.0} ns/sample, {:.0} samples/s, max time scale at 1 kHz ≈ {:.0}",
+            per * 1e9,
+            1.0 / per,
+            1.0 / per / 1000.0
+        );
+    }
+}

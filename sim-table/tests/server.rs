@@ -403,3 +403,54 @@ fn binary_prints_its_endpoints_and_rejects_bad_arguments() {
     );
     let _ = std::fs::remove_dir_all(dir);
 }
+
+/// The controller's real drivers on the ptys, with the simulator started from inside a tokio runtime.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn real_drivers_over_the_ptys_inside_tokio() {
+    use ratectl_drivers::table::{AxisSel, Mode as DMode};
+    let config = SimConfig {
+        time_scale: 10.0,
+        profile: ImuProfile::noise_free(),
+        ..SimConfig::default()
+    };
+    let sim = start(
+        config,
+        ServeOptions {
+            ptys: true,
+            acl_tcp: None,
+            imu_tcp: None,
+        },
+    )
+    .unwrap();
+    let acl_uri = format!("acl+serial://{}", sim.acl_pty().unwrap().display());
+    let mut table = ratectl_drivers::open_table(&acl_uri, Duration::from_secs(2))
+        .await
+        .unwrap();
+    assert!(table.identify().await.unwrap().starts_with("ratectl,sim-table"));
+    table.set_interlock(AxisSel::All, true).await.unwrap();
+    table.set_mode(AxisSel::One(2), DMode::Position).await.unwrap();
+    table.demand_position(2, 45.125).await.unwrap();
+    let t0 = Instant::now();
+    loop {
+        let s = table.read_state().await.unwrap();
+        if s[1].position_deg == 45.125 && s[1].rate_dps == 0.0 {
+            break;
+        }
+        assert!(t0.elapsed() < Duration::from_secs(10), "{s:?}");
+        tokio::time::sleep(Duration::from_millis(10)).await;
+    }
+    let e = table.demand_rate(2, 10.0).await.unwrap_err();
+    assert!(e.to_string().contains("201"), "{e}");
+    assert_eq!(table.pop_error().await.unwrap().map(|e| e.0), Some(201));
+    let imu_uri = format!("spibridge+serial://{}", sim.imu_pty().unwrap().display());
+    let mut imu = ratectl_drivers::open_imu(&imu_uri).await.unwrap();
+    let mut samples = Vec::new();
+    while samples.len() < 400 {
+        imu.read_samples(&mut samples).await.unwrap();
+    }
+    // Frames written while nobody read the pty sit in its buffer; where it was full, frames were dropped:
+    // one gap at most, then the live stream.
+    let gaps = samples.windows(2).filter(|w| w[1].counter != w[0].counter + 1).count();
+    assert!(gaps <= 1, "{gaps} gaps");
+    drop(sim);
+}
