@@ -4,6 +4,21 @@
 //! Every message line gets exactly one reply line: `OK` when it held no query, otherwise the values of its
 //! queries joined by `;`. The first failing command stops the line; the reply is then `ERR <code>,"<text>"`
 //! and the error is also pushed on the (bounded) error queue.
+//!
+//! Headers are case-insensitive and every keyword may be cut to any unambiguous prefix (`:D:P` =
+//! `:Demand:Position`); so may mode words (`P`, `rate`, `off`) and limit sets (`P`, `R`). Commands:
+//! `*IDN?`, `*STB?`, `:Interlock:{Close,Open} <ax|ALL>`, `:Interlock:Reset`, `:Interlock? <ax>`,
+//! `:Mode <ax|ALL>,<mode>`, `:Mode:{Position,Rate,Off} <ax|ALL>`, `:Mode? <ax>`,
+//! `:Demand:{Position,Rate} <ax|ALL>,<value>`, `:Limit:{Rate,Acceleration} <P|R>,<ax|ALL>,<value>` and their
+//! `? <P|R>,<ax>` queries, `:Read:{Position,Rate,Acceleration,Vector}? <ax>`, `:Query:Error?`,
+//! `:Configure:Watchdog <ms>`.
+//!
+//! `*STB?` bits: 0 error queue not empty, 1 fault latched, 2 watchdog expired, 3 any axis moving, 4 every
+//! servoed axis at its target (also set when no axis is servoed). Numbers are printed with `{}` of f64: the
+//! shortest text that parses back to the same value, so static positions read back exactly.
+//!
+//! Any command with a known header feeds the host watchdog (wall clock), even one that is refused; a line
+//! whose first command is unknown (100) does not.
 
 use crate::table::{LimitKind, LimitSet, Mode, Table, TableError};
 use std::collections::VecDeque;
