@@ -1,2 +1,22 @@
-//! stub: the drivers helper owns this file
+//! Drivers for the hardware a ratectl run talks to: the rate table (ACUTROL Command Language over
+//! serial or TCP) and the IMU (SPI-bridge frames over serial or TCP).
+//!
+//! - [`bridge`]: SPI-bridge frame codec and the streaming [`bridge::Decoder`].
+//! - [`acl`]: line-level ACL client on any `AsyncRead + AsyncWrite`.
+//! - [`table`]: the object-safe [`table::Table`] trait and its ACL implementation.
+//! - [`imu`]: the object-safe [`imu::ImuSource`] trait and its SPI-bridge implementation.
+//! - [`transport`]: URI parsing and opening serial ports / TCP connections; [`open_table`] and
+//!   [`open_imu`] build the boxed trait objects from a URI such as `acl+tcp://127.0.0.1:5025` or
+//!   `spibridge+serial:///dev/ttyACM0?baud=921600`.
+
+pub mod acl;
 pub mod bridge;
+mod error;
+pub mod imu;
+pub mod table;
+pub mod transport;
+
+pub use error::{Error, Result};
+pub use imu::ImuSource;
+pub use table::Table;
+pub use transport::{open_imu, open_table};

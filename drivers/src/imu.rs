@@ -1,0 +1,104 @@
+//! The IMU as the controller sees it: an object-safe async [`ImuSource`] trait and [`BridgeImu`], which
+//! decodes the SPI-bridge byte stream from any `AsyncRead`.
+
+use async_trait::async_trait;
+use tokio::io::{AsyncRead, AsyncReadExt};
+
+use crate::bridge::{BridgeStats, Decoder, ImuSample};
+use crate::error::{io_error, Error, Result};
+
+/// A stream of IMU samples.
+#[async_trait]
+pub trait ImuSource: Send {
+    /// Waits until at least one sample is decoded, then appends every sample available to `out`.
+    ///
+    /// Cancel safe: if the future is dropped, no decoded sample is lost (bytes already read stay in
+    /// the decoder). Returns [`Error::Disconnected`] when the stream ends.
+    async fn read_samples(&mut self, out: &mut Vec<ImuSample>) -> Result<()>;
+    /// Decoder counters so far.
+    fn stats(&self) -> BridgeStats;
+}
+
+/// Read buffer size. At 100k samples/s of 35-byte frames the stream carries 3.5 MB/s; 64 KiB per read
+/// keeps the syscall rate under ~60/s.
+pub const READ_BUF_LEN: usize = 64 * 1024;
+
+/// [`ImuSource`] over an SPI-bridge byte stream.
+#[derive(Debug)]
+pub struct BridgeImu<R> {
+    reader: R,
+    decoder: Decoder,
+    buf: Box<[u8]>,
+}
+
+impl<R: AsyncRead + Unpin + Send> BridgeImu<R> {
+    pub fn new(reader: R) -> Self {
+        BridgeImu {
+            reader,
+            decoder: Decoder::new(),
+            buf: vec![0u8; READ_BUF_LEN].into_boxed_slice(),
+        }
+    }
+
+    pub fn into_inner(self) -> R {
+        self.reader
+    }
+}
+
+#[async_trait]
+impl<R: AsyncRead + Unpin + Send> ImuSource for BridgeImu<R> {
+    async fn read_samples(&mut self, out: &mut Vec<ImuSample>) -> Result<()> {
+        let before = out.len();
+        while out.len() == before {
+            // `read` is cancel safe, and decoding happens synchronously after it returns.
+            let n = self.reader.read(&mut self.buf).await.map_err(io_error)?;
+            if n == 0 {
+                return Err(Error::Disconnected);
+            }
+            self.decoder.push(&self.buf[..n], out);
+        }
+        Ok(())
+    }
+
+    fn stats(&self) -> BridgeStats {
+        self.decoder.stats()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::bridge::Burst;
+    use tokio::io::AsyncWriteExt;
+
+    #[tokio::test]
+    async fn reads_until_a_sample_then_reports_eof() {
+        let (mut tx, rx) = tokio::io::duplex(64);
+        let mut imu = BridgeImu::new(rx);
+        let writer = tokio::spawn(async move {
+            let frame = Burst::from_si([1.0, 2.0, 3.0], [0.0, 0.0, 1.0], 20.0, 7, 0).encode();
+            // Dribble the frame so read_samples has to wait across several reads.
+            for chunk in frame.chunks(4) {
+                tx.write_all(chunk).await.unwrap();
+                tokio::task::yield_now().await;
+            }
+            let more: Vec<u8> = (8..11u16)
+                .flat_map(|c| Burst::from_si([0.0; 3], [0.0; 3], 0.0, c, 0).encode())
+                .collect();
+            tx.write_all(&more).await.unwrap();
+        });
+        let mut out = Vec::new();
+        imu.read_samples(&mut out).await.unwrap();
+        assert_eq!(out.len(), 1);
+        assert_eq!(out[0].counter, 7);
+        assert!((out[0].gyro_dps[2] - 3.0).abs() < 1e-6);
+        // The pipe holds 64 bytes, so the rest only arrives as we keep reading.
+        while out.len() < 4 {
+            imu.read_samples(&mut out).await.unwrap();
+        }
+        writer.await.unwrap();
+        assert_eq!(out.iter().map(|s| s.counter).collect::<Vec<_>>(), vec![7, 8, 9, 10]);
+        assert_eq!(imu.stats().frames, 4);
+        assert!(matches!(imu.read_samples(&mut out).await, Err(Error::Disconnected)));
+    }
+}

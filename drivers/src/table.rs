@@ -1,0 +1,468 @@
+//! The rate table as the controller sees it: an object-safe async [`Table`] trait, its value types, and
+//! [`AclTable`], the implementation that speaks ACL through an [`AclClient`].
+
+use std::fmt;
+use std::str::FromStr;
+
+use async_trait::async_trait;
+use serde::{Deserialize, Serialize};
+use tokio::io::{AsyncRead, AsyncWrite};
+
+use crate::acl::{parse_code_text, protocol, AclClient};
+use crate::error::{Error, Result};
+
+/// Number of axes: 1 = inner, 2 = middle, 3 = outer.
+pub const AXES: u8 = 3;
+
+/// Axis names, indexed by axis number − 1.
+pub const AXIS_NAMES: [&str; 3] = ["inner", "middle", "outer"];
+
+/// Servo mode of one axis.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+pub enum Mode {
+    Off,
+    Position,
+    Rate,
+}
+
+/// Interlock state of one axis: closed means the servo may drive it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+pub enum Interlock {
+    Open,
+    Close,
+    Fault,
+}
+
+/// One axis (1..=3) or all of them.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum AxisSel {
+    One(u8),
+    All,
+}
+
+/// Which limit set a limit command changes: the one used in position mode or in rate mode.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+pub enum LimitMode {
+    Position,
+    Rate,
+}
+
+/// Measured state of one axis.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct AxisState {
+    pub position_deg: f64,
+    pub rate_dps: f64,
+    pub accel_dps2: f64,
+    pub mode: Mode,
+    pub interlock: Interlock,
+}
+
+impl fmt::Display for Mode {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(match self {
+            Mode::Off => "Off",
+            Mode::Position => "Position",
+            Mode::Rate => "Rate",
+        })
+    }
+}
+
+impl FromStr for Mode {
+    type Err = Error;
+    /// Accepts the ACL words in any case, and their one-letter short forms.
+    fn from_str(s: &str) -> Result<Self> {
+        match s.trim().to_ascii_lowercase().as_str() {
+            "off" | "o" => Ok(Mode::Off),
+            "position" | "p" | "pos" => Ok(Mode::Position),
+            "rate" | "r" => Ok(Mode::Rate),
+            _ => Err(Error::InvalidArgument(format!(
+                "unknown mode `{s}`, expected Off, Position or Rate"
+            ))),
+        }
+    }
+}
+
+impl fmt::Display for Interlock {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(match self {
+            Interlock::Open => "Open",
+            Interlock::Close => "Close",
+            Interlock::Fault => "Fault",
+        })
+    }
+}
+
+impl FromStr for Interlock {
+    type Err = Error;
+    fn from_str(s: &str) -> Result<Self> {
+        match s.trim().to_ascii_lowercase().as_str() {
+            "open" | "o" => Ok(Interlock::Open),
+            "close" | "closed" | "c" => Ok(Interlock::Close),
+            "fault" | "f" => Ok(Interlock::Fault),
+            _ => Err(Error::InvalidArgument(format!(
+                "unknown interlock state `{s}`, expected Open, Close or Fault"
+            ))),
+        }
+    }
+}
+
+impl AxisSel {
+    /// Checked constructor: `axis` must be 1..=3.
+    pub fn one(axis: u8) -> Result<Self> {
+        check_axis(axis)?;
+        Ok(AxisSel::One(axis))
+    }
+
+    fn checked(self) -> Result<Self> {
+        if let AxisSel::One(a) = self {
+            check_axis(a)?;
+        }
+        Ok(self)
+    }
+}
+
+impl fmt::Display for AxisSel {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            AxisSel::One(a) => write!(f, "{a}"),
+            AxisSel::All => f.write_str("ALL"),
+        }
+    }
+}
+
+impl FromStr for AxisSel {
+    type Err = Error;
+    fn from_str(s: &str) -> Result<Self> {
+        let s = s.trim();
+        if s.eq_ignore_ascii_case("all") {
+            return Ok(AxisSel::All);
+        }
+        let axis = s
+            .parse()
+            .map_err(|_| Error::InvalidArgument(format!("bad axis `{s}`, expected 1, 2, 3 or ALL")))?;
+        AxisSel::one(axis)
+    }
+}
+
+impl LimitMode {
+    /// The ACL letter for this limit set.
+    pub fn letter(self) -> char {
+        match self {
+            LimitMode::Position => 'P',
+            LimitMode::Rate => 'R',
+        }
+    }
+}
+
+impl fmt::Display for LimitMode {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        write!(f, "{}", self.letter())
+    }
+}
+
+fn check_axis(axis: u8) -> Result<()> {
+    if (1..=AXES).contains(&axis) {
+        Ok(())
+    } else {
+        Err(Error::InvalidArgument(format!(
+            "axis {axis} out of range, expected 1..=3"
+        )))
+    }
+}
+
+fn check_finite(what: &str, v: f64) -> Result<()> {
+    if v.is_finite() {
+        Ok(())
+    } else {
+        Err(Error::InvalidArgument(format!("{what} must be finite, got {v}")))
+    }
+}
+
+/// The table, whatever is behind it. Object safe: the controller holds a `Box<dyn Table>`.
+#[async_trait]
+pub trait Table: Send {
+    /// `*IDN?`: the table's identification string.
+    async fn identify(&mut self) -> Result<String>;
+    /// Clears latched faults (`:Interlock:Reset`).
+    async fn reset_faults(&mut self) -> Result<()>;
+    async fn set_interlock(&mut self, axis: AxisSel, closed: bool) -> Result<()>;
+    async fn set_mode(&mut self, axis: AxisSel, mode: Mode) -> Result<()>;
+    async fn demand_position(&mut self, axis: u8, position_deg: f64) -> Result<()>;
+    async fn demand_rate(&mut self, axis: u8, rate_dps: f64) -> Result<()>;
+    async fn set_rate_limit(&mut self, mode: LimitMode, axis: AxisSel, rate_dps: f64) -> Result<()>;
+    async fn set_accel_limit(&mut self, mode: LimitMode, axis: AxisSel, accel_dps2: f64) -> Result<()>;
+    /// Host watchdog: the table opens the interlocks if no command arrives for `ms` milliseconds.
+    async fn set_watchdog_ms(&mut self, ms: u32) -> Result<()>;
+    /// Position, rate, acceleration, mode and interlock of all axes, from one request so the values
+    /// are from the same instant.
+    async fn read_state(&mut self) -> Result<[AxisState; 3]>;
+    /// Pops the oldest entry of the table's error queue; `None` when it is empty.
+    async fn pop_error(&mut self) -> Result<Option<(u16, String)>>;
+}
+
+/// The chained query behind [`Table::read_state`].
+pub const READ_STATE_COMMAND: &str = ":R:V? 1;:R:V? 2;:R:V? 3;:M? 1;:M? 2;:M? 3;:I? 1;:I? 2;:I? 3";
+
+/// [`Table`] over ACL.
+#[derive(Debug)]
+pub struct AclTable<T> {
+    acl: AclClient<T>,
+}
+
+impl<T: AsyncRead + AsyncWrite + Unpin + Send> AclTable<T> {
+    pub fn new(acl: AclClient<T>) -> Self {
+        AclTable { acl }
+    }
+
+    pub fn client(&mut self) -> &mut AclClient<T> {
+        &mut self.acl
+    }
+
+    pub fn into_client(self) -> AclClient<T> {
+        self.acl
+    }
+
+    /// Sends a command whose only good answer is `OK`.
+    async fn command(&mut self, line: &str) -> Result<()> {
+        let reply = self.acl.request(line).await?;
+        if reply.trim().eq_ignore_ascii_case("ok") {
+            Ok(())
+        } else {
+            Err(protocol(line, &reply, "expected OK"))
+        }
+    }
+}
+
+/// Parses the reply to [`READ_STATE_COMMAND`]: nine numbers, three modes, three interlock states.
+pub fn parse_state_reply(reply: &str) -> Result<[AxisState; 3]> {
+    let bad = |what: String| protocol(READ_STATE_COMMAND, reply, &what);
+    let fields: Vec<&str> = reply.split(';').map(str::trim).collect();
+    if fields.len() != 15 {
+        return Err(bad(format!("expected 15 `;`-separated values, got {}", fields.len())));
+    }
+    let num = |i: usize| -> Result<f64> {
+        fields[i]
+            .parse::<f64>()
+            .ok()
+            .filter(|v| v.is_finite())
+            .ok_or_else(|| bad(format!("value {} `{}` is not a number", i + 1, fields[i])))
+    };
+    let mut out = [AxisState {
+        position_deg: 0.0,
+        rate_dps: 0.0,
+        accel_dps2: 0.0,
+        mode: Mode::Off,
+        interlock: Interlock::Open,
+    }; 3];
+    for (i, s) in out.iter_mut().enumerate() {
+        s.position_deg = num(3 * i)?;
+        s.rate_dps = num(3 * i + 1)?;
+        s.accel_dps2 = num(3 * i + 2)?;
+        s.mode = fields[9 + i]
+            .parse()
+            .map_err(|_| bad(format!("axis {} mode `{}` unknown", i + 1, fields[9 + i])))?;
+        s.interlock = fields[12 + i]
+            .parse()
+            .map_err(|_| bad(format!("axis {} interlock `{}` unknown", i + 1, fields[12 + i])))?;
+    }
+    Ok(out)
+}
+
+#[async_trait]
+impl<T: AsyncRead + AsyncWrite + Unpin + Send> Table for AclTable<T> {
+    async fn identify(&mut self) -> Result<String> {
+        self.acl.request("*IDN?").await
+    }
+
+    async fn reset_faults(&mut self) -> Result<()> {
+        self.command(":Interlock:Reset").await
+    }
+
+    async fn set_interlock(&mut self, axis: AxisSel, closed: bool) -> Result<()> {
+        let axis = axis.checked()?;
+        let verb = if closed { "Close" } else { "Open" };
+        self.command(&format!(":Interlock:{verb} {axis}")).await
+    }
+
+    async fn set_mode(&mut self, axis: AxisSel, mode: Mode) -> Result<()> {
+        let axis = axis.checked()?;
+        self.command(&format!(":Mode {axis},{mode}")).await
+    }
+
+    async fn demand_position(&mut self, axis: u8, position_deg: f64) -> Result<()> {
+        check_axis(axis)?;
+        check_finite("position demand", position_deg)?;
+        self.command(&format!(":Demand:Position {axis},{position_deg}")).await
+    }
+
+    async fn demand_rate(&mut self, axis: u8, rate_dps: f64) -> Result<()> {
+        check_axis(axis)?;
+        check_finite("rate demand", rate_dps)?;
+        self.command(&format!(":Demand:Rate {axis},{rate_dps}")).await
+    }
+
+    async fn set_rate_limit(&mut self, mode: LimitMode, axis: AxisSel, rate_dps: f64) -> Result<()> {
+        let axis = axis.checked()?;
+        check_finite("rate limit", rate_dps)?;
+        self.command(&format!(":Limit:Rate {mode},{axis},{rate_dps}")).await
+    }
+
+    async fn set_accel_limit(&mut self, mode: LimitMode, axis: AxisSel, accel_dps2: f64) -> Result<()> {
+        let axis = axis.checked()?;
+        check_finite("acceleration limit", accel_dps2)?;
+        self.command(&format!(":Limit:Acceleration {mode},{axis},{accel_dps2}"))
+            .await
+    }
+
+    async fn set_watchdog_ms(&mut self, ms: u32) -> Result<()> {
+        self.command(&format!(":Configure:Watchdog {ms}")).await
+    }
+
+    async fn read_state(&mut self) -> Result<[AxisState; 3]> {
+        let reply = self.acl.request(READ_STATE_COMMAND).await?;
+        parse_state_reply(&reply)
+    }
+
+    async fn pop_error(&mut self) -> Result<Option<(u16, String)>> {
+        const CMD: &str = ":Query:Error?";
+        let reply = self.acl.request(CMD).await?;
+        let (code, text) =
+            parse_code_text(&reply).ok_or_else(|| protocol(CMD, &reply, "expected <code>,\"<text>\""))?;
+        Ok((code != 0).then_some((code, text)))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::time::Duration;
+    use tokio::io::{AsyncBufReadExt, AsyncWriteExt, BufReader, DuplexStream};
+
+    /// Scripted server: checks each request line exactly and answers with the scripted reply.
+    fn serve(server: DuplexStream, script: Vec<(String, &'static str)>) -> tokio::task::JoinHandle<()> {
+        tokio::spawn(async move {
+            let mut server = BufReader::new(server);
+            for (want, reply) in script {
+                let mut got = String::new();
+                server.read_line(&mut got).await.unwrap();
+                assert_eq!(got, format!("{want}\n"));
+                server.get_mut().write_all(reply.as_bytes()).await.unwrap();
+            }
+        })
+    }
+
+    fn table() -> (AclTable<DuplexStream>, DuplexStream) {
+        let (c, s) = tokio::io::duplex(4096);
+        (AclTable::new(AclClient::new(c, Duration::from_secs(1))), s)
+    }
+
+    #[tokio::test]
+    async fn commands_send_exact_lines() {
+        let (mut t, s) = table();
+        let ok = "OK\r\n";
+        let server = serve(
+            s,
+            vec![
+                ("*IDN?".into(), "Acutrol,Sim,0\r\n"),
+                (":Interlock:Reset".into(), ok),
+                (":Interlock:Close ALL".into(), ok),
+                (":Interlock:Open 2".into(), ok),
+                (":Mode 1,Rate".into(), ok),
+                (":Mode ALL,Position".into(), ok),
+                (":Demand:Position 3,-12.5".into(), ok),
+                (":Demand:Rate 1,100".into(), ok),
+                (":Limit:Rate R,ALL,500".into(), ok),
+                (":Limit:Acceleration P,2,0.25".into(), ok),
+                (":Configure:Watchdog 750".into(), ok),
+                (":Query:Error?".into(), "0,\"No error\"\r\n"),
+                (":Query:Error?".into(), "201,\"Interlock open\"\r\n"),
+            ],
+        );
+        assert_eq!(t.identify().await.unwrap(), "Acutrol,Sim,0");
+        t.reset_faults().await.unwrap();
+        t.set_interlock(AxisSel::All, true).await.unwrap();
+        t.set_interlock(AxisSel::One(2), false).await.unwrap();
+        t.set_mode(AxisSel::One(1), Mode::Rate).await.unwrap();
+        t.set_mode(AxisSel::All, Mode::Position).await.unwrap();
+        t.demand_position(3, -12.5).await.unwrap();
+        t.demand_rate(1, 100.0).await.unwrap();
+        t.set_rate_limit(LimitMode::Rate, AxisSel::All, 500.0).await.unwrap();
+        t.set_accel_limit(LimitMode::Position, AxisSel::One(2), 0.25)
+            .await
+            .unwrap();
+        t.set_watchdog_ms(750).await.unwrap();
+        assert_eq!(t.pop_error().await.unwrap(), None);
+        assert_eq!(t.pop_error().await.unwrap(), Some((201, "Interlock open".to_string())));
+        server.await.unwrap();
+    }
+
+    #[tokio::test]
+    async fn read_state_parses_chained_reply() {
+        let (mut t, s) = table();
+        let server = serve(
+            s,
+            vec![(
+                READ_STATE_COMMAND.into(),
+                "10.5;0;0;-90;100.25;-3.5e1;0.001;0;0;Position;RATE;off;Close;Close;Open\r\n",
+            )],
+        );
+        let st = t.read_state().await.unwrap();
+        assert_eq!(st[0].position_deg, 10.5);
+        assert_eq!(st[1].position_deg, -90.0);
+        assert_eq!(st[1].rate_dps, 100.25);
+        assert_eq!(st[1].accel_dps2, -35.0);
+        assert_eq!(st[2].position_deg, 0.001);
+        assert_eq!(
+            [st[0].mode, st[1].mode, st[2].mode],
+            [Mode::Position, Mode::Rate, Mode::Off]
+        );
+        assert_eq!(
+            [st[0].interlock, st[1].interlock, st[2].interlock],
+            [Interlock::Close, Interlock::Close, Interlock::Open]
+        );
+        server.await.unwrap();
+    }
+
+    #[test]
+    fn malformed_state_replies_name_the_problem() {
+        let e = parse_state_reply("1;2;3").unwrap_err();
+        assert!(e.to_string().contains("expected 15"), "{e}");
+        assert!(e.to_string().contains(":R:V? 1"), "{e}");
+        let e = parse_state_reply("1;2;x;4;5;6;7;8;9;Off;Off;Off;Open;Open;Open").unwrap_err();
+        assert!(e.to_string().contains("value 3 `x`"), "{e}");
+        let e = parse_state_reply("1;2;3;4;5;6;7;8;9;Off;Spin;Off;Open;Open;Open").unwrap_err();
+        assert!(e.to_string().contains("axis 2 mode `Spin`"), "{e}");
+    }
+
+    #[tokio::test]
+    async fn non_ok_reply_and_bad_arguments_are_errors() {
+        let (mut t, s) = table();
+        let server = serve(s, vec![(":Demand:Rate 2,1".into(), "maybe\r\n")]);
+        let e = t.demand_rate(2, 1.0).await.unwrap_err();
+        assert!(matches!(e, Error::Protocol { .. }), "{e:?}");
+        server.await.unwrap();
+        assert!(matches!(t.demand_rate(4, 1.0).await, Err(Error::InvalidArgument(_))));
+        assert!(matches!(
+            t.demand_position(1, f64::NAN).await,
+            Err(Error::InvalidArgument(_))
+        ));
+        assert!(matches!(
+            t.set_mode(AxisSel::One(0), Mode::Off).await,
+            Err(Error::InvalidArgument(_))
+        ));
+    }
+
+    #[test]
+    fn words_round_trip() {
+        for m in [Mode::Off, Mode::Position, Mode::Rate] {
+            assert_eq!(m.to_string().parse::<Mode>().unwrap(), m);
+        }
+        for i in [Interlock::Open, Interlock::Close, Interlock::Fault] {
+            assert_eq!(i.to_string().to_uppercase().parse::<Interlock>().unwrap(), i);
+        }
+        assert_eq!("all".parse::<AxisSel>().unwrap(), AxisSel::All);
+        assert_eq!("3".parse::<AxisSel>().unwrap(), AxisSel::One(3));
+        assert!("4".parse::<AxisSel>().is_err());
+        assert!("Spin".parse::<Mode>().is_err());
+    }
+}

@@ -1,0 +1,396 @@
+//! Where the table and the IMU are: URI parsing, opening serial ports and TCP connections, and the
+//! [`open_table`] / [`open_imu`] factories.
+//!
+//! | URI | meaning |
+//! | --- | --- |
+//! | `acl+serial:///dev/ttyUSB0?baud=115200` | ACL on a serial port (default baud 115200) |
+//! | `acl+tcp://HOST:PORT` | ACL on a TCP connection |
+//! | `spibridge+serial:///dev/ttyACM0?baud=921600` | SPI-bridge IMU frames on a serial port (default baud 921600) |
+//! | `spibridge+tcp://HOST:PORT` | SPI-bridge IMU frames on a TCP connection |
+//!
+//! Serial ports include Linux pseudo-terminals, which is how the simulator serves both streams.
+
+use std::fmt;
+use std::time::Duration;
+
+use tokio::net::TcpStream;
+use tokio_serial::{SerialPort, SerialPortBuilderExt, SerialStream};
+use url::{Host, Url};
+
+use crate::acl::AclClient;
+use crate::error::{Error, Result};
+use crate::imu::{BridgeImu, ImuSource};
+use crate::table::{AclTable, Table};
+
+pub const ACL_DEFAULT_BAUD: u32 = 115_200;
+pub const SPIBRIDGE_DEFAULT_BAUD: u32 = 921_600;
+/// How long a TCP connect may take before the host counts as unreachable.
+pub const CONNECT_TIMEOUT: Duration = Duration::from_secs(5);
+
+/// What protocol a URI asks for.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Service {
+    /// ACUTROL Command Language: the rate table.
+    Acl,
+    /// SPI-bridge frames: the IMU.
+    SpiBridge,
+}
+
+/// Where to connect.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum Endpoint {
+    Serial { path: String, baud: u32 },
+    Tcp { host: String, port: u16 },
+}
+
+/// A parsed URI.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Target {
+    pub service: Service,
+    pub endpoint: Endpoint,
+}
+
+impl fmt::Display for Service {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(match self {
+            Service::Acl => "acl",
+            Service::SpiBridge => "spibridge",
+        })
+    }
+}
+
+/// Parses a table or IMU URI (see the module docs for the forms).
+pub fn parse_uri(uri: &str) -> Result<Target> {
+    let bad = |reason: String| Error::Uri {
+        uri: uri.to_string(),
+        reason,
+    };
+    let url = Url::parse(uri).map_err(|e| bad(format!("not a URI ({e})")))?;
+    let (service, transport) = url
+        .scheme()
+        .split_once('+')
+        .ok_or_else(|| bad(format!("unknown scheme `{}`, expected {SCHEMES}", url.scheme())))?;
+    let service = match service {
+        "acl" => Service::Acl,
+        "spibridge" => Service::SpiBridge,
+        _ => return Err(bad(format!("unknown scheme `{}`, expected {SCHEMES}", url.scheme()))),
+    };
+    let mut baud = None;
+    for (key, value) in url.query_pairs() {
+        match (&*key, transport) {
+            ("baud", "serial") => {
+                let b: u32 = value
+                    .parse()
+                    .ok()
+                    .filter(|&b| b > 0)
+                    .ok_or_else(|| bad(format!("baud `{value}` is not a positive integer")))?;
+                baud = Some(b);
+            }
+            ("baud", _) => return Err(bad("`baud` applies only to serial ports".into())),
+            _ => return Err(bad(format!("unknown parameter `{key}`"))),
+        }
+    }
+    let endpoint = match transport {
+        "serial" => {
+            if url.host_str().is_some_and(|h| !h.is_empty()) {
+                return Err(bad(format!(
+                    "serial URIs take a device path and no host: write `{service}+serial:///dev/...` with three slashes"
+                )));
+            }
+            let path = url.path();
+            if path.is_empty() || path == "/" {
+                return Err(bad("missing serial device path, e.g. /dev/ttyUSB0".into()));
+            }
+            let default = match service {
+                Service::Acl => ACL_DEFAULT_BAUD,
+                Service::SpiBridge => SPIBRIDGE_DEFAULT_BAUD,
+            };
+            Endpoint::Serial {
+                path: path.to_string(),
+                baud: baud.unwrap_or(default),
+            }
+        }
+        "tcp" => {
+            let host = match url.host() {
+                Some(Host::Domain("")) | None => return Err(bad("missing host".into())),
+                Some(Host::Domain(d)) => d.to_string(),
+                Some(Host::Ipv4(a)) => a.to_string(),
+                Some(Host::Ipv6(a)) => a.to_string(),
+            };
+            let port = url.port().ok_or_else(|| bad("missing port: write HOST:PORT".into()))?;
+            if !matches!(url.path(), "" | "/") {
+                return Err(bad(format!("unexpected path `{}` after HOST:PORT", url.path())));
+            }
+            Endpoint::Tcp { host, port }
+        }
+        _ => return Err(bad(format!("unknown scheme `{}`, expected {SCHEMES}", url.scheme()))),
+    };
+    Ok(Target { service, endpoint })
+}
+
+const SCHEMES: &str = "acl+serial, acl+tcp, spibridge+serial or spibridge+tcp";
+
+fn open_err(uri: &str) -> impl FnOnce(std::io::Error) -> Error + '_ {
+    move |source| Error::Open {
+        uri: uri.to_string(),
+        source,
+    }
+}
+
+fn parse_for(uri: &str, want: Service) -> Result<Endpoint> {
+    let target = parse_uri(uri)?;
+    if target.service != want {
+        return Err(Error::Uri {
+            uri: uri.to_string(),
+            reason: format!(
+                "this is a {} URI, expected a {want}+serial or {want}+tcp one",
+                target.service
+            ),
+        });
+    }
+    Ok(target.endpoint)
+}
+
+fn open_serial(uri: &str, path: &str, baud: u32) -> Result<SerialStream> {
+    let port = tokio_serial::new(path, baud)
+        .open_native_async()
+        .map_err(|e| open_err(uri)(e.into()))?;
+    tracing::info!(uri, path, baud, "opened serial port");
+    Ok(port)
+}
+
+async fn connect_tcp(uri: &str, host: &str, port: u16) -> Result<TcpStream> {
+    let stream = match tokio::time::timeout(CONNECT_TIMEOUT, TcpStream::connect((host, port))).await {
+        Ok(r) => r.map_err(open_err(uri))?,
+        Err(_) => {
+            return Err(open_err(uri)(std::io::Error::new(
+                std::io::ErrorKind::TimedOut,
+                format!("no connection within {CONNECT_TIMEOUT:?}"),
+            )))
+        }
+    };
+    // Requests are one short line each; Nagle would only add latency.
+    stream.set_nodelay(true).map_err(open_err(uri))?;
+    tracing::info!(uri, "connected");
+    Ok(stream)
+}
+
+/// Opens the rate table at `uri` (`acl+serial://...` or `acl+tcp://...`).
+pub async fn open_table(uri: &str, reply_timeout: Duration) -> Result<Box<dyn Table>> {
+    match parse_for(uri, Service::Acl)? {
+        Endpoint::Serial { path, baud } => {
+            let port = open_serial(uri, &path, baud)?;
+            // Drop whatever the table sent before we were listening, so the first reply is ours.
+            if let Err(e) = port.clear(tokio_serial::ClearBuffer::Input) {
+                tracing::warn!(uri, error = %e, "could not flush serial input");
+            }
+            Ok(Box::new(AclTable::new(AclClient::new(port, reply_timeout))))
+        }
+        Endpoint::Tcp { host, port } => {
+            let stream = connect_tcp(uri, &host, port).await?;
+            Ok(Box::new(AclTable::new(AclClient::new(stream, reply_timeout))))
+        }
+    }
+}
+
+/// Opens the IMU bridge at `uri` (`spibridge+serial://...` or `spibridge+tcp://...`).
+pub async fn open_imu(uri: &str) -> Result<Box<dyn ImuSource>> {
+    match parse_for(uri, Service::SpiBridge)? {
+        // No input flush here: the decoder resynchronises on its own and stale samples are still real.
+        Endpoint::Serial { path, baud } => Ok(Box::new(BridgeImu::new(open_serial(uri, &path, baud)?))),
+        Endpoint::Tcp { host, port } => Ok(Box::new(BridgeImu::new(connect_tcp(uri, &host, port).await?))),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::bridge::Burst;
+    use tokio::io::{AsyncBufReadExt, AsyncReadExt, AsyncWriteExt, BufReader};
+
+    fn uri_err(uri: &str) -> String {
+        match parse_uri(uri) {
+            Err(e @ Error::Uri { .. }) => e.to_string(),
+            other => panic!("{uri}: expected Error::Uri, got {other:?}"),
+        }
+    }
+
+    #[test]
+    fn parses_the_four_forms_with_defaults() {
+        assert_eq!(
+            parse_uri("acl+serial:///dev/ttyUSB0").unwrap(),
+            Target {
+                service: Service::Acl,
+                endpoint: Endpoint::Serial {
+                    path: "/dev/ttyUSB0".into(),
+                    baud: 115_200
+                }
+            }
+        );
+        assert_eq!(
+            parse_uri("spibridge+serial:///dev/ttyACM0").unwrap().endpoint,
+            Endpoint::Serial {
+                path: "/dev/ttyACM0".into(),
+                baud: 921_600
+            }
+        );
+        assert_eq!(
+            parse_uri("acl+serial:///dev/pts/7?baud=9600").unwrap().endpoint,
+            Endpoint::Serial {
+                path: "/dev/pts/7".into(),
+                baud: 9600
+            }
+        );
+        assert_eq!(
+            parse_uri("acl+tcp://127.0.0.1:5025").unwrap().endpoint,
+            Endpoint::Tcp {
+                host: "127.0.0.1".into(),
+                port: 5025
+            }
+        );
+        let t = parse_uri("spibridge+tcp://[::1]:6000").unwrap();
+        assert_eq!(t.service, Service::SpiBridge);
+        assert_eq!(
+            t.endpoint,
+            Endpoint::Tcp {
+                host: "::1".into(),
+                port: 6000
+            }
+        );
+    }
+
+    #[test]
+    fn bad_uris_name_the_problem() {
+        let e = uri_err("http://host:1");
+        assert!(
+            e.contains("http://host:1") && e.contains("unknown scheme `http`"),
+            "{e}"
+        );
+        assert!(uri_err("acl+udp://h:1").contains("unknown scheme `acl+udp`"));
+        assert!(uri_err("imu+tcp://h:1").contains("unknown scheme"));
+        assert!(uri_err("acl+tcp://localhost").contains("missing port"));
+        assert!(
+            uri_err("acl+tcp://:5025").contains("not a URI") || uri_err("acl+tcp://:5025").contains("missing host")
+        );
+        assert!(uri_err("acl+serial://").contains("missing serial device path"));
+        assert!(uri_err("acl+serial://dev/ttyUSB0").contains("three slashes"));
+        assert!(uri_err("acl+serial:///dev/ttyUSB0?baud=fast").contains("baud `fast`"));
+        assert!(uri_err("acl+serial:///dev/ttyUSB0?baud=0").contains("baud `0`"));
+        assert!(uri_err("acl+tcp://h:1?baud=9600").contains("only to serial"));
+        assert!(uri_err("acl+serial:///dev/x?parity=odd").contains("unknown parameter `parity`"));
+        assert!(uri_err("/dev/ttyUSB0").contains("not a URI"));
+    }
+
+    #[tokio::test]
+    async fn wrong_service_and_unreachable_targets() {
+        let e = open_table("spibridge+tcp://127.0.0.1:1", Duration::from_secs(1))
+            .await
+            .err()
+            .unwrap();
+        assert!(e.to_string().contains("spibridge URI"), "{e}");
+        let e = open_imu("spibridge+serial:///dev/does-not-exist").await.err().unwrap();
+        assert!(
+            matches!(&e, Error::Open { uri, .. } if uri.contains("does-not-exist")),
+            "{e:?}"
+        );
+        // A port nobody listens on: bind one, learn its number, close it.
+        let port = std::net::TcpListener::bind("127.0.0.1:0")
+            .unwrap()
+            .local_addr()
+            .unwrap()
+            .port();
+        let uri = format!("acl+tcp://127.0.0.1:{port}");
+        let e = open_table(&uri, Duration::from_secs(1)).await.err().unwrap();
+        assert!(matches!(&e, Error::Open { .. }), "{e:?}");
+        assert!(e.to_string().contains(&uri), "{e}");
+    }
+
+    #[tokio::test]
+    async fn table_and_imu_over_tcp() {
+        let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+        let addr = listener.local_addr().unwrap();
+        let server = tokio::spawn(async move {
+            let (sock, _) = listener.accept().await.unwrap();
+            let mut sock = BufReader::new(sock);
+            let mut line = String::new();
+            sock.read_line(&mut line).await.unwrap();
+            assert_eq!(line, "*IDN?\n");
+            sock.get_mut().write_all(b"SIM\r\n").await.unwrap();
+            // Second connection: the IMU stream.
+            let (mut imu, _) = listener.accept().await.unwrap();
+            for c in [65535u16, 0] {
+                imu.write_all(&Burst::from_si([0.5; 3], [1.0; 3], 30.0, c, 0).encode())
+                    .await
+                    .unwrap();
+            }
+        });
+        let mut table = open_table(&format!("acl+tcp://{addr}"), Duration::from_secs(2))
+            .await
+            .unwrap();
+        assert_eq!(table.identify().await.unwrap(), "SIM");
+        let mut imu = open_imu(&format!("spibridge+tcp://{addr}")).await.unwrap();
+        let mut out = Vec::new();
+        while out.len() < 2 {
+            imu.read_samples(&mut out).await.unwrap();
+        }
+        assert_eq!(out.iter().map(|s| s.counter).collect::<Vec<_>>(), vec![65535, 65536]);
+        server.await.unwrap();
+        assert!(matches!(imu.read_samples(&mut out).await, Err(Error::Disconnected)));
+    }
+
+    #[tokio::test]
+    async fn imu_over_pty() {
+        let (mut master, slave) = SerialStream::pair().expect("pty pair");
+        let path = slave.name().expect("pty slave has a path");
+        let mut imu = open_imu(&format!("spibridge+serial://{path}")).await.unwrap();
+        let frames: Vec<u8> = (10..20u16)
+            .flat_map(|c| Burst::from_si([c as f64, 0.0, 0.0], [0.0, 0.0, 1.0], 25.0, c, 0).encode())
+            .collect();
+        master.write_all(&frames).await.unwrap();
+        let mut out = Vec::new();
+        while out.len() < 10 {
+            tokio::time::timeout(Duration::from_secs(5), imu.read_samples(&mut out))
+                .await
+                .expect("samples through the pty")
+                .unwrap();
+        }
+        assert_eq!(
+            out.iter().map(|s| s.counter).collect::<Vec<_>>(),
+            (10..20).collect::<Vec<_>>()
+        );
+        assert!((out[3].gyro_dps[0] - 13.0).abs() < 1e-6);
+        // Raw mode: bytes such as 0x0D, 0x11 or 0x03 must arrive untouched, so no frame was lost.
+        assert_eq!(imu.stats().bytes_dropped, 0);
+        assert_eq!(imu.stats().crc_errors, 0);
+        drop(slave);
+    }
+
+    #[tokio::test]
+    async fn table_over_pty_ignores_stale_input() {
+        let (mut master, slave) = SerialStream::pair().expect("pty pair");
+        let path = slave.name().expect("pty slave has a path");
+        // Noise queued before the client opens the port must not be taken as a reply.
+        master.write_all(b"ERR 301,\"stale\"\r\n").await.unwrap();
+        tokio::time::sleep(Duration::from_millis(50)).await;
+        let mut table = open_table(&format!("acl+serial://{path}?baud=115200"), Duration::from_secs(5))
+            .await
+            .unwrap();
+        let server = tokio::spawn(async move {
+            let mut got = Vec::new();
+            let mut b = [0u8];
+            while !got.ends_with(b"\n") {
+                master.read_exact(&mut b).await.unwrap();
+                got.push(b[0]);
+            }
+            assert_eq!(got, b":Mode ALL,Off\n");
+            master.write_all(b"OK\r\n").await.unwrap();
+            master
+        });
+        table
+            .set_mode(crate::table::AxisSel::All, crate::table::Mode::Off)
+            .await
+            .unwrap();
+        let _master = server.await.unwrap();
+        drop(slave);
+    }
+}
