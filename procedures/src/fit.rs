@@ -1,9 +1,12 @@
 //! Least-squares estimation of the IMU error model from step means (thesis section 5.1.5).
 //!
 //! - Accelerometers, per sensor row k, over the static steps: `ã_k = K_k · f + b_k` (4 unknowns).
-//! - Gyroscopes, per sensor row k, jointly over every step: `w̃_k = K_k · ω + b_k + G_k f_k` (5 unknowns).
-//!   The static steps carry b and G (Earth rate is their only rate), the rate steps carry K. Fitting them
-//!   together is the thesis's two fits in one, with the bias shared instead of estimated twice.
+//! - Gyroscopes in two stages, as the thesis does:
+//!   1. over the rate steps, per row: `w̃_k = K_k · ω + b_k + G_k f_k` (5 unknowns), for K = I + S + M;
+//!   2. over the static steps, with K fixed: `w̃_k − K_k · ω = b_k + G_k f_k` (2 unknowns), for b and G.
+//!
+//!   Bias and g-sensitivity thus come from the static steps only, whose references are exact (Earth rate
+//!   included); the horizontal Earth rate that the rate steps' references leave out touches only K.
 //!
 //! Each step mean has equal weight, as in the thesis.
 
@@ -57,7 +60,8 @@ fn lstsq(a: &DMatrix<f64>, y: &DVector<f64>, what: &str) -> Result<(DVector<f64>
     let svd = a.clone().svd(true, true);
     let s_max = svd.singular_values.max();
     let s_min = svd.singular_values.min();
-    if !(s_min > s_max * 1e-10) {
+    // Written so that NaN singular values also count as rank deficient.
+    if s_min.is_nan() || s_min <= s_max * 1e-10 {
         return Err(Error::Fit(format!(
             "the steps do not determine the {what} (the design matrix is rank deficient): \
              the procedure needs static positions that turn each axis through gravity and rate steps about each axis"
@@ -130,24 +134,35 @@ pub fn fit(steps: &[StepData]) -> Result<FitResult> {
         accel_rms[k] = rms;
     }
 
+    let rates: Vec<&StepData> = steps.iter().filter(|s| s.kind == StepKind::Rate).collect();
+    if rates.len() < 5 {
+        return Err(Error::Fit(format!("{} rate steps: the gyroscope scale-factor fit needs at least 5", rates.len())));
+    }
     let mut gyro_k = Matrix3::zeros();
     let mut gyro_b = Vector3::zeros();
     let mut gyro_g = Vector3::zeros();
     let mut gyro_rms = Vector3::zeros();
     for k in 0..3 {
-        let a = DMatrix::from_fn(steps.len(), 5, |r, c| match c {
-            0..=2 => steps[r].angular_rate_dps[c],
+        let a = DMatrix::from_fn(rates.len(), 5, |r, c| match c {
+            0..=2 => rates[r].angular_rate_dps[c],
             3 => 1.0,
-            _ => steps[r].specific_force_g[k],
+            _ => rates[r].specific_force_g[k],
         });
-        let y = DVector::from_iterator(steps.len(), steps.iter().map(|s| s.mean_gyro_dps()[k]));
-        let (x, rms) = lstsq(&a, &y, "gyroscope parameters")?;
-        for c in 0..3 {
-            gyro_k[(k, c)] = x[c];
-        }
-        gyro_b[k] = x[3];
-        gyro_g[k] = x[4];
-        gyro_rms[k] = rms;
+        let y = DVector::from_iterator(rates.len(), rates.iter().map(|s| s.mean_gyro_dps()[k]));
+        let (x, rms_rate) = lstsq(&a, &y, "gyroscope scale factors and misalignments")?;
+        let row = nalgebra::RowVector3::new(x[0], x[1], x[2]);
+        gyro_k.set_row(k, &row);
+
+        let a = DMatrix::from_fn(statics.len(), 2, |r, c| if c == 0 { 1.0 } else { statics[r].specific_force_g[k] });
+        let y = DVector::from_iterator(
+            statics.len(),
+            statics.iter().map(|s| s.mean_gyro_dps()[k] - (row * s.angular_rate_dps)[0]),
+        );
+        let (x, rms_static) = lstsq(&a, &y, "gyroscope bias and g-sensitivity")?;
+        gyro_b[k] = x[0];
+        gyro_g[k] = x[1];
+        let n = (rates.len() + statics.len()) as f64;
+        gyro_rms[k] = ((rms_rate.powi(2) * rates.len() as f64 + rms_static.powi(2) * statics.len() as f64) / n).sqrt();
     }
 
     Ok(FitResult {

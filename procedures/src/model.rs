@@ -69,6 +69,7 @@ pub struct GyroParams {
 
 /// The calibration JSON: `{"accelerometer": {...}, "gyroscope": {...}}`, exactly.
 #[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct Calibration {
     pub accelerometer: AccelParams,
     pub gyroscope: GyroParams,

@@ -196,7 +196,8 @@ pub fn reference_inputs(ctx: &Context, demand: &[AxisDemand; 3]) -> (Vector3<f64
 /// Thesis chapter 5.1.3 and 5.1.4: the 27-position static test, then the 60-rate dynamic test.
 pub fn thesis(ctx: &Context) -> Procedure {
     let mut b = Builder::new(ctx);
-    let groups: [(&str, fn(f64, f64) -> Vector3<f64>); 3] = [
+    type Direction = fn(f64, f64) -> Vector3<f64>;
+    let groups: [(&str, Direction); 3] = [
         ("about z", |s, c| Vector3::new(s, -c, 0.0)),
         ("about x", |s, c| Vector3::new(0.0, -s, c)),
         ("about y", |s, c| Vector3::new(s, 0.0, c)),
@@ -312,7 +313,7 @@ impl Procedure {
                 (Some(p), None) => p,
                 (None, Some(u)) => {
                     let u = Vector3::from(u);
-                    if !(u.norm() > 1e-9) || u.iter().any(|v| !v.is_finite()) {
+                    if u.iter().any(|v| !v.is_finite()) || u.norm() <= 1e-9 {
                         return Err(at("imu_up must be a non-zero finite vector".into()));
                     }
                     frames::angles_pointing_up_near(&ctx.mount, &u, &b.prev)
