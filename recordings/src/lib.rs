@@ -1,1 +1,554 @@
-//! stub
+//! MCAP recordings of a ratectl run: one file per run, readable by Foxglove and by the official `mcap`
+//! readers (with `mcap-ros2-support` for the IMU channel).
+//!
+//! # Layout
+//!
+//! | record | name / topic | encoding | schema | content |
+//! | --- | --- | --- | --- | --- |
+//! | Metadata | `ratectl.run` | | | `procedure`, `sample_rate_hz`, and the run's extra keys |
+//! | Channel | `/imu` | `cdr` | `sensor_msgs/msg/Imu` (`ros2msg`) | every raw IMU sample |
+//! | Channel | `/table/state` | `json` | `ratectl.TableState` (`jsonschema`) | polled table state |
+//! | Channel | `/procedure/events` | `json` | `ratectl.ProcedureEvent` (`jsonschema`) | sequencer events |
+//! | Attachment | e.g. `calibration.json` | | | results, media type `application/json` |
+//! | Metadata | any | | | further string maps from [`Recorder::write_metadata`] |
+//!
+//! Time: every message's `log_time` and `publish_time` is on the IMU timeline, the unwrapped sample
+//! counter divided by the sample rate, in nanoseconds. An `/imu` message's `header.stamp` is the same
+//! time, its MCAP `sequence` the low 32 bits of the counter; [`read`] recovers the full counter from the
+//! two. The `/imu` payload is raw and uncalibrated: `angular_velocity` in rad/s, `linear_acceleration`
+//! in m/s² (1 g = 9.80665 m/s²), `orientation` all zero with `orientation_covariance[0] = -1`
+//! (orientation unknown, REP 145), other covariances zero, `frame_id` `imu`.
+//!
+//! Chunks are zstd-compressed. A [`Recorder`] dropped without [`Recorder::finish`] still writes the
+//! summary and footer, so a run cut short by Ctrl-C leaves a readable file.
+
+pub mod ros2;
+pub mod schemas;
+
+use std::collections::BTreeMap;
+use std::fs::File;
+use std::io::{BufWriter, Write};
+use std::path::{Path, PathBuf};
+
+use mcap::records::{MessageHeader, Metadata, Record};
+use ratectl_drivers::bridge::ImuSample;
+use ratectl_drivers::table::{AxisState, AXIS_NAMES};
+use serde::{Deserialize, Serialize};
+
+pub const IMU_TOPIC: &str = "/imu";
+pub const TABLE_STATE_TOPIC: &str = "/table/state";
+pub const EVENTS_TOPIC: &str = "/procedure/events";
+pub const RUN_METADATA_NAME: &str = "ratectl.run";
+pub const IMU_FRAME_ID: &str = "imu";
+/// Standard gravity, used to turn g into m/s².
+pub const STANDARD_GRAVITY_MPS2: f64 = 9.80665;
+
+/// Errors of writing or reading a recording; each names the file.
+#[derive(Debug, thiserror::Error)]
+pub enum Error {
+    #[error("cannot create recording {}: {source}", path.display())]
+    Create {
+        path: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error("cannot read recording {}: {source}", path.display())]
+    Read {
+        path: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error("writing recording {}: {source}", path.display())]
+    Write {
+        path: PathBuf,
+        #[source]
+        source: mcap::McapError,
+    },
+    /// The file is not MCAP, is truncated or corrupt, or lacks what a ratectl recording must have.
+    #[error("{} is not a valid ratectl recording: {reason}", path.display())]
+    Format { path: PathBuf, reason: String },
+    /// A value that cannot be recorded (bad sample rate, time out of range, colliding metadata key).
+    #[error("recording {}: {reason}", path.display())]
+    Invalid { path: PathBuf, reason: String },
+}
+
+pub type Result<T> = std::result::Result<T, Error>;
+
+/// What a run was: stored as the `ratectl.run` metadata record.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct RunMeta {
+    pub procedure: String,
+    pub sample_rate_hz: f64,
+    pub extra: BTreeMap<String, String>,
+}
+
+/// One sequencer event on `/procedure/events`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ProcedureEvent {
+    /// run_start, step_start, settled, dwell_start, dwell_end, step_flagged, run_end or aborted.
+    pub event: String,
+    pub step: u32,
+    /// `static` or `rate`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub kind: Option<String>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub specific_force_g: Option<[f64; 3]>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub angular_rate_dps: Option<[f64; 3]>,
+    /// Unwrapped IMU sample counter at the event.
+    pub sample: u64,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub message: Option<String>,
+}
+
+#[derive(Serialize)]
+struct TableStateJson<'a> {
+    axes: Vec<AxisJson<'a>>,
+}
+
+#[derive(Serialize)]
+struct AxisJson<'a> {
+    axis: u8,
+    name: &'a str,
+    position_deg: f64,
+    rate_dps: f64,
+    acceleration_dps2: f64,
+    mode: String,
+    interlock: String,
+}
+
+/// Writes one run to one MCAP file.
+pub struct Recorder {
+    path: PathBuf,
+    writer: Option<mcap::Writer<BufWriter<File>>>,
+    sample_rate_hz: f64,
+    imu_channel: u16,
+    table_channel: u16,
+    events_channel: u16,
+    /// Latest message time, used as the log time of attachments.
+    last_time_ns: u64,
+}
+
+impl std::fmt::Debug for Recorder {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Recorder")
+            .field("path", &self.path)
+            .field("sample_rate_hz", &self.sample_rate_hz)
+            .field("finished", &self.writer.is_none())
+            .finish_non_exhaustive()
+    }
+}
+
+impl Recorder {
+    /// Creates (or truncates) `path` and writes the run metadata and the channel definitions.
+    pub fn create(path: &Path, meta: RunMeta) -> Result<Recorder> {
+        let invalid = |reason: String| Error::Invalid {
+            path: path.to_path_buf(),
+            reason,
+        };
+        if !(meta.sample_rate_hz.is_finite() && meta.sample_rate_hz > 0.0) {
+            return Err(invalid(format!(
+                "sample_rate_hz must be positive, got {}",
+                meta.sample_rate_hz
+            )));
+        }
+        for key in ["procedure", "sample_rate_hz"] {
+            if meta.extra.contains_key(key) {
+                return Err(invalid(format!(
+                    "extra metadata key `{key}` collides with a RunMeta field"
+                )));
+            }
+        }
+        let file = File::create(path).map_err(|source| Error::Create {
+            path: path.to_path_buf(),
+            source,
+        })?;
+        let wr = |source| Error::Write {
+            path: path.to_path_buf(),
+            source,
+        };
+        let mut writer = mcap::WriteOptions::new()
+            .compression(Some(mcap::Compression::Zstd))
+            .profile("ros2")
+            .library(concat!("ratectl-recordings ", env!("CARGO_PKG_VERSION")))
+            .create(BufWriter::new(file))
+            .map_err(wr)?;
+
+        let mut run = meta.extra.clone();
+        run.insert("procedure".into(), meta.procedure.clone());
+        run.insert("sample_rate_hz".into(), meta.sample_rate_hz.to_string());
+        writer
+            .write_metadata(&Metadata {
+                name: RUN_METADATA_NAME.into(),
+                metadata: run,
+            })
+            .map_err(wr)?;
+
+        let none = BTreeMap::new();
+        let imu_schema = writer
+            .add_schema(ros2::IMU_SCHEMA_NAME, "ros2msg", ros2::IMU_SCHEMA.as_bytes())
+            .map_err(wr)?;
+        let imu_channel = writer.add_channel(imu_schema, IMU_TOPIC, "cdr", &none).map_err(wr)?;
+        let table_schema = writer
+            .add_schema(
+                schemas::TABLE_STATE_SCHEMA_NAME,
+                "jsonschema",
+                schemas::TABLE_STATE_SCHEMA.as_bytes(),
+            )
+            .map_err(wr)?;
+        let table_channel = writer
+            .add_channel(table_schema, TABLE_STATE_TOPIC, "json", &none)
+            .map_err(wr)?;
+        let events_schema = writer
+            .add_schema(
+                schemas::PROCEDURE_EVENT_SCHEMA_NAME,
+                "jsonschema",
+                schemas::PROCEDURE_EVENT_SCHEMA.as_bytes(),
+            )
+            .map_err(wr)?;
+        let events_channel = writer
+            .add_channel(events_schema, EVENTS_TOPIC, "json", &none)
+            .map_err(wr)?;
+
+        Ok(Recorder {
+            path: path.to_path_buf(),
+            writer: Some(writer),
+            sample_rate_hz: meta.sample_rate_hz,
+            imu_channel,
+            table_channel,
+            events_channel,
+            last_time_ns: 0,
+        })
+    }
+
+    pub fn path(&self) -> &Path {
+        &self.path
+    }
+
+    /// IMU time of a sample counter, in ns.
+    pub fn imu_time_ns(&self, counter: u64) -> u64 {
+        counter_to_ns(counter, self.sample_rate_hz)
+    }
+
+    fn writer(&mut self) -> Result<&mut mcap::Writer<BufWriter<File>>> {
+        self.writer.as_mut().ok_or_else(|| Error::Invalid {
+            path: self.path.clone(),
+            reason: "recorder already finished".into(),
+        })
+    }
+
+    fn wr(&self) -> impl FnOnce(mcap::McapError) -> Error + '_ {
+        |source| Error::Write {
+            path: self.path.clone(),
+            source,
+        }
+    }
+
+    fn write_message(&mut self, channel_id: u16, sequence: u32, time_ns: u64, data: &[u8]) -> Result<()> {
+        self.last_time_ns = self.last_time_ns.max(time_ns);
+        let header = MessageHeader {
+            channel_id,
+            sequence,
+            log_time: time_ns,
+            publish_time: time_ns,
+        };
+        let result = self.writer()?.write_to_known_channel(&header, data);
+        result.map_err(self.wr())
+    }
+
+    /// Writes one raw sample to `/imu` as `sensor_msgs/msg/Imu`.
+    pub fn write_imu(&mut self, s: &ImuSample) -> Result<()> {
+        let time_ns = self.imu_time_ns(s.counter);
+        let sec = i32::try_from(time_ns / 1_000_000_000).map_err(|_| Error::Invalid {
+            path: self.path.clone(),
+            reason: format!("IMU time of counter {} does not fit a ROS 2 stamp", s.counter),
+        })?;
+        let msg = ros2::Imu {
+            header: ros2::Header {
+                stamp: ros2::Time {
+                    sec,
+                    nanosec: (time_ns % 1_000_000_000) as u32,
+                },
+                frame_id: IMU_FRAME_ID.into(),
+            },
+            orientation: ros2::Quaternion {
+                x: 0.0,
+                y: 0.0,
+                z: 0.0,
+                w: 0.0,
+            },
+            orientation_covariance: {
+                let mut c = [0.0; 9];
+                c[0] = -1.0;
+                c
+            },
+            angular_velocity: s.gyro_dps.map(f64::to_radians).into(),
+            angular_velocity_covariance: [0.0; 9],
+            linear_acceleration: s.accel_g.map(|g| g * STANDARD_GRAVITY_MPS2).into(),
+            linear_acceleration_covariance: [0.0; 9],
+        };
+        let data = cdr::serialize::<_, _, cdr::CdrLe>(&msg, cdr::Infinite).map_err(|e| Error::Invalid {
+            path: self.path.clone(),
+            reason: format!("CDR encoding of an IMU sample failed: {e}"),
+        })?;
+        // The MCAP sequence is 32 bits; the reader restores the high bits from the stamp.
+        self.write_message(self.imu_channel, s.counter as u32, time_ns, &data)
+    }
+
+    /// Writes the state of the three axes to `/table/state`.
+    pub fn write_table_state(&mut self, time_ns: u64, axes: &[AxisState; 3]) -> Result<()> {
+        let json = TableStateJson {
+            axes: axes
+                .iter()
+                .zip(AXIS_NAMES)
+                .enumerate()
+                .map(|(i, (a, name))| AxisJson {
+                    axis: i as u8 + 1,
+                    name,
+                    position_deg: a.position_deg,
+                    rate_dps: a.rate_dps,
+                    acceleration_dps2: a.accel_dps2,
+                    mode: a.mode.to_string(),
+                    interlock: a.interlock.to_string(),
+                })
+                .collect(),
+        };
+        let data = self.to_json("table state", &json)?;
+        self.write_message(self.table_channel, 0, time_ns, &data)
+    }
+
+    /// Writes one sequencer event to `/procedure/events`.
+    pub fn write_event(&mut self, time_ns: u64, e: &ProcedureEvent) -> Result<()> {
+        let data = self.to_json("procedure event", e)?;
+        self.write_message(self.events_channel, 0, time_ns, &data)
+    }
+
+    /// Attaches a JSON document (e.g. `calibration.json`), media type `application/json`.
+    pub fn attach_json(&mut self, name: &str, json: &serde_json::Value) -> Result<()> {
+        let data = serde_json::to_vec_pretty(json).map_err(|e| Error::Invalid {
+            path: self.path.clone(),
+            reason: format!("attachment {name}: {e}"),
+        })?;
+        let time = self.last_time_ns;
+        let attachment = mcap::Attachment {
+            log_time: time,
+            create_time: time,
+            name: name.to_string(),
+            media_type: "application/json".into(),
+            data: data.into(),
+        };
+        let result = self.writer()?.attach(&attachment);
+        result.map_err(self.wr())
+    }
+
+    /// Writes a further Metadata record.
+    pub fn write_metadata(&mut self, name: &str, metadata: BTreeMap<String, String>) -> Result<()> {
+        let record = Metadata {
+            name: name.to_string(),
+            metadata,
+        };
+        let result = self.writer()?.write_metadata(&record);
+        result.map_err(self.wr())
+    }
+
+    /// Writes the summary and footer and flushes the file.
+    pub fn finish(mut self) -> Result<()> {
+        self.finish_inner()
+    }
+
+    fn finish_inner(&mut self) -> Result<()> {
+        let Some(mut writer) = self.writer.take() else {
+            return Ok(());
+        };
+        writer.finish().map_err(self.wr())?;
+        let mut file = writer.into_inner();
+        file.flush().map_err(|source| Error::Write {
+            path: self.path.clone(),
+            source: source.into(),
+        })?;
+        Ok(())
+    }
+
+    fn to_json<T: Serialize>(&self, what: &str, v: &T) -> Result<Vec<u8>> {
+        serde_json::to_vec(v).map_err(|e| Error::Invalid {
+            path: self.path.clone(),
+            reason: format!("{what}: {e}"),
+        })
+    }
+}
+
+impl Drop for Recorder {
+    fn drop(&mut self) {
+        if self.writer.is_some() {
+            tracing::warn!(path = %self.path.display(), "recorder dropped without finish; finishing now");
+            if let Err(e) = self.finish_inner() {
+                tracing::error!(error = %e, "could not finish recording");
+            }
+        }
+    }
+}
+
+/// IMU time in ns; exact integer arithmetic when the rate is a whole number of hertz.
+fn counter_to_ns(counter: u64, sample_rate_hz: f64) -> u64 {
+    if sample_rate_hz.fract() == 0.0 && sample_rate_hz <= u64::MAX as f64 {
+        let rate = sample_rate_hz as u128;
+        ((u128::from(counter) * 1_000_000_000 + rate / 2) / rate) as u64
+    } else {
+        (counter as f64 * 1e9 / sample_rate_hz).round() as u64
+    }
+}
+
+/// Everything in a recording, decoded.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct Recording {
+    /// Metadata records by name, `ratectl.run` among them.
+    pub meta: BTreeMap<String, BTreeMap<String, String>>,
+    /// `/imu` samples in file order, back in deg/s and g.
+    pub imu: Vec<ImuSample>,
+    /// `/table/state` messages: (log time ns, JSON).
+    pub table_states: Vec<(u64, serde_json::Value)>,
+    /// `/procedure/events` messages: (log time ns, event).
+    pub events: Vec<(u64, ProcedureEvent)>,
+    /// JSON attachments by name.
+    pub attachments: BTreeMap<String, serde_json::Value>,
+}
+
+/// Reads a whole recording.
+pub fn read(path: &Path) -> Result<Recording> {
+    let format = |reason: String| Error::Format {
+        path: path.to_path_buf(),
+        reason,
+    };
+    let bytes = std::fs::read(path).map_err(|source| Error::Read {
+        path: path.to_path_buf(),
+        source,
+    })?;
+    if !bytes.starts_with(mcap::MAGIC) {
+        return Err(format("not an MCAP file (no MCAP magic at the start)".into()));
+    }
+    if !bytes.ends_with(mcap::MAGIC) || bytes.len() < 2 * mcap::MAGIC.len() {
+        return Err(format(
+            "truncated: the file does not end with the MCAP footer magic".into(),
+        ));
+    }
+
+    let mut out = Recording::default();
+    let mut topics: BTreeMap<u16, String> = BTreeMap::new();
+    // (sequence, stamp ns, message) for /imu, decoded once the sample rate is known.
+    let mut imu_raw: Vec<(u32, ros2::Imu)> = Vec::new();
+    let records = mcap::read::ChunkFlattener::new(&bytes).map_err(|e| format(e.to_string()))?;
+    for record in records {
+        let record = record.map_err(|e| format(format!("corrupt or truncated ({e})")))?;
+        match record {
+            Record::Channel(c) => {
+                topics.insert(c.id, c.topic);
+            }
+            Record::Message { header, data } => {
+                let topic = topics.get(&header.channel_id).map(String::as_str).unwrap_or("");
+                match topic {
+                    IMU_TOPIC => {
+                        let msg: ros2::Imu = cdr::deserialize(&data)
+                            .map_err(|e| format(format!("/imu message {} is not a CDR Imu ({e})", header.sequence)))?;
+                        imu_raw.push((header.sequence, msg));
+                    }
+                    TABLE_STATE_TOPIC => {
+                        let v = serde_json::from_slice(&data)
+                            .map_err(|e| format(format!("/table/state message is not JSON ({e})")))?;
+                        out.table_states.push((header.log_time, v));
+                    }
+                    EVENTS_TOPIC => {
+                        let e = serde_json::from_slice(&data)
+                            .map_err(|e| format(format!("/procedure/events message is not a ProcedureEvent ({e})")))?;
+                        out.events.push((header.log_time, e));
+                    }
+                    _ => {}
+                }
+            }
+            Record::Metadata(m) => {
+                out.meta.insert(m.name, m.metadata);
+            }
+            Record::Attachment { header, data, .. } if header.media_type == "application/json" => {
+                let v = serde_json::from_slice(&data)
+                    .map_err(|e| format(format!("attachment {} is not JSON ({e})", header.name)))?;
+                out.attachments.insert(header.name, v);
+            }
+            _ => {}
+        }
+    }
+    if !topics.values().any(|t| t == IMU_TOPIC) {
+        return Err(format("no /imu channel".into()));
+    }
+    let rate = out
+        .meta
+        .get(RUN_METADATA_NAME)
+        .and_then(|m| m.get("sample_rate_hz"))
+        .ok_or_else(|| format("no ratectl.run metadata with sample_rate_hz".into()))?;
+    let rate: f64 = rate
+        .parse()
+        .ok()
+        .filter(|r: &f64| r.is_finite() && *r > 0.0)
+        .ok_or_else(|| format(format!("ratectl.run sample_rate_hz `{rate}` is not a positive number")))?;
+    out.imu = imu_raw.into_iter().map(|(seq, m)| imu_sample(seq, &m, rate)).collect();
+    Ok(out)
+}
+
+fn imu_sample(sequence: u32, m: &ros2::Imu, sample_rate_hz: f64) -> ImuSample {
+    let stamp_s = f64::from(m.header.stamp.sec) + f64::from(m.header.stamp.nanosec) * 1e-9;
+    // The stamp gives the counter to well within 2^31; the sequence gives its exact low 32 bits.
+    let approx = stamp_s * sample_rate_hz;
+    let wraps = ((approx - f64::from(sequence)) / 4_294_967_296.0).round().max(0.0) as u64;
+    let counter = (wraps << 32) | u64::from(sequence);
+    let gyro: [f64; 3] = (&m.angular_velocity).into();
+    let accel: [f64; 3] = (&m.linear_acceleration).into();
+    ImuSample {
+        counter,
+        gyro_dps: gyro.map(f64::to_degrees),
+        accel_g: accel.map(|a| a / STANDARD_GRAVITY_MPS2),
+        // The ROS Imu message has no temperature or status: they are not recorded.
+        temp_c: 0.0,
+        diag: 0,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn counter_to_ns_exact_for_integer_rates() {
+        assert_eq!(counter_to_ns(0, 1000.0), 0);
+        assert_eq!(counter_to_ns(1, 1000.0), 1_000_000);
+        assert_eq!(counter_to_ns(3, 3.0), 1_000_000_000);
+        assert_eq!(counter_to_ns(1, 3.0), 333_333_333);
+        assert_eq!(counter_to_ns(2, 2.5), 800_000_000);
+    }
+
+    #[test]
+    fn counter_recovered_beyond_32_bits() {
+        let rate = 2000.0;
+        for counter in [0u64, 1, (1 << 32) - 1, 1 << 32, (5 << 32) + 12345] {
+            let ns = counter_to_ns(counter, rate);
+            let m = ros2::Imu {
+                header: ros2::Header {
+                    stamp: ros2::Time {
+                        sec: (ns / 1_000_000_000) as i32,
+                        nanosec: (ns % 1_000_000_000) as u32,
+                    },
+                    frame_id: "imu".into(),
+                },
+                orientation: ros2::Quaternion {
+                    x: 0.0,
+                    y: 0.0,
+                    z: 0.0,
+                    w: 0.0,
+                },
+                orientation_covariance: [0.0; 9],
+                angular_velocity: [0.0; 3].into(),
+                angular_velocity_covariance: [0.0; 9],
+                linear_acceleration: [0.0; 3].into(),
+                linear_acceleration_covariance: [0.0; 9],
+            };
+            assert_eq!(imu_sample(counter as u32, &m, rate).counter, counter);
+        }
+    }
+}

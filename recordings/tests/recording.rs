@@ -1,0 +1,251 @@
+//! Write → read tests of recordings, in Rust and with the official Python MCAP readers.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+use ratectl_drivers::bridge::ImuSample;
+use ratectl_drivers::table::{AxisState, Interlock, Mode};
+use ratectl_recordings::{read, Error, ProcedureEvent, Recorder, RunMeta};
+
+const RATE_HZ: f64 = 2000.0;
+const N: u64 = 300;
+/// Start beyond 2^32 so the reader has to recover the counter's high bits.
+const FIRST: u64 = (1 << 32) + 65_530;
+
+fn sample(i: u64) -> ImuSample {
+    let x = i as f64;
+    ImuSample {
+        counter: FIRST + i,
+        gyro_dps: [0.1 * x, -250.0 + x, 800.0 * (x / N as f64)],
+        accel_g: [0.001 * x, -1.0, 1.0 - 0.002 * x],
+        temp_c: 0.0,
+        diag: 0,
+    }
+}
+
+fn states() -> [AxisState; 3] {
+    [
+        AxisState {
+            position_deg: 10.5,
+            rate_dps: 0.0,
+            accel_dps2: 0.0,
+            mode: Mode::Position,
+            interlock: Interlock::Close,
+        },
+        AxisState {
+            position_deg: -90.0,
+            rate_dps: 100.0,
+            accel_dps2: -2.5,
+            mode: Mode::Rate,
+            interlock: Interlock::Close,
+        },
+        AxisState {
+            position_deg: 0.0,
+            rate_dps: 0.0,
+            accel_dps2: 0.0,
+            mode: Mode::Off,
+            interlock: Interlock::Open,
+        },
+    ]
+}
+
+fn event(event: &str, sample: u64) -> ProcedureEvent {
+    ProcedureEvent {
+        event: event.into(),
+        step: 3,
+        kind: Some("rate".into()),
+        specific_force_g: Some([0.0, 0.0, 1.0]),
+        angular_rate_dps: Some([0.0, 100.0, 0.0]),
+        sample,
+        message: (event == "step_flagged").then(|| "rate ripple 0.2%".to_string()),
+    }
+}
+
+/// Writes the standard small recording and returns its path; `finish` false leaves it to Drop.
+fn write_recording(dir: &Path, finish: bool) -> PathBuf {
+    let path = dir.join("run.mcap");
+    let meta = RunMeta {
+        procedure: "six-position + rate".into(),
+        sample_rate_hz: RATE_HZ,
+        extra: BTreeMap::from([("imu".into(), "ADIS16465-2".into())]),
+    };
+    let mut rec = Recorder::create(&path, meta).unwrap();
+    let t0 = rec.imu_time_ns(FIRST);
+    rec.write_event(t0, &event("run_start", FIRST)).unwrap();
+    for i in 0..N {
+        rec.write_imu(&sample(i)).unwrap();
+        if i % 100 == 0 {
+            rec.write_table_state(rec.imu_time_ns(FIRST + i), &states()).unwrap();
+        }
+    }
+    rec.write_event(rec.imu_time_ns(FIRST + N - 1), &event("step_flagged", FIRST + N - 1))
+        .unwrap();
+    rec.attach_json("calibration.json", &serde_json::json!({"gyro_scale": [1.0, 1.0, 1.0]}))
+        .unwrap();
+    rec.write_metadata("ratectl.site", BTreeMap::from([("latitude_deg".into(), "48.1".into())]))
+        .unwrap();
+    if finish {
+        rec.finish().unwrap();
+    } else {
+        drop(rec);
+    }
+    path
+}
+
+fn assert_close(a: f64, b: f64, tol: f64, what: &str) {
+    assert!((a - b).abs() <= tol, "{what}: {a} vs {b}");
+}
+
+#[test]
+fn round_trip() {
+    let dir = tempfile::tempdir().unwrap();
+    let rec = read(&write_recording(dir.path(), true)).unwrap();
+
+    assert_eq!(rec.meta["ratectl.run"]["procedure"], "six-position + rate");
+    assert_eq!(rec.meta["ratectl.run"]["sample_rate_hz"], "2000");
+    assert_eq!(rec.meta["ratectl.run"]["imu"], "ADIS16465-2");
+    assert_eq!(rec.meta["ratectl.site"]["latitude_deg"], "48.1");
+
+    assert_eq!(rec.imu.len(), N as usize);
+    for (i, s) in rec.imu.iter().enumerate() {
+        let want = sample(i as u64);
+        assert_eq!(s.counter, want.counter, "counter of sample {i}");
+        for k in 0..3 {
+            assert_close(s.gyro_dps[k], want.gyro_dps[k], 1e-9, "gyro");
+            assert_close(s.accel_g[k], want.accel_g[k], 1e-12, "accel");
+        }
+    }
+
+    assert_eq!(rec.table_states.len(), 3);
+    let (t, v) = &rec.table_states[1];
+    assert_eq!(*t, ((FIRST + 100) as f64 / RATE_HZ * 1e9).round() as u64);
+    assert_eq!(v["axes"][1]["axis"], 2);
+    assert_eq!(v["axes"][1]["name"], "middle");
+    assert_eq!(v["axes"][1]["rate_dps"], 100.0);
+    assert_eq!(v["axes"][1]["acceleration_dps2"], -2.5);
+    assert_eq!(v["axes"][1]["mode"], "Rate");
+    assert_eq!(v["axes"][2]["interlock"], "Open");
+    assert_eq!(v["axes"][0]["position_deg"], 10.5);
+
+    assert_eq!(rec.events.len(), 2);
+    assert_eq!(rec.events[0].1, event("run_start", FIRST));
+    assert_eq!(rec.events[1].1, event("step_flagged", FIRST + N - 1));
+    assert_eq!(rec.attachments["calibration.json"]["gyro_scale"][2], 1.0);
+}
+
+#[test]
+fn dropped_recorder_still_leaves_a_readable_file() {
+    let dir = tempfile::tempdir().unwrap();
+    let rec = read(&write_recording(dir.path(), false)).unwrap();
+    assert_eq!(rec.imu.len(), N as usize);
+    assert_eq!(rec.events.len(), 2);
+}
+
+#[test]
+fn truncated_and_foreign_files_are_errors_naming_the_file() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = write_recording(dir.path(), true);
+    let bytes = std::fs::read(&path).unwrap();
+    for cut in [bytes.len() - 1, bytes.len() / 2, 12] {
+        let short = dir.path().join(format!("cut{cut}.mcap"));
+        std::fs::write(&short, &bytes[..cut]).unwrap();
+        let e = read(&short).unwrap_err();
+        assert!(matches!(e, Error::Format { .. }), "{e:?}");
+        let msg = e.to_string();
+        assert!(
+            msg.contains(&format!("cut{cut}.mcap")) && msg.contains("truncated"),
+            "{msg}"
+        );
+    }
+    let junk = dir.path().join("junk.mcap");
+    std::fs::write(&junk, b"hello, not an mcap file at all").unwrap();
+    let msg = read(&junk).unwrap_err().to_string();
+    assert!(msg.contains("junk.mcap") && msg.contains("not an MCAP file"), "{msg}");
+    let missing = dir.path().join("missing.mcap");
+    let msg = read(&missing).unwrap_err().to_string();
+    assert!(msg.contains("missing.mcap"), "{msg}");
+}
+
+#[test]
+fn file_without_imu_channel_is_an_error() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("other.mcap");
+    let mut w = mcap::Writer::new(std::io::BufWriter::new(std::fs::File::create(&path).unwrap())).unwrap();
+    w.add_channel(0, "/other", "json", &BTreeMap::new()).unwrap();
+    w.finish().unwrap();
+    drop(w);
+    let msg = read(&path).unwrap_err().to_string();
+    assert!(msg.contains("other.mcap") && msg.contains("no /imu channel"), "{msg}");
+}
+
+#[test]
+fn bad_sample_rate_is_rejected() {
+    let dir = tempfile::tempdir().unwrap();
+    let meta = RunMeta {
+        procedure: "x".into(),
+        sample_rate_hz: 0.0,
+        extra: BTreeMap::new(),
+    };
+    let e = Recorder::create(&dir.path().join("r.mcap"), meta).unwrap_err();
+    assert!(e.to_string().contains("sample_rate_hz"), "{e}");
+}
+
+/// The official Python readers (`pip install mcap mcap-ros2-support`) must decode the file.
+#[test]
+fn python_mcap_ros2_reads_the_recording() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = write_recording(dir.path(), true);
+    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/read_back.py");
+    let run = Command::new("python3")
+        .arg(&script)
+        .arg(&path)
+        .output()
+        .unwrap_or_else(|e| {
+            panic!("cannot run python3 ({e}): install Python 3 and `pip install mcap mcap-ros2-support`")
+        });
+    assert!(
+        run.status.success(),
+        "read_back.py failed (needs `pip install mcap mcap-ros2-support`):\n{}",
+        String::from_utf8_lossy(&run.stderr)
+    );
+    let out: serde_json::Value = serde_json::from_slice(&run.stdout).unwrap();
+
+    let imu_topic = &out["topics"]["/imu"];
+    assert_eq!(imu_topic["message_encoding"], "cdr");
+    assert_eq!(imu_topic["schema"], "sensor_msgs/msg/Imu");
+    assert_eq!(imu_topic["schema_encoding"], "ros2msg");
+    assert_eq!(imu_topic["count"], N);
+    assert_eq!(out["topics"]["/table/state"]["schema"], "ratectl.TableState");
+    assert_eq!(out["topics"]["/table/state"]["schema_encoding"], "jsonschema");
+    assert_eq!(out["topics"]["/procedure/events"]["schema"], "ratectl.ProcedureEvent");
+    assert_eq!(out["topics"]["/procedure/events"]["message_encoding"], "json");
+
+    let imu = out["imu"].as_array().unwrap();
+    assert_eq!(imu.len(), N as usize);
+    for (i, m) in imu.iter().enumerate() {
+        let want = sample(i as u64);
+        let ns = (want.counter as f64 / RATE_HZ * 1e9).round() as u64;
+        assert_eq!(m["sequence"], want.counter as u32, "sequence {i}");
+        assert_eq!(m["log_time"], ns);
+        assert_eq!(m["publish_time"], ns);
+        assert_eq!(m["sec"], ns / 1_000_000_000);
+        assert_eq!(m["nanosec"], ns % 1_000_000_000);
+        assert_eq!(m["frame_id"], "imu");
+        assert_eq!(m["orientation"], serde_json::json!([0.0, 0.0, 0.0, 0.0]));
+        assert_eq!(m["orientation_covariance"][0], -1.0);
+        assert_eq!(m["orientation_covariance"][4], 0.0);
+        assert_eq!(m["angular_velocity_covariance"][0], 0.0);
+        for k in 0..3 {
+            let w = m["angular_velocity"][k].as_f64().unwrap();
+            assert_close(w, want.gyro_dps[k].to_radians(), 1e-12, "rad/s");
+            let a = m["linear_acceleration"][k].as_f64().unwrap();
+            assert_close(a, want.accel_g[k] * 9.80665, 1e-12, "m/s²");
+        }
+    }
+    assert_eq!(out["json"]["/table/state"][0]["value"]["axes"][0]["name"], "inner");
+    assert_eq!(out["json"]["/procedure/events"][1]["value"]["event"], "step_flagged");
+    assert_eq!(out["metadata"]["ratectl.run"]["sample_rate_hz"], "2000");
+    assert_eq!(out["attachments"]["calibration.json"]["media_type"], "application/json");
+    assert_eq!(out["attachments"]["calibration.json"]["value"]["gyro_scale"][0], 1.0);
+}
