@@ -1,1 +1,199 @@
-fn main() {}
+//! `ratectl`: the rate-table hardware-in-the-loop IMU calibration controller.
+//!
+//! Subcommands: `run` (sequence a procedure on a table and fit the IMU on the spot), `fit` (offline, from a
+//! recording or a CSV), `verify` (apply a calibration to a recording), `procedure show` (print a plan).
+
+mod config;
+mod dataset;
+mod recorder;
+mod report;
+mod run;
+mod safety;
+mod sequencer;
+mod settle;
+
+use anyhow::{bail, Context as _, Result};
+use clap::{Parser, Subcommand};
+use ratectl_procedures::fit::fit;
+use ratectl_procedures::model::Calibration;
+use ratectl_procedures::procedure::{AxisDemand, Procedure};
+use ratectl_procedures::verify::verify;
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+#[derive(Parser)]
+#[command(name = "ratectl", version, about = "Rate-table IMU calibration controller")]
+struct Cli {
+    /// Station configuration: site, IMU mount, table limits (TOML). Defaults apply without it.
+    #[arg(long, global = true, value_name = "FILE")]
+    config: Option<PathBuf>,
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Run a procedure on a table, record it, fit and verify the calibration.
+    Run(run::RunArgs),
+    /// Fit a calibration offline, from a recording or from CSV data.
+    Fit {
+        /// A recording made by `ratectl run`.
+        recording: Option<PathBuf>,
+        /// The procedure the CSV data follow (with --csv).
+        #[arg(long, requires = "csv")]
+        procedure: Option<String>,
+        /// CSV with the header t_s,step,gx_dps,gy_dps,gz_dps,ax_g,ay_g,az_g.
+        #[arg(long, value_name = "FILE", requires = "procedure", conflicts_with = "recording")]
+        csv: Option<PathBuf>,
+        /// Also write the calibration JSON to this file.
+        #[arg(long, short, value_name = "FILE")]
+        output: Option<PathBuf>,
+        #[arg(long)]
+        json: bool,
+    },
+    /// Apply a calibration to a recording and report the residuals before and after.
+    Verify {
+        recording: PathBuf,
+        #[arg(long, value_name = "FILE")]
+        calibration: PathBuf,
+        #[arg(long)]
+        json: bool,
+    },
+    /// Procedure definitions.
+    Procedure {
+        #[command(subcommand)]
+        command: ProcedureCommand,
+    },
+}
+
+#[derive(Subcommand)]
+enum ProcedureCommand {
+    /// Print a procedure's steps, table demands and reference inputs.
+    Show {
+        /// A built-in name (thesis, six-position) or a TOML file.
+        name: String,
+        #[arg(long)]
+        json: bool,
+    },
+}
+
+fn main() -> ExitCode {
+    let cli = Cli::parse();
+    tracing_subscriber::fmt()
+        .with_writer(std::io::stderr)
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_env("RATECTL_LOG").unwrap_or_else(|_| "info".into()),
+        )
+        .with_target(false)
+        .init();
+    match dispatch(cli) {
+        Ok(code) => code,
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            ExitCode::FAILURE
+        }
+    }
+}
+
+fn dispatch(cli: Cli) -> Result<ExitCode> {
+    let cfg = config::Config::load(cli.config.as_deref())?;
+    match cli.command {
+        Command::Run(args) => {
+            let rt = tokio::runtime::Runtime::new()?;
+            rt.block_on(run::run(args, cfg))
+        }
+        Command::Fit { recording, procedure, csv, output, json } => {
+            let (steps, truth) = match (recording, csv) {
+                (Some(path), None) => {
+                    let rec = ratectl_recordings::read(&path)?;
+                    let truth = rec.attachments.get("truth.json").map(|v| serde_json::from_value::<Calibration>(v.clone())).transpose()?;
+                    (dataset::steps_from_recording(&rec, &path.display().to_string())?, truth)
+                }
+                (None, Some(csv)) => {
+                    let name = procedure.unwrap_or_default();
+                    let p = Procedure::load(&name, &cfg.context())?;
+                    (ratectl_procedures::csv::read(&csv, &p)?, None)
+                }
+                _ => bail!("give a recording, or --procedure P --csv FILE"),
+            };
+            let result = fit(&steps)?;
+            let cal = result.model.calibration();
+            let ver = verify(&steps, &result.model);
+            if let Some(out) = output {
+                std::fs::write(&out, serde_json::to_string_pretty(&cal)? + "\n")
+                    .with_context(|| format!("cannot write {}", out.display()))?;
+            }
+            if json {
+                let mut doc = serde_json::json!({"calibration": cal, "verification": ver});
+                if let Some(t) = truth {
+                    doc["truth"] = serde_json::to_value(t)?;
+                }
+                println!("{}", serde_json::to_string_pretty(&doc)?);
+            } else {
+                print!("{}", report::calibration_table(&cal, truth.as_ref()));
+                println!();
+                print!("{}", report::verification_table(&ver));
+            }
+            Ok(ExitCode::SUCCESS)
+        }
+        Command::Verify { recording, calibration, json } => {
+            let rec = ratectl_recordings::read(&recording)?;
+            let steps = dataset::steps_from_recording(&rec, &recording.display().to_string())?;
+            let cal = load_calibration(&calibration)?;
+            let ver = verify(&steps, &cal.model());
+            if json {
+                println!("{}", serde_json::to_string_pretty(&ver)?);
+            } else {
+                print!("{}", report::verification_table(&ver));
+            }
+            Ok(ExitCode::SUCCESS)
+        }
+        Command::Procedure { command: ProcedureCommand::Show { name, json } } => {
+            let p = Procedure::load(&name, &cfg.context())?;
+            if json {
+                println!("{}", serde_json::to_string_pretty(&p.to_json())?);
+            } else {
+                print_plan(&p);
+            }
+            Ok(ExitCode::SUCCESS)
+        }
+    }
+}
+
+/// Reads a calibration file: the calibration JSON itself, or a `fit --json`/`run --json` document.
+fn load_calibration(path: &std::path::Path) -> Result<Calibration> {
+    let text = std::fs::read_to_string(path).with_context(|| format!("cannot read {}", path.display()))?;
+    let v: serde_json::Value = serde_json::from_str(&text).with_context(|| format!("{}: not JSON", path.display()))?;
+    let inner = v.get("calibration").cloned().unwrap_or(v);
+    serde_json::from_value(inner).with_context(|| format!("{}: not a calibration JSON", path.display()))
+}
+
+fn print_plan(p: &Procedure) {
+    println!("procedure '{}': {} steps at {} Hz", p.name, p.steps.len(), p.sample_rate_hz);
+    println!(
+        "{:>4} {:<6} {:<30} {:>26} {:>26} {:>28}",
+        "step", "kind", "label", "table inner/middle/outer", "specific force (g)", "angular rate (deg/s)"
+    );
+    for s in &p.steps {
+        let table: Vec<String> = s
+            .demand
+            .iter()
+            .map(|d| match d {
+                AxisDemand::PositionDeg(v) => format!("{v:.2}°"),
+                AxisDemand::RateDps(r) => format!("{r:+}/s"),
+            })
+            .collect();
+        let v = |x: &nalgebra::Vector3<f64>| format!("{:+.4} {:+.4} {:+.4}", x[0], x[1], x[2]);
+        println!(
+            "{:>4} {:<6} {:<30} {:>26} {:>26} {:>28}",
+            s.index,
+            format!("{:?}", s.kind).to_lowercase(),
+            s.label,
+            table.join(" "),
+            v(&s.specific_force_g),
+            v(&s.angular_rate_dps)
+        );
+    }
+    let samples: u64 = p.steps.iter().map(|s| s.settle_samples + s.dwell_samples).sum();
+    println!("settle + dwell: {samples} samples = {:.0} s at {} Hz, plus the moves", samples as f64 / p.sample_rate_hz, p.sample_rate_hz);
+}

@@ -1,1 +1,121 @@
-//! End-to-end tests live in tests/; this crate has no library code.
+//! Helpers for the end-to-end tests in `tests/tests/`: find the built binaries, start `sim-table`, run
+//! `ratectl`. The tests themselves run the real binaries over pseudo-terminals and TCP.
+
+use std::io::{BufRead, BufReader};
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Output, Stdio};
+use std::time::{Duration, Instant};
+
+/// A built binary of the workspace (`cargo build --release --bins` must have run: the README's test
+/// command does it).
+pub fn bin(name: &str) -> PathBuf {
+    // The test executable lives in target/<profile>/deps/.
+    let exe = std::env::current_exe().expect("current_exe");
+    let dir = exe.parent().and_then(Path::parent).expect("target dir");
+    let p = dir.join(name);
+    assert!(
+        p.exists(),
+        "{} is not built: run `cargo build --release --workspace --bins` before the tests (see README)",
+        p.display()
+    );
+    p
+}
+
+/// A running `sim-table` process and what it printed at start.
+pub struct Sim {
+    pub child: Child,
+    pub acl_pty: Option<String>,
+    pub imu_pty: Option<String>,
+    pub acl_tcp: Option<String>,
+    pub imu_tcp: Option<String>,
+    pub truth: serde_json::Value,
+}
+
+impl Sim {
+    pub fn start(args: &[&str]) -> Sim {
+        let mut child = Command::new(bin("sim-table"))
+            .args(args)
+            .stdout(Stdio::piped())
+            .stderr(Stdio::inherit())
+            .spawn()
+            .expect("spawn sim-table");
+        let out = child.stdout.take().unwrap();
+        let (tx, rx) = std::sync::mpsc::channel();
+        std::thread::spawn(move || {
+            for line in BufReader::new(out).lines().map_while(Result::ok) {
+                if tx.send(line).is_err() {
+                    break;
+                }
+            }
+        });
+        let mut sim = Sim { child, acl_pty: None, imu_pty: None, acl_tcp: None, imu_tcp: None, truth: serde_json::Value::Null };
+        let deadline = Instant::now() + Duration::from_secs(20);
+        loop {
+            let left = deadline.saturating_duration_since(Instant::now());
+            let line = rx.recv_timeout(left).expect("sim-table did not print `ready`");
+            let (key, val) = line.split_once(' ').unwrap_or((line.as_str(), ""));
+            match key {
+                "acl-pty" => sim.acl_pty = Some(val.to_string()),
+                "imu-pty" => sim.imu_pty = Some(val.to_string()),
+                "acl-tcp" => sim.acl_tcp = Some(val.to_string()),
+                "imu-tcp" => sim.imu_tcp = Some(val.to_string()),
+                "truth" => sim.truth = serde_json::from_str(val).expect("truth JSON"),
+                "ready" => break,
+                _ => {}
+            }
+        }
+        // Keep draining stdout so the simulator never blocks on a full pipe.
+        std::thread::spawn(move || for _ in rx {});
+        sim
+    }
+}
+
+impl Drop for Sim {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+/// Runs `ratectl` to completion.
+pub fn ratectl(args: &[&str]) -> Output {
+    let out = Command::new(bin("ratectl")).args(args).stdin(Stdio::null()).output().expect("spawn ratectl");
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(!stderr.contains("panicked"), "ratectl panicked:\n{stderr}");
+    out
+}
+
+/// Flattens a calibration JSON into (name, value) pairs in a fixed order.
+pub fn flatten(v: &serde_json::Value) -> Vec<(String, f64)> {
+    let mut out = Vec::new();
+    fn walk(prefix: &str, v: &serde_json::Value, out: &mut Vec<(String, f64)>) {
+        match v {
+            serde_json::Value::Object(m) => m.iter().for_each(|(k, v)| walk(&format!("{prefix}.{k}"), v, out)),
+            serde_json::Value::Array(a) => a.iter().enumerate().for_each(|(i, v)| walk(&format!("{prefix}[{i}]"), v, out)),
+            serde_json::Value::Number(n) => out.push((prefix.trim_start_matches('.').to_string(), n.as_f64().unwrap())),
+            _ => {}
+        }
+    }
+    walk("", v, &mut out);
+    out
+}
+
+/// The parameter group of a flattened name: "gyroscope.scale_factor_ppm[0]" → "gyroscope.scale_factor_ppm".
+pub fn group(name: &str) -> &str {
+    let end = name.find('[').unwrap_or(name.len());
+    let base = &name[..end];
+    match base.rsplit_once('.') {
+        Some((g, k)) if k.len() == 2 && base.contains("misalignment") => g,
+        _ => base,
+    }
+}
+
+pub fn json_stdout(out: &Output) -> serde_json::Value {
+    assert!(
+        out.status.success(),
+        "ratectl failed ({:?}):\n{}",
+        out.status,
+        String::from_utf8_lossy(&out.stderr)
+    );
+    serde_json::from_slice(&out.stdout).unwrap_or_else(|e| panic!("stdout is not JSON ({e}):\n{}", String::from_utf8_lossy(&out.stdout)))
+}

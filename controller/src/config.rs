@@ -1,0 +1,104 @@
+//! The station configuration (`--config FILE.toml`): where the table stands, how the IMU is mounted, the
+//! table's motion limits and the link tolerances. Every field has a default, so no file is needed on the
+//! simulator.
+
+use anyhow::{bail, Context as _, Result};
+use ratectl_procedures::frames::Mount;
+use ratectl_procedures::procedure::Context;
+use ratectl_procedures::site::Site;
+use serde::Deserialize;
+use std::path::Path;
+
+#[derive(Debug, Clone, Default, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct Config {
+    pub site: Site,
+    pub imu: ImuConfig,
+    pub table: TableConfig,
+    pub limits: Limits,
+}
+
+#[derive(Debug, Clone, Default, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct ImuConfig {
+    /// `[roll, pitch, yaw]` of the IMU on the inner platform, degrees (see README, "Frame conventions").
+    pub mount_rpy_deg: [f64; 3],
+}
+
+#[derive(Debug, Clone, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct TableConfig {
+    /// How long to wait for each ACL reply.
+    pub reply_timeout_ms: u64,
+    /// The table's own host watchdog, armed for the run and fed by every poll. 0 = leave it off.
+    pub watchdog_ms: u32,
+    /// A position axis is at its target within this, and at rest below `rate_tolerance_dps`.
+    pub position_tolerance_deg: f64,
+    /// A rate axis is at its demanded rate within this.
+    pub rate_tolerance_dps: f64,
+}
+
+impl Default for TableConfig {
+    fn default() -> Self {
+        TableConfig { reply_timeout_ms: 1000, watchdog_ms: 500, position_tolerance_deg: 1e-3, rate_tolerance_dps: 1e-3 }
+    }
+}
+
+/// Per-axis motion limits (index 0 = axis 1 = inner). The controller refuses anything beyond them before it
+/// reaches the table, and sets them on the table at the start of a run.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct Limits {
+    /// Rate limit while moving to a position, deg/s.
+    pub position_rate_dps: [f64; 3],
+    /// Acceleration limit while moving to a position, deg/s².
+    pub position_accel_dps2: [f64; 3],
+    /// Largest rate a rate demand may ask for, deg/s.
+    pub rate_dps: [f64; 3],
+    /// Acceleration limit in rate mode, deg/s².
+    pub rate_accel_dps2: [f64; 3],
+}
+
+impl Default for Limits {
+    fn default() -> Self {
+        Limits {
+            position_rate_dps: [100.0; 3],
+            position_accel_dps2: [100.0; 3],
+            rate_dps: [300.0; 3],
+            rate_accel_dps2: [100.0; 3],
+        }
+    }
+}
+
+impl Config {
+    pub fn load(path: Option<&Path>) -> Result<Config> {
+        let Some(path) = path else { return Ok(Config::default()) };
+        let text = std::fs::read_to_string(path).with_context(|| format!("cannot read config {}", path.display()))?;
+        let cfg: Config = toml::from_str(&text).map_err(|e| anyhow::anyhow!("{}: {}", path.display(), e.to_string().trim_end()))?;
+        cfg.validate().with_context(|| format!("{}: invalid configuration", path.display()))?;
+        Ok(cfg)
+    }
+
+    pub fn validate(&self) -> Result<()> {
+        self.site.validate().map_err(|e| anyhow::anyhow!("[site] {e}"))?;
+        let l = &self.limits;
+        for (name, v) in [
+            ("position_rate_dps", l.position_rate_dps),
+            ("position_accel_dps2", l.position_accel_dps2),
+            ("rate_dps", l.rate_dps),
+            ("rate_accel_dps2", l.rate_accel_dps2),
+        ] {
+            if v.iter().any(|x| !(x.is_finite() && *x > 0.0)) {
+                bail!("[limits] {name} must be three positive numbers, got {v:?}");
+            }
+        }
+        if self.imu.mount_rpy_deg.iter().any(|x| !x.is_finite()) {
+            bail!("[imu] mount_rpy_deg must be finite");
+        }
+        Ok(())
+    }
+
+    pub fn context(&self) -> Context {
+        Context { site: self.site, mount: Mount { rpy_deg: self.imu.mount_rpy_deg } }
+    }
+}

@@ -1,0 +1,90 @@
+//! The recorder thread: owns the MCAP writer so that file I/O never blocks the async tasks.
+//!
+//! Everything reaches it through one channel; the IMU task sends every sample straight here, so the
+//! recording holds the whole stream, transitions included, not only the dwells.
+
+use anyhow::{anyhow, Context as _, Result};
+use ratectl_drivers::bridge::ImuSample;
+use ratectl_drivers::table::AxisState;
+use ratectl_recordings::{ProcedureEvent, Recorder, RunMeta};
+use std::path::{Path, PathBuf};
+use std::sync::mpsc;
+use std::thread::JoinHandle;
+
+enum Msg {
+    Imu(Vec<ImuSample>),
+    Table(u64, [AxisState; 3]),
+    Event(u64, ProcedureEvent),
+    Json(String, serde_json::Value),
+}
+
+/// A cheap, clonable handle; sending never blocks.
+#[derive(Clone)]
+pub struct RecorderHandle {
+    tx: mpsc::Sender<Msg>,
+}
+
+pub struct RecorderThread {
+    handle: RecorderHandle,
+    join: JoinHandle<Result<()>>,
+    path: PathBuf,
+}
+
+impl RecorderThread {
+    pub fn start(path: &Path, meta: RunMeta) -> Result<RecorderThread> {
+        let mut rec = Recorder::create(path, meta).with_context(|| format!("cannot create recording {}", path.display()))?;
+        let (tx, rx) = mpsc::channel::<Msg>();
+        let join = std::thread::Builder::new().name("recorder".into()).spawn(move || -> Result<()> {
+            // Keep draining after a write error so that senders never see a closed channel mid-run;
+            // the first error is reported when the recording is finished.
+            let mut first_err: Option<anyhow::Error> = None;
+            for msg in rx {
+                let r = match msg {
+                    Msg::Imu(v) => v.iter().try_for_each(|s| rec.write_imu(s)),
+                    Msg::Table(t, st) => rec.write_table_state(t, &st),
+                    Msg::Event(t, e) => rec.write_event(t, &e),
+                    Msg::Json(name, v) => rec.attach_json(&name, &v),
+                };
+                if let (Err(e), None) = (r, &first_err) {
+                    first_err = Some(anyhow!(e));
+                }
+            }
+            let fin = rec.finish().map_err(|e| anyhow!(e));
+            match first_err {
+                Some(e) => Err(e),
+                None => fin,
+            }
+        })?;
+        Ok(RecorderThread { handle: RecorderHandle { tx }, join, path: path.to_path_buf() })
+    }
+
+    pub fn handle(&self) -> RecorderHandle {
+        self.handle.clone()
+    }
+
+    /// Closes the channel (every handle must be dropped too) and waits for the file to be finished.
+    pub fn finish(self) -> Result<PathBuf> {
+        drop(self.handle);
+        self.join
+            .join()
+            .map_err(|_| anyhow!("the recorder thread panicked"))?
+            .with_context(|| format!("recording {}", self.path.display()))?;
+        Ok(self.path)
+    }
+}
+
+impl RecorderHandle {
+    // A send fails only after the recorder thread has ended, which `finish` then reports.
+    pub fn imu(&self, v: Vec<ImuSample>) {
+        let _ = self.tx.send(Msg::Imu(v));
+    }
+    pub fn table_state(&self, time_ns: u64, st: [AxisState; 3]) {
+        let _ = self.tx.send(Msg::Table(time_ns, st));
+    }
+    pub fn event(&self, time_ns: u64, e: ProcedureEvent) {
+        let _ = self.tx.send(Msg::Event(time_ns, e));
+    }
+    pub fn attach_json(&self, name: &str, v: serde_json::Value) {
+        let _ = self.tx.send(Msg::Json(name.to_string(), v));
+    }
+}

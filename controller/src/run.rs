@@ -1,0 +1,231 @@
+//! `ratectl run`: connect (or start the simulator), record, sequence, fit, verify, report.
+
+use crate::config::Config;
+use crate::recorder::RecorderThread;
+use crate::sequencer::{run_safely, ImuMsg, Sequencer, Stop};
+use crate::{report, safety};
+use anyhow::{bail, Context as _, Result};
+use clap::Args;
+use ratectl_procedures::fit::fit;
+use ratectl_procedures::model::Calibration;
+use ratectl_procedures::procedure::Procedure;
+use ratectl_procedures::verify::verify;
+use ratectl_recordings::RunMeta;
+use std::collections::BTreeMap;
+use std::path::PathBuf;
+use std::process::ExitCode;
+use std::time::Duration;
+use tokio::sync::mpsc;
+use tokio_util::sync::CancellationToken;
+
+#[derive(Args)]
+pub struct RunArgs {
+    /// A built-in procedure (thesis, six-position) or a TOML file.
+    pub procedure: String,
+    /// Table link: acl+serial:///dev/ttyUSB0?baud=115200 or acl+tcp://HOST:PORT.
+    #[arg(long, value_name = "URI", required_unless_present = "sim")]
+    pub table: Option<String>,
+    /// IMU link: spibridge+serial:///dev/ttyACM0?baud=921600 or spibridge+tcp://HOST:PORT.
+    #[arg(long, value_name = "URI", required_unless_present = "sim")]
+    pub imu: Option<String>,
+    /// Start the simulated table and IMU and connect to them over pseudo-terminals.
+    #[arg(long, conflicts_with_all = ["table", "imu"])]
+    pub sim: bool,
+    /// Simulator noise seed.
+    #[arg(long, requires = "sim", default_value_t = 1)]
+    pub seed: u64,
+    /// Simulator speed: physics and IMU stream run K times faster than real time.
+    #[arg(long, value_name = "K", requires = "sim", default_value_t = 1.0)]
+    pub time_scale: f64,
+    /// Simulated IMU profile (TOML); the thesis IMU (Tables 6 and 7) without it.
+    #[arg(long, value_name = "FILE", requires = "sim")]
+    pub sim_profile: Option<PathBuf>,
+    /// The MCAP recording; default ratectl-<procedure>-<unix time>.mcap in the current directory.
+    #[arg(long, value_name = "FILE.mcap")]
+    pub record: Option<PathBuf>,
+    /// Print the result as JSON: {"calibration", "truth" (with --sim), "verification"}.
+    #[arg(long)]
+    pub json: bool,
+}
+
+pub async fn run(args: RunArgs, cfg: Config) -> Result<ExitCode> {
+    let ctx = cfg.context();
+    let procedure = Procedure::load(&args.procedure, &ctx)?;
+    safety::check_procedure(&procedure, &cfg.limits)?;
+    if !(args.time_scale.is_finite() && args.time_scale > 0.0) {
+        bail!("--time-scale must be a positive number, got {}", args.time_scale);
+    }
+
+    let sim = if args.sim { Some(start_sim(&args, &cfg, &procedure)?) } else { None };
+    let (table_uri, imu_uri) = match &sim {
+        Some(h) => (
+            format!("acl+serial://{}", h.acl_pty().context("the simulator has no ACL pty")?.display()),
+            format!("spibridge+serial://{}", h.imu_pty().context("the simulator has no IMU pty")?.display()),
+        ),
+        None => (args.table.clone().unwrap_or_default(), args.imu.clone().unwrap_or_default()),
+    };
+    let truth: Option<Calibration> = sim.as_ref().map(|h| h.truth());
+
+    let reply_timeout = Duration::from_millis(cfg.table.reply_timeout_ms);
+    let table = ratectl_drivers::open_table(&table_uri, reply_timeout).await?;
+    let mut imu = ratectl_drivers::open_imu(&imu_uri).await?;
+    let mut table = safety::Supervised::new(table, cfg.limits.clone());
+
+    let record_path = args.record.clone().unwrap_or_else(|| default_record_path(&procedure.name));
+    let mut extra = BTreeMap::from([("table".to_string(), table_uri.clone()), ("imu".to_string(), imu_uri.clone())]);
+    if args.sim {
+        extra.insert("sim_seed".into(), args.seed.to_string());
+        extra.insert("sim_time_scale".into(), args.time_scale.to_string());
+    }
+    let meta = RunMeta { procedure: procedure.name.clone(), sample_rate_hz: procedure.sample_rate_hz, extra };
+    let recorder = RecorderThread::start(&record_path, meta)?;
+    let rec = recorder.handle();
+
+    let cancel = CancellationToken::new();
+    spawn_signal_handler(cancel.clone());
+
+    let (tx, rx) = mpsc::unbounded_channel();
+    let imu_rec = rec.clone();
+    let imu_task = tokio::spawn(async move {
+        let mut buf = Vec::with_capacity(4096);
+        loop {
+            match imu.read_samples(&mut buf).await {
+                Ok(()) => {
+                    let batch = std::mem::take(&mut buf);
+                    imu_rec.imu(batch.clone());
+                    if tx.send(ImuMsg::Samples(batch)).is_err() {
+                        break;
+                    }
+                }
+                Err(e) => {
+                    let _ = tx.send(ImuMsg::Failed(e.to_string()));
+                    break;
+                }
+            }
+        }
+        imu.stats()
+    });
+
+    let mut seq = Sequencer::new(&mut table, rx, rec.clone(), &procedure, &cfg, cancel.clone());
+    let outcome = run_safely(&mut seq).await;
+    drop(seq);
+    imu_task.abort();
+    let stats = imu_task.await.ok();
+    if let Some(s) = &stats {
+        tracing::info!(
+            "IMU link: {} frames, {} CRC errors, {} bytes dropped, {} gaps ({} samples missing)",
+            s.frames, s.crc_errors, s.bytes_dropped, s.gaps, s.samples_missing
+        );
+    }
+
+    let steps = match outcome {
+        Ok(steps) => steps,
+        Err(stop) => {
+            drop(rec);
+            let path = recorder.finish();
+            if let Some(h) = sim {
+                h.shutdown();
+            }
+            let saved = match &path {
+                Ok(p) => format!("the recording {} is closed and readable", p.display()),
+                Err(e) => format!("the recording could not be closed: {e:#}"),
+            };
+            return match stop {
+                Stop::Interrupted => {
+                    eprintln!("interrupted: the table is at rest with its interlocks open; {saved}");
+                    Ok(ExitCode::from(130))
+                }
+                Stop::Failed(e) => Err(e.context(format!("run aborted, the table was brought to rest; {saved}"))),
+            };
+        }
+    };
+
+    let result = fit(&steps);
+    let (cal, ver) = match &result {
+        Ok(r) => (Some(r.model.calibration()), Some(verify(&steps, &r.model))),
+        Err(_) => (None, None),
+    };
+    if let (Some(cal), Some(ver)) = (&cal, &ver) {
+        rec.attach_json("calibration.json", serde_json::to_value(cal)?);
+        rec.attach_json("verification.json", serde_json::to_value(ver)?);
+    }
+    if let Some(t) = &truth {
+        rec.attach_json("truth.json", serde_json::to_value(t)?);
+    }
+    drop(rec);
+    let path = recorder.finish()?;
+    if let Some(h) = sim {
+        h.shutdown();
+    }
+    let r = result.context("the fit failed")?;
+    let (cal, ver) = (r.model.calibration(), verify(&steps, &r.model));
+    if args.json {
+        let mut doc = serde_json::json!({"calibration": cal, "verification": ver, "recording": path});
+        if let Some(t) = &truth {
+            doc["truth"] = serde_json::to_value(t)?;
+        }
+        println!("{}", serde_json::to_string_pretty(&doc)?);
+    } else {
+        print!("{}", report::calibration_table(&cal, truth.as_ref()));
+        println!();
+        print!("{}", report::verification_table(&ver));
+        println!("\nrecording: {}", path.display());
+    }
+    Ok(ExitCode::SUCCESS)
+}
+
+fn default_record_path(name: &str) -> PathBuf {
+    let secs = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_secs()).unwrap_or(0);
+    let safe: String = name.chars().map(|c| if c.is_ascii_alphanumeric() || c == '-' { c } else { '_' }).collect();
+    PathBuf::from(format!("ratectl-{safe}-{secs}.mcap"))
+}
+
+fn start_sim(args: &RunArgs, cfg: &Config, procedure: &Procedure) -> Result<sim_table::SimHandle> {
+    let profile = match &args.sim_profile {
+        Some(p) => sim_table::ImuProfile::from_file(p)?,
+        None => sim_table::ImuProfile::default(),
+    };
+    if (profile.sample_rate_hz - procedure.sample_rate_hz).abs() > 1e-9 {
+        bail!(
+            "the simulated IMU samples at {} Hz but procedure '{}' expects {} Hz",
+            profile.sample_rate_hz,
+            procedure.name,
+            procedure.sample_rate_hz
+        );
+    }
+    let ctx = cfg.context();
+    let config = sim_table::SimConfig {
+        site: ctx.site,
+        mount: ctx.mount,
+        profile,
+        seed: args.seed,
+        time_scale: args.time_scale,
+        ..Default::default()
+    };
+    let serve = sim_table::ServeOptions { ptys: true, acl_tcp: None, imu_tcp: None };
+    Ok(sim_table::start(config, serve)?)
+}
+
+/// Ctrl-C and SIGTERM cancel the run; the sequencer then brings the table to rest.
+fn spawn_signal_handler(cancel: CancellationToken) {
+    tokio::spawn(async move {
+        #[cfg(unix)]
+        {
+            let mut term = match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
+                Ok(s) => s,
+                Err(e) => {
+                    tracing::error!("cannot install the SIGTERM handler: {e}");
+                    return;
+                }
+            };
+            tokio::select! {
+                _ = tokio::signal::ctrl_c() => {}
+                _ = term.recv() => {}
+            }
+        }
+        #[cfg(not(unix))]
+        let _ = tokio::signal::ctrl_c().await;
+        tracing::warn!("stop requested: bringing the table to rest");
+        cancel.cancel();
+    });
+}

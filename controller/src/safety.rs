@@ -1,0 +1,178 @@
+//! The safety layer between the sequencer and every table driver.
+//!
+//! [`Supervised`] wraps any [`Table`] and refuses, before sending, every demand beyond the configured limits,
+//! whatever asks for it. [`check_procedure`] validates a whole procedure before anything moves, and
+//! [`bring_to_rest`] is the one way the controller stops a table: interlocks open (the table decelerates to
+//! rest within its limits and servos off), then wait until every axis reports rest.
+
+use crate::config::Limits;
+use async_trait::async_trait;
+use ratectl_drivers::table::{AxisSel, AxisState, LimitMode, Mode, Table};
+use ratectl_drivers::{Error as DriverError, Result as DriverResult};
+use ratectl_procedures::procedure::{AxisDemand, Procedure};
+use std::time::Duration;
+
+/// Checks every step of `p` against the limits; the error lists every violation with its step.
+pub fn check_procedure(p: &Procedure, limits: &Limits) -> anyhow::Result<()> {
+    let mut problems = Vec::new();
+    for s in &p.steps {
+        for (i, d) in s.demand.iter().enumerate() {
+            if let AxisDemand::RateDps(r) = d {
+                if r.abs() > limits.rate_dps[i] {
+                    problems.push(format!(
+                        "step {} ({}): axis {} rate {r} deg/s exceeds the limit {} deg/s",
+                        s.index,
+                        s.label,
+                        i + 1,
+                        limits.rate_dps[i]
+                    ));
+                }
+            }
+        }
+    }
+    if problems.is_empty() {
+        Ok(())
+    } else {
+        anyhow::bail!("procedure '{}' violates the table limits:\n  {}", p.name, problems.join("\n  "))
+    }
+}
+
+/// A table whose demands are checked against the limits before they are sent.
+pub struct Supervised {
+    inner: Box<dyn Table>,
+    limits: Limits,
+}
+
+impl Supervised {
+    pub fn new(inner: Box<dyn Table>, limits: Limits) -> Self {
+        Supervised { inner, limits }
+    }
+
+    fn refuse(what: String) -> DriverError {
+        DriverError::InvalidArgument(format!("refused by the safety limits: {what}"))
+    }
+
+    fn axes(axis: AxisSel) -> Vec<usize> {
+        match axis {
+            AxisSel::All => vec![0, 1, 2],
+            AxisSel::One(a) => vec![usize::from(a.clamp(1, 3)) - 1],
+        }
+    }
+
+    fn check_limit(&self, what: &str, axis: AxisSel, value: f64, max: &[f64; 3]) -> DriverResult<()> {
+        for i in Self::axes(axis) {
+            if !(value.is_finite() && value > 0.0 && value <= max[i]) {
+                return Err(Self::refuse(format!(
+                    "{what} {value} on axis {} is outside (0, {}] of the configured limits",
+                    i + 1,
+                    max[i]
+                )));
+            }
+        }
+        Ok(())
+    }
+}
+
+#[async_trait]
+impl Table for Supervised {
+    async fn identify(&mut self) -> DriverResult<String> {
+        self.inner.identify().await
+    }
+    async fn reset_faults(&mut self) -> DriverResult<()> {
+        self.inner.reset_faults().await
+    }
+    async fn set_interlock(&mut self, axis: AxisSel, closed: bool) -> DriverResult<()> {
+        self.inner.set_interlock(axis, closed).await
+    }
+    async fn set_mode(&mut self, axis: AxisSel, mode: Mode) -> DriverResult<()> {
+        self.inner.set_mode(axis, mode).await
+    }
+    async fn demand_position(&mut self, axis: u8, position_deg: f64) -> DriverResult<()> {
+        if !position_deg.is_finite() {
+            return Err(Self::refuse(format!("position {position_deg} on axis {axis} is not finite")));
+        }
+        self.inner.demand_position(axis, position_deg).await
+    }
+    async fn demand_rate(&mut self, axis: u8, rate_dps: f64) -> DriverResult<()> {
+        let max = self.limits.rate_dps[usize::from(axis.clamp(1, 3)) - 1];
+        if !(rate_dps.is_finite() && rate_dps.abs() <= max) {
+            return Err(Self::refuse(format!("rate {rate_dps} deg/s on axis {axis} exceeds the configured limit {max} deg/s")));
+        }
+        self.inner.demand_rate(axis, rate_dps).await
+    }
+    async fn set_rate_limit(&mut self, mode: LimitMode, axis: AxisSel, rate_dps: f64) -> DriverResult<()> {
+        let max = match mode {
+            LimitMode::Position => self.limits.position_rate_dps,
+            LimitMode::Rate => self.limits.rate_dps,
+        };
+        self.check_limit("rate limit", axis, rate_dps, &max)?;
+        self.inner.set_rate_limit(mode, axis, rate_dps).await
+    }
+    async fn set_accel_limit(&mut self, mode: LimitMode, axis: AxisSel, accel_dps2: f64) -> DriverResult<()> {
+        let max = match mode {
+            LimitMode::Position => self.limits.position_accel_dps2,
+            LimitMode::Rate => self.limits.rate_accel_dps2,
+        };
+        self.check_limit("acceleration limit", axis, accel_dps2, &max)?;
+        self.inner.set_accel_limit(mode, axis, accel_dps2).await
+    }
+    async fn set_watchdog_ms(&mut self, ms: u32) -> DriverResult<()> {
+        self.inner.set_watchdog_ms(ms).await
+    }
+    async fn read_state(&mut self) -> DriverResult<[AxisState; 3]> {
+        self.inner.read_state().await
+    }
+    async fn pop_error(&mut self) -> DriverResult<Option<(u16, String)>> {
+        self.inner.pop_error().await
+    }
+}
+
+/// Sets the configured limits on the table, for both modes and every axis.
+pub async fn apply_limits(table: &mut dyn Table, limits: &Limits) -> DriverResult<()> {
+    for i in 0..3u8 {
+        let ax = AxisSel::One(i + 1);
+        let k = usize::from(i);
+        table.set_rate_limit(LimitMode::Position, ax, limits.position_rate_dps[k]).await?;
+        table.set_accel_limit(LimitMode::Position, ax, limits.position_accel_dps2[k]).await?;
+        table.set_rate_limit(LimitMode::Rate, ax, limits.rate_dps[k]).await?;
+        table.set_accel_limit(LimitMode::Rate, ax, limits.rate_accel_dps2[k]).await?;
+    }
+    Ok(())
+}
+
+/// Opens every interlock and waits (polling every 10 ms, up to `timeout`) until every axis is at rest.
+/// Returns the last state read.
+pub async fn bring_to_rest(table: &mut dyn Table, timeout: Duration) -> anyhow::Result<[AxisState; 3]> {
+    table.set_interlock(AxisSel::All, false).await?;
+    let start = tokio::time::Instant::now();
+    loop {
+        let st = table.read_state().await?;
+        if st.iter().all(|a| a.rate_dps == 0.0) {
+            return Ok(st);
+        }
+        if start.elapsed() > timeout {
+            anyhow::bail!(
+                "the table still moves {} s after the interlocks opened (rates {:?} deg/s)",
+                timeout.as_secs_f64(),
+                st.map(|a| a.rate_dps)
+            );
+        }
+        tokio::time::sleep(Duration::from_millis(10)).await;
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use ratectl_procedures::procedure::{thesis, Context};
+
+    #[test]
+    fn thesis_fits_the_default_limits_and_not_tight_ones() {
+        let p = thesis(&Context::default());
+        check_procedure(&p, &Limits::default()).unwrap();
+        let tight = Limits { rate_dps: [300.0, 300.0, 150.0], ..Limits::default() };
+        let e = check_procedure(&p, &tight).unwrap_err().to_string();
+        assert!(e.contains("axis 3 rate 200 deg/s exceeds the limit 150"), "{e}");
+        assert_eq!(e.matches("exceeds").count(), 6, "{e}");
+    }
+}

@@ -1,0 +1,404 @@
+//! The sequencer: runs a procedure step by step on a table while the IMU stream flows.
+//!
+//! For each step it commands the table, waits until the table reports the target, counts the settle samples,
+//! then takes the dwell samples. Settle, dwell and every timeout are counted in IMU samples, never in wall
+//! time, so a run behaves the same at any simulator time scale. The IMU stream arrives on a channel from its
+//! own task; the table is polled between samples; every state read and event goes to the recorder.
+
+use crate::config::{Config, TableConfig};
+use crate::recorder::RecorderHandle;
+use crate::settle::{channels, Baseline, Channels, SettleDetector};
+use anyhow::{anyhow, Result};
+use ratectl_drivers::bridge::ImuSample;
+use ratectl_drivers::table::{AxisSel, AxisState, Mode, Table};
+use ratectl_procedures::fit::StepData;
+use ratectl_procedures::frames::wrap_deg;
+use ratectl_procedures::procedure::{AxisDemand, Procedure, Step, StepKind};
+use ratectl_recordings::ProcedureEvent;
+use std::time::Duration;
+use tokio::sync::mpsc;
+use tokio_util::sync::CancellationToken;
+
+/// What the IMU task sends: a batch of samples, or why the stream ended.
+pub enum ImuMsg {
+    Samples(Vec<ImuSample>),
+    Failed(String),
+}
+
+/// How often the table is polled while it moves, and while it holds (wall time: this is link traffic,
+/// and it also feeds the table's watchdog).
+const POLL_MOVING: Duration = Duration::from_millis(1);
+const POLL_HOLDING: Duration = Duration::from_millis(20);
+/// If no IMU sample arrives for this long, the stream is lost.
+const IMU_STALL: Duration = Duration::from_secs(3);
+/// A dwell interrupted by a gap in the sample counter is measured again, this many times at most.
+const MAX_DWELL_RESTARTS: u32 = 3;
+
+/// Why a run stopped early.
+#[derive(Debug, thiserror::Error)]
+pub enum Stop {
+    #[error("interrupted")]
+    Interrupted,
+    #[error(transparent)]
+    Failed(#[from] anyhow::Error),
+}
+
+impl From<ratectl_drivers::Error> for Stop {
+    fn from(e: ratectl_drivers::Error) -> Self {
+        Stop::Failed(anyhow!("table: {e}"))
+    }
+}
+
+pub struct Sequencer<'a> {
+    pub table: &'a mut dyn Table,
+    pub imu: mpsc::UnboundedReceiver<ImuMsg>,
+    pub recorder: RecorderHandle,
+    pub procedure: &'a Procedure,
+    pub config: &'a Config,
+    pub cancel: CancellationToken,
+    /// Counter of the latest IMU sample seen.
+    last: u64,
+    /// Sample waiting to be handled (the batch is consumed one sample at a time).
+    pending: std::collections::VecDeque<ImuSample>,
+    pub flagged_steps: Vec<(u32, String)>,
+    /// The stream on the previous step (or at rest before the first), for the settle detector.
+    baseline: Option<Baseline>,
+}
+
+/// Samples of the table at rest taken before the first step, as its baseline.
+const BASELINE_SAMPLES: usize = 200;
+/// After the table reports its target, how long to wait for the move to show in the data before assuming
+/// it was too small to show, in seconds of samples.
+const DEPARTURE_WAIT_S: f64 = 2.0;
+
+fn step_channels(step: &Step) -> Channels {
+    let (w, f) = (step.angular_rate_dps, step.specific_force_g);
+    [w[0], w[1], w[2], f[0], f[1], f[2]]
+}
+
+enum Phase {
+    Moving { deadline: u64, settle: Box<SettleDetector>, at_target_since: Option<u64> },
+    Settling { until: u64 },
+    Dwelling { first: u64, restarts: u32 },
+}
+
+impl<'a> Sequencer<'a> {
+    pub fn new(
+        table: &'a mut dyn Table,
+        imu: mpsc::UnboundedReceiver<ImuMsg>,
+        recorder: RecorderHandle,
+        procedure: &'a Procedure,
+        config: &'a Config,
+        cancel: CancellationToken,
+    ) -> Self {
+        Sequencer {
+            table,
+            imu,
+            recorder,
+            procedure,
+            config,
+            cancel,
+            last: 0,
+            pending: Default::default(),
+            flagged_steps: Vec::new(),
+            baseline: None,
+        }
+    }
+
+    fn time_ns(&self) -> u64 {
+        (self.last as f64 / self.procedure.sample_rate_hz * 1e9) as u64
+    }
+
+    fn event(&self, event: &str, step: Option<&Step>, message: Option<String>) {
+        self.event_at(event, step, message, self.last);
+    }
+
+    /// An event about sample `sample` (a dwell_start names the first sample of its dwell).
+    fn event_at(&self, event: &str, step: Option<&Step>, message: Option<String>, sample: u64) {
+        let e = ProcedureEvent {
+            event: event.to_string(),
+            step: step.map_or(0, |s| s.index),
+            kind: step.map(|s| match s.kind {
+                StepKind::Static => "static".to_string(),
+                StepKind::Rate => "rate".to_string(),
+            }),
+            specific_force_g: step.map(|s| s.specific_force_g.into()),
+            angular_rate_dps: step.map(|s| s.angular_rate_dps.into()),
+            sample,
+            message,
+        };
+        self.recorder.event(self.time_ns(), e);
+    }
+
+    /// The next IMU sample, waiting for it; cancellation and a stalled stream end the wait.
+    async fn next_sample(&mut self) -> Result<ImuSample, Stop> {
+        loop {
+            if let Some(s) = self.pending.pop_front() {
+                self.last = s.counter;
+                return Ok(s);
+            }
+            tokio::select! {
+                _ = self.cancel.cancelled() => return Err(Stop::Interrupted),
+                m = tokio::time::timeout(IMU_STALL, self.imu.recv()) => match m {
+                    Err(_) => return Err(anyhow!("IMU stream stalled: no sample for {} s", IMU_STALL.as_secs()).into()),
+                    Ok(None) => return Err(anyhow!("IMU stream ended").into()),
+                    Ok(Some(ImuMsg::Failed(why))) => return Err(anyhow!("IMU stream lost: {why}").into()),
+                    Ok(Some(ImuMsg::Samples(v))) => self.pending.extend(v),
+                }
+            }
+        }
+    }
+
+    /// Runs every step; returns the dwell data of each.
+    pub async fn run(&mut self) -> Result<Vec<StepData>, Stop> {
+        // Wait for the stream before moving anything: no IMU, no run.
+        self.next_sample().await?;
+        self.prepare().await?;
+        self.baseline = Some(self.take_baseline().await?);
+        self.event("run_start", None, Some(self.procedure.name.clone()));
+        let mut out = Vec::with_capacity(self.procedure.steps.len());
+        for step in &self.procedure.steps {
+            out.push(self.run_step(step).await?);
+        }
+        self.event("run_end", None, None);
+        Ok(out)
+    }
+
+    async fn prepare(&mut self) -> Result<(), Stop> {
+        let idn = self.table.identify().await?;
+        tracing::info!("table: {idn}");
+        self.table.reset_faults().await?;
+        crate::safety::apply_limits(self.table, &self.config.limits).await?;
+        if self.config.table.watchdog_ms > 0 {
+            self.table.set_watchdog_ms(self.config.table.watchdog_ms).await?;
+        }
+        self.table.set_interlock(AxisSel::All, true).await?;
+        Ok(())
+    }
+
+    /// Waits until the table reports rest, then takes the stream's mean there as the first baseline.
+    async fn take_baseline(&mut self) -> Result<Baseline, Stop> {
+        let budget = self.last + (30.0 * self.procedure.sample_rate_hz) as u64;
+        let state = loop {
+            let st = self.table.read_state().await?;
+            if st.iter().all(|a| a.rate_dps == 0.0) {
+                break st;
+            }
+            if self.next_sample().await?.counter > budget {
+                return Err(anyhow!("the table does not come to rest before the run: {}", describe(&st)).into());
+            }
+        };
+        let demand = state.map(|a| AxisDemand::PositionDeg(a.position_deg));
+        let (f, w) = ratectl_procedures::procedure::reference_inputs(&self.config.context(), &demand);
+        let mut xs = Vec::with_capacity(BASELINE_SAMPLES);
+        while xs.len() < BASELINE_SAMPLES {
+            xs.push(channels(&self.next_sample().await?));
+        }
+        Ok(Baseline::from_samples(xs.into_iter(), [w[0], w[1], w[2], f[0], f[1], f[2]]))
+    }
+
+    /// Sends the step's demands, changing modes only where they differ.
+    async fn command(&mut self, step: &Step) -> Result<(), Stop> {
+        let state = self.table.read_state().await?;
+        for (i, d) in step.demand.iter().enumerate() {
+            let axis = i as u8 + 1;
+            let want = match d {
+                AxisDemand::PositionDeg(_) => Mode::Position,
+                AxisDemand::RateDps(_) => Mode::Rate,
+            };
+            if state[i].mode != want {
+                self.table.set_mode(AxisSel::One(axis), want).await?;
+            }
+            match *d {
+                AxisDemand::PositionDeg(p) => self.table.demand_position(axis, p).await?,
+                AxisDemand::RateDps(r) => self.table.demand_rate(axis, r).await?,
+            }
+        }
+        Ok(())
+    }
+
+    /// Samples allowed for a move: three times a trapezoid estimate, plus 10 s.
+    fn move_budget_samples(&self, step: &Step, state: &[AxisState; 3]) -> u64 {
+        let l = &self.config.limits;
+        let mut t_s: f64 = 0.0;
+        for (i, d) in step.demand.iter().enumerate() {
+            let t = match *d {
+                AxisDemand::PositionDeg(p) => {
+                    let dist = wrap_deg(p - state[i].position_deg).abs();
+                    let brake = state[i].rate_dps.abs() / l.position_accel_dps2[i];
+                    dist / l.position_rate_dps[i] + l.position_rate_dps[i] / l.position_accel_dps2[i] + brake
+                }
+                AxisDemand::RateDps(r) => (r - state[i].rate_dps).abs() / l.rate_accel_dps2[i],
+            };
+            t_s = t_s.max(t);
+        }
+        ((3.0 * t_s + 10.0) * self.procedure.sample_rate_hz) as u64
+    }
+
+    async fn run_step(&mut self, step: &Step) -> Result<StepData, Stop> {
+        self.event("step_start", Some(step), Some(step.label.clone()));
+        tracing::info!("step {}/{}: {}", step.index, self.procedure.steps.len(), step.label);
+        self.command(step).await?;
+        let state = self.table.read_state().await?;
+        let needs_departure = !at_target(step, &state, &self.config.table);
+        let baseline = self.baseline.ok_or_else(|| anyhow!("internal: no baseline before step {}", step.index))?;
+        let new_moving = |this: &Self, st: &[AxisState; 3], departure: bool| Phase::Moving {
+            deadline: this.last + this.move_budget_samples(step, st),
+            settle: Box::new(SettleDetector::new(&baseline, step_channels(step), departure)),
+            at_target_since: None,
+        };
+        let mut phase = new_moving(self, &state, needs_departure);
+        let mut data = StepData {
+            index: step.index,
+            kind: step.kind,
+            specific_force_g: step.specific_force_g,
+            angular_rate_dps: step.angular_rate_dps,
+            gyro_dps: Vec::with_capacity(step.dwell_samples as usize),
+            accel_g: Vec::with_capacity(step.dwell_samples as usize),
+        };
+        let mut next_poll = tokio::time::Instant::now();
+        loop {
+            // Poll the table when due; otherwise handle one IMU sample.
+            if tokio::time::Instant::now() >= next_poll {
+                let st = self.table.read_state().await?;
+                self.recorder.table_state(self.time_ns(), st);
+                let at = at_target(step, &st, &self.config.table);
+                match &mut phase {
+                    Phase::Moving { settle, at_target_since, .. } => {
+                        settle.table_at_target(at);
+                        match (at, *at_target_since) {
+                            (true, None) => *at_target_since = Some(self.last),
+                            (false, _) => *at_target_since = None,
+                            _ => {}
+                        }
+                    }
+                    Phase::Settling { .. } | Phase::Dwelling { .. } if !at => {
+                        let why = format!("the table left the target: {}", describe(&st));
+                        self.flag(step, why);
+                        data.gyro_dps.clear();
+                        data.accel_g.clear();
+                        phase = new_moving(self, &st, true);
+                    }
+                    _ => {}
+                }
+                let period = if matches!(phase, Phase::Moving { .. }) { POLL_MOVING } else { POLL_HOLDING };
+                next_poll = tokio::time::Instant::now() + period;
+            }
+            let s = tokio::select! {
+                s = self.next_sample() => s?,
+                _ = tokio::time::sleep_until(next_poll), if self.pending.is_empty() => continue,
+            };
+            match &mut phase {
+                Phase::Moving { deadline, settle, at_target_since } => {
+                    if let Some(since) = *at_target_since {
+                        let wait = (DEPARTURE_WAIT_S * self.procedure.sample_rate_hz) as u64;
+                        if !settle.departed() && s.counter > since + wait {
+                            tracing::debug!("step {}: the move never showed in the IMU data", step.index);
+                            settle.assume_departed();
+                        }
+                    }
+                    if settle.push(&channels(&s)) {
+                        phase = Phase::Settling { until: s.counter + step.settle_samples };
+                        continue;
+                    }
+                    if s.counter > *deadline {
+                        let st = self.table.read_state().await?;
+                        return Err(anyhow!(
+                            "step {} ({}): the table did not reach the target within the move budget: {}",
+                            step.index,
+                            step.label,
+                            describe(&st)
+                        )
+                        .into());
+                    }
+                }
+                Phase::Settling { until } => {
+                    if s.counter >= *until {
+                        self.event("settled", Some(step), None);
+                        phase = Phase::Dwelling { first: s.counter + 1, restarts: 0 };
+                        self.event_at("dwell_start", Some(step), None, s.counter + 1);
+                    }
+                }
+                Phase::Dwelling { first, restarts } => {
+                    let expected = *first + data.gyro_dps.len() as u64;
+                    if s.counter != expected {
+                        *restarts += 1;
+                        let why = format!("IMU gap in the dwell: sample {} after {}", s.counter, expected.wrapping_sub(1));
+                        if *restarts > MAX_DWELL_RESTARTS {
+                            return Err(anyhow!("step {}: {why}; gave up after {MAX_DWELL_RESTARTS} re-measurements", step.index).into());
+                        }
+                        self.flag(step, why);
+                        data.gyro_dps.clear();
+                        data.accel_g.clear();
+                        *first = s.counter + 1;
+                        self.event_at("dwell_start", Some(step), None, s.counter + 1);
+                        continue;
+                    }
+                    data.gyro_dps.push(s.gyro_dps);
+                    data.accel_g.push(s.accel_g);
+                    if data.gyro_dps.len() as u64 == step.dwell_samples {
+                        self.event("dwell_end", Some(step), None);
+                        let xs = data.gyro_dps.iter().zip(&data.accel_g).map(|(w, f)| [w[0], w[1], w[2], f[0], f[1], f[2]]);
+                        self.baseline = Some(Baseline::from_samples(xs, step_channels(step)));
+                        return Ok(data);
+                    }
+                }
+            }
+        }
+    }
+
+    fn flag(&mut self, step: &Step, why: String) {
+        tracing::warn!("step {}: {why}; measuring it again", step.index);
+        self.event("step_flagged", Some(step), Some(why.clone()));
+        self.flagged_steps.push((step.index, why));
+    }
+}
+
+/// True when every axis does what the step asks, within the configured tolerances.
+pub fn at_target(step: &Step, st: &[AxisState; 3], tol: &TableConfig) -> bool {
+    step.demand.iter().zip(st).all(|(d, a)| match *d {
+        AxisDemand::PositionDeg(p) => {
+            a.mode == Mode::Position
+                && wrap_deg(a.position_deg - p).abs() <= tol.position_tolerance_deg
+                && a.rate_dps.abs() <= tol.rate_tolerance_dps
+        }
+        AxisDemand::RateDps(r) => {
+            a.mode == Mode::Rate && (a.rate_dps - r).abs() <= tol.rate_tolerance_dps
+        }
+    })
+}
+
+fn describe(st: &[AxisState; 3]) -> String {
+    st.iter()
+        .enumerate()
+        .map(|(i, a)| {
+            format!(
+                "axis {} {:?}/{:?} at {:.4} deg, {:.4} deg/s",
+                i + 1,
+                a.mode,
+                a.interlock,
+                a.position_deg,
+                a.rate_dps
+            )
+        })
+        .collect::<Vec<_>>()
+        .join("; ")
+}
+
+/// Runs the sequencer and, whatever happens, brings the table to rest afterwards.
+pub async fn run_safely(seq: &mut Sequencer<'_>) -> Result<Vec<StepData>, Stop> {
+    let result = seq.run().await;
+    let stop = crate::safety::bring_to_rest(seq.table, Duration::from_secs(30)).await;
+    let _ = seq.table.set_watchdog_ms(0).await;
+    match (&result, stop) {
+        (Err(_), Err(e)) => tracing::error!("could not bring the table to rest: {e:#}"),
+        (Ok(_), Err(e)) => bail_stop(e)?,
+        (Err(_), Ok(_)) => seq.event("aborted", None, result.as_ref().err().map(|e| e.to_string())),
+        (Ok(_), Ok(_)) => {}
+    }
+    result
+}
+
+fn bail_stop(e: anyhow::Error) -> Result<(), Stop> {
+    Err(Stop::Failed(e.context("after the run")))
+}

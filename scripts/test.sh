@@ -1,0 +1,14 @@
+#!/usr/bin/env bash
+# The test command of the README: installs what the tests need on a fresh machine, builds, and runs every
+# test. Needs only the Rust toolchain, Python and Debian's package manager to start with.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+
+# The official MCAP readers, which the recording tests read our files back with.
+if ! python3 -c 'import mcap, mcap_ros2' 2>/dev/null; then
+    python3 -m pip install --quiet 'mcap>=1.1' 'mcap-ros2-support>=0.5'
+fi
+
+# The end-to-end tests run the real binaries, so build them first.
+cargo build --release --workspace --bins
+cargo test --release --workspace
