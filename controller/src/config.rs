@@ -40,7 +40,12 @@ pub struct TableConfig {
 
 impl Default for TableConfig {
     fn default() -> Self {
-        TableConfig { reply_timeout_ms: 1000, watchdog_ms: 500, position_tolerance_deg: 1e-3, rate_tolerance_dps: 1e-3 }
+        TableConfig {
+            reply_timeout_ms: 1000,
+            watchdog_ms: 500,
+            position_tolerance_deg: 1e-3,
+            rate_tolerance_dps: 1e-3,
+        }
     }
 }
 
@@ -74,8 +79,10 @@ impl Config {
     pub fn load(path: Option<&Path>) -> Result<Config> {
         let Some(path) = path else { return Ok(Config::default()) };
         let text = std::fs::read_to_string(path).with_context(|| format!("cannot read config {}", path.display()))?;
-        let cfg: Config = toml::from_str(&text).map_err(|e| anyhow::anyhow!("{}: {}", path.display(), e.to_string().trim_end()))?;
-        cfg.validate().with_context(|| format!("{}: invalid configuration", path.display()))?;
+        let cfg: Config =
+            toml::from_str(&text).map_err(|e| anyhow::anyhow!("{}: {}", path.display(), e.to_string().trim_end()))?;
+        cfg.validate()
+            .with_context(|| format!("{}: invalid configuration", path.display()))?;
         Ok(cfg)
     }
 
@@ -99,6 +106,11 @@ impl Config {
     }
 
     pub fn context(&self) -> Context {
-        Context { site: self.site, mount: Mount { rpy_deg: self.imu.mount_rpy_deg } }
+        Context {
+            site: self.site,
+            mount: Mount {
+                rpy_deg: self.imu.mount_rpy_deg,
+            },
+        }
     }
 }

@@ -23,19 +23,34 @@ pub fn steps_from_recording(rec: &Recording, name: &str) -> Result<Vec<StepData>
                     bail!("{name}: step {} has a dwell_end without a dwell_start", e.step);
                 };
                 let (Some(f), Some(w)) = (e.specific_force_g, e.angular_rate_dps) else {
-                    bail!("{name}: the dwell_end event of step {} carries no reference vectors", e.step);
+                    bail!(
+                        "{name}: the dwell_end event of step {} carries no reference vectors",
+                        e.step
+                    );
                 };
                 let kind = match e.kind.as_deref() {
                     Some("static") => StepKind::Static,
                     Some("rate") => StepKind::Rate,
-                    other => bail!("{name}: step {} has kind {other:?}, expected \"static\" or \"rate\"", e.step),
+                    other => bail!(
+                        "{name}: step {} has kind {other:?}, expected \"static\" or \"rate\"",
+                        e.step
+                    ),
                 };
                 let (Some(&a), Some(&b)) = (index.get(&first), index.get(&e.sample)) else {
-                    bail!("{name}: the samples {first}..={} of step {}'s dwell are not in /imu", e.sample, e.step);
+                    bail!(
+                        "{name}: the samples {first}..={} of step {}'s dwell are not in /imu",
+                        e.sample,
+                        e.step
+                    );
                 };
                 let seg = &rec.imu[a..=b];
                 if seg.len() as u64 != e.sample - first + 1 {
-                    bail!("{name}: the dwell of step {} misses samples ({} of {})", e.step, seg.len(), e.sample - first + 1);
+                    bail!(
+                        "{name}: the dwell of step {} misses samples ({} of {})",
+                        e.step,
+                        seg.len(),
+                        e.sample - first + 1
+                    );
                 }
                 out.push(StepData {
                     index: e.step,

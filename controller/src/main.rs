@@ -81,9 +81,7 @@ fn main() -> ExitCode {
     let cli = Cli::parse();
     tracing_subscriber::fmt()
         .with_writer(std::io::stderr)
-        .with_env_filter(
-            tracing_subscriber::EnvFilter::try_from_env("RATECTL_LOG").unwrap_or_else(|_| "info".into()),
-        )
+        .with_env_filter(tracing_subscriber::EnvFilter::try_from_env("RATECTL_LOG").unwrap_or_else(|_| "info".into()))
         .with_target(false)
         .init();
     match dispatch(cli) {
@@ -102,11 +100,21 @@ fn dispatch(cli: Cli) -> Result<ExitCode> {
             let rt = tokio::runtime::Runtime::new()?;
             rt.block_on(run::run(args, cfg))
         }
-        Command::Fit { recording, procedure, csv, output, json } => {
+        Command::Fit {
+            recording,
+            procedure,
+            csv,
+            output,
+            json,
+        } => {
             let (steps, truth) = match (recording, csv) {
                 (Some(path), None) => {
                     let rec = ratectl_recordings::read(&path)?;
-                    let truth = rec.attachments.get("truth.json").map(|v| serde_json::from_value::<Calibration>(v.clone())).transpose()?;
+                    let truth = rec
+                        .attachments
+                        .get("truth.json")
+                        .map(|v| serde_json::from_value::<Calibration>(v.clone()))
+                        .transpose()?;
                     (dataset::steps_from_recording(&rec, &path.display().to_string())?, truth)
                 }
                 (None, Some(csv)) => {
@@ -136,7 +144,11 @@ fn dispatch(cli: Cli) -> Result<ExitCode> {
             }
             Ok(ExitCode::SUCCESS)
         }
-        Command::Verify { recording, calibration, json } => {
+        Command::Verify {
+            recording,
+            calibration,
+            json,
+        } => {
             let rec = ratectl_recordings::read(&recording)?;
             let steps = dataset::steps_from_recording(&rec, &recording.display().to_string())?;
             let cal = load_calibration(&calibration)?;
@@ -148,7 +160,9 @@ fn dispatch(cli: Cli) -> Result<ExitCode> {
             }
             Ok(ExitCode::SUCCESS)
         }
-        Command::Procedure { command: ProcedureCommand::Show { name, json } } => {
+        Command::Procedure {
+            command: ProcedureCommand::Show { name, json },
+        } => {
             let p = Procedure::load(&name, &cfg.context())?;
             if json {
                 println!("{}", serde_json::to_string_pretty(&p.to_json())?);
@@ -169,7 +183,12 @@ fn load_calibration(path: &std::path::Path) -> Result<Calibration> {
 }
 
 fn print_plan(p: &Procedure) {
-    println!("procedure '{}': {} steps at {} Hz", p.name, p.steps.len(), p.sample_rate_hz);
+    println!(
+        "procedure '{}': {} steps at {} Hz",
+        p.name,
+        p.steps.len(),
+        p.sample_rate_hz
+    );
     println!(
         "{:>4} {:<6} {:<30} {:>26} {:>26} {:>28}",
         "step", "kind", "label", "table inner/middle/outer", "specific force (g)", "angular rate (deg/s)"
@@ -195,5 +214,9 @@ fn print_plan(p: &Procedure) {
         );
     }
     let samples: u64 = p.steps.iter().map(|s| s.settle_samples + s.dwell_samples).sum();
-    println!("settle + dwell: {samples} samples = {:.0} s at {} Hz, plus the moves", samples as f64 / p.sample_rate_hz, p.sample_rate_hz);
+    println!(
+        "settle + dwell: {samples} samples = {:.0} s at {} Hz, plus the moves",
+        samples as f64 / p.sample_rate_hz,
+        p.sample_rate_hz
+    );
 }

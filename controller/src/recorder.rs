@@ -32,30 +32,37 @@ pub struct RecorderThread {
 
 impl RecorderThread {
     pub fn start(path: &Path, meta: RunMeta) -> Result<RecorderThread> {
-        let mut rec = Recorder::create(path, meta).with_context(|| format!("cannot create recording {}", path.display()))?;
+        let mut rec =
+            Recorder::create(path, meta).with_context(|| format!("cannot create recording {}", path.display()))?;
         let (tx, rx) = mpsc::channel::<Msg>();
-        let join = std::thread::Builder::new().name("recorder".into()).spawn(move || -> Result<()> {
-            // Keep draining after a write error so that senders never see a closed channel mid-run;
-            // the first error is reported when the recording is finished.
-            let mut first_err: Option<anyhow::Error> = None;
-            for msg in rx {
-                let r = match msg {
-                    Msg::Imu(v) => v.iter().try_for_each(|s| rec.write_imu(s)),
-                    Msg::Table(t, st) => rec.write_table_state(t, &st),
-                    Msg::Event(t, e) => rec.write_event(t, &e),
-                    Msg::Json(name, v) => rec.attach_json(&name, &v),
-                };
-                if let (Err(e), None) = (r, &first_err) {
-                    first_err = Some(anyhow!(e));
+        let join = std::thread::Builder::new()
+            .name("recorder".into())
+            .spawn(move || -> Result<()> {
+                // Keep draining after a write error so that senders never see a closed channel mid-run;
+                // the first error is reported when the recording is finished.
+                let mut first_err: Option<anyhow::Error> = None;
+                for msg in rx {
+                    let r = match msg {
+                        Msg::Imu(v) => v.iter().try_for_each(|s| rec.write_imu(s)),
+                        Msg::Table(t, st) => rec.write_table_state(t, &st),
+                        Msg::Event(t, e) => rec.write_event(t, &e),
+                        Msg::Json(name, v) => rec.attach_json(&name, &v),
+                    };
+                    if let (Err(e), None) = (r, &first_err) {
+                        first_err = Some(anyhow!(e));
+                    }
                 }
-            }
-            let fin = rec.finish().map_err(|e| anyhow!(e));
-            match first_err {
-                Some(e) => Err(e),
-                None => fin,
-            }
-        })?;
-        Ok(RecorderThread { handle: RecorderHandle { tx }, join, path: path.to_path_buf() })
+                let fin = rec.finish().map_err(|e| anyhow!(e));
+                match first_err {
+                    Some(e) => Err(e),
+                    None => fin,
+                }
+            })?;
+        Ok(RecorderThread {
+            handle: RecorderHandle { tx },
+            join,
+            path: path.to_path_buf(),
+        })
     }
 
     pub fn handle(&self) -> RecorderHandle {

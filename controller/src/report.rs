@@ -8,7 +8,11 @@ pub fn calibration_table(cal: &Calibration, truth: Option<&Calibration>) -> Stri
     let mut s = String::new();
     match truth {
         Some(_) => {
-            let _ = writeln!(s, "{:<42} {:>14} {:>14} {:>12}", "parameter", "estimated", "truth", "error");
+            let _ = writeln!(
+                s,
+                "{:<42} {:>14} {:>14} {:>12}",
+                "parameter", "estimated", "truth", "error"
+            );
         }
         None => {
             let _ = writeln!(s, "{:<42} {:>14}", "parameter", "estimated");
@@ -31,7 +35,11 @@ pub fn calibration_table(cal: &Calibration, truth: Option<&Calibration>) -> Stri
 
 pub fn verification_table(v: &Verification) -> String {
     let mut s = String::new();
-    let _ = writeln!(s, "verification over {} steps, {} samples (residual = output − reference)", v.steps, v.samples);
+    let _ = writeln!(
+        s,
+        "verification over {} steps, {} samples (residual = output − reference)",
+        v.steps, v.samples
+    );
     let _ = writeln!(s, "{:<34} {:>12} {:>12} {:>12}", "", "x", "y", "z");
     let row = |s: &mut String, name: &str, x: [f64; 3]| {
         let _ = writeln!(s, "{name:<34} {:>12.4} {:>12.4} {:>12.4}", x[0], x[1], x[2]);

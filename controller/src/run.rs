@@ -56,13 +56,26 @@ pub async fn run(args: RunArgs, cfg: Config) -> Result<ExitCode> {
         bail!("--time-scale must be a positive number, got {}", args.time_scale);
     }
 
-    let sim = if args.sim { Some(start_sim(&args, &cfg, &procedure)?) } else { None };
+    let sim = if args.sim {
+        Some(start_sim(&args, &cfg, &procedure)?)
+    } else {
+        None
+    };
     let (table_uri, imu_uri) = match &sim {
         Some(h) => (
-            format!("acl+serial://{}", h.acl_pty().context("the simulator has no ACL pty")?.display()),
-            format!("spibridge+serial://{}", h.imu_pty().context("the simulator has no IMU pty")?.display()),
+            format!(
+                "acl+serial://{}",
+                h.acl_pty().context("the simulator has no ACL pty")?.display()
+            ),
+            format!(
+                "spibridge+serial://{}",
+                h.imu_pty().context("the simulator has no IMU pty")?.display()
+            ),
         ),
-        None => (args.table.clone().unwrap_or_default(), args.imu.clone().unwrap_or_default()),
+        None => (
+            args.table.clone().unwrap_or_default(),
+            args.imu.clone().unwrap_or_default(),
+        ),
     };
     let truth: Option<Calibration> = sim.as_ref().map(|h| h.truth());
 
@@ -71,13 +84,23 @@ pub async fn run(args: RunArgs, cfg: Config) -> Result<ExitCode> {
     let mut imu = ratectl_drivers::open_imu(&imu_uri).await?;
     let mut table = safety::Supervised::new(table, cfg.limits.clone());
 
-    let record_path = args.record.clone().unwrap_or_else(|| default_record_path(&procedure.name));
-    let mut extra = BTreeMap::from([("table".to_string(), table_uri.clone()), ("imu".to_string(), imu_uri.clone())]);
+    let record_path = args
+        .record
+        .clone()
+        .unwrap_or_else(|| default_record_path(&procedure.name));
+    let mut extra = BTreeMap::from([
+        ("table".to_string(), table_uri.clone()),
+        ("imu".to_string(), imu_uri.clone()),
+    ]);
     if args.sim {
         extra.insert("sim_seed".into(), args.seed.to_string());
         extra.insert("sim_time_scale".into(), args.time_scale.to_string());
     }
-    let meta = RunMeta { procedure: procedure.name.clone(), sample_rate_hz: procedure.sample_rate_hz, extra };
+    let meta = RunMeta {
+        procedure: procedure.name.clone(),
+        sample_rate_hz: procedure.sample_rate_hz,
+        extra,
+    };
     let recorder = RecorderThread::start(&record_path, meta)?;
     let rec = recorder.handle();
 
@@ -114,7 +137,11 @@ pub async fn run(args: RunArgs, cfg: Config) -> Result<ExitCode> {
     if let Some(s) = &stats {
         tracing::info!(
             "IMU link: {} frames, {} CRC errors, {} bytes dropped, {} gaps ({} samples missing)",
-            s.frames, s.crc_errors, s.bytes_dropped, s.gaps, s.samples_missing
+            s.frames,
+            s.crc_errors,
+            s.bytes_dropped,
+            s.gaps,
+            s.samples_missing
         );
     }
 
@@ -175,8 +202,14 @@ pub async fn run(args: RunArgs, cfg: Config) -> Result<ExitCode> {
 }
 
 fn default_record_path(name: &str) -> PathBuf {
-    let secs = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_secs()).unwrap_or(0);
-    let safe: String = name.chars().map(|c| if c.is_ascii_alphanumeric() || c == '-' { c } else { '_' }).collect();
+    let secs = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map(|d| d.as_secs())
+        .unwrap_or(0);
+    let safe: String = name
+        .chars()
+        .map(|c| if c.is_ascii_alphanumeric() || c == '-' { c } else { '_' })
+        .collect();
     PathBuf::from(format!("ratectl-{safe}-{secs}.mcap"))
 }
 
@@ -202,7 +235,11 @@ fn start_sim(args: &RunArgs, cfg: &Config, procedure: &Procedure) -> Result<sim_
         time_scale: args.time_scale,
         ..Default::default()
     };
-    let serve = sim_table::ServeOptions { ptys: true, acl_tcp: None, imu_tcp: None };
+    let serve = sim_table::ServeOptions {
+        ptys: true,
+        acl_tcp: None,
+        imu_tcp: None,
+    };
     Ok(sim_table::start(config, serve)?)
 }
 

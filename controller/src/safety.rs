@@ -33,7 +33,11 @@ pub fn check_procedure(p: &Procedure, limits: &Limits) -> anyhow::Result<()> {
     if problems.is_empty() {
         Ok(())
     } else {
-        anyhow::bail!("procedure '{}' violates the table limits:\n  {}", p.name, problems.join("\n  "))
+        anyhow::bail!(
+            "procedure '{}' violates the table limits:\n  {}",
+            p.name,
+            problems.join("\n  ")
+        )
     }
 }
 
@@ -89,14 +93,18 @@ impl Table for Supervised {
     }
     async fn demand_position(&mut self, axis: u8, position_deg: f64) -> DriverResult<()> {
         if !position_deg.is_finite() {
-            return Err(Self::refuse(format!("position {position_deg} on axis {axis} is not finite")));
+            return Err(Self::refuse(format!(
+                "position {position_deg} on axis {axis} is not finite"
+            )));
         }
         self.inner.demand_position(axis, position_deg).await
     }
     async fn demand_rate(&mut self, axis: u8, rate_dps: f64) -> DriverResult<()> {
         let max = self.limits.rate_dps[usize::from(axis.clamp(1, 3)) - 1];
         if !(rate_dps.is_finite() && rate_dps.abs() <= max) {
-            return Err(Self::refuse(format!("rate {rate_dps} deg/s on axis {axis} exceeds the configured limit {max} deg/s")));
+            return Err(Self::refuse(format!(
+                "rate {rate_dps} deg/s on axis {axis} exceeds the configured limit {max} deg/s"
+            )));
         }
         self.inner.demand_rate(axis, rate_dps).await
     }
@@ -132,10 +140,16 @@ pub async fn apply_limits(table: &mut dyn Table, limits: &Limits) -> DriverResul
     for i in 0..3u8 {
         let ax = AxisSel::One(i + 1);
         let k = usize::from(i);
-        table.set_rate_limit(LimitMode::Position, ax, limits.position_rate_dps[k]).await?;
-        table.set_accel_limit(LimitMode::Position, ax, limits.position_accel_dps2[k]).await?;
+        table
+            .set_rate_limit(LimitMode::Position, ax, limits.position_rate_dps[k])
+            .await?;
+        table
+            .set_accel_limit(LimitMode::Position, ax, limits.position_accel_dps2[k])
+            .await?;
         table.set_rate_limit(LimitMode::Rate, ax, limits.rate_dps[k]).await?;
-        table.set_accel_limit(LimitMode::Rate, ax, limits.rate_accel_dps2[k]).await?;
+        table
+            .set_accel_limit(LimitMode::Rate, ax, limits.rate_accel_dps2[k])
+            .await?;
     }
     Ok(())
 }
@@ -170,7 +184,10 @@ mod tests {
     fn thesis_fits_the_default_limits_and_not_tight_ones() {
         let p = thesis(&Context::default());
         check_procedure(&p, &Limits::default()).unwrap();
-        let tight = Limits { rate_dps: [300.0, 300.0, 150.0], ..Limits::default() };
+        let tight = Limits {
+            rate_dps: [300.0, 300.0, 150.0],
+            ..Limits::default()
+        };
         let e = check_procedure(&p, &tight).unwrap_err().to_string();
         assert!(e.contains("axis 3 rate 200 deg/s exceeds the limit 150"), "{e}");
         assert_eq!(e.matches("exceeds").count(), 6, "{e}");

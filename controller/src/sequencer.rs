@@ -77,9 +77,18 @@ fn step_channels(step: &Step) -> Channels {
 }
 
 enum Phase {
-    Moving { deadline: u64, settle: Box<SettleDetector>, at_target_since: Option<u64> },
-    Settling { until: u64 },
-    Dwelling { first: u64, restarts: u32 },
+    Moving {
+        deadline: u64,
+        settle: Box<SettleDetector>,
+        at_target_since: Option<u64>,
+    },
+    Settling {
+        until: u64,
+    },
+    Dwelling {
+        first: u64,
+        restarts: u32,
+    },
 }
 
 impl<'a> Sequencer<'a> {
@@ -194,7 +203,10 @@ impl<'a> Sequencer<'a> {
         while xs.len() < BASELINE_SAMPLES {
             xs.push(channels(&self.next_sample().await?));
         }
-        Ok(Baseline::from_samples(xs.into_iter(), [w[0], w[1], w[2], f[0], f[1], f[2]]))
+        Ok(Baseline::from_samples(
+            xs.into_iter(),
+            [w[0], w[1], w[2], f[0], f[1], f[2]],
+        ))
     }
 
     /// Sends the step's demands, changing modes only where they differ.
@@ -241,7 +253,9 @@ impl<'a> Sequencer<'a> {
         self.command(step).await?;
         let state = self.table.read_state().await?;
         let needs_departure = !at_target(step, &state, &self.config.table);
-        let baseline = self.baseline.ok_or_else(|| anyhow!("internal: no baseline before step {}", step.index))?;
+        let baseline = self
+            .baseline
+            .ok_or_else(|| anyhow!("internal: no baseline before step {}", step.index))?;
         let new_moving = |this: &Self, st: &[AxisState; 3], departure: bool| Phase::Moving {
             deadline: this.last + this.move_budget_samples(step, st),
             settle: Box::new(SettleDetector::new(&baseline, step_channels(step), departure)),
@@ -264,7 +278,11 @@ impl<'a> Sequencer<'a> {
                 self.recorder.table_state(self.time_ns(), st);
                 let at = at_target(step, &st, &self.config.table);
                 match &mut phase {
-                    Phase::Moving { settle, at_target_since, .. } => {
+                    Phase::Moving {
+                        settle,
+                        at_target_since,
+                        ..
+                    } => {
                         settle.table_at_target(at);
                         match (at, *at_target_since) {
                             (true, None) => *at_target_since = Some(self.last),
@@ -281,7 +299,11 @@ impl<'a> Sequencer<'a> {
                     }
                     _ => {}
                 }
-                let period = if matches!(phase, Phase::Moving { .. }) { POLL_MOVING } else { POLL_HOLDING };
+                let period = if matches!(phase, Phase::Moving { .. }) {
+                    POLL_MOVING
+                } else {
+                    POLL_HOLDING
+                };
                 next_poll = tokio::time::Instant::now() + period;
             }
             let s = tokio::select! {
@@ -289,7 +311,11 @@ impl<'a> Sequencer<'a> {
                 _ = tokio::time::sleep_until(next_poll), if self.pending.is_empty() => continue,
             };
             match &mut phase {
-                Phase::Moving { deadline, settle, at_target_since } => {
+                Phase::Moving {
+                    deadline,
+                    settle,
+                    at_target_since,
+                } => {
                     if let Some(since) = *at_target_since {
                         let wait = (DEPARTURE_WAIT_S * self.procedure.sample_rate_hz) as u64;
                         if !settle.departed() && s.counter > since + wait {
@@ -298,7 +324,9 @@ impl<'a> Sequencer<'a> {
                         }
                     }
                     if settle.push(&channels(&s)) {
-                        phase = Phase::Settling { until: s.counter + step.settle_samples };
+                        phase = Phase::Settling {
+                            until: s.counter + step.settle_samples,
+                        };
                         continue;
                     }
                     if s.counter > *deadline {
@@ -315,7 +343,10 @@ impl<'a> Sequencer<'a> {
                 Phase::Settling { until } => {
                     if s.counter >= *until {
                         self.event("settled", Some(step), None);
-                        phase = Phase::Dwelling { first: s.counter + 1, restarts: 0 };
+                        phase = Phase::Dwelling {
+                            first: s.counter + 1,
+                            restarts: 0,
+                        };
                         self.event_at("dwell_start", Some(step), None, s.counter + 1);
                     }
                 }
@@ -323,9 +354,17 @@ impl<'a> Sequencer<'a> {
                     let expected = *first + data.gyro_dps.len() as u64;
                     if s.counter != expected {
                         *restarts += 1;
-                        let why = format!("IMU gap in the dwell: sample {} after {}", s.counter, expected.wrapping_sub(1));
+                        let why = format!(
+                            "IMU gap in the dwell: sample {} after {}",
+                            s.counter,
+                            expected.wrapping_sub(1)
+                        );
                         if *restarts > MAX_DWELL_RESTARTS {
-                            return Err(anyhow!("step {}: {why}; gave up after {MAX_DWELL_RESTARTS} re-measurements", step.index).into());
+                            return Err(anyhow!(
+                                "step {}: {why}; gave up after {MAX_DWELL_RESTARTS} re-measurements",
+                                step.index
+                            )
+                            .into());
                         }
                         self.flag(step, why);
                         data.gyro_dps.clear();
@@ -338,7 +377,11 @@ impl<'a> Sequencer<'a> {
                     data.accel_g.push(s.accel_g);
                     if data.gyro_dps.len() as u64 == step.dwell_samples {
                         self.event("dwell_end", Some(step), None);
-                        let xs = data.gyro_dps.iter().zip(&data.accel_g).map(|(w, f)| [w[0], w[1], w[2], f[0], f[1], f[2]]);
+                        let xs = data
+                            .gyro_dps
+                            .iter()
+                            .zip(&data.accel_g)
+                            .map(|(w, f)| [w[0], w[1], w[2], f[0], f[1], f[2]]);
                         self.baseline = Some(Baseline::from_samples(xs, step_channels(step)));
                         return Ok(data);
                     }
@@ -362,9 +405,7 @@ pub fn at_target(step: &Step, st: &[AxisState; 3], tol: &TableConfig) -> bool {
                 && wrap_deg(a.position_deg - p).abs() <= tol.position_tolerance_deg
                 && a.rate_dps.abs() <= tol.rate_tolerance_dps
         }
-        AxisDemand::RateDps(r) => {
-            a.mode == Mode::Rate && (a.rate_dps - r).abs() <= tol.rate_tolerance_dps
-        }
+        AxisDemand::RateDps(r) => a.mode == Mode::Rate && (a.rate_dps - r).abs() <= tol.rate_tolerance_dps,
     })
 }
 

@@ -32,7 +32,14 @@ pub const WINDOW: u64 = 50;
 pub type Channels = [f64; 6];
 
 pub fn channels(s: &ImuSample) -> Channels {
-    [s.gyro_dps[0], s.gyro_dps[1], s.gyro_dps[2], s.accel_g[0], s.accel_g[1], s.accel_g[2]]
+    [
+        s.gyro_dps[0],
+        s.gyro_dps[1],
+        s.gyro_dps[2],
+        s.accel_g[0],
+        s.accel_g[1],
+        s.accel_g[2],
+    ]
 }
 
 /// What the stream looked like on the previous step: its mean, its per-sample spread, and its reference.
@@ -89,9 +96,8 @@ impl SettleDetector {
                 SCALE_TOL * delta[k].abs() + CROSS_TOL * df + ACCEL_FLOOR_G + noise
             }
         });
-        let departure_tol = std::array::from_fn(|k| {
-            NOISE_K * prev.sigma[k] + if k < 3 { GYRO_FLOOR_DPS } else { ACCEL_FLOOR_G }
-        });
+        let departure_tol =
+            std::array::from_fn(|k| NOISE_K * prev.sigma[k] + if k < 3 { GYRO_FLOOR_DPS } else { ACCEL_FLOOR_G });
         SettleDetector {
             baseline_mean: prev.mean,
             prediction: std::array::from_fn(|k| prev.mean[k] + delta[k]),
@@ -141,7 +147,11 @@ mod tests {
     use super::*;
 
     fn base(mean: Channels, reference: Channels) -> Baseline {
-        Baseline { mean, sigma: [0.05, 0.05, 0.05, 0.008, 0.008, 0.008], reference }
+        Baseline {
+            mean,
+            sigma: [0.05, 0.05, 0.05, 0.008, 0.008, 0.008],
+            reference,
+        }
     }
 
     #[test]
@@ -178,7 +188,10 @@ mod tests {
             i += 1;
         };
         // It settles only within the last 3 % of the ramp, after the window.
-        assert!(settled_at as f64 * 0.1 > 101.5 - 0.03 * 100.0 - 2.0 - 0.35, "settled at sample {settled_at}");
+        assert!(
+            settled_at as f64 * 0.1 > 101.5 - 0.03 * 100.0 - 2.0 - 0.35,
+            "settled at sample {settled_at}"
+        );
         assert!(settled_at < 1015 + WINDOW as usize + 1);
     }
 

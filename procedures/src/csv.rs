@@ -7,9 +7,7 @@ use crate::procedure::Procedure;
 use crate::{Error, Result};
 use std::path::Path;
 
-pub const HEADER: [&str; 8] = [
-    "t_s", "step", "gx_dps", "gy_dps", "gz_dps", "ax_g", "ay_g", "az_g",
-];
+pub const HEADER: [&str; 8] = ["t_s", "step", "gx_dps", "gy_dps", "gz_dps", "ax_g", "ay_g", "az_g"];
 
 /// Reads the CSV into one [`StepData`] per procedure step that has samples, in step order.
 pub fn read(path: &Path, procedure: &Procedure) -> Result<Vec<StepData>> {
@@ -18,11 +16,7 @@ pub fn read(path: &Path, procedure: &Procedure) -> Result<Vec<StepData>> {
     parse(file, &name, procedure)
 }
 
-pub fn parse(
-    input: impl std::io::Read,
-    name: &str,
-    procedure: &Procedure,
-) -> Result<Vec<StepData>> {
+pub fn parse(input: impl std::io::Read, name: &str, procedure: &Procedure) -> Result<Vec<StepData>> {
     let err = |line: usize, message: String| Error::Csv {
         path: name.to_string(),
         line,
@@ -52,26 +46,16 @@ pub fn parse(
         let line = record.position().map(|p| p.line() as usize).unwrap_or(0);
         let num = |i: usize| -> Result<f64> {
             let v = &record[i];
-            v.parse::<f64>()
-                .ok()
-                .filter(|x| x.is_finite())
-                .ok_or_else(|| {
-                    err(
-                        line,
-                        format!(
-                            "column {} ({}) is '{v}', not a finite number",
-                            i + 1,
-                            HEADER[i]
-                        ),
-                    )
-                })
+            v.parse::<f64>().ok().filter(|x| x.is_finite()).ok_or_else(|| {
+                err(
+                    line,
+                    format!("column {} ({}) is '{v}', not a finite number", i + 1, HEADER[i]),
+                )
+            })
         };
-        let step: u32 = record[1].parse().map_err(|_| {
-            err(
-                line,
-                format!("column 2 (step) is '{}', not a step index", &record[1]),
-            )
-        })?;
+        let step: u32 = record[1]
+            .parse()
+            .map_err(|_| err(line, format!("column 2 (step) is '{}', not a step index", &record[1])))?;
         let vals: Vec<f64> = (2..8).map(num).collect::<Result<_>>()?;
         num(0)?;
         if step == 0 {
@@ -115,9 +99,7 @@ mod tests {
         let text = "t_s,step,gx_dps,gy_dps,gz_dps,ax_g,ay_g,az_g\n0,0,9,9,9,9,9,9\n0.001,2,1,2,3,0.1,0.2,1.0\n0.002,2,1,2,3,0.1,0.2,1.0\n0.003,1,0,0,0,0,0,1\n";
         let d = parse(text.as_bytes(), "x.csv", &p()).unwrap();
         assert_eq!(
-            d.iter()
-                .map(|s| (s.index, s.gyro_dps.len()))
-                .collect::<Vec<_>>(),
+            d.iter().map(|s| (s.index, s.gyro_dps.len())).collect::<Vec<_>>(),
             [(1, 1), (2, 2)]
         );
         assert_eq!(d[1].accel_g[0], [0.1, 0.2, 1.0]);
@@ -125,28 +107,19 @@ mod tests {
 
     #[test]
     fn malformed_rows_name_their_line() {
-        let text =
-            "t_s,step,gx_dps,gy_dps,gz_dps,ax_g,ay_g,az_g\n0,1,0,0,0,0,0,1\n0.1,1,0,abc,0,0,0,1\n";
-        let e = parse(text.as_bytes(), "x.csv", &p())
-            .unwrap_err()
-            .to_string();
+        let text = "t_s,step,gx_dps,gy_dps,gz_dps,ax_g,ay_g,az_g\n0,1,0,0,0,0,0,1\n0.1,1,0,abc,0,0,0,1\n";
+        let e = parse(text.as_bytes(), "x.csv", &p()).unwrap_err().to_string();
         assert!(
             e.starts_with("x.csv:3: ") && e.contains("gy_dps") && e.contains("abc"),
             "{e}"
         );
         let short = "t_s,step,gx_dps,gy_dps,gz_dps,ax_g,ay_g,az_g\n0,1,0,0,0,0,0,1\n0,1,0,0\n";
-        let e = parse(short.as_bytes(), "x.csv", &p())
-            .unwrap_err()
-            .to_string();
+        let e = parse(short.as_bytes(), "x.csv", &p()).unwrap_err().to_string();
         assert!(e.starts_with("x.csv:3: "), "{e}");
         let bad_step = "t_s,step,gx_dps,gy_dps,gz_dps,ax_g,ay_g,az_g\n0,99,0,0,0,0,0,1\n";
-        let e = parse(bad_step.as_bytes(), "x.csv", &p())
-            .unwrap_err()
-            .to_string();
+        let e = parse(bad_step.as_bytes(), "x.csv", &p()).unwrap_err().to_string();
         assert!(e.starts_with("x.csv:2: ") && e.contains("step 99"), "{e}");
-        let e = parse("t,step\n".as_bytes(), "x.csv", &p())
-            .unwrap_err()
-            .to_string();
+        let e = parse("t,step\n".as_bytes(), "x.csv", &p()).unwrap_err().to_string();
         assert!(e.starts_with("x.csv:1: ") && e.contains("expected"), "{e}");
     }
 }

@@ -36,9 +36,7 @@ impl StepData {
 }
 
 fn mean(v: &[[f64; 3]]) -> Vector3<f64> {
-    let s = v
-        .iter()
-        .fold(Vector3::zeros(), |acc, x| acc + Vector3::from(*x));
+    let s = v.iter().fold(Vector3::zeros(), |acc, x| acc + Vector3::from(*x));
     s / v.len().max(1) as f64
 }
 
@@ -82,10 +80,7 @@ pub fn fit(steps: &[StepData]) -> Result<FitResult> {
     if !empty.is_empty() {
         return Err(Error::Fit(format!("steps {empty:?} have no samples")));
     }
-    let statics: Vec<&StepData> = steps
-        .iter()
-        .filter(|s| s.kind == StepKind::Static)
-        .collect();
+    let statics: Vec<&StepData> = steps.iter().filter(|s| s.kind == StepKind::Static).collect();
     let rate_steps = steps.len() - statics.len();
     if statics.len() < 4 {
         return Err(Error::Fit(format!(
@@ -102,10 +97,7 @@ pub fn fit(steps: &[StepData]) -> Result<FitResult> {
 
     // Earth rate alone makes the rate columns numerically full rank, but far too weak to fit scale factors.
     for (c, axis) in ["x", "y", "z"].iter().enumerate() {
-        let max_dps = steps
-            .iter()
-            .map(|s| s.angular_rate_dps[c].abs())
-            .fold(0.0, f64::max);
+        let max_dps = steps.iter().map(|s| s.angular_rate_dps[c].abs()).fold(0.0, f64::max);
         if max_dps < MIN_RATE_EXCITATION_DPS {
             return Err(Error::Fit(format!(
                 "no step turns about IMU {axis} (largest reference rate {max_dps:.4} deg/s): the gyroscope \
@@ -136,7 +128,10 @@ pub fn fit(steps: &[StepData]) -> Result<FitResult> {
 
     let rates: Vec<&StepData> = steps.iter().filter(|s| s.kind == StepKind::Rate).collect();
     if rates.len() < 5 {
-        return Err(Error::Fit(format!("{} rate steps: the gyroscope scale-factor fit needs at least 5", rates.len())));
+        return Err(Error::Fit(format!(
+            "{} rate steps: the gyroscope scale-factor fit needs at least 5",
+            rates.len()
+        )));
     }
     let mut gyro_k = Matrix3::zeros();
     let mut gyro_b = Vector3::zeros();
@@ -153,10 +148,18 @@ pub fn fit(steps: &[StepData]) -> Result<FitResult> {
         let row = nalgebra::RowVector3::new(x[0], x[1], x[2]);
         gyro_k.set_row(k, &row);
 
-        let a = DMatrix::from_fn(statics.len(), 2, |r, c| if c == 0 { 1.0 } else { statics[r].specific_force_g[k] });
+        let a = DMatrix::from_fn(statics.len(), 2, |r, c| {
+            if c == 0 {
+                1.0
+            } else {
+                statics[r].specific_force_g[k]
+            }
+        });
         let y = DVector::from_iterator(
             statics.len(),
-            statics.iter().map(|s| s.mean_gyro_dps()[k] - (row * s.angular_rate_dps)[0]),
+            statics
+                .iter()
+                .map(|s| s.mean_gyro_dps()[k] - (row * s.angular_rate_dps)[0]),
         );
         let (x, rms_static) = lstsq(&a, &y, "gyroscope bias and g-sensitivity")?;
         gyro_b[k] = x[0];
@@ -196,12 +199,7 @@ mod tests {
                 kind: s.kind,
                 specific_force_g: s.specific_force_g,
                 angular_rate_dps: s.angular_rate_dps,
-                gyro_dps: vec![
-                    model
-                        .gyro_output_dps(&s.angular_rate_dps, &s.specific_force_g)
-                        .into();
-                    n
-                ],
+                gyro_dps: vec![model.gyro_output_dps(&s.angular_rate_dps, &s.specific_force_g).into(); n],
                 accel_g: vec![model.accel_output_g(&s.specific_force_g).into(); n],
             })
             .collect()
@@ -211,15 +209,8 @@ mod tests {
     fn exact_data_gives_the_exact_model() {
         let truth = Calibration::thesis_table6();
         let r = fit(&synthetic(&truth.model(), 3)).unwrap();
-        for ((name, t), (_, e)) in truth
-            .named_values()
-            .iter()
-            .zip(r.model.calibration().named_values())
-        {
-            assert!(
-                (t - e).abs() <= 1e-9 * t.abs().max(1.0),
-                "{name}: {t} vs {e}"
-            );
+        for ((name, t), (_, e)) in truth.named_values().iter().zip(r.model.calibration().named_values()) {
+            assert!((t - e).abs() <= 1e-9 * t.abs().max(1.0), "{name}: {t} vs {e}");
         }
         assert_eq!((r.static_steps, r.rate_steps), (27, 60));
     }

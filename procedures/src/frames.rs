@@ -99,9 +99,7 @@ pub fn platform_rate_radps(angles_deg: &AxisTriple, rates_dps: &AxisTriple) -> V
     let [d_inner, d_middle, d_outer] = rates_dps.map(f64::to_radians);
     let rx_t = rx(inner).inverse();
     let ry_t = ry(middle).inverse();
-    Vector3::x() * d_inner
-        + rx_t * (Vector3::y() * d_middle)
-        + rx_t * (ry_t * (Vector3::z() * d_outer))
+    Vector3::x() * d_inner + rx_t * (Vector3::y() * d_middle) + rx_t * (ry_t * (Vector3::z() * d_outer))
 }
 
 /// The true inputs an IMU sees at one instant.
@@ -114,12 +112,7 @@ pub struct ImuInputs {
 }
 
 /// Exact kinematics: the IMU inputs from the gimbal angles and rates.
-pub fn imu_inputs(
-    site: &Site,
-    mount: &Mount,
-    angles_deg: &AxisTriple,
-    rates_dps: &AxisTriple,
-) -> ImuInputs {
+pub fn imu_inputs(site: &Site, mount: &Mount, angles_deg: &AxisTriple, rates_dps: &AxisTriple) -> ImuInputs {
     let r_li = imu_in_level(site, mount, angles_deg);
     let f = r_li.inverse() * site.specific_force_enu_g();
     let w_earth = r_li.inverse() * site.earth_rate_enu_radps();
@@ -143,20 +136,12 @@ pub fn angles_pointing_up(mount: &Mount, up_imu: &Vector3<f64>) -> AxisTriple {
     } else {
         u.y.atan2(u.z)
     };
-    [
-        clean_deg(inner.to_degrees()),
-        clean_deg(middle.to_degrees()),
-        0.0,
-    ]
+    [clean_deg(inner.to_degrees()), clean_deg(middle.to_degrees()), 0.0]
 }
 
 /// Like [`angles_pointing_up`], but of the two inner/middle solutions, the one nearest to `prev`, so that a
 /// sequence of orientations does not flip the inner axis by 180° between neighbouring steps.
-pub fn angles_pointing_up_near(
-    mount: &Mount,
-    up_imu: &Vector3<f64>,
-    prev: &AxisTriple,
-) -> AxisTriple {
+pub fn angles_pointing_up_near(mount: &Mount, up_imu: &Vector3<f64>, prev: &AxisTriple) -> AxisTriple {
     let a = angles_pointing_up(mount, up_imu);
     // (m, i) and (180° − m, i + 180°) point the same direction up.
     let b = [wrap_deg(a[0] + 180.0), wrap_deg(180.0 - a[1]), 0.0].map(clean_deg);
@@ -219,77 +204,37 @@ mod tests {
         let i = imu_inputs(&pole(), &Mount::default(), &[90.0, 0.0, 0.0], &[0.0; 3]);
         close(i.specific_force_g, Vector3::new(0.0, 1.0, 0.0), EPS);
         let i = imu_inputs(&pole(), &Mount::default(), &[30.0, 0.0, 0.0], &[0.0; 3]);
-        close(
-            i.specific_force_g,
-            Vector3::new(0.0, 0.5, 3f64.sqrt() / 2.0),
-            EPS,
-        );
+        close(i.specific_force_g, Vector3::new(0.0, 0.5, 3f64.sqrt() / 2.0), EPS);
         // A rate on the inner axis is a rate about IMU x, whatever the angle.
-        let i = imu_inputs(
-            &pole(),
-            &Mount::default(),
-            &[30.0, 0.0, 0.0],
-            &[10.0, 0.0, 0.0],
-        );
+        let i = imu_inputs(&pole(), &Mount::default(), &[30.0, 0.0, 0.0], &[10.0, 0.0, 0.0]);
         let earth = 90f64.to_radians().sin() * crate::site::EARTH_RATE_RADPS;
         let expect_earth = Vector3::new(0.0, 0.5, 3f64.sqrt() / 2.0) * earth.to_degrees();
-        close(
-            i.angular_rate_dps,
-            Vector3::new(10.0, 0.0, 0.0) + expect_earth,
-            1e-12,
-        );
+        close(i.angular_rate_dps, Vector3::new(10.0, 0.0, 0.0) + expect_earth, 1e-12);
     }
 
     #[test]
     fn middle_axis_alone_tilts_about_y() {
         // Middle +90°: Ry(90)ᵀ z = (−1, 0, 0): IMU x points down.
-        let i = imu_inputs(
-            &pole(),
-            &Mount::default(),
-            &[0.0, 90.0, 0.0],
-            &[0.0, 5.0, 0.0],
-        );
+        let i = imu_inputs(&pole(), &Mount::default(), &[0.0, 90.0, 0.0], &[0.0, 5.0, 0.0]);
         close(i.specific_force_g, Vector3::new(-1.0, 0.0, 0.0), EPS);
         let earth_dps = crate::site::EARTH_RATE_RADPS.to_degrees();
-        close(
-            i.angular_rate_dps,
-            Vector3::new(-earth_dps, 5.0, 0.0),
-            1e-12,
-        );
+        close(i.angular_rate_dps, Vector3::new(-earth_dps, 5.0, 0.0), 1e-12);
     }
 
     #[test]
     fn outer_axis_alone_turns_about_up() {
-        let i = imu_inputs(
-            &pole(),
-            &Mount::default(),
-            &[0.0, 0.0, 123.0],
-            &[0.0, 0.0, -20.0],
-        );
+        let i = imu_inputs(&pole(), &Mount::default(), &[0.0, 0.0, 123.0], &[0.0, 0.0, -20.0]);
         close(i.specific_force_g, Vector3::new(0.0, 0.0, 1.0), EPS);
         let earth_dps = crate::site::EARTH_RATE_RADPS.to_degrees();
-        close(
-            i.angular_rate_dps,
-            Vector3::new(0.0, 0.0, -20.0 + earth_dps),
-            1e-12,
-        );
+        close(i.angular_rate_dps, Vector3::new(0.0, 0.0, -20.0 + earth_dps), 1e-12);
     }
 
     #[test]
     fn outer_rate_is_about_vertical_after_the_middle_tilt() {
         // With the middle at 90°, the outer axis (vertical) is along IMU −x.
-        let i = imu_inputs(
-            &pole(),
-            &Mount::default(),
-            &[0.0, 90.0, 0.0],
-            &[0.0, 0.0, 7.0],
-        );
+        let i = imu_inputs(&pole(), &Mount::default(), &[0.0, 90.0, 0.0], &[0.0, 0.0, 7.0]);
         let earth_dps = crate::site::EARTH_RATE_RADPS.to_degrees();
-        close(
-            i.angular_rate_dps,
-            Vector3::new(-(7.0 + earth_dps), 0.0, 0.0),
-            1e-12,
-        );
+        close(i.angular_rate_dps, Vector3::new(-(7.0 + earth_dps), 0.0, 0.0), 1e-12);
     }
 
     #[test]
@@ -343,11 +288,7 @@ mod tests {
         let i = imu_inputs(&pole(), &mount, &[0.0; 3], &[10.0, 0.0, 0.0]);
         let earth_dps = crate::site::EARTH_RATE_RADPS.to_degrees();
         // Inner rate is about platform x, which is IMU −y.
-        close(
-            i.angular_rate_dps,
-            Vector3::new(0.0, -10.0, earth_dps),
-            1e-12,
-        );
+        close(i.angular_rate_dps, Vector3::new(0.0, -10.0, earth_dps), 1e-12);
     }
 
     #[test]

@@ -29,11 +29,7 @@ pub enum Error {
     #[error("{path}: {message}")]
     Procedure { path: String, message: String },
     #[error("{path}:{line}: {message}")]
-    Csv {
-        path: String,
-        line: usize,
-        message: String,
-    },
+    Csv { path: String, line: usize, message: String },
     #[error("fit: {0}")]
     Fit(String),
     #[error("{0}: {1}")]

@@ -26,9 +26,7 @@ pub struct Misalignment {
 impl Misalignment {
     /// The matrix with these off-diagonal terms and a zero diagonal.
     pub fn matrix(&self) -> Matrix3<f64> {
-        Matrix3::new(
-            0.0, self.xy, self.xz, self.yx, 0.0, self.yz, self.zx, self.zy, 0.0,
-        )
+        Matrix3::new(0.0, self.xy, self.xz, self.yx, 0.0, self.yz, self.zx, self.zy, 0.0)
     }
     pub fn from_matrix(m: &Matrix3<f64>) -> Self {
         Misalignment {
@@ -111,9 +109,7 @@ impl Calibration {
         let a = &self.accelerometer;
         let g = &self.gyroscope;
         let k = |s: &[f64; 3], m: &Misalignment| {
-            Matrix3::identity()
-                + Matrix3::from_diagonal(&Vector3::from(*s).scale(1e-6))
-                + m.matrix() * 1e-3
+            Matrix3::identity() + Matrix3::from_diagonal(&Vector3::from(*s).scale(1e-6)) + m.matrix() * 1e-3
         };
         ErrorModel {
             accel_k: k(&a.scale_factor_ppm, &a.misalignment_mrad),
@@ -135,10 +131,7 @@ impl Calibration {
             out.push((format!("accelerometer.bias_mg.{n}"), a.bias_mg[i]));
         }
         for (i, n) in xyz.iter().enumerate() {
-            out.push((
-                format!("accelerometer.scale_factor_ppm.{n}"),
-                a.scale_factor_ppm[i],
-            ));
+            out.push((format!("accelerometer.scale_factor_ppm.{n}"), a.scale_factor_ppm[i]));
         }
         for (n, v) in mis.iter().zip(a.misalignment_mrad.values()) {
             out.push((format!("accelerometer.misalignment_mrad.{n}"), v));
@@ -147,10 +140,7 @@ impl Calibration {
             out.push((format!("gyroscope.bias_dps.{n}"), g.bias_dps[i]));
         }
         for (i, n) in xyz.iter().enumerate() {
-            out.push((
-                format!("gyroscope.scale_factor_ppm.{n}"),
-                g.scale_factor_ppm[i],
-            ));
+            out.push((format!("gyroscope.scale_factor_ppm.{n}"), g.scale_factor_ppm[i]));
         }
         for (n, v) in mis.iter().zip(g.misalignment_mrad.values()) {
             out.push((format!("gyroscope.misalignment_mrad.{n}"), v));
@@ -222,11 +212,7 @@ impl ErrorModel {
     }
 
     /// Thesis eq. 5.18, the exact inverse of eq. 4.7: g-sensitivity is removed with the compensated accel.
-    pub fn compensate_gyro_dps(
-        &self,
-        raw_dps: &Vector3<f64>,
-        accel_comp_g: &Vector3<f64>,
-    ) -> Vector3<f64> {
+    pub fn compensate_gyro_dps(&self, raw_dps: &Vector3<f64>, accel_comp_g: &Vector3<f64>) -> Vector3<f64> {
         let g_term = self.gyro_g_sens_dps_per_g.component_mul(accel_comp_g);
         solve(&self.gyro_k, &(raw_dps - self.gyro_bias_dps - g_term))
     }
@@ -244,8 +230,7 @@ mod tests {
     #[test]
     fn json_has_exactly_the_documented_shape() {
         let v = serde_json::to_value(Calibration::thesis_table6()).unwrap();
-        let keys =
-            |o: &serde_json::Value| o.as_object().unwrap().keys().cloned().collect::<Vec<_>>();
+        let keys = |o: &serde_json::Value| o.as_object().unwrap().keys().cloned().collect::<Vec<_>>();
         assert_eq!(keys(&v), ["accelerometer", "gyroscope"]);
         assert_eq!(
             keys(&v["accelerometer"]),

@@ -52,9 +52,7 @@ pub struct Step {
 impl Step {
     /// The axis that turns in a rate step (0-based), if any.
     pub fn rate_axis(&self) -> Option<usize> {
-        self.demand
-            .iter()
-            .position(|d| matches!(d, AxisDemand::RateDps(_)))
+        self.demand.iter().position(|d| matches!(d, AxisDemand::RateDps(_)))
     }
 }
 
@@ -82,8 +80,7 @@ pub const DEFAULT_SETTLE_SAMPLES: u64 = 500;
 pub const DEFAULT_SAMPLE_RATE_HZ: f64 = 1000.0;
 
 /// Thesis chapter 5.1.4: the rates of the multi-rate dynamic test, each used with both signs.
-pub const THESIS_RATES_DPS: [f64; 10] =
-    [1.0, 5.0, 10.0, 15.0, 20.0, 50.0, 75.0, 100.0, 150.0, 200.0];
+pub const THESIS_RATES_DPS: [f64; 10] = [1.0, 5.0, 10.0, 15.0, 20.0, 50.0, 75.0, 100.0, 150.0, 200.0];
 
 struct Builder<'a> {
     ctx: &'a Context,
@@ -122,13 +119,7 @@ impl<'a> Builder<'a> {
         self.push(label, demand, DEFAULT_SETTLE_SAMPLES, DEFAULT_DWELL_SAMPLES);
     }
 
-    fn push(
-        &mut self,
-        label: String,
-        demand: [AxisDemand; 3],
-        settle_samples: u64,
-        dwell_samples: u64,
-    ) {
+    fn push(&mut self, label: String, demand: [AxisDemand; 3], settle_samples: u64, dwell_samples: u64) {
         for (p, d) in self.prev.iter_mut().zip(demand.iter()) {
             if let AxisDemand::PositionDeg(v) = d {
                 *p = *v;
@@ -209,11 +200,7 @@ pub fn thesis(ctx: &Context) -> Procedure {
             b.static_up(format!("group {} ({about}) θ = {theta}°", g + 1), dir(s, c));
         }
     }
-    for (name, axis) in [
-        ("x", Vector3::x()),
-        ("y", Vector3::y()),
-        ("z", Vector3::z()),
-    ] {
+    for (name, axis) in [("x", Vector3::x()), ("y", Vector3::y()), ("z", Vector3::z())] {
         for sign in [1.0, -1.0] {
             for r in THESIS_RATES_DPS {
                 b.rate_about(format!("{name} at {:+} deg/s", sign * r), axis, sign * r);
@@ -226,11 +213,7 @@ pub fn thesis(ctx: &Context) -> Procedure {
 /// Thesis section 5.1.1: each axis up and down, then ±10 deg/s about each axis (thesis Tables 10, 11).
 pub fn six_position(ctx: &Context) -> Procedure {
     let mut b = Builder::new(ctx);
-    let axes = [
-        ("x", Vector3::x()),
-        ("y", Vector3::y()),
-        ("z", Vector3::z()),
-    ];
+    let axes = [("x", Vector3::x()), ("y", Vector3::y()), ("z", Vector3::z())];
     for (name, axis) in axes {
         b.static_up(format!("{name} up"), axis);
         b.static_up(format!("{name} down"), -axis);
@@ -276,16 +259,13 @@ impl Procedure {
         match name_or_path {
             "thesis" => Ok(thesis(ctx)),
             "six-position" => Ok(six_position(ctx)),
-            p if p.ends_with(".toml") || Path::new(p).exists() => {
-                Self::from_file(Path::new(p), ctx)
-            }
+            p if p.ends_with(".toml") || Path::new(p).exists() => Self::from_file(Path::new(p), ctx),
             other => Err(Error::UnknownProcedure(other.to_string())),
         }
     }
 
     pub fn from_file(path: &Path, ctx: &Context) -> Result<Procedure> {
-        let text =
-            std::fs::read_to_string(path).map_err(|e| Error::Io(path.display().to_string(), e))?;
+        let text = std::fs::read_to_string(path).map_err(|e| Error::Io(path.display().to_string(), e))?;
         Self::from_toml(&text, &path.display().to_string(), ctx)
     }
 
@@ -295,12 +275,9 @@ impl Procedure {
             path: origin.to_string(),
             message,
         };
-        let file: ProcedureFile =
-            toml::from_str(text).map_err(|e| err(e.to_string().trim_end().to_string()))?;
+        let file: ProcedureFile = toml::from_str(text).map_err(|e| err(e.to_string().trim_end().to_string()))?;
         if file.step.is_empty() {
-            return Err(err(
-                "no [[step]] tables: a procedure needs at least one step".into(),
-            ));
+            return Err(err("no [[step]] tables: a procedure needs at least one step".into()));
         }
         let rate = file.sample_rate_hz.unwrap_or(DEFAULT_SAMPLE_RATE_HZ);
         if !(rate.is_finite() && rate > 0.0) {
@@ -318,12 +295,10 @@ impl Procedure {
                     }
                     frames::angles_pointing_up_near(&ctx.mount, &u, &b.prev)
                 }
-                (Some(_), Some(_)) => {
-                    return Err(at("give either position_deg or imu_up, not both".into()))
-                }
+                (Some(_), Some(_)) => return Err(at("give either position_deg or imu_up, not both".into())),
                 (None, None) => {
                     return Err(at(
-                        "needs position_deg = [inner, middle, outer] or imu_up = [x, y, z]".into(),
+                        "needs position_deg = [inner, middle, outer] or imu_up = [x, y, z]".into()
                     ))
                 }
             };
@@ -348,10 +323,7 @@ impl Procedure {
                 (None, Some(_)) => return Err(at("rate_axis given without rate_dps".into())),
                 (None, None) => {}
             }
-            let dwell = s
-                .dwell_samples
-                .or(file.dwell_samples)
-                .unwrap_or(DEFAULT_DWELL_SAMPLES);
+            let dwell = s.dwell_samples.or(file.dwell_samples).unwrap_or(DEFAULT_DWELL_SAMPLES);
             let settle = s
                 .settle_samples
                 .or(file.settle_samples)
@@ -374,9 +346,7 @@ impl Procedure {
     }
 
     pub fn step(&self, index: u32) -> Option<&Step> {
-        index
-            .checked_sub(1)
-            .and_then(|i| self.steps.get(i as usize))
+        index.checked_sub(1).and_then(|i| self.steps.get(i as usize))
     }
 
     /// The `procedure show --json` document.
@@ -502,11 +472,7 @@ mod tests {
             site,
             mount: Mount::default(),
         });
-        let z_rate = p
-            .steps
-            .iter()
-            .find(|s| s.label == "z at +10 deg/s")
-            .unwrap();
+        let z_rate = p.steps.iter().find(|s| s.label == "z at +10 deg/s").unwrap();
         let up_dps = crate::site::EARTH_RATE_RADPS.to_degrees() * 0.5;
         assert!((z_rate.angular_rate_dps - Vector3::new(0.0, 0.0, 10.0 + up_dps)).norm() < 1e-12);
     }
@@ -519,14 +485,10 @@ mod tests {
         assert_eq!(p.steps[1].kind, StepKind::Rate);
         assert_eq!(p.steps[0].dwell_samples, 100);
         let bad = "[[step]]\nposition_deg = [0, 90]\n";
-        let e = Procedure::from_toml(bad, "bad.toml", &ctx())
-            .unwrap_err()
-            .to_string();
+        let e = Procedure::from_toml(bad, "bad.toml", &ctx()).unwrap_err().to_string();
         assert!(e.starts_with("bad.toml: ") && e.contains("line 2"), "{e}");
         let unknown = "[[step]]\nposition_deg = [0, 0, 0]\nspeed = 3\n";
-        let e = Procedure::from_toml(unknown, "u.toml", &ctx())
-            .unwrap_err()
-            .to_string();
+        let e = Procedure::from_toml(unknown, "u.toml", &ctx()).unwrap_err().to_string();
         assert!(e.contains("speed") && e.contains("line 3"), "{e}");
         let e = Procedure::from_toml("[[step]]\nrate_dps = 3\n", "n.toml", &ctx())
             .unwrap_err()
@@ -537,10 +499,7 @@ mod tests {
     #[test]
     fn unknown_names_are_rejected_clearly() {
         let e = Procedure::load("thesiss", &ctx()).unwrap_err().to_string();
-        assert!(
-            e.contains("thesiss") && e.contains("thesis, six-position"),
-            "{e}"
-        );
+        assert!(e.contains("thesiss") && e.contains("thesis, six-position"), "{e}");
     }
 
     #[test]

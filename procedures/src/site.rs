@@ -41,8 +41,7 @@ impl Site {
             return g;
         }
         let s2 = self.latitude_deg.to_radians().sin().powi(2);
-        let g0 = 9.780_325_335_9 * (1.0 + 0.001_931_852_652_41 * s2)
-            / (1.0 - 0.006_694_379_990_13 * s2).sqrt();
+        let g0 = 9.780_325_335_9 * (1.0 + 0.001_931_852_652_41 * s2) / (1.0 - 0.006_694_379_990_13 * s2).sqrt();
         g0 - 3.086e-6 * self.height_m
     }
 
@@ -60,19 +59,14 @@ impl Site {
     /// Checks the values are physical.
     pub fn validate(&self) -> Result<(), String> {
         if !(-90.0..=90.0).contains(&self.latitude_deg) {
-            return Err(format!(
-                "latitude_deg {} is outside -90..90",
-                self.latitude_deg
-            ));
+            return Err(format!("latitude_deg {} is outside -90..90", self.latitude_deg));
         }
         if !self.heading_deg.is_finite() || !self.height_m.is_finite() {
             return Err("heading_deg and height_m must be finite".into());
         }
         if let Some(g) = self.gravity_mps2 {
             if !(9.7..=9.9).contains(&g) {
-                return Err(format!(
-                    "gravity_mps2 {g} is not an Earth gravity (9.7..9.9)"
-                ));
+                return Err(format!("gravity_mps2 {g} is not an Earth gravity (9.7..9.9)"));
             }
         }
         Ok(())

@@ -48,7 +48,14 @@ impl Sim {
                 }
             }
         });
-        let mut sim = Sim { child, acl_pty: None, imu_pty: None, acl_tcp: None, imu_tcp: None, truth: serde_json::Value::Null };
+        let mut sim = Sim {
+            child,
+            acl_pty: None,
+            imu_pty: None,
+            acl_tcp: None,
+            imu_tcp: None,
+            truth: serde_json::Value::Null,
+        };
         let deadline = Instant::now() + Duration::from_secs(20);
         loop {
             let left = deadline.saturating_duration_since(Instant::now());
@@ -79,19 +86,29 @@ impl Drop for Sim {
 
 /// Runs `ratectl` to completion.
 pub fn ratectl(args: &[&str]) -> Output {
-    let out = Command::new(bin("ratectl")).args(args).stdin(Stdio::null()).output().expect("spawn ratectl");
+    let out = Command::new(bin("ratectl"))
+        .args(args)
+        .stdin(Stdio::null())
+        .output()
+        .expect("spawn ratectl");
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert!(!stderr.contains("panicked"), "ratectl panicked:\n{stderr}");
     out
 }
 
+/// A calibration flattened to (name, value) pairs.
+pub type Flat = Vec<(String, f64)>;
+
 /// Flattens a calibration JSON into (name, value) pairs in a fixed order.
-pub fn flatten(v: &serde_json::Value) -> Vec<(String, f64)> {
+pub fn flatten(v: &serde_json::Value) -> Flat {
     let mut out = Vec::new();
     fn walk(prefix: &str, v: &serde_json::Value, out: &mut Vec<(String, f64)>) {
         match v {
             serde_json::Value::Object(m) => m.iter().for_each(|(k, v)| walk(&format!("{prefix}.{k}"), v, out)),
-            serde_json::Value::Array(a) => a.iter().enumerate().for_each(|(i, v)| walk(&format!("{prefix}[{i}]"), v, out)),
+            serde_json::Value::Array(a) => a
+                .iter()
+                .enumerate()
+                .for_each(|(i, v)| walk(&format!("{prefix}[{i}]"), v, out)),
             serde_json::Value::Number(n) => out.push((prefix.trim_start_matches('.').to_string(), n.as_f64().unwrap())),
             _ => {}
         }
@@ -117,5 +134,79 @@ pub fn json_stdout(out: &Output) -> serde_json::Value {
         out.status,
         String::from_utf8_lossy(&out.stderr)
     );
-    serde_json::from_slice(&out.stdout).unwrap_or_else(|e| panic!("stdout is not JSON ({e}):\n{}", String::from_utf8_lossy(&out.stdout)))
+    serde_json::from_slice(&out.stdout)
+        .unwrap_or_else(|e| panic!("stdout is not JSON ({e}):\n{}", String::from_utf8_lossy(&out.stdout)))
+}
+
+/// Thesis Tables 8 and 9: (real, estimated) per parameter group. The thesis's own error is their difference.
+pub const THESIS: [(&str, &[(f64, f64)]); 7] = [
+    (
+        "gyroscope.bias_dps",
+        &[(1.1464, 1.1457), (1.1241, 1.1210), (1.6820, 1.6756)],
+    ),
+    (
+        "gyroscope.g_sensitivity_dps_per_g",
+        &[(0.05, 0.0522), (0.05, 0.0488), (0.05, 0.0526)],
+    ),
+    (
+        "gyroscope.scale_factor_ppm",
+        &[(10817.0, 10802.0), (9124.0, 9079.0), (15529.0, 15584.0)],
+    ),
+    (
+        "gyroscope.misalignment_mrad",
+        &[
+            (7.5879, 7.5812),
+            (5.6617, 5.6634),
+            (7.5009, 7.5156),
+            (3.3769, 3.3749),
+            (6.3705, 6.3827),
+            (3.8084, 3.7935),
+        ],
+    ),
+    (
+        "accelerometer.bias_mg",
+        &[(349.66, 349.6557), (346.36, 346.2070), (250.18, 249.9346)],
+    ),
+    (
+        "accelerometer.scale_factor_ppm",
+        &[(3916.0, 4003.0), (3284.0, 3106.0), (4733.0, 4964.0)],
+    ),
+    (
+        "accelerometer.misalignment_mrad",
+        &[
+            (3.9824, 3.8995),
+            (0.6601, 0.5115),
+            (1.6875, 1.4454),
+            (0.8487, 0.9496),
+            (2.5776, 2.5641),
+            (2.7814, 2.7139),
+        ],
+    ),
+];
+
+pub fn rms(v: impl Iterator<Item = f64>) -> f64 {
+    let (n, s) = v.fold((0.0, 0.0), |(n, s), x| (n + 1.0, s + x * x));
+    (s / n).sqrt()
+}
+
+/// "Within the thesis's error magnitude": the thesis's errors are one run's draw over three or six
+/// parameters a group, so ours count as of the same magnitude when their RMS is within this factor.
+pub const MAGNITUDE: f64 = 3.0;
+
+/// Per thesis parameter group: (group, our RMS error pooled over the runs, the thesis's RMS error).
+/// Each run is (estimated, truth), flattened.
+pub fn group_rms_vs_thesis(runs: &[(Flat, Flat)]) -> Vec<(&'static str, f64, f64)> {
+    THESIS
+        .iter()
+        .map(|(g, pairs)| {
+            let theirs = rms(pairs.iter().map(|(r, e)| r - e));
+            let ours = rms(runs.iter().flat_map(|(est, truth)| {
+                est.iter()
+                    .zip(truth)
+                    .filter(|((n, _), _)| group(n) == *g)
+                    .map(|((_, e), (_, t))| e - t)
+            }));
+            (*g, ours, theirs)
+        })
+        .collect()
 }

@@ -13,7 +13,10 @@ fn fails_with(args: &[&str], needles: &[&str]) {
 
 #[test]
 fn unknown_procedure() {
-    fails_with(&["procedure", "show", "thesiss"], &["unknown procedure 'thesiss'", "thesis, six-position"]);
+    fails_with(
+        &["procedure", "show", "thesiss"],
+        &["unknown procedure 'thesiss'", "thesis, six-position"],
+    );
     fails_with(&["run", "nope", "--sim"], &["unknown procedure 'nope'"]);
 }
 
@@ -21,29 +24,76 @@ fn unknown_procedure() {
 fn malformed_procedure_file_names_file_line_and_column() {
     let dir = tempfile::tempdir().unwrap();
     let p = dir.path().join("p.toml");
-    std::fs::write(&p, "[[step]]\nposition_deg = [0, 0, 0]\n[[step]]\nposition_deg = [0, 0,\n").unwrap();
-    fails_with(&["procedure", "show", p.to_str().unwrap()], &["p.toml", "line 4", "column"]);
+    std::fs::write(
+        &p,
+        "[[step]]\nposition_deg = [0, 0, 0]\n[[step]]\nposition_deg = [0, 0,\n",
+    )
+    .unwrap();
+    fails_with(
+        &["procedure", "show", p.to_str().unwrap()],
+        &["p.toml", "line 4", "column"],
+    );
 }
 
 #[test]
 fn malformed_csv_names_its_line() {
     let dir = tempfile::tempdir().unwrap();
     let csv = dir.path().join("d.csv");
-    std::fs::write(&csv, "t_s,step,gx_dps,gy_dps,gz_dps,ax_g,ay_g,az_g\n0,1,0,0,0,0,0,1\n0.001,1,0,0,zero,0,0,1\n").unwrap();
-    fails_with(&["fit", "--procedure", "thesis", "--csv", csv.to_str().unwrap()], &["d.csv:3", "gz_dps", "zero"]);
+    std::fs::write(
+        &csv,
+        "t_s,step,gx_dps,gy_dps,gz_dps,ax_g,ay_g,az_g\n0,1,0,0,0,0,0,1\n0.001,1,0,0,zero,0,0,1\n",
+    )
+    .unwrap();
+    fails_with(
+        &["fit", "--procedure", "thesis", "--csv", csv.to_str().unwrap()],
+        &["d.csv:3", "gz_dps", "zero"],
+    );
     std::fs::write(&csv, "t,step\n").unwrap();
-    fails_with(&["fit", "--procedure", "thesis", "--csv", csv.to_str().unwrap()], &["d.csv:1", "header"]);
-    fails_with(&["fit", "--procedure", "thesis", "--csv", "/nonexistent/x.csv"], &["/nonexistent/x.csv"]);
+    fails_with(
+        &["fit", "--procedure", "thesis", "--csv", csv.to_str().unwrap()],
+        &["d.csv:1", "header"],
+    );
+    fails_with(
+        &["fit", "--procedure", "thesis", "--csv", "/nonexistent/x.csv"],
+        &["/nonexistent/x.csv"],
+    );
 }
 
 #[test]
 fn unreachable_ports() {
     fails_with(
-        &["run", "thesis", "--table", "acl+serial:///dev/ratectl-no-such-port", "--imu", "spibridge+tcp://127.0.0.1:9"],
+        &[
+            "run",
+            "thesis",
+            "--table",
+            "acl+serial:///dev/ratectl-no-such-port",
+            "--imu",
+            "spibridge+tcp://127.0.0.1:9",
+        ],
         &["/dev/ratectl-no-such-port"],
     );
-    fails_with(&["run", "thesis", "--table", "acl+tcp://127.0.0.1:9", "--imu", "spibridge+tcp://127.0.0.1:9"], &["127.0.0.1:9"]);
-    fails_with(&["run", "thesis", "--table", "carrier-pigeon://x", "--imu", "spibridge+tcp://127.0.0.1:9"], &["carrier-pigeon://x"]);
+    fails_with(
+        &[
+            "run",
+            "thesis",
+            "--table",
+            "acl+tcp://127.0.0.1:9",
+            "--imu",
+            "spibridge+tcp://127.0.0.1:9",
+        ],
+        &["127.0.0.1:9"],
+    );
+    fails_with(
+        &[
+            "run",
+            "thesis",
+            "--table",
+            "carrier-pigeon://x",
+            "--imu",
+            "spibridge+tcp://127.0.0.1:9",
+        ],
+        &["carrier-pigeon://x"],
+    );
 }
 
 #[test]
@@ -52,7 +102,10 @@ fn not_a_recording() {
     let f = dir.path().join("x.mcap");
     std::fs::write(&f, b"definitely not mcap").unwrap();
     fails_with(&["fit", f.to_str().unwrap()], &["x.mcap"]);
-    fails_with(&["verify", f.to_str().unwrap(), "--calibration", "/nonexistent/cal.json"], &["x.mcap"]);
+    fails_with(
+        &["verify", f.to_str().unwrap(), "--calibration", "/nonexistent/cal.json"],
+        &["x.mcap"],
+    );
 }
 
 #[test]
@@ -60,7 +113,13 @@ fn bad_config_names_the_key() {
     let dir = tempfile::tempdir().unwrap();
     let c = dir.path().join("c.toml");
     std::fs::write(&c, "[site]\nlatitude = 45\n").unwrap();
-    fails_with(&["--config", c.to_str().unwrap(), "procedure", "show", "thesis"], &["c.toml", "latitude"]);
+    fails_with(
+        &["--config", c.to_str().unwrap(), "procedure", "show", "thesis"],
+        &["c.toml", "latitude"],
+    );
     std::fs::write(&c, "[limits]\nrate_dps = [300, 300, 100]\n").unwrap();
-    fails_with(&["--config", c.to_str().unwrap(), "run", "thesis", "--sim"], &["step 36", "exceeds the limit 100"]);
+    fails_with(
+        &["--config", c.to_str().unwrap(), "run", "thesis", "--sim"],
+        &["step 36", "exceeds the limit 100"],
+    );
 }

@@ -2,18 +2,23 @@
 //! reference input is exact; within the bound of the one approximation (the horizontal Earth rate left
 //! out of the rate steps' references) elsewhere.
 
-use ratectl_tests::{flatten, group, json_stdout, ratectl};
+use ratectl_tests::{flatten, group, json_stdout, ratectl, Flat};
 use std::collections::BTreeMap;
 
-const NOISE_FREE: &str = "[stochastic.gyro]\nbias_instability_dps = [0, 0, 0]\nnoise_density_dps_per_rthz = [0, 0, 0]\n\
+const NOISE_FREE: &str =
+    "[stochastic.gyro]\nbias_instability_dps = [0, 0, 0]\nnoise_density_dps_per_rthz = [0, 0, 0]\n\
 [stochastic.accel]\nbias_instability_mg = [0, 0, 0]\nnoise_density_g_per_rthz = [0, 0, 0]\n";
 
-fn run(latitude_deg: f64) -> (Vec<(String, f64)>, Vec<(String, f64)>) {
+fn run(latitude_deg: f64) -> (Flat, Flat) {
     let dir = tempfile::tempdir().unwrap();
     let profile = dir.path().join("noise-free.toml");
     std::fs::write(&profile, NOISE_FREE).unwrap();
     let config = dir.path().join("site.toml");
-    std::fs::write(&config, format!("[site]\nlatitude_deg = {latitude_deg}\nheading_deg = 30\n")).unwrap();
+    std::fs::write(
+        &config,
+        format!("[site]\nlatitude_deg = {latitude_deg}\nheading_deg = 30\n"),
+    )
+    .unwrap();
     let rec = dir.path().join("r.mcap");
     let out = ratectl(&[
         "--config",
@@ -75,6 +80,9 @@ fn at_mid_latitude_only_the_gyro_scale_and_misalignment_feel_the_horizontal_eart
         if g.starts_with("gyroscope.") {
             eprintln!("{n}: error {:.3e} (tolerance {tol:.3e})", e - t);
         }
-        assert!((e - t).abs() <= tol.max(1e-6 * scale[g]), "{n}: estimated {e}, truth {t}, tolerance {tol}");
+        assert!(
+            (e - t).abs() <= tol.max(1e-6 * scale[g]),
+            "{n}: estimated {e}, truth {t}, tolerance {tol}"
+        );
     }
 }

@@ -7,7 +7,14 @@ fn thesis_plan_json() {
     let dir = tempfile::tempdir().unwrap();
     let c = dir.path().join("c.toml");
     std::fs::write(&c, "[site]\nlatitude_deg = 90\ngravity_mps2 = 9.80665\n").unwrap();
-    let v = json_stdout(&ratectl(&["--config", c.to_str().unwrap(), "procedure", "show", "thesis", "--json"]));
+    let v = json_stdout(&ratectl(&[
+        "--config",
+        c.to_str().unwrap(),
+        "procedure",
+        "show",
+        "thesis",
+        "--json",
+    ]));
     assert_eq!(v["name"], "thesis");
     assert_eq!(v["sample_rate_hz"], 1000.0);
     let steps = v["steps"].as_array().unwrap();
@@ -16,8 +23,18 @@ fn thesis_plan_json() {
     for (i, s) in steps.iter().enumerate() {
         assert_eq!(s["index"], i as u64 + 1);
         assert_eq!(s["dwell_samples"], 3000);
-        let f: Vec<f64> = s["specific_force_g"].as_array().unwrap().iter().map(|x| x.as_f64().unwrap()).collect();
-        let w: Vec<f64> = s["angular_rate_dps"].as_array().unwrap().iter().map(|x| x.as_f64().unwrap()).collect();
+        let f: Vec<f64> = s["specific_force_g"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|x| x.as_f64().unwrap())
+            .collect();
+        let w: Vec<f64> = s["angular_rate_dps"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|x| x.as_f64().unwrap())
+            .collect();
         if i < 27 {
             assert_eq!(s["kind"], "static");
             let th = (22.5 * (i % 9) as f64).to_radians();

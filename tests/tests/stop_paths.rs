@@ -12,7 +12,16 @@ fn start_run(sim: &Sim, rec: &std::path::Path) -> Child {
     let table = format!("acl+serial://{}", sim.acl_pty.as_ref().unwrap());
     let imu = format!("spibridge+serial://{}", sim.imu_pty.as_ref().unwrap());
     let mut child = Command::new(bin("ratectl"))
-        .args(["run", "thesis", "--table", &table, "--imu", &imu, "--record", rec.to_str().unwrap()])
+        .args([
+            "run",
+            "thesis",
+            "--table",
+            &table,
+            "--imu",
+            &imu,
+            "--record",
+            rec.to_str().unwrap(),
+        ])
         .stdout(Stdio::null())
         .stderr(Stdio::piped())
         .spawn()
@@ -27,7 +36,9 @@ fn start_run(sim: &Sim, rec: &std::path::Path) -> Child {
     });
     let deadline = Instant::now() + Duration::from_secs(60);
     loop {
-        let line = rx.recv_timeout(deadline.saturating_duration_since(Instant::now())).expect("ratectl never reached step 34");
+        let line = rx
+            .recv_timeout(deadline.saturating_duration_since(Instant::now()))
+            .expect("ratectl never reached step 34");
         if line.contains("step 34/87") {
             break;
         }
@@ -48,11 +59,17 @@ fn acl(addr: &str, line: &str) -> String {
 }
 
 fn rates(addr: &str) -> Vec<f64> {
-    (1..=3).map(|a| acl(addr, &format!(":Read:Rate? {a}")).parse().unwrap()).collect()
+    (1..=3)
+        .map(|a| acl(addr, &format!(":Read:Rate? {a}")).parse().unwrap())
+        .collect()
 }
 
 fn signal(child: &Child, sig: &str) {
-    let ok = Command::new("kill").args([sig, &child.id().to_string()]).status().unwrap().success();
+    let ok = Command::new("kill")
+        .args([sig, &child.id().to_string()])
+        .status()
+        .unwrap()
+        .success();
     assert!(ok, "kill {sig} failed");
 }
 
@@ -63,7 +80,10 @@ fn assert_stopped_by_ratectl(sig: &str) {
     let mut child = start_run(&sim, &rec);
     let tcp = sim.acl_tcp.clone().unwrap();
     let moving = rates(&tcp);
-    assert!(moving.iter().any(|r| r.abs() > 1.0), "the table should be turning before the signal: {moving:?}");
+    assert!(
+        moving.iter().any(|r| r.abs() > 1.0),
+        "the table should be turning before the signal: {moving:?}"
+    );
     signal(&child, sig);
     let status = child.wait().unwrap();
     assert_eq!(status.code(), Some(130), "exit status after {sig}");
