@@ -83,6 +83,7 @@ fn main() -> ExitCode {
         .with_writer(std::io::stderr)
         .with_env_filter(tracing_subscriber::EnvFilter::try_from_env("RATECTL_LOG").unwrap_or_else(|_| "info".into()))
         .with_target(false)
+        .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
         .init();
     match dispatch(cli) {
         Ok(code) => code,
@@ -131,17 +132,7 @@ fn dispatch(cli: Cli) -> Result<ExitCode> {
                 std::fs::write(&out, serde_json::to_string_pretty(&cal)? + "\n")
                     .with_context(|| format!("cannot write {}", out.display()))?;
             }
-            if json {
-                let mut doc = serde_json::json!({"calibration": cal, "verification": ver});
-                if let Some(t) = truth {
-                    doc["truth"] = serde_json::to_value(t)?;
-                }
-                println!("{}", serde_json::to_string_pretty(&doc)?);
-            } else {
-                print!("{}", report::calibration_table(&cal, truth.as_ref()));
-                println!();
-                print!("{}", report::verification_table(&ver));
-            }
+            report::print_result(&cal, &ver, truth.as_ref(), None, json)?;
             Ok(ExitCode::SUCCESS)
         }
         Command::Verify {

@@ -3,6 +3,7 @@
 use ratectl_procedures::model::Calibration;
 use ratectl_procedures::verify::Verification;
 use std::fmt::Write as _;
+use std::path::Path;
 
 pub fn calibration_table(cal: &Calibration, truth: Option<&Calibration>) -> String {
     let mut s = String::new();
@@ -55,4 +56,33 @@ pub fn verification_table(v: &Verification) -> String {
     row(&mut s, "accel repeatability before (mg)", a.before.repeatability_mg);
     row(&mut s, "accel repeatability after (mg)", a.after.repeatability_mg);
     s
+}
+
+/// Prints a fit's result: the calibration (beside the truth when known) and the verification, as tables,
+/// or as the JSON document `{"calibration", "truth"?, "verification", "recording"?}`.
+pub fn print_result(
+    cal: &Calibration,
+    ver: &Verification,
+    truth: Option<&Calibration>,
+    recording: Option<&Path>,
+    json: bool,
+) -> anyhow::Result<()> {
+    if json {
+        let mut doc = serde_json::json!({"calibration": cal, "verification": ver});
+        if let Some(t) = truth {
+            doc["truth"] = serde_json::to_value(t)?;
+        }
+        if let Some(p) = recording {
+            doc["recording"] = serde_json::to_value(p)?;
+        }
+        println!("{}", serde_json::to_string_pretty(&doc)?);
+    } else {
+        print!("{}", calibration_table(cal, truth));
+        println!();
+        print!("{}", verification_table(ver));
+        if let Some(p) = recording {
+            println!("\nrecording: {}", p.display());
+        }
+    }
+    Ok(())
 }

@@ -130,7 +130,7 @@ pub async fn run(args: RunArgs, cfg: Config) -> Result<ExitCode> {
     });
 
     let mut seq = Sequencer::new(&mut table, rx, rec.clone(), &procedure, &cfg, cancel.clone());
-    let outcome = run_safely(&mut seq).await;
+    let (outcome, rest) = run_safely(&mut seq).await;
     drop(seq);
     imu_task.abort();
     let stats = imu_task.await.ok();
@@ -145,6 +145,17 @@ pub async fn run(args: RunArgs, cfg: Config) -> Result<ExitCode> {
         );
     }
 
+    let at_rest = match &rest {
+        Ok(()) => "the table is at rest with its interlocks open".to_string(),
+        Err(e) => format!(
+            "the table could NOT be brought to rest ({e:#}); its host watchdog ({} ms) stops it",
+            cfg.table.watchdog_ms
+        ),
+    };
+    let outcome = match (outcome, rest) {
+        (Ok(_), Err(e)) => Err(Stop::Failed(e.context("after the last step"))),
+        (o, _) => o,
+    };
     let steps = match outcome {
         Ok(steps) => steps,
         Err(stop) => {
@@ -159,10 +170,10 @@ pub async fn run(args: RunArgs, cfg: Config) -> Result<ExitCode> {
             };
             return match stop {
                 Stop::Interrupted => {
-                    eprintln!("interrupted: the table is at rest with its interlocks open; {saved}");
+                    eprintln!("interrupted: {at_rest}; {saved}");
                     Ok(ExitCode::from(130))
                 }
-                Stop::Failed(e) => Err(e.context(format!("run aborted, the table was brought to rest; {saved}"))),
+                Stop::Failed(e) => Err(e.context(format!("run aborted: {at_rest}; {saved}"))),
             };
         }
     };
@@ -186,18 +197,7 @@ pub async fn run(args: RunArgs, cfg: Config) -> Result<ExitCode> {
     }
     let r = result.context("the fit failed")?;
     let (cal, ver) = (r.model.calibration(), verify(&steps, &r.model));
-    if args.json {
-        let mut doc = serde_json::json!({"calibration": cal, "verification": ver, "recording": path});
-        if let Some(t) = &truth {
-            doc["truth"] = serde_json::to_value(t)?;
-        }
-        println!("{}", serde_json::to_string_pretty(&doc)?);
-    } else {
-        print!("{}", report::calibration_table(&cal, truth.as_ref()));
-        println!();
-        print!("{}", report::verification_table(&ver));
-        println!("\nrecording: {}", path.display());
-    }
+    report::print_result(&cal, &ver, truth.as_ref(), Some(&path), args.json)?;
     Ok(ExitCode::SUCCESS)
 }
 

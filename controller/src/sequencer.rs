@@ -426,20 +426,23 @@ fn describe(st: &[AxisState; 3]) -> String {
         .join("; ")
 }
 
-/// Runs the sequencer and, whatever happens, brings the table to rest afterwards.
-pub async fn run_safely(seq: &mut Sequencer<'_>) -> Result<Vec<StepData>, Stop> {
+/// Runs the sequencer and, whatever happens, brings the table to rest afterwards. Returns the run's result
+/// and whether the table came to rest; only then is the table's host watchdog disarmed.
+pub async fn run_safely(seq: &mut Sequencer<'_>) -> (Result<Vec<StepData>, Stop>, anyhow::Result<()>) {
     let result = seq.run().await;
-    let stop = crate::safety::bring_to_rest(seq.table, Duration::from_secs(30)).await;
-    let _ = seq.table.set_watchdog_ms(0).await;
-    match (&result, stop) {
-        (Err(_), Err(e)) => tracing::error!("could not bring the table to rest: {e:#}"),
-        (Ok(_), Err(e)) => bail_stop(e)?,
-        (Err(_), Ok(_)) => seq.event("aborted", None, result.as_ref().err().map(|e| e.to_string())),
-        (Ok(_), Ok(_)) => {}
+    let rest = crate::safety::bring_to_rest(seq.table, Duration::from_secs(30))
+        .await
+        .map(|_| ());
+    match &rest {
+        Ok(()) => {
+            if let Err(e) = seq.table.set_watchdog_ms(0).await {
+                tracing::warn!("could not disarm the table watchdog: {e}");
+            }
+        }
+        Err(e) => tracing::error!("could not bring the table to rest: {e:#}"),
     }
-    result
-}
-
-fn bail_stop(e: anyhow::Error) -> Result<(), Stop> {
-    Err(Stop::Failed(e.context("after the run")))
+    if let Err(e) = &result {
+        seq.event("aborted", None, Some(e.to_string()));
+    }
+    (result, rest)
 }

@@ -24,17 +24,8 @@ use crate::table::{LimitKind, LimitSet, Mode, Table, TableError};
 use std::collections::VecDeque;
 use std::time::{Duration, Instant};
 
-/// ACL error codes.
-pub mod codes {
-    pub const UNKNOWN_COMMAND: u16 = 100;
-    pub const SYNTAX: u16 = 101;
-    pub const BAD_AXIS: u16 = 102;
-    pub const OUT_OF_RANGE: u16 = 103;
-    pub const BEYOND_ABSOLUTE_LIMIT: u16 = 104;
-    pub const NOT_READY: u16 = 201;
-    pub const FAULT_LATCHED: u16 = 202;
-    pub const WATCHDOG_EXPIRED: u16 = 301;
-}
+/// ACL error codes, shared with the client driver.
+pub use ratectl_drivers::acl::codes;
 
 /// Depth of the error queue; the oldest error is dropped when it overflows.
 pub const ERROR_QUEUE_LEN: usize = 16;

@@ -10,43 +10,9 @@
 
 use ratectl_procedures::frames::{wrap_deg, AxisTriple};
 use serde::{Deserialize, Serialize};
-use std::fmt;
 
-/// Servo mode of an axis.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
-pub enum Mode {
-    Off,
-    Position,
-    Rate,
-}
-
-impl fmt::Display for Mode {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        f.write_str(match self {
-            Mode::Off => "Off",
-            Mode::Position => "Position",
-            Mode::Rate => "Rate",
-        })
-    }
-}
-
-/// Interlock (servo enable) state of an axis as the table reports it.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
-pub enum Interlock {
-    Open,
-    Close,
-    Fault,
-}
-
-impl fmt::Display for Interlock {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        f.write_str(match self {
-            Interlock::Open => "Open",
-            Interlock::Close => "Close",
-            Interlock::Fault => "Fault",
-        })
-    }
-}
+// The same words as the controller's driver reads them, so both ends of the link share one definition.
+pub use ratectl_drivers::table::{Interlock, Mode};
 
 /// Which mode's limit set a `:Limit` command addresses (`P` or `R`).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]

@@ -1,7 +1,7 @@
 //! Helpers for the end-to-end tests in `tests/tests/`: find the built binaries, start `sim-table`, run
 //! `ratectl`. The tests themselves run the real binaries over pseudo-terminals and TCP.
 
-use std::io::{BufRead, BufReader};
+use std::io::{BufRead, BufReader, Write};
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Output, Stdio};
 use std::time::{Duration, Instant};
@@ -208,5 +208,83 @@ pub fn group_rms_vs_thesis(runs: &[(Flat, Flat)]) -> Vec<(&'static str, f64, f64
             }));
             (*g, ours, theirs)
         })
+        .collect()
+}
+
+/// `ratectl` started in the background, its stderr forwarded line by line.
+pub struct Running {
+    pub child: Child,
+    pub stderr: std::sync::mpsc::Receiver<String>,
+}
+
+impl Running {
+    pub fn spawn(args: &[&str]) -> Running {
+        let mut child = Command::new(bin("ratectl"))
+            .args(args)
+            .stdout(Stdio::null())
+            .stderr(Stdio::piped())
+            .spawn()
+            .expect("spawn ratectl");
+        let err = BufReader::new(child.stderr.take().unwrap());
+        let (tx, rx) = std::sync::mpsc::channel();
+        std::thread::spawn(move || {
+            for line in err.lines().map_while(Result::ok) {
+                eprintln!("ratectl: {line}");
+                if tx.send(line).is_err() {
+                    break;
+                }
+            }
+        });
+        Running { child, stderr: rx }
+    }
+
+    /// Waits (up to 60 s) for a stderr line containing `needle`.
+    pub fn wait_for(&self, needle: &str) {
+        let deadline = Instant::now() + Duration::from_secs(60);
+        loop {
+            let left = deadline.saturating_duration_since(Instant::now());
+            let line = self
+                .stderr
+                .recv_timeout(left)
+                .unwrap_or_else(|_| panic!("ratectl never logged {needle:?}"));
+            if line.contains(needle) {
+                return;
+            }
+        }
+    }
+
+    /// Sends a signal (`-INT`, `-TERM`, `-KILL`) to the process.
+    pub fn signal(&self, sig: &str) {
+        let ok = Command::new("kill")
+            .args([sig, &self.child.id().to_string()])
+            .status()
+            .unwrap()
+            .success();
+        assert!(ok, "kill {sig} failed");
+    }
+
+    /// Waits for the exit; returns the status and the rest of stderr.
+    pub fn finish(mut self) -> (std::process::ExitStatus, String) {
+        let status = self.child.wait().unwrap();
+        let rest: String = self.stderr.iter().map(|l| l + "\n").collect();
+        assert!(!rest.contains("panicked"), "ratectl panicked:\n{rest}");
+        (status, rest)
+    }
+}
+
+/// One ACL exchange on a fresh TCP connection to the simulator.
+pub fn acl(addr: &str, line: &str) -> String {
+    let mut s = std::net::TcpStream::connect(addr).unwrap();
+    s.set_read_timeout(Some(Duration::from_secs(5))).unwrap();
+    s.write_all(format!("{line}\r\n").as_bytes()).unwrap();
+    let mut reply = String::new();
+    BufReader::new(s).read_line(&mut reply).unwrap();
+    reply.trim_end().to_string()
+}
+
+/// The three axis rates, deg/s, as the simulator reports them over ACL.
+pub fn table_rates(addr: &str) -> Vec<f64> {
+    (1..=3)
+        .map(|a| acl(addr, &format!(":Read:Rate? {a}")).parse().unwrap())
         .collect()
 }

@@ -94,7 +94,7 @@ fn thesis_over_ptys_recovers_the_truth_within_the_thesis_errors_and_records_it()
     let py = Command::new("python3").arg(script).arg(&rec).output().expect("python3");
     assert!(
         py.status.success(),
-        "python mcap readers failed (run ./scripts/test.sh, which installs them):\n{}",
+        "python mcap readers failed (run ./tests/run.sh, which installs them):\n{}",
         String::from_utf8_lossy(&py.stderr)
     );
     let pyv: serde_json::Value = serde_json::from_slice(&py.stdout).unwrap();
