@@ -70,6 +70,10 @@ const BASELINE_SAMPLES: usize = 200;
 /// After the table reports its target, how long to wait for the move to show in the data before assuming
 /// it was too small to show, in seconds of samples.
 const DEPARTURE_WAIT_S: f64 = 2.0;
+/// How far the IMU data may trail the table's replies, in seconds of samples. Every sample-counted timeout
+/// that starts from a table event gets this on top: over a pseudo-terminal, at a high simulator time scale
+/// on a loaded machine, the stream can hold ten thousand samples and more.
+const PIPELINE_ALLOWANCE_S: f64 = 60.0;
 
 fn step_channels(step: &Step) -> Channels {
     let (w, f) = (step.angular_rate_dps, step.specific_force_g);
@@ -256,8 +260,9 @@ impl<'a> Sequencer<'a> {
         let baseline = self
             .baseline
             .ok_or_else(|| anyhow!("internal: no baseline before step {}", step.index))?;
+        let allowance = (PIPELINE_ALLOWANCE_S * self.procedure.sample_rate_hz) as u64;
         let new_moving = |this: &Self, st: &[AxisState; 3], departure: bool| Phase::Moving {
-            deadline: this.last + this.move_budget_samples(step, st),
+            deadline: this.last + this.move_budget_samples(step, st) + allowance,
             settle: Box::new(SettleDetector::new(&baseline, step_channels(step), departure)),
             at_target_since: None,
         };
@@ -317,7 +322,7 @@ impl<'a> Sequencer<'a> {
                     at_target_since,
                 } => {
                     if let Some(since) = *at_target_since {
-                        let wait = (DEPARTURE_WAIT_S * self.procedure.sample_rate_hz) as u64;
+                        let wait = (DEPARTURE_WAIT_S * self.procedure.sample_rate_hz) as u64 + allowance;
                         if !settle.departed() && s.counter > since + wait {
                             tracing::debug!("step {}: the move never showed in the IMU data", step.index);
                             settle.assume_departed();
