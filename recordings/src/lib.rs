@@ -9,6 +9,7 @@
 //! | Channel | `/imu` | `cdr` | `sensor_msgs/msg/Imu` (`ros2msg`) | every raw IMU sample |
 //! | Channel | `/table/state` | `json` | `ratectl.TableState` (`jsonschema`) | polled table state |
 //! | Channel | `/procedure/events` | `json` | `ratectl.ProcedureEvent` (`jsonschema`) | sequencer events |
+//! | Channel | `/imu/status` | `json` | `ratectl.ImuStatus` (`jsonschema`) | temperature and DIAG_STAT, on change and at least once a second |
 //! | Attachment | e.g. `calibration.json` | | | results, media type `application/json` |
 //! | Metadata | any | | | further string maps from [`Recorder::write_metadata`] |
 //!
@@ -38,6 +39,7 @@ use serde::{Deserialize, Serialize};
 pub const IMU_TOPIC: &str = "/imu";
 pub const TABLE_STATE_TOPIC: &str = "/table/state";
 pub const EVENTS_TOPIC: &str = "/procedure/events";
+pub const IMU_STATUS_TOPIC: &str = "/imu/status";
 pub const RUN_METADATA_NAME: &str = "ratectl.run";
 pub const IMU_FRAME_ID: &str = "imu";
 /// Standard gravity, used to turn g into m/s².
@@ -127,6 +129,17 @@ pub struct Recorder {
     events_channel: u16,
     /// Latest message time, used as the log time of attachments.
     last_time_ns: u64,
+    status_channel: u16,
+    /// The last status written: (counter, temperature, diag).
+    last_status: Option<(u64, f64, u16)>,
+}
+
+/// `/imu/status`: what `sensor_msgs/msg/Imu` has no field for. It holds from `sample` on.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct ImuStatus {
+    pub sample: u64,
+    pub temperature_c: f64,
+    pub diag: u16,
 }
 
 impl std::fmt::Debug for Recorder {
@@ -210,6 +223,17 @@ impl Recorder {
             .add_channel(events_schema, EVENTS_TOPIC, "json", &none)
             .map_err(wr)?;
 
+        let status_schema = writer
+            .add_schema(
+                schemas::IMU_STATUS_SCHEMA_NAME,
+                "jsonschema",
+                schemas::IMU_STATUS_SCHEMA.as_bytes(),
+            )
+            .map_err(wr)?;
+        let status_channel = writer
+            .add_channel(status_schema, IMU_STATUS_TOPIC, "json", &none)
+            .map_err(wr)?;
+
         Ok(Recorder {
             path: path.to_path_buf(),
             writer: Some(writer),
@@ -218,6 +242,8 @@ impl Recorder {
             table_channel,
             events_channel,
             last_time_ns: 0,
+            status_channel,
+            last_status: None,
         })
     }
 
@@ -292,7 +318,30 @@ impl Recorder {
             reason: format!("CDR encoding of an IMU sample failed: {e}"),
         })?;
         // The MCAP sequence is 32 bits; the reader restores the high bits from the stamp.
-        self.write_message(self.imu_channel, s.counter as u32, time_ns, &data)
+        self.write_message(self.imu_channel, s.counter as u32, time_ns, &data)?;
+        self.write_status_if_due(s, time_ns)
+    }
+
+    /// Writes `/imu/status` when the temperature or DIAG_STAT changed, and at least once a second, so
+    /// that every sample's values can be read back.
+    fn write_status_if_due(&mut self, s: &ImuSample, time_ns: u64) -> Result<()> {
+        let due = match self.last_status {
+            None => true,
+            Some((c, t, d)) => {
+                t != s.temp_c || d != s.diag || s.counter < c || (s.counter - c) as f64 >= self.sample_rate_hz
+            }
+        };
+        if !due {
+            return Ok(());
+        }
+        self.last_status = Some((s.counter, s.temp_c, s.diag));
+        let status = ImuStatus {
+            sample: s.counter,
+            temperature_c: s.temp_c,
+            diag: s.diag,
+        };
+        let data = self.to_json("IMU status", &status)?;
+        self.write_message(self.status_channel, s.counter as u32, time_ns, &data)
     }
 
     /// Writes the state of the three axes to `/table/state`.
@@ -436,6 +485,7 @@ pub fn read(path: &Path) -> Result<Recording> {
     let mut topics: BTreeMap<u16, String> = BTreeMap::new();
     // (sequence, stamp ns, message) for /imu, decoded once the sample rate is known.
     let mut imu_raw: Vec<(u32, ros2::Imu)> = Vec::new();
+    let mut statuses: Vec<ImuStatus> = Vec::new();
     let records = mcap::read::ChunkFlattener::new(&bytes).map_err(|e| format(e.to_string()))?;
     for record in records {
         let record = record.map_err(|e| format(format!("corrupt or truncated ({e})")))?;
@@ -455,6 +505,11 @@ pub fn read(path: &Path) -> Result<Recording> {
                         let v = serde_json::from_slice(&data)
                             .map_err(|e| format(format!("/table/state message is not JSON ({e})")))?;
                         out.table_states.push((header.log_time, v));
+                    }
+                    IMU_STATUS_TOPIC => {
+                        let st = serde_json::from_slice(&data)
+                            .map_err(|e| format(format!("/imu/status message is not an ImuStatus ({e})")))?;
+                        statuses.push(st);
                     }
                     EVENTS_TOPIC => {
                         let e = serde_json::from_slice(&data)
@@ -489,7 +544,24 @@ pub fn read(path: &Path) -> Result<Recording> {
         .filter(|r: &f64| r.is_finite() && *r > 0.0)
         .ok_or_else(|| format(format!("ratectl.run sample_rate_hz `{rate}` is not a positive number")))?;
     out.imu = imu_raw.into_iter().map(|(seq, m)| imu_sample(seq, &m, rate)).collect();
+    apply_statuses(&mut out.imu, statuses);
     Ok(out)
+}
+
+/// Gives every sample the temperature and DIAG_STAT of the latest status at or before it.
+fn apply_statuses(imu: &mut [ImuSample], mut statuses: Vec<ImuStatus>) {
+    statuses.sort_by_key(|s| s.sample);
+    let mut next = statuses.iter().peekable();
+    let mut current: Option<&ImuStatus> = None;
+    for s in imu.iter_mut() {
+        while let Some(st) = next.next_if(|st| st.sample <= s.counter) {
+            current = Some(st);
+        }
+        if let Some(st) = current {
+            s.temp_c = st.temperature_c;
+            s.diag = st.diag;
+        }
+    }
 }
 
 fn imu_sample(sequence: u32, m: &ros2::Imu, sample_rate_hz: f64) -> ImuSample {

@@ -2,6 +2,20 @@
 
 pub const TABLE_STATE_SCHEMA_NAME: &str = "ratectl.TableState";
 pub const PROCEDURE_EVENT_SCHEMA_NAME: &str = "ratectl.ProcedureEvent";
+pub const IMU_STATUS_SCHEMA_NAME: &str = "ratectl.ImuStatus";
+
+pub const IMU_STATUS_SCHEMA: &str = r#"{
+  "$schema": "https://json-schema.org/draft/2020-12/schema",
+  "title": "ratectl.ImuStatus",
+  "description": "IMU temperature and DIAG_STAT from this sample on, until the next status message",
+  "type": "object",
+  "properties": {
+    "sample": { "type": "integer", "minimum": 0, "description": "unwrapped IMU sample counter" },
+    "temperature_c": { "type": "number" },
+    "diag": { "type": "integer", "minimum": 0, "maximum": 65535 }
+  },
+  "required": ["sample", "temperature_c", "diag"]
+}"#;
 
 pub const TABLE_STATE_SCHEMA: &str = r#"{
   "$schema": "https://json-schema.org/draft/2020-12/schema",

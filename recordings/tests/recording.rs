@@ -19,8 +19,9 @@ fn sample(i: u64) -> ImuSample {
         counter: FIRST + i,
         gyro_dps: [0.1 * x, -250.0 + x, 800.0 * (x / N as f64)],
         accel_g: [0.001 * x, -1.0, 1.0 - 0.002 * x],
-        temp_c: 0.0,
-        diag: 0,
+        // Steps of the 0.1 °C word every 50 samples, and one DIAG_STAT flag: all must come back.
+        temp_c: 25.0 + 0.1 * (i / 50) as f64,
+        diag: if (150..153).contains(&i) { 0x0004 } else { 0 },
     }
 }
 
@@ -114,6 +115,7 @@ fn round_trip() {
         for k in 0..3 {
             assert_close(s.gyro_dps[k], want.gyro_dps[k], 1e-9, "gyro");
             assert_close(s.accel_g[k], want.accel_g[k], 1e-12, "accel");
+            assert_eq!((s.temp_c, s.diag), (want.temp_c, want.diag), "status of sample {i}");
         }
     }
 

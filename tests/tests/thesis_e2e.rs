@@ -89,6 +89,45 @@ fn thesis_over_ptys_recovers_the_truth_within_the_thesis_errors_and_records_it()
     ]));
     assert_close(&ver, &doc["verification"]);
 
+    // The same data as CSV, the format for data recorded by other systems, give the same calibration.
+    let mut dwell_of = std::collections::HashMap::new();
+    let mut start = 0;
+    for (_, e) in &r.events {
+        match e.event.as_str() {
+            "dwell_start" => start = e.sample,
+            "dwell_end" => (start..=e.sample).for_each(|c| {
+                dwell_of.insert(c, e.step);
+            }),
+            _ => {}
+        }
+    }
+    let mut csv = String::from("t_s,step,gx_dps,gy_dps,gz_dps,ax_g,ay_g,az_g\n");
+    for s in &r.imu {
+        let (g, a) = (s.gyro_dps, s.accel_g);
+        let step = dwell_of.get(&s.counter).copied().unwrap_or(0);
+        csv += &format!(
+            "{},{step},{},{},{},{},{},{}\n",
+            s.counter as f64 / 1000.0,
+            g[0],
+            g[1],
+            g[2],
+            a[0],
+            a[1],
+            a[2]
+        );
+    }
+    let csv_path = dir.path().join("thesis.csv");
+    std::fs::write(&csv_path, csv).unwrap();
+    let from_csv = json_stdout(&ratectl(&[
+        "fit",
+        "--procedure",
+        "thesis",
+        "--csv",
+        csv_path.to_str().unwrap(),
+        "--json",
+    ]));
+    assert_close(&from_csv["calibration"], &doc["calibration"]);
+
     // The official Python readers decode every /imu message as sensor_msgs/msg/Imu.
     let script = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/read_mcap.py");
     let py = Command::new("python3").arg(script).arg(&rec).output().expect("python3");
