@@ -1,7 +1,8 @@
 //! `ratectl`: the rate-table hardware-in-the-loop IMU calibration controller.
 //!
 //! Subcommands: `run` (sequence a procedure on a table and fit the IMU on the spot), `fit` (offline, from a
-//! recording or a CSV), `verify` (apply a calibration to a recording), `procedure show` (print a plan).
+//! recording or a CSV), `verify` (apply a calibration to a recording), `procedure show` (print a plan),
+//! `tui` (the terminal UI for manual control).
 
 mod config;
 mod dataset;
@@ -11,6 +12,7 @@ mod run;
 mod safety;
 mod sequencer;
 mod settle;
+mod tui;
 
 use anyhow::{bail, Context as _, Result};
 use clap::{Parser, Subcommand};
@@ -59,6 +61,8 @@ enum Command {
         #[arg(long)]
         json: bool,
     },
+    /// The terminal UI: live table and IMU state, manual control with an E-stop.
+    Tui(tui::TuiArgs),
     /// Procedure definitions.
     Procedure {
         #[command(subcommand)]
@@ -79,12 +83,15 @@ enum ProcedureCommand {
 
 fn main() -> ExitCode {
     let cli = Cli::parse();
-    tracing_subscriber::fmt()
-        .with_writer(std::io::stderr)
-        .with_env_filter(tracing_subscriber::EnvFilter::try_from_env("RATECTL_LOG").unwrap_or_else(|_| "info".into()))
-        .with_target(false)
-        .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
-        .init();
+    if let Command::Tui(args) = &cli.command {
+        // The TUI owns the screen: logs go to a file and the log panel.
+        if let Err(e) = tui::log::init(&args.log) {
+            eprintln!("error: {e:#}");
+            return ExitCode::FAILURE;
+        }
+    } else {
+        init_stderr_logging();
+    }
     match dispatch(cli) {
         Ok(code) => code,
         Err(e) => {
@@ -94,12 +101,25 @@ fn main() -> ExitCode {
     }
 }
 
+fn init_stderr_logging() {
+    tracing_subscriber::fmt()
+        .with_writer(std::io::stderr)
+        .with_env_filter(tracing_subscriber::EnvFilter::try_from_env("RATECTL_LOG").unwrap_or_else(|_| "info".into()))
+        .with_target(false)
+        .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
+        .init();
+}
+
 fn dispatch(cli: Cli) -> Result<ExitCode> {
     let cfg = config::Config::load(cli.config.as_deref())?;
     match cli.command {
         Command::Run(args) => {
             let rt = tokio::runtime::Runtime::new()?;
             rt.block_on(run::run(args, cfg))
+        }
+        Command::Tui(args) => {
+            let rt = tokio::runtime::Runtime::new()?;
+            rt.block_on(tui::run(args, cfg))
         }
         Command::Fit {
             recording,

@@ -1,0 +1,945 @@
+//! The terminal UI's state, [`App`], and its transitions.
+//!
+//! Everything the screen shows lives here, and it changes only through [`App::on_key`] (a key press) and the
+//! `on_*` data events (table state, IMU batches, log lines). Key handling never talks to the table: it
+//! returns [`Effect`]s that the event loop hands to the table task, so the state machine is tested without a
+//! terminal or a table. Every demand typed into a form is checked against the configured limits here,
+//! before any effect is produced; the table task checks it again through [`crate::safety::Supervised`].
+
+use crate::config::Limits;
+use ratatui::crossterm::event::{KeyCode, KeyEvent, KeyEventKind, KeyModifiers};
+use ratectl_drivers::bridge::{BridgeStats, ImuSample};
+use ratectl_drivers::table::{AxisState, Interlock, Mode};
+use std::collections::VecDeque;
+
+/// An axis rate below this (deg/s) counts as at rest.
+pub const REST_DPS: f64 = 1e-6;
+/// Largest position demand the form accepts, degrees (the table wraps positions; beyond a turn is a typo).
+pub const MAX_POSITION_DEG: f64 = 360.0;
+/// Jog steps: a small and a large one, in degrees (position mode) or deg/s (rate mode).
+pub const JOG_SMALL: f64 = 1.0;
+pub const JOG_LARGE: f64 = 10.0;
+/// Log lines kept for the log panel.
+pub const LOG_LINES: usize = 500;
+/// IMU chart window bounds, seconds.
+pub const WINDOW_MIN_S: f64 = 1.0;
+pub const WINDOW_MAX_S: f64 = 60.0;
+
+/// IMU channel names, in [`ImuPoint::values`] order.
+pub const CHANNELS: [&str; 6] = ["gx", "gy", "gz", "ax", "ay", "az"];
+
+/// A command for the table task. Built only from values already checked against the limits.
+#[derive(Debug, Clone, PartialEq)]
+pub enum TableCmd {
+    /// Close (`true`) or open the interlock of one axis: servo on or off.
+    Servo {
+        axis: u8,
+        on: bool,
+    },
+    SetMode {
+        axis: u8,
+        mode: Mode,
+    },
+    Position {
+        axis: u8,
+        position_deg: f64,
+    },
+    Rate {
+        axis: u8,
+        rate_dps: f64,
+    },
+    ResetFaults,
+}
+
+impl std::fmt::Display for TableCmd {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            TableCmd::Servo { axis, on } => write!(f, "servo {} axis {axis}", if *on { "on" } else { "off" }),
+            TableCmd::SetMode { axis, mode } => write!(f, "mode {mode} on axis {axis}"),
+            TableCmd::Position { axis, position_deg } => write!(f, "position {position_deg}° on axis {axis}"),
+            TableCmd::Rate { axis, rate_dps } => write!(f, "rate {rate_dps} deg/s on axis {axis}"),
+            TableCmd::ResetFaults => f.write_str("reset faults"),
+        }
+    }
+}
+
+/// What a key press asks the event loop to do.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Effect {
+    /// Send these commands to the table task, in order.
+    Send(Vec<TableCmd>),
+    /// The priority stop path: every axis to rest, interlocks open. Cancels whatever is pending.
+    EStop,
+}
+
+/// What the table task reports back.
+#[derive(Debug, Clone, PartialEq)]
+pub enum TableEvent {
+    State([AxisState; 3]),
+    /// A command was carried out.
+    Done(String),
+    /// A command failed, or was refused by the safety layer, with the reason.
+    Failed {
+        what: String,
+        error: String,
+    },
+    /// A queued or running command was cancelled by the E-stop.
+    Cancelled(String),
+    /// The table link fails (state could not be read).
+    LinkError(String),
+    /// An entry popped from the table's error queue.
+    TableError {
+        code: u16,
+        text: String,
+    },
+    /// The E-stop reached the driver `latency_ms` after the key press (interlocks opened).
+    EStopSent {
+        latency_ms: f64,
+    },
+    EStopFailed(String),
+}
+
+/// The panels Tab moves between.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Panel {
+    Axes,
+    Imu,
+    Log,
+}
+
+impl Panel {
+    fn next(self) -> Panel {
+        match self {
+            Panel::Axes => Panel::Imu,
+            Panel::Imu => Panel::Log,
+            Panel::Log => Panel::Axes,
+        }
+    }
+    fn prev(self) -> Panel {
+        self.next().next()
+    }
+}
+
+/// Which demand a form asks for.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum FormKind {
+    Position,
+    Rate,
+}
+
+/// The small input form for a position or rate demand.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Form {
+    pub kind: FormKind,
+    pub axis: u8,
+    pub input: String,
+    /// Why the last value entered was refused.
+    pub error: Option<String>,
+}
+
+/// A question on top of everything else.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Overlay {
+    None,
+    Help,
+    Form(Form),
+    /// "Start this motion?": the commands are sent only on `y`.
+    Confirm {
+        question: String,
+        cmds: Vec<TableCmd>,
+    },
+    /// "The table moves: stop it and quit?"
+    ConfirmQuit,
+}
+
+/// E-stop progress.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum EStop {
+    Idle,
+    /// Asked for; not yet acknowledged by the driver.
+    Requested,
+    /// Interlocks opened; the axes decelerate.
+    Braking {
+        latency_ms: f64,
+    },
+    /// Every axis reports rest after an E-stop.
+    AtRest {
+        latency_ms: f64,
+    },
+    Failed,
+}
+
+/// One chart point: the mean of one IMU batch.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ImuPoint {
+    pub t_s: f64,
+    /// gx, gy, gz (deg/s), ax, ay, az (g).
+    pub values: [f64; 6],
+}
+
+/// The IMU panel's state.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ImuView {
+    pub history: VecDeque<ImuPoint>,
+    pub window_s: f64,
+    pub shown: [bool; 6],
+    pub last: Option<ImuSample>,
+    pub stats: BridgeStats,
+    /// Measured from the frame counter over about one second of wall time.
+    pub sample_rate_hz: Option<f64>,
+    rate_mark: Option<(f64, u64)>,
+    /// Set when the IMU stream ended, with the reason.
+    pub failed: Option<String>,
+}
+
+impl Default for ImuView {
+    fn default() -> Self {
+        ImuView {
+            history: VecDeque::new(),
+            window_s: 10.0,
+            shown: [true, true, true, false, false, false],
+            last: None,
+            stats: BridgeStats::default(),
+            sample_rate_hz: None,
+            rate_mark: None,
+            failed: None,
+        }
+    }
+}
+
+/// The whole UI state.
+#[derive(Debug, Clone)]
+pub struct App {
+    pub limits: Limits,
+    /// Where the table is connected, for the title.
+    pub table_name: String,
+    /// The last state read; `None` until the first read.
+    pub axes: Option<[AxisState; 3]>,
+    /// The table link's last error; cleared by the next good read.
+    pub link_error: Option<String>,
+    /// Entries popped from the table's error queue, newest last.
+    pub faults: VecDeque<String>,
+    /// The axis manual control acts on, 1..=3.
+    pub axis: u8,
+    pub focus: Panel,
+    pub overlay: Overlay,
+    pub estop: EStop,
+    pub imu: ImuView,
+    pub log: VecDeque<String>,
+    /// The last outcome or refusal, shown above the footer.
+    pub status: Option<String>,
+    /// Commands sent and not yet answered.
+    pub pending: usize,
+    pub quit: bool,
+}
+
+fn is_at_rest(st: &[AxisState; 3]) -> bool {
+    st.iter().all(|a| a.rate_dps.abs() < REST_DPS)
+}
+
+/// Parses a form value: a finite number, with the reason when it is not one.
+pub fn parse_value(input: &str) -> Result<f64, String> {
+    let t = input.trim();
+    if t.is_empty() {
+        return Err("no value entered".into());
+    }
+    match t.parse::<f64>() {
+        Ok(v) if v.is_finite() => Ok(v),
+        Ok(v) => Err(format!("{v} is not a finite number")),
+        Err(_) => Err(format!("`{t}` is not a number")),
+    }
+}
+
+impl App {
+    pub fn new(limits: Limits, table_name: impl Into<String>) -> App {
+        App {
+            limits,
+            table_name: table_name.into(),
+            axes: None,
+            link_error: None,
+            faults: VecDeque::new(),
+            axis: 1,
+            focus: Panel::Axes,
+            overlay: Overlay::None,
+            estop: EStop::Idle,
+            imu: ImuView::default(),
+            log: VecDeque::new(),
+            status: None,
+            pending: 0,
+            quit: false,
+        }
+    }
+
+    /// True while any axis moves (or nothing is known yet about a table that was seen moving).
+    pub fn moving(&self) -> bool {
+        self.axes.as_ref().is_some_and(|st| !is_at_rest(st))
+    }
+
+    fn axis_state(&self, axis: u8) -> Option<&AxisState> {
+        self.axes
+            .as_ref()
+            .and_then(|s| s.get(usize::from(axis).wrapping_sub(1)))
+    }
+
+    /// Checks a demand against the limits and the axis state; the error says why it is refused.
+    pub fn check_demand(&self, kind: FormKind, axis: u8, value: f64) -> Result<Vec<TableCmd>, String> {
+        let i = usize::from(axis).wrapping_sub(1);
+        if i >= 3 {
+            return Err(format!("axis {axis} does not exist (1..=3)"));
+        }
+        if !value.is_finite() {
+            return Err(format!("{value} is not a finite number"));
+        }
+        let st = self
+            .axis_state(axis)
+            .ok_or_else(|| "the table state is not known yet".to_string())?;
+        if st.interlock != Interlock::Close {
+            return Err(format!(
+                "axis {axis} is not servoed (interlock {}): press s first",
+                st.interlock
+            ));
+        }
+        let mut cmds = Vec::new();
+        match kind {
+            FormKind::Rate => {
+                let max = self.limits.rate_dps[i];
+                if value.abs() > max {
+                    return Err(format!(
+                        "rate {value} deg/s on axis {axis} exceeds the configured limit ±{max} deg/s"
+                    ));
+                }
+                if st.mode != Mode::Rate {
+                    cmds.push(TableCmd::SetMode { axis, mode: Mode::Rate });
+                }
+                cmds.push(TableCmd::Rate { axis, rate_dps: value });
+            }
+            FormKind::Position => {
+                if value.abs() > MAX_POSITION_DEG {
+                    return Err(format!(
+                        "position {value}° on axis {axis} is beyond ±{MAX_POSITION_DEG}°"
+                    ));
+                }
+                if st.mode != Mode::Position {
+                    cmds.push(TableCmd::SetMode {
+                        axis,
+                        mode: Mode::Position,
+                    });
+                }
+                cmds.push(TableCmd::Position {
+                    axis,
+                    position_deg: value,
+                });
+            }
+        }
+        Ok(cmds)
+    }
+
+    /// Handles one key press. Returns what the event loop must do.
+    pub fn on_key(&mut self, key: KeyEvent) -> Vec<Effect> {
+        if key.kind == KeyEventKind::Release {
+            return Vec::new();
+        }
+        // The E-stop works from every screen, form and question.
+        if key.code == KeyCode::Char(' ') {
+            return self.request_estop();
+        }
+        if key.code == KeyCode::Char('c') && key.modifiers.contains(KeyModifiers::CONTROL) {
+            return self.request_quit();
+        }
+        match std::mem::replace(&mut self.overlay, Overlay::None) {
+            Overlay::Help => {
+                // Any key closes the help; only `?`, Esc and q are swallowed.
+                if !matches!(key.code, KeyCode::Char('?') | KeyCode::Esc | KeyCode::Char('q')) {
+                    return self.on_main_key(key);
+                }
+                Vec::new()
+            }
+            Overlay::Form(form) => self.on_form_key(form, key),
+            Overlay::Confirm { question, cmds } => match key.code {
+                KeyCode::Char('y') | KeyCode::Char('Y') => {
+                    self.status = Some(format!("sent: {question}"));
+                    self.send(cmds)
+                }
+                KeyCode::Char('n') | KeyCode::Char('N') | KeyCode::Esc => {
+                    self.status = Some("cancelled: nothing sent".into());
+                    Vec::new()
+                }
+                _ => {
+                    self.overlay = Overlay::Confirm { question, cmds };
+                    Vec::new()
+                }
+            },
+            Overlay::ConfirmQuit => match key.code {
+                KeyCode::Char('y') | KeyCode::Char('Y') => {
+                    self.quit = true;
+                    self.request_estop()
+                }
+                _ => {
+                    self.status = Some("quit cancelled".into());
+                    Vec::new()
+                }
+            },
+            Overlay::None => self.on_main_key(key),
+        }
+    }
+
+    fn send(&mut self, cmds: Vec<TableCmd>) -> Vec<Effect> {
+        if cmds.is_empty() {
+            return Vec::new();
+        }
+        self.pending += cmds.len();
+        vec![Effect::Send(cmds)]
+    }
+
+    fn request_estop(&mut self) -> Vec<Effect> {
+        self.overlay = Overlay::None;
+        self.estop = EStop::Requested;
+        self.status = Some("E-STOP: bringing every axis to rest, interlocks opening".into());
+        vec![Effect::EStop]
+    }
+
+    fn request_quit(&mut self) -> Vec<Effect> {
+        if self.moving() {
+            self.overlay = Overlay::ConfirmQuit;
+        } else {
+            self.quit = true;
+        }
+        Vec::new()
+    }
+
+    fn confirm(&mut self, question: String, cmds: Vec<TableCmd>) -> Vec<Effect> {
+        self.overlay = Overlay::Confirm { question, cmds };
+        Vec::new()
+    }
+
+    fn on_main_key(&mut self, key: KeyEvent) -> Vec<Effect> {
+        match key.code {
+            KeyCode::Char('?') => self.overlay = Overlay::Help,
+            KeyCode::Char('q') => return self.request_quit(),
+            KeyCode::Tab => self.focus = self.focus.next(),
+            KeyCode::BackTab => self.focus = self.focus.prev(),
+            KeyCode::Char(c @ '1'..='6') if self.focus == Panel::Imu => {
+                let i = usize::from(c as u8 - b'1');
+                self.imu.shown[i] = !self.imu.shown[i];
+            }
+            KeyCode::Char('+') | KeyCode::Char('=') if self.focus == Panel::Imu => {
+                self.imu.window_s = (self.imu.window_s * 2.0).min(WINDOW_MAX_S);
+            }
+            KeyCode::Char('-') if self.focus == Panel::Imu => {
+                self.imu.window_s = (self.imu.window_s / 2.0).max(WINDOW_MIN_S);
+            }
+            KeyCode::Char(c @ '1'..='3') => self.axis = c as u8 - b'0',
+            KeyCode::Up if self.focus == Panel::Axes => self.axis = if self.axis <= 1 { 3 } else { self.axis - 1 },
+            KeyCode::Down if self.focus == Panel::Axes => self.axis = self.axis % 3 + 1,
+            KeyCode::Char('s') => return self.toggle_servo(),
+            KeyCode::Char('m') => return self.cycle_mode(),
+            KeyCode::Char('p') => self.open_form(FormKind::Position),
+            KeyCode::Char('r') => self.open_form(FormKind::Rate),
+            KeyCode::Char('[') => return self.jog(-JOG_SMALL),
+            KeyCode::Char(']') => return self.jog(JOG_SMALL),
+            KeyCode::Char('{') => return self.jog(-JOG_LARGE),
+            KeyCode::Char('}') => return self.jog(JOG_LARGE),
+            KeyCode::Char('c') => return self.send(vec![TableCmd::ResetFaults]),
+            _ => {}
+        }
+        Vec::new()
+    }
+
+    fn toggle_servo(&mut self) -> Vec<Effect> {
+        let axis = self.axis;
+        let Some(st) = self.axis_state(axis) else {
+            self.status = Some("refused: the table state is not known yet".into());
+            return Vec::new();
+        };
+        let on = st.interlock != Interlock::Close;
+        if on {
+            // Servoing on holds the axis where it is: no motion starts, and the E-stop state is left.
+            self.estop = EStop::Idle;
+        }
+        self.send(vec![TableCmd::Servo { axis, on }])
+    }
+
+    fn cycle_mode(&mut self) -> Vec<Effect> {
+        let axis = self.axis;
+        let Some(st) = self.axis_state(axis) else {
+            self.status = Some("refused: the table state is not known yet".into());
+            return Vec::new();
+        };
+        if st.interlock != Interlock::Close {
+            self.status = Some(format!("refused: axis {axis} is not servoed: press s first"));
+            return Vec::new();
+        }
+        // Entering Position brakes and holds; entering Rate starts at 0 deg/s; Off brakes: none starts motion.
+        let mode = match st.mode {
+            Mode::Off => Mode::Position,
+            Mode::Position => Mode::Rate,
+            Mode::Rate => Mode::Off,
+        };
+        self.send(vec![TableCmd::SetMode { axis, mode }])
+    }
+
+    fn open_form(&mut self, kind: FormKind) {
+        self.overlay = Overlay::Form(Form {
+            kind,
+            axis: self.axis,
+            input: String::new(),
+            error: None,
+        });
+    }
+
+    fn jog(&mut self, step: f64) -> Vec<Effect> {
+        let axis = self.axis;
+        let Some(st) = self.axis_state(axis).copied() else {
+            self.status = Some("refused: the table state is not known yet".into());
+            return Vec::new();
+        };
+        let (kind, value) = match st.mode {
+            Mode::Rate => (FormKind::Rate, st.rate_dps + step),
+            Mode::Position => (FormKind::Position, st.position_deg + step),
+            Mode::Off => {
+                self.status = Some(format!("refused: jog needs axis {axis} in Position or Rate mode (m)"));
+                return Vec::new();
+            }
+        };
+        let value = (value * 1e6).round() / 1e6;
+        match self.check_demand(kind, axis, value) {
+            Ok(cmds) if st.rate_dps.abs() < REST_DPS => self.confirm(
+                format!("jog axis {axis} to {}: start motion?", describe(kind, value)),
+                cmds,
+            ),
+            Ok(cmds) => {
+                self.status = Some(format!("jog axis {axis} to {}", describe(kind, value)));
+                self.send(cmds)
+            }
+            Err(e) => {
+                self.status = Some(format!("refused: {e}"));
+                Vec::new()
+            }
+        }
+    }
+
+    fn on_form_key(&mut self, mut form: Form, key: KeyEvent) -> Vec<Effect> {
+        match key.code {
+            KeyCode::Esc => {
+                self.status = Some("form cancelled: nothing sent".into());
+                return Vec::new();
+            }
+            KeyCode::Enter => {
+                let checked =
+                    parse_value(&form.input).and_then(|v| self.check_demand(form.kind, form.axis, v).map(|c| (v, c)));
+                match checked {
+                    Ok((v, cmds)) => {
+                        let q = format!(
+                            "command axis {} to {}: start motion?",
+                            form.axis,
+                            describe(form.kind, v)
+                        );
+                        return self.confirm(q, cmds);
+                    }
+                    Err(e) => form.error = Some(e),
+                }
+            }
+            KeyCode::Backspace => {
+                form.input.pop();
+                form.error = None;
+            }
+            KeyCode::Char(c) if (c.is_ascii_digit() || "+-.eE".contains(c)) && form.input.len() < 24 => {
+                form.input.push(c);
+                form.error = None;
+            }
+            _ => {}
+        }
+        self.overlay = Overlay::Form(form);
+        Vec::new()
+    }
+
+    /// A report from the table task.
+    pub fn on_table(&mut self, ev: TableEvent) {
+        match ev {
+            TableEvent::State(st) => {
+                self.link_error = None;
+                if let EStop::Braking { latency_ms } = self.estop {
+                    if is_at_rest(&st) && st.iter().all(|a| a.interlock != Interlock::Close) {
+                        self.estop = EStop::AtRest { latency_ms };
+                        self.status = Some("E-STOP: every axis at rest, interlocks open".into());
+                    }
+                }
+                self.axes = Some(st);
+            }
+            TableEvent::Done(what) => {
+                self.pending = self.pending.saturating_sub(1);
+                tracing::info!("done: {what}");
+            }
+            TableEvent::Failed { what, error } => {
+                self.pending = self.pending.saturating_sub(1);
+                self.status = Some(format!("{what} failed: {error}"));
+                tracing::warn!("{what} failed: {error}");
+            }
+            TableEvent::Cancelled(what) => {
+                self.pending = self.pending.saturating_sub(1);
+                tracing::warn!("cancelled by the E-stop: {what}");
+            }
+            TableEvent::LinkError(e) => self.link_error = Some(e),
+            TableEvent::TableError { code, text } => {
+                let line = format!("table error {code}: {text}");
+                tracing::warn!("{line}");
+                self.faults.push_back(line);
+                while self.faults.len() > 5 {
+                    self.faults.pop_front();
+                }
+            }
+            TableEvent::EStopSent { latency_ms } => {
+                self.estop = EStop::Braking { latency_ms };
+                tracing::warn!("E-stop reached the table driver {latency_ms:.1} ms after the key press");
+            }
+            TableEvent::EStopFailed(e) => {
+                self.estop = EStop::Failed;
+                self.status = Some(format!("E-STOP FAILED: {e}; the table's watchdog must stop it"));
+            }
+        }
+    }
+
+    /// A batch of IMU samples arrived at `now_s` (seconds since the UI started).
+    pub fn on_imu(&mut self, batch: &[ImuSample], stats: BridgeStats, now_s: f64) {
+        self.imu.stats = stats;
+        let Some(last) = batch.last() else { return };
+        let mut mean = [0.0; 6];
+        for s in batch {
+            for k in 0..3 {
+                mean[k] += s.gyro_dps[k];
+                mean[k + 3] += s.accel_g[k];
+            }
+        }
+        let n = batch.len() as f64;
+        mean.iter_mut().for_each(|v| *v /= n);
+        self.imu.history.push_back(ImuPoint {
+            t_s: now_s,
+            values: mean,
+        });
+        while self.imu.history.front().is_some_and(|p| p.t_s < now_s - WINDOW_MAX_S) {
+            self.imu.history.pop_front();
+        }
+        match self.imu.rate_mark {
+            None => self.imu.rate_mark = Some((now_s, last.counter)),
+            Some((t0, c0)) if now_s - t0 >= 1.0 => {
+                self.imu.sample_rate_hz = Some(last.counter.saturating_sub(c0) as f64 / (now_s - t0));
+                self.imu.rate_mark = Some((now_s, last.counter));
+            }
+            Some(_) => {}
+        }
+        self.imu.last = Some(*last);
+    }
+
+    pub fn on_imu_failed(&mut self, why: String) {
+        tracing::error!("IMU stream: {why}");
+        self.imu.failed = Some(why);
+    }
+
+    pub fn on_log(&mut self, line: String) {
+        self.log.push_back(line);
+        while self.log.len() > LOG_LINES {
+            self.log.pop_front();
+        }
+    }
+
+    /// The keys that apply now, for the footer.
+    pub fn context_keys(&self) -> Vec<(&'static str, &'static str)> {
+        match &self.overlay {
+            Overlay::Help => vec![("?/Esc", "close help")],
+            Overlay::Form(_) => vec![("0-9 . -", "type value"), ("Enter", "check"), ("Esc", "cancel")],
+            Overlay::Confirm { .. } | Overlay::ConfirmQuit => vec![("y", "yes"), ("n/Esc", "no")],
+            Overlay::None => match self.focus {
+                Panel::Axes => vec![
+                    ("1-3/↑↓", "axis"),
+                    ("s", "servo"),
+                    ("m", "mode"),
+                    ("p", "position"),
+                    ("r", "rate"),
+                    ("[ ] { }", "jog"),
+                    ("c", "clear faults"),
+                    ("Tab", "panel"),
+                    ("?", "help"),
+                    ("q", "quit"),
+                ],
+                Panel::Imu => vec![
+                    ("1-6", "channels"),
+                    ("+/-", "window"),
+                    ("Tab", "panel"),
+                    ("?", "help"),
+                    ("q", "quit"),
+                ],
+                Panel::Log => vec![("Tab", "panel"), ("?", "help"), ("q", "quit")],
+            },
+        }
+    }
+}
+
+/// Every key, for the help overlay.
+pub const HELP: &[(&str, &str)] = &[
+    (
+        "Space",
+        "E-STOP: every axis to rest, interlocks open (always, from anywhere)",
+    ),
+    ("?", "this help"),
+    (
+        "q / Ctrl-C",
+        "quit (asks first while anything moves; stops the table on the way out)",
+    ),
+    ("Tab / Shift-Tab", "next / previous panel"),
+    ("1 2 3, ↑ ↓", "select the axis (axes panel)"),
+    ("s", "servo on/off the selected axis (closes/opens its interlock)"),
+    ("m", "cycle the mode: Off → Position → Rate → Off"),
+    ("p", "position demand form (degrees), checked, then confirmed"),
+    (
+        "r",
+        "rate demand form (deg/s), checked against the limits, then confirmed",
+    ),
+    (
+        "[ ]",
+        "jog the selected axis by ∓1° or ∓1 deg/s (confirmed when it starts from rest)",
+    ),
+    ("{ }", "jog by ∓10"),
+    ("c", "clear latched table faults"),
+    ("1-6", "IMU panel: show/hide gx gy gz ax ay az"),
+    ("+ -", "IMU panel: longer / shorter chart window"),
+    ("Enter / Esc", "form: check and confirm / cancel"),
+    ("y / n", "answer a question"),
+];
+
+fn describe(kind: FormKind, v: f64) -> String {
+    match kind {
+        FormKind::Position => format!("{v}°"),
+        FormKind::Rate => format!("{v} deg/s"),
+    }
+}
+
+#[cfg(test)]
+pub(crate) mod tests {
+    use super::*;
+
+    pub fn key(c: KeyCode) -> KeyEvent {
+        KeyEvent::new(c, KeyModifiers::NONE)
+    }
+
+    pub fn ch(c: char) -> KeyEvent {
+        key(KeyCode::Char(c))
+    }
+
+    pub fn axis(mode: Mode, interlock: Interlock, position_deg: f64, rate_dps: f64) -> AxisState {
+        AxisState {
+            position_deg,
+            rate_dps,
+            accel_dps2: 0.0,
+            mode,
+            interlock,
+        }
+    }
+
+    pub fn idle() -> [AxisState; 3] {
+        [axis(Mode::Off, Interlock::Open, 0.0, 0.0); 3]
+    }
+
+    pub fn app() -> App {
+        let mut a = App::new(Limits::default(), "sim");
+        a.on_table(TableEvent::State(idle()));
+        a
+    }
+
+    fn type_str(a: &mut App, s: &str) -> Vec<Effect> {
+        s.chars().flat_map(|c| a.on_key(ch(c))).collect()
+    }
+
+    #[test]
+    fn rate_beyond_the_limit_is_refused_with_its_reason_and_nothing_is_sent() {
+        let mut a = app();
+        let mut st = idle();
+        st[0] = axis(Mode::Rate, Interlock::Close, 0.0, 0.0);
+        a.on_table(TableEvent::State(st));
+        assert!(a.on_key(ch('r')).is_empty());
+        assert!(type_str(&mut a, "400").is_empty());
+        let fx = a.on_key(key(KeyCode::Enter));
+        assert!(fx.is_empty(), "{fx:?}");
+        let Overlay::Form(f) = &a.overlay else {
+            panic!("{:?}", a.overlay)
+        };
+        let e = f.error.as_deref().unwrap();
+        assert!(e.contains("exceeds the configured limit ±300 deg/s"), "{e}");
+        assert_eq!(a.pending, 0);
+        // Not a number, and not servoed, are refused too.
+        a.on_key(key(KeyCode::Backspace));
+        a.on_key(key(KeyCode::Backspace));
+        a.on_key(key(KeyCode::Backspace));
+        type_str(&mut a, "1-");
+        assert!(a.on_key(key(KeyCode::Enter)).is_empty());
+        let Overlay::Form(f) = &a.overlay else { panic!() };
+        assert!(f.error.as_deref().unwrap().contains("`1-` is not a number"), "{f:?}");
+        a.on_key(key(KeyCode::Esc));
+        a.axis = 2;
+        a.on_key(ch('r'));
+        type_str(&mut a, "5");
+        assert!(a.on_key(key(KeyCode::Enter)).is_empty());
+        let Overlay::Form(f) = &a.overlay else { panic!() };
+        assert!(f.error.as_deref().unwrap().contains("axis 2 is not servoed"), "{f:?}");
+    }
+
+    #[test]
+    fn a_rate_demand_is_confirmed_before_it_is_sent() {
+        let mut a = app();
+        let mut st = idle();
+        st[0] = axis(Mode::Off, Interlock::Close, 0.0, 0.0);
+        a.on_table(TableEvent::State(st));
+        a.on_key(ch('r'));
+        type_str(&mut a, "10");
+        assert!(a.on_key(key(KeyCode::Enter)).is_empty());
+        assert!(matches!(a.overlay, Overlay::Confirm { .. }), "{:?}", a.overlay);
+        // Unrelated keys leave the question open; `n` cancels with nothing sent.
+        assert!(a.on_key(ch('x')).is_empty());
+        assert!(a.on_key(ch('n')).is_empty());
+        assert_eq!(a.overlay, Overlay::None);
+        a.on_key(ch('r'));
+        type_str(&mut a, "10");
+        a.on_key(key(KeyCode::Enter));
+        let fx = a.on_key(ch('y'));
+        assert_eq!(
+            fx,
+            vec![Effect::Send(vec![
+                TableCmd::SetMode {
+                    axis: 1,
+                    mode: Mode::Rate
+                },
+                TableCmd::Rate {
+                    axis: 1,
+                    rate_dps: 10.0
+                }
+            ])]
+        );
+        assert_eq!(a.pending, 2);
+    }
+
+    #[test]
+    fn estop_works_from_every_overlay_and_ends_at_rest() {
+        let mut a = app();
+        for open in [ch('?'), ch('r'), ch('p')] {
+            a.on_key(open);
+            assert_ne!(a.overlay, Overlay::None);
+            assert_eq!(a.on_key(ch(' ')), vec![Effect::EStop]);
+            assert_eq!(a.overlay, Overlay::None);
+        }
+        assert_eq!(a.estop, EStop::Requested);
+        a.on_table(TableEvent::EStopSent { latency_ms: 3.0 });
+        let mut st = idle();
+        st[0] = axis(Mode::Rate, Interlock::Open, 0.0, 4.0);
+        a.on_table(TableEvent::State(st));
+        assert_eq!(a.estop, EStop::Braking { latency_ms: 3.0 });
+        a.on_table(TableEvent::State(idle()));
+        assert_eq!(a.estop, EStop::AtRest { latency_ms: 3.0 });
+    }
+
+    #[test]
+    fn quitting_asks_first_while_anything_moves() {
+        let mut a = app();
+        a.on_key(ch('q'));
+        assert!(a.quit, "nothing moves: quit at once");
+        let mut a = app();
+        let mut st = idle();
+        st[2] = axis(Mode::Rate, Interlock::Close, 0.0, 20.0);
+        a.on_table(TableEvent::State(st));
+        a.on_key(ch('q'));
+        assert!(!a.quit);
+        assert_eq!(a.overlay, Overlay::ConfirmQuit);
+        a.on_key(ch('n'));
+        assert!(!a.quit);
+        a.on_key(ch('q'));
+        assert_eq!(
+            a.on_key(ch('y')),
+            vec![Effect::EStop],
+            "quitting while moving stops the table"
+        );
+        assert!(a.quit);
+    }
+
+    #[test]
+    fn servo_mode_jog_and_panels() {
+        let mut a = app();
+        a.on_key(ch('2'));
+        assert_eq!(
+            a.on_key(ch('s')),
+            vec![Effect::Send(vec![TableCmd::Servo { axis: 2, on: true }])]
+        );
+        // Mode and jog are refused on an axis that is not servoed.
+        assert!(a.on_key(ch('m')).is_empty());
+        assert!(a.status.as_deref().unwrap().contains("not servoed"));
+        let mut st = idle();
+        st[1] = axis(Mode::Position, Interlock::Close, 10.0, 0.0);
+        a.on_table(TableEvent::State(st));
+        assert_eq!(
+            a.on_key(ch('m')),
+            vec![Effect::Send(vec![TableCmd::SetMode {
+                axis: 2,
+                mode: Mode::Rate
+            }])]
+        );
+        // A jog from rest asks first; while moving it is sent at once.
+        assert!(a.on_key(ch(']')).is_empty());
+        let Overlay::Confirm { cmds, .. } = &a.overlay else {
+            panic!("{:?}", a.overlay)
+        };
+        assert_eq!(
+            cmds,
+            &vec![TableCmd::Position {
+                axis: 2,
+                position_deg: 11.0
+            }]
+        );
+        a.on_key(ch('n'));
+        st[1] = axis(Mode::Rate, Interlock::Close, 10.0, 5.0);
+        a.on_table(TableEvent::State(st));
+        assert_eq!(
+            a.on_key(ch('}')),
+            vec![Effect::Send(vec![TableCmd::Rate {
+                axis: 2,
+                rate_dps: 15.0
+            }])]
+        );
+        st[1].rate_dps = 295.0;
+        a.on_table(TableEvent::State(st));
+        assert!(a.on_key(ch('}')).is_empty(), "jog beyond the limit");
+        assert!(a.status.as_deref().unwrap().contains("exceeds the configured limit"));
+        // Tab cycles panels; digits toggle IMU channels only in the IMU panel.
+        a.on_key(key(KeyCode::Tab));
+        assert_eq!(a.focus, Panel::Imu);
+        a.on_key(ch('4'));
+        assert!(a.imu.shown[3]);
+        assert_eq!(a.axis, 2);
+        a.on_key(ch('-'));
+        assert_eq!(a.imu.window_s, 5.0);
+        a.on_key(key(KeyCode::Tab));
+        a.on_key(key(KeyCode::Tab));
+        assert_eq!(a.focus, Panel::Axes);
+        a.on_key(key(KeyCode::BackTab));
+        assert_eq!(a.focus, Panel::Log);
+    }
+
+    #[test]
+    fn imu_batches_fill_the_chart_and_measure_the_rate() {
+        let mut a = app();
+        let sample = |counter| ImuSample {
+            counter,
+            gyro_dps: [1.0, 2.0, 3.0],
+            accel_g: [0.0, 0.0, 1.0],
+            temp_c: 20.0,
+            diag: 0,
+        };
+        for i in 0..=200u64 {
+            let batch: Vec<_> = (0..10).map(|k| sample(i * 10 + k)).collect();
+            a.on_imu(&batch, BridgeStats::default(), i as f64 * 0.01);
+        }
+        let rate = a.imu.sample_rate_hz.unwrap();
+        assert!((rate - 1000.0).abs() < 20.0, "{rate}");
+        assert_eq!(a.imu.history.len(), 201);
+        assert_eq!(a.imu.history.back().unwrap().values, [1.0, 2.0, 3.0, 0.0, 0.0, 1.0]);
+        // Points older than the longest window are dropped.
+        a.on_imu(&[sample(5000)], BridgeStats::default(), 100.0);
+        assert_eq!(a.imu.history.len(), 1);
+    }
+}
