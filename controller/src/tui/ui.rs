@@ -48,7 +48,8 @@ impl Widget for &App {
         ])
         .areas(area);
         render_title(self, title, buf);
-        let [axes, imu] = Layout::horizontal([Constraint::Percentage(45), Constraint::Percentage(55)]).areas(main);
+        let axes_w = (main.width * 45 / 100).max(main.width.min(56));
+        let [axes, imu] = Layout::horizontal([Constraint::Length(axes_w), Constraint::Fill(1)]).areas(main);
         render_axes(self, axes, buf);
         render_imu(self, imu, buf);
         render_log(self, log, buf);
@@ -113,11 +114,13 @@ fn render_axes(app: &App, area: Rect, buf: &mut Buffer) {
         Paragraph::new(lines).wrap(Wrap { trim: false }).render(inner, buf);
         return;
     };
-    let header_rows = lines.len() as u16;
+    let width = usize::from(inner.width.max(1));
+    let header_rows: usize = lines.iter().map(|l| l.width().max(1).div_ceil(width)).sum();
+    let header_rows = u16::try_from(header_rows).unwrap_or(u16::MAX);
     Paragraph::new(lines).wrap(Wrap { trim: false }).render(inner, buf);
-    let mut y = inner.y + header_rows;
+    let mut y = inner.y.saturating_add(header_rows);
     for (i, st) in axes.iter().enumerate() {
-        if y + 4 > inner.bottom() {
+        if y.saturating_add(4) > inner.bottom() {
             break;
         }
         let axis = i as u8 + 1;
@@ -147,7 +150,7 @@ fn render_axes(app: &App, area: Rect, buf: &mut Buffer) {
                 Span::styled(st.interlock.to_string(), il_style),
             ]),
             Line::raw(format!(
-                "  pos {:+9.3} °  rate {:+9.3} °/s  acc {:+8.2} °/s²",
+                "  pos {:+9.3}°  rate {:+8.3}°/s  acc {:+7.2}°/s²",
                 st.position_deg, st.rate_dps, st.accel_dps2
             )),
             Line::raw(format!(
@@ -164,6 +167,8 @@ fn render_axes(app: &App, area: Rect, buf: &mut Buffer) {
         LineGauge::default()
             .ratio((turn / 360.0).clamp(0.0, 1.0))
             .label(format!("  {turn:6.1}°/360 "))
+            .filled_symbol("━")
+            .unfilled_symbol("─")
             .filled_style(Style::new().fg(Color::Cyan))
             .render(Rect::new(inner.x, y + 3, inner.width.min(60), 1), buf);
         y += 5;
@@ -228,10 +233,11 @@ fn render_imu(app: &App, area: Rect, buf: &mut Buffer) {
     } else {
         Style::new()
     };
+    lines.push(Line::raw(format!("sample rate {rate} · frames {}", st.frames)));
     lines.push(Line::styled(
         format!(
-            "rate {rate} · frames {} · CRC errors {} · dropped {} frames ({} gaps), {} bytes",
-            st.frames, st.crc_errors, st.samples_missing, st.gaps, st.bytes_dropped
+            "CRC errors {} · dropped frames {} ({} gaps) · bytes skipped {}",
+            st.crc_errors, st.samples_missing, st.gaps, st.bytes_dropped
         ),
         err_style,
     ));
@@ -395,4 +401,182 @@ fn render_overlay(app: &App, area: Rect, buf: &mut Buffer) {
                 .title(format!(" {title} ")),
         )
         .render(r, buf);
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::tui::app::tests::{app, axis, ch, idle};
+    use crate::tui::app::TableEvent;
+    use ratatui::backend::TestBackend;
+    use ratatui::Terminal;
+    use ratectl_drivers::bridge::{BridgeStats, ImuSample};
+
+    /// Renders `app` on a `TestBackend` and returns the screen as text lines.
+    fn screen(app: &App, width: u16, height: u16) -> Vec<String> {
+        let mut t = Terminal::new(TestBackend::new(width, height)).unwrap();
+        t.draw(|f| f.render_widget(app, f.area())).unwrap();
+        let buf = t.backend().buffer();
+        (0..height)
+            .map(|y| {
+                (0..width)
+                    .map(|x| buf[(x, y)].symbol())
+                    .collect::<String>()
+                    .trim_end()
+                    .to_string()
+            })
+            .collect()
+    }
+
+    fn find<'a>(lines: &'a [String], needle: &str) -> &'a str {
+        lines
+            .iter()
+            .find(|l| l.contains(needle))
+            .unwrap_or_else(|| panic!("{needle:?} is not on screen:\n{}", lines.join("\n")))
+    }
+
+    fn squash(s: &str) -> String {
+        s.split_whitespace().collect::<Vec<_>>().join(" ")
+    }
+
+    #[test]
+    fn idle_screen() {
+        let a = app();
+        let s = screen(&a, 120, 40);
+        assert!(s[0].starts_with(" [Space] E-STOP  ratectl tui · table sim"), "{}", s[0]);
+        assert!(!s[0].contains("MOVING"));
+        assert!(squash(find(&s, "1 inner")).contains("▶ 1 inner mode Off interlock Open"));
+        assert!(squash(find(&s, "2 middle")).contains("2 middle mode Off interlock Open"));
+        assert_eq!(
+            s.iter()
+                .filter(|l| squash(l).contains("pos +0.000° rate +0.000°/s acc +0.00°/s²"))
+                .count(),
+            3
+        );
+        assert!(find(&s, "limits:").contains("limits: rate ±300 °/s · move 100 °/s, 100 °/s²"));
+        find(&s, "faults: none");
+        find(&s, "waiting for IMU samples…");
+        let footer = &s[39];
+        assert!(footer.starts_with(" Space  E-STOP"), "{footer}");
+        for k in ["s servo", "r rate", "p position", "Tab panel", "? help", "q quit"] {
+            assert!(footer.contains(k), "{k} missing from the footer: {footer}");
+        }
+    }
+
+    #[test]
+    fn servoed_and_moving_screen() {
+        let mut a = app();
+        let mut st = idle();
+        st[0] = axis(Mode::Rate, Interlock::Close, 90.0, 10.0);
+        a.on_table(TableEvent::State(st));
+        let sample = ImuSample {
+            counter: 5,
+            gyro_dps: [11.25, 1.5, -1.75],
+            accel_g: [0.25, 0.5, 1.0],
+            temp_c: 25.0,
+            diag: 0,
+        };
+        let stats = BridgeStats {
+            frames: 1234,
+            crc_errors: 2,
+            bytes_dropped: 70,
+            gaps: 1,
+            samples_missing: 3,
+        };
+        a.on_imu(&[sample], stats, 0.0);
+        a.on_imu(
+            &[ImuSample {
+                counter: 1005,
+                ..sample
+            }],
+            stats,
+            1.0,
+        );
+        let s = screen(&a, 120, 40);
+        assert!(s[0].contains("MOVING"), "{}", s[0]);
+        assert!(squash(find(&s, "1 inner")).contains("▶ 1 inner mode Rate interlock Close"));
+        assert!(squash(find(&s, "+90.000°")).contains("pos +90.000° rate +10.000°/s acc +0.00°/s²"));
+        let gauge = find(&s, "90.0°/360");
+        let (filled, empty) = (gauge.matches('━').count(), gauge.matches('─').count());
+        assert!(
+            filled > 0 && (filled * 4).abs_diff(filled + empty) <= 4,
+            "a quarter full: {gauge}"
+        );
+        assert!(squash(find(&s, "gyro")).contains("gyro gx +11.2500 gy +1.5000 gz -1.7500 °/s"));
+        assert!(squash(find(&s, "accel ax")).contains("accel ax +0.25000 ay +0.50000 az +1.00000 g"));
+        find(&s, "sample rate 1000 Hz · frames 1234");
+        find(&s, "CRC errors 2 · dropped frames 3 (1 gaps) · bytes skipped 70");
+        find(&s, "chart: last 10 s of gx gy gz");
+    }
+
+    #[test]
+    fn error_state_screen() {
+        let mut a = app();
+        let mut st = idle();
+        st[1].interlock = Interlock::Fault;
+        a.on_table(TableEvent::State(st));
+        a.on_table(TableEvent::LinkError(
+            "timeout: no reply to `:R:V? 1` within 1 s".into(),
+        ));
+        a.on_table(TableEvent::TableError {
+            code: 202,
+            text: "fault latched on axis 2".into(),
+        });
+        a.on_table(TableEvent::Failed {
+            what: "rate 5 deg/s on axis 2".into(),
+            error: "ERR 202".into(),
+        });
+        a.on_imu_failed("disconnected".into());
+        let s = screen(&a, 120, 40);
+        find(&s, "TABLE LINK: timeout: no reply to `:R:V? 1` within 1 s");
+        assert!(squash(find(&s, "2 middle")).contains("interlock Fault"));
+        find(&s, "axis 2 fault latched: c clears");
+        find(&s, "table error 202: fault latched on axis 2");
+        find(&s, "IMU STREAM LOST: disconnected");
+        assert_eq!(s[38], "rate 5 deg/s on axis 2 failed: ERR 202");
+    }
+
+    #[test]
+    fn help_overlay_lists_every_key() {
+        let mut a = app();
+        a.on_key(ch('?'));
+        let s = screen(&a, 120, 40);
+        find(&s, "Keys (? or Esc closes)");
+        for (k, what) in HELP {
+            let line = find(&s, what);
+            assert!(line.contains(k), "{k} {what}: {line}");
+        }
+        assert!(s[39].contains("?/Esc close help"), "{}", s[39]);
+        assert!(s[0].contains("[Space] E-STOP"), "the E-stop key stays on screen");
+    }
+
+    #[test]
+    fn a_refused_demand_shows_its_reason() {
+        let mut a = app();
+        let mut st = idle();
+        st[0] = axis(Mode::Rate, Interlock::Close, 0.0, 0.0);
+        a.on_table(TableEvent::State(st));
+        for c in "r400".chars() {
+            a.on_key(ch(c));
+        }
+        assert!(a
+            .on_key(crate::tui::app::tests::key(ratatui::crossterm::event::KeyCode::Enter))
+            .is_empty());
+        let s = screen(&a, 120, 40);
+        find(&s, "Rate demand, axis 1 (inner), deg/s; limit ±300 deg/s");
+        find(&s, "> 400_");
+        find(
+            &s,
+            "refused: rate 400 deg/s on axis 1 exceeds the configured limit ±300 deg/s",
+        );
+    }
+
+    #[test]
+    fn a_small_terminal_does_not_panic() {
+        let mut a = app();
+        a.on_key(ch('?'));
+        for (w, h) in [(20, 5), (1, 1), (80, 24), (0, 0)] {
+            screen(&a, w, h);
+        }
+    }
 }
