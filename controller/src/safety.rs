@@ -178,7 +178,93 @@ pub async fn bring_to_rest(table: &mut dyn Table, timeout: Duration) -> anyhow::
 #[cfg(test)]
 mod tests {
     use super::*;
+    use ratectl_drivers::table::Interlock;
     use ratectl_procedures::procedure::{thesis, Context};
+    use std::sync::{Arc, Mutex};
+
+    /// A table that only logs what reaches it.
+    struct Logged(Arc<Mutex<Vec<String>>>);
+
+    #[async_trait]
+    impl Table for Logged {
+        async fn identify(&mut self) -> DriverResult<String> {
+            Ok("fake".into())
+        }
+        async fn reset_faults(&mut self) -> DriverResult<()> {
+            Ok(())
+        }
+        async fn set_interlock(&mut self, axis: AxisSel, closed: bool) -> DriverResult<()> {
+            self.0.lock().unwrap().push(format!("interlock {axis} {closed}"));
+            Ok(())
+        }
+        async fn set_mode(&mut self, _: AxisSel, _: Mode) -> DriverResult<()> {
+            Ok(())
+        }
+        async fn demand_position(&mut self, axis: u8, p: f64) -> DriverResult<()> {
+            self.0.lock().unwrap().push(format!("position {axis} {p}"));
+            Ok(())
+        }
+        async fn demand_rate(&mut self, axis: u8, r: f64) -> DriverResult<()> {
+            self.0.lock().unwrap().push(format!("rate {axis} {r}"));
+            Ok(())
+        }
+        async fn set_rate_limit(&mut self, _: LimitMode, axis: AxisSel, v: f64) -> DriverResult<()> {
+            self.0.lock().unwrap().push(format!("rate limit {axis} {v}"));
+            Ok(())
+        }
+        async fn set_accel_limit(&mut self, _: LimitMode, axis: AxisSel, v: f64) -> DriverResult<()> {
+            self.0.lock().unwrap().push(format!("accel limit {axis} {v}"));
+            Ok(())
+        }
+        async fn set_watchdog_ms(&mut self, _: u32) -> DriverResult<()> {
+            Ok(())
+        }
+        async fn read_state(&mut self) -> DriverResult<[AxisState; 3]> {
+            let a = AxisState {
+                position_deg: 0.0,
+                rate_dps: 0.0,
+                accel_dps2: 0.0,
+                mode: Mode::Off,
+                interlock: Interlock::Open,
+            };
+            Ok([a; 3])
+        }
+        async fn pop_error(&mut self) -> DriverResult<Option<(u16, String)>> {
+            Ok(None)
+        }
+    }
+
+    #[tokio::test]
+    async fn demands_beyond_the_limits_never_reach_the_table() {
+        let log = Arc::new(Mutex::new(Vec::new()));
+        let limits = Limits {
+            rate_dps: [300.0, 300.0, 150.0],
+            ..Limits::default()
+        };
+        let mut t = Supervised::new(Box::new(Logged(log.clone())), limits);
+        let e = t.demand_rate(3, 150.5).await.unwrap_err().to_string();
+        assert!(e.contains("150.5") && e.contains("limit 150"), "{e}");
+        assert!(t.demand_rate(3, -151.0).await.is_err());
+        assert!(t.demand_rate(3, f64::NAN).await.is_err());
+        assert!(t.demand_position(1, f64::INFINITY).await.is_err());
+        assert!(
+            t.set_rate_limit(LimitMode::Rate, AxisSel::All, 200.0).await.is_err(),
+            "raising a limit"
+        );
+        assert!(t
+            .set_accel_limit(LimitMode::Position, AxisSel::One(2), 0.0)
+            .await
+            .is_err());
+        assert!(
+            log.lock().unwrap().is_empty(),
+            "refused demands were sent: {:?}",
+            log.lock().unwrap()
+        );
+        t.demand_rate(3, -150.0).await.unwrap();
+        t.demand_rate(1, 299.0).await.unwrap();
+        t.set_rate_limit(LimitMode::Rate, AxisSel::One(3), 120.0).await.unwrap();
+        assert_eq!(*log.lock().unwrap(), ["rate 3 -150", "rate 1 299", "rate limit 3 120"]);
+    }
 
     #[test]
     fn thesis_fits_the_default_limits_and_not_tight_ones() {
