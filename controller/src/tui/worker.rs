@@ -99,7 +99,7 @@ async fn run(
                 }
             }
             _ = tick.tick() => {
-                polls = polls.wrapping_add(1);
+                polls = (polls + 1) % ERROR_POLL_EVERY;
                 match unless_estop(&mut estop, table.read_state()).await {
                     Some(Ok(st)) => send(TableEvent::State(st)),
                     Some(Err(e)) => send(TableEvent::LinkError(e.to_string())),
@@ -108,7 +108,7 @@ async fn run(
                         continue;
                     }
                 }
-                if polls % ERROR_POLL_EVERY == 0 {
+                if polls == 0 {
                     if let Some(Ok(Some((code, text)))) = unless_estop(&mut estop, table.pop_error()).await {
                         send(TableEvent::TableError { code, text });
                     }
