@@ -6,6 +6,7 @@
 
 mod config;
 mod dataset;
+mod links;
 mod recorder;
 mod report;
 mod run;

@@ -4,7 +4,7 @@ use crate::config::Config;
 use crate::recorder::RecorderThread;
 use crate::sequencer::{run_safely, ImuMsg, Sequencer, Stop};
 use crate::{report, safety};
-use anyhow::{bail, Context as _, Result};
+use anyhow::{Context as _, Result};
 use clap::Args;
 use ratectl_procedures::fit::fit;
 use ratectl_procedures::model::Calibration;
@@ -22,24 +22,8 @@ use tokio_util::sync::CancellationToken;
 pub struct RunArgs {
     /// A built-in procedure (thesis, six-position) or a TOML file.
     pub procedure: String,
-    /// Table link: acl+serial:///dev/ttyUSB0?baud=115200 or acl+tcp://HOST:PORT.
-    #[arg(long, value_name = "URI", required_unless_present = "sim")]
-    pub table: Option<String>,
-    /// IMU link: spibridge+serial:///dev/ttyACM0?baud=921600 or spibridge+tcp://HOST:PORT.
-    #[arg(long, value_name = "URI", required_unless_present = "sim")]
-    pub imu: Option<String>,
-    /// Start the simulated table and IMU and connect to them over pseudo-terminals.
-    #[arg(long, conflicts_with_all = ["table", "imu"])]
-    pub sim: bool,
-    /// Simulator noise seed.
-    #[arg(long, requires = "sim", default_value_t = 1)]
-    pub seed: u64,
-    /// Simulator speed: physics and IMU stream run K times faster than real time.
-    #[arg(long, value_name = "K", requires = "sim", default_value_t = 1.0)]
-    pub time_scale: f64,
-    /// Simulated IMU profile (TOML); the thesis IMU (Tables 6 and 7) without it.
-    #[arg(long, value_name = "FILE", requires = "sim")]
-    pub sim_profile: Option<PathBuf>,
+    #[command(flatten)]
+    pub links: crate::links::LinkArgs,
     /// The MCAP recording; default ratectl-<procedure>-<unix time>.mcap in the current directory.
     #[arg(long, value_name = "FILE.mcap")]
     pub record: Option<PathBuf>,
@@ -52,31 +36,14 @@ pub async fn run(args: RunArgs, cfg: Config) -> Result<ExitCode> {
     let ctx = cfg.context();
     let procedure = Procedure::load(&args.procedure, &ctx)?;
     safety::check_procedure(&procedure, &cfg.limits)?;
-    if !(args.time_scale.is_finite() && args.time_scale > 0.0) {
-        bail!("--time-scale must be a positive number, got {}", args.time_scale);
-    }
-
-    let sim = if args.sim {
-        Some(start_sim(&args, &cfg, &procedure)?)
-    } else {
-        None
-    };
-    let (table_uri, imu_uri) = match &sim {
-        Some(h) => (
-            format!(
-                "acl+serial://{}",
-                h.acl_pty().context("the simulator has no ACL pty")?.display()
-            ),
-            format!(
-                "spibridge+serial://{}",
-                h.imu_pty().context("the simulator has no IMU pty")?.display()
-            ),
-        ),
-        None => (
-            args.table.clone().unwrap_or_default(),
-            args.imu.clone().unwrap_or_default(),
-        ),
-    };
+    let crate::links::Links {
+        table_uri,
+        imu_uri,
+        sim,
+    } = args
+        .links
+        .links(&cfg, procedure.sample_rate_hz)
+        .with_context(|| format!("procedure '{}'", procedure.name))?;
     let truth: Option<Calibration> = sim.as_ref().map(|h| h.truth());
 
     let reply_timeout = Duration::from_millis(cfg.table.reply_timeout_ms);
@@ -92,9 +59,9 @@ pub async fn run(args: RunArgs, cfg: Config) -> Result<ExitCode> {
         ("table".to_string(), table_uri.clone()),
         ("imu".to_string(), imu_uri.clone()),
     ]);
-    if args.sim {
-        extra.insert("sim_seed".into(), args.seed.to_string());
-        extra.insert("sim_time_scale".into(), args.time_scale.to_string());
+    if args.links.sim {
+        extra.insert("sim_seed".into(), args.links.seed.to_string());
+        extra.insert("sim_time_scale".into(), args.links.time_scale.to_string());
     }
     let meta = RunMeta {
         procedure: procedure.name.clone(),
@@ -211,36 +178,6 @@ fn default_record_path(name: &str) -> PathBuf {
         .map(|c| if c.is_ascii_alphanumeric() || c == '-' { c } else { '_' })
         .collect();
     PathBuf::from(format!("ratectl-{safe}-{secs}.mcap"))
-}
-
-fn start_sim(args: &RunArgs, cfg: &Config, procedure: &Procedure) -> Result<sim_table::SimHandle> {
-    let profile = match &args.sim_profile {
-        Some(p) => sim_table::ImuProfile::from_file(p)?,
-        None => sim_table::ImuProfile::default(),
-    };
-    if (profile.sample_rate_hz - procedure.sample_rate_hz).abs() > 1e-9 {
-        bail!(
-            "the simulated IMU samples at {} Hz but procedure '{}' expects {} Hz",
-            profile.sample_rate_hz,
-            procedure.name,
-            procedure.sample_rate_hz
-        );
-    }
-    let ctx = cfg.context();
-    let config = sim_table::SimConfig {
-        site: ctx.site,
-        mount: ctx.mount,
-        profile,
-        seed: args.seed,
-        time_scale: args.time_scale,
-        ..Default::default()
-    };
-    let serve = sim_table::ServeOptions {
-        ptys: true,
-        acl_tcp: None,
-        imu_tcp: None,
-    };
-    Ok(sim_table::start(config, serve)?)
 }
 
 /// Ctrl-C and SIGTERM cancel the run; the sequencer then brings the table to rest.

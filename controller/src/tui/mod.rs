@@ -22,7 +22,6 @@ use app::{App, Effect, TableEvent};
 use clap::Args;
 use ratatui::crossterm::event::{self, Event, KeyEventKind};
 use ratectl_drivers::bridge::{BridgeStats, ImuSample};
-use std::net::SocketAddr;
 use std::path::PathBuf;
 use std::process::ExitCode;
 use std::time::{Duration, Instant};
@@ -33,24 +32,8 @@ const FRAME: Duration = Duration::from_millis(50);
 
 #[derive(Args)]
 pub struct TuiArgs {
-    /// Table link: acl+serial:///dev/ttyUSB0?baud=115200 or acl+tcp://HOST:PORT.
-    #[arg(long, value_name = "URI", required_unless_present = "sim")]
-    pub table: Option<String>,
-    /// IMU link: spibridge+serial:///dev/ttyACM0?baud=921600 or spibridge+tcp://HOST:PORT.
-    #[arg(long, value_name = "URI", required_unless_present = "sim")]
-    pub imu: Option<String>,
-    /// Start the simulated table and IMU in-process and connect to them over pseudo-terminals.
-    #[arg(long, conflicts_with_all = ["table", "imu"])]
-    pub sim: bool,
-    /// Simulator noise seed.
-    #[arg(long, requires = "sim", default_value_t = 1)]
-    pub seed: u64,
-    /// Simulator speed: physics and IMU stream run K times faster than real time.
-    #[arg(long, value_name = "K", requires = "sim", default_value_t = 1.0)]
-    pub time_scale: f64,
-    /// Also serve the simulator's ACL on TCP at ADDR, so another client (a test) can read its state.
-    #[arg(long, value_name = "ADDR", requires = "sim")]
-    pub sim_acl_tcp: Option<SocketAddr>,
+    #[command(flatten)]
+    pub links: crate::links::LinkArgs,
     /// Where the logs go while the TUI owns the screen.
     #[arg(long, value_name = "FILE", default_value = "ratectl-tui.log")]
     pub log: PathBuf,
@@ -59,26 +42,6 @@ pub struct TuiArgs {
 enum ImuUpdate {
     Batch(Vec<ImuSample>, BridgeStats),
     Failed(String),
-}
-
-fn start_sim(args: &TuiArgs, cfg: &Config) -> Result<sim_table::SimHandle> {
-    if !(args.time_scale.is_finite() && args.time_scale > 0.0) {
-        bail!("--time-scale must be a positive number, got {}", args.time_scale);
-    }
-    let ctx = cfg.context();
-    let config = sim_table::SimConfig {
-        site: ctx.site,
-        mount: ctx.mount,
-        seed: args.seed,
-        time_scale: args.time_scale,
-        ..Default::default()
-    };
-    let serve = sim_table::ServeOptions {
-        ptys: true,
-        acl_tcp: args.sim_acl_tcp,
-        imu_tcp: None,
-    };
-    Ok(sim_table::start(config, serve)?)
 }
 
 /// Reads keys on a plain thread (crossterm's `read` blocks) and forwards them.
@@ -110,26 +73,13 @@ fn spawn_key_reader(tx: mpsc::UnboundedSender<Event>) {
 }
 
 pub async fn run(args: TuiArgs, cfg: Config) -> Result<ExitCode> {
-    let sim = if args.sim { Some(start_sim(&args, &cfg)?) } else { None };
-    let (table_uri, imu_uri) = match &sim {
-        Some(h) => (
-            format!(
-                "acl+serial://{}",
-                h.acl_pty().context("the simulator has no ACL pty")?.display()
-            ),
-            format!(
-                "spibridge+serial://{}",
-                h.imu_pty().context("the simulator has no IMU pty")?.display()
-            ),
-        ),
-        None => (
-            args.table.clone().unwrap_or_default(),
-            args.imu.clone().unwrap_or_default(),
-        ),
-    };
-    if let Some(addr) = sim.as_ref().and_then(|h| h.acl_tcp()) {
-        tracing::info!("simulator ACL also on acl+tcp://{addr}");
-    }
+    let crate::links::Links {
+        table_uri,
+        imu_uri,
+        sim,
+    } = args
+        .links
+        .links(&cfg, ratectl_procedures::procedure::DEFAULT_SAMPLE_RATE_HZ)?;
     let reply_timeout = Duration::from_millis(cfg.table.reply_timeout_ms);
     let table = ratectl_drivers::open_table(&table_uri, reply_timeout)
         .await
@@ -180,7 +130,7 @@ pub async fn run(args: TuiArgs, cfg: Config) -> Result<ExitCode> {
     let mut int_signal = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::interrupt())
         .context("cannot install the SIGINT handler")?;
 
-    let name = if args.sim {
+    let name = if args.links.sim {
         "sim (in-process)".to_string()
     } else {
         table_uri.clone()

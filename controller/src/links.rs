@@ -1,0 +1,96 @@
+//! The table and IMU links of `run` and `tui`: given URIs, or the in-process simulator behind two
+//! pseudo-terminals, which the same real drivers then open.
+
+use crate::config::Config;
+use anyhow::{bail, Context as _, Result};
+use clap::Args;
+use std::net::SocketAddr;
+use std::path::PathBuf;
+
+#[derive(Args)]
+pub struct LinkArgs {
+    /// Table link: acl+serial:///dev/ttyUSB0?baud=115200 or acl+tcp://HOST:PORT.
+    #[arg(long, value_name = "URI", required_unless_present = "sim")]
+    pub table: Option<String>,
+    /// IMU link: spibridge+serial:///dev/ttyACM0?baud=921600 or spibridge+tcp://HOST:PORT.
+    #[arg(long, value_name = "URI", required_unless_present = "sim")]
+    pub imu: Option<String>,
+    /// Start the simulated table and IMU in-process and connect to them over pseudo-terminals.
+    #[arg(long, conflicts_with_all = ["table", "imu"])]
+    pub sim: bool,
+    /// Simulator noise seed.
+    #[arg(long, requires = "sim", default_value_t = 1)]
+    pub seed: u64,
+    /// Simulator speed: physics and IMU stream run K times faster than real time.
+    #[arg(long, value_name = "K", requires = "sim", default_value_t = 1.0)]
+    pub time_scale: f64,
+    /// Simulated IMU profile (TOML); the thesis IMU (Tables 6 and 7) without it.
+    #[arg(long, value_name = "FILE", requires = "sim")]
+    pub sim_profile: Option<PathBuf>,
+    /// Also serve the simulator's ACL on TCP at ADDR, so another client (a test) can read its state.
+    #[arg(long, value_name = "ADDR", requires = "sim")]
+    pub sim_acl_tcp: Option<SocketAddr>,
+}
+
+/// The URIs to open, and the simulator behind them (kept alive as long as this lives).
+pub struct Links {
+    pub table_uri: String,
+    pub imu_uri: String,
+    pub sim: Option<sim_table::SimHandle>,
+}
+
+impl LinkArgs {
+    /// Starts the simulator if asked (checking its IMU samples at `sample_rate_hz`), and names the links.
+    pub fn links(&self, cfg: &Config, sample_rate_hz: f64) -> Result<Links> {
+        if !self.sim {
+            return Ok(Links {
+                table_uri: self.table.clone().unwrap_or_default(),
+                imu_uri: self.imu.clone().unwrap_or_default(),
+                sim: None,
+            });
+        }
+        if !(self.time_scale.is_finite() && self.time_scale > 0.0) {
+            bail!("--time-scale must be a positive number, got {}", self.time_scale);
+        }
+        let profile = match &self.sim_profile {
+            Some(p) => sim_table::ImuProfile::from_file(p)?,
+            None => sim_table::ImuProfile::default(),
+        };
+        if (profile.sample_rate_hz - sample_rate_hz).abs() > 1e-9 {
+            bail!(
+                "the simulated IMU samples at {} Hz, but {} Hz is expected",
+                profile.sample_rate_hz,
+                sample_rate_hz
+            );
+        }
+        let ctx = cfg.context();
+        let config = sim_table::SimConfig {
+            site: ctx.site,
+            mount: ctx.mount,
+            profile,
+            seed: self.seed,
+            time_scale: self.time_scale,
+            ..Default::default()
+        };
+        let serve = sim_table::ServeOptions {
+            ptys: true,
+            acl_tcp: self.sim_acl_tcp,
+            imu_tcp: None,
+        };
+        let h = sim_table::start(config, serve)?;
+        if let Some(addr) = h.acl_tcp() {
+            tracing::info!("simulator ACL also on acl+tcp://{addr}");
+        }
+        Ok(Links {
+            table_uri: format!(
+                "acl+serial://{}",
+                h.acl_pty().context("the simulator has no ACL pty")?.display()
+            ),
+            imu_uri: format!(
+                "spibridge+serial://{}",
+                h.imu_pty().context("the simulator has no IMU pty")?.display()
+            ),
+            sim: Some(h),
+        })
+    }
+}
