@@ -59,7 +59,7 @@ fn at_the_pole_the_fit_is_exact_to_1e6_of_each_parameters_scale() {
 }
 
 #[test]
-fn at_mid_latitude_only_the_gyro_scale_and_misalignment_feel_the_horizontal_earth_rate() {
+fn at_mid_latitude_only_the_gyro_parameters_feel_the_horizontal_earth_rate_within_its_bound() {
     let (est, truth) = run(45.0);
     let scale = scales(&truth);
     // The rate steps' references leave out Ω cos φ, which turns in the plane of the non-tested axes. In the
@@ -72,9 +72,12 @@ fn at_mid_latitude_only_the_gyro_scale_and_misalignment_feel_the_horizontal_eart
     let bound = horizontal_dps * sum_abs / sum_sq;
     for ((n, e), (_, t)) in est.iter().zip(&truth) {
         let g = group(n);
+        // Bias and g-sensitivity also use the rate steps about each sensor's own axis, where the left-out
+        // rate reaches the sensor only through its misalignments (≤ 0.01): at most 0.01 · Ω cos φ.
         let tol = match g {
             "gyroscope.misalignment_mrad" => bound * 1e3,
             "gyroscope.scale_factor_ppm" => 0.01 * bound * 1e6,
+            "gyroscope.bias_dps" | "gyroscope.g_sensitivity_dps_per_g" => 0.01 * horizontal_dps,
             _ => 1e-6 * scale[g],
         };
         if g.starts_with("gyroscope.") {
