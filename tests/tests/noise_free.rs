@@ -48,12 +48,23 @@ fn scales(truth: &[(String, f64)]) -> BTreeMap<String, f64> {
     m
 }
 
+/// What the output words can resolve at all: a step mean is exact only to half an LSB, since a noise-free
+/// sample is the same word 3000 times. One LSB bounds what that leaves in the bias and, across the ±1 g
+/// the static steps span, in the g-sensitivity (0.05 deg/s/g × 1e-6 is below a gyro word).
+fn quantisation_floor(group: &str) -> f64 {
+    match group {
+        "gyroscope.bias_dps" | "gyroscope.g_sensitivity_dps_per_g" => ratectl_drivers::bridge::GYRO_LSB_DPS,
+        "accelerometer.bias_mg" => ratectl_drivers::bridge::ACCEL_LSB_G * 1e3,
+        _ => 0.0,
+    }
+}
+
 #[test]
 fn at_the_pole_the_fit_is_exact_to_1e6_of_each_parameters_scale() {
     let (est, truth) = run(90.0);
     let scale = scales(&truth);
     for ((n, e), (_, t)) in est.iter().zip(&truth) {
-        let tol = 1e-6 * scale[group(n)];
+        let tol = (1e-6 * scale[group(n)]).max(quantisation_floor(group(n)));
         assert!((e - t).abs() <= tol, "{n}: estimated {e}, truth {t}, tolerance {tol}");
     }
 }
