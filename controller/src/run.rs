@@ -168,7 +168,7 @@ pub async fn run(args: RunArgs, cfg: Config) -> Result<ExitCode> {
     Ok(ExitCode::SUCCESS)
 }
 
-fn default_record_path(name: &str) -> PathBuf {
+pub(crate) fn default_record_path(name: &str) -> PathBuf {
     let secs = std::time::SystemTime::now()
         .duration_since(std::time::UNIX_EPOCH)
         .map(|d| d.as_secs())

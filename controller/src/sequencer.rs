@@ -16,13 +16,40 @@ use ratectl_procedures::frames::wrap_deg;
 use ratectl_procedures::procedure::{AxisDemand, Procedure, Step, StepKind};
 use ratectl_recordings::ProcedureEvent;
 use std::time::Duration;
-use tokio::sync::mpsc;
+use tokio::sync::{mpsc, watch};
 use tokio_util::sync::CancellationToken;
 
 /// What the IMU task sends: a batch of samples, or why the stream ended.
 pub enum ImuMsg {
     Samples(Vec<ImuSample>),
     Failed(String),
+}
+
+/// The phase of a step, as reported to a progress observer.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum StepPhase {
+    /// The table was commanded and moves (or the stream has not settled yet).
+    Moving,
+    /// The settle samples are being counted.
+    Settling,
+    /// The dwell samples are being taken.
+    Dwelling,
+}
+
+/// Progress of a run, for an observer (the TUI); step indices are 0-based positions in the procedure.
+#[derive(Debug, Clone, PartialEq)]
+pub enum SeqEvent {
+    /// The table is prepared and the baseline taken; the first step follows.
+    Started,
+    StepStarted(usize),
+    Phase(usize, StepPhase),
+    /// The step's dwell is complete, with its data.
+    StepDone(usize, StepData),
+    /// The step is measured again, with the reason.
+    Flagged(usize, String),
+    /// Paused: holding before step `usize`.
+    Holding(usize),
+    Resumed,
 }
 
 /// How often the table is polled while it moves, and while it holds (wall time: this is link traffic,
@@ -63,6 +90,12 @@ pub struct Sequencer<'a> {
     pub flagged_steps: Vec<(u32, String)>,
     /// The stream on the previous step (or at rest before the first), for the settle detector.
     baseline: Option<Baseline>,
+    /// Optional progress observer; `ratectl run` has none.
+    progress: Option<mpsc::UnboundedSender<SeqEvent>>,
+    /// Optional pause control: while it reads `true`, the run holds between steps.
+    pause: Option<watch::Receiver<bool>>,
+    /// Position of the step being run.
+    current: usize,
 }
 
 /// Samples of the table at rest taken before the first step, as its baseline.
@@ -115,7 +148,59 @@ impl<'a> Sequencer<'a> {
             pending: Default::default(),
             flagged_steps: Vec::new(),
             baseline: None,
+            progress: None,
+            pause: None,
+            current: 0,
         }
+    }
+
+    /// Reports progress as [`SeqEvent`]s on `tx` (a closed channel is ignored).
+    pub fn with_progress(mut self, tx: mpsc::UnboundedSender<SeqEvent>) -> Self {
+        self.progress = Some(tx);
+        self
+    }
+
+    /// Holds between steps while `pause` reads `true`: the current step finishes, the next waits.
+    pub fn with_pause(mut self, pause: watch::Receiver<bool>) -> Self {
+        self.pause = Some(pause);
+        self
+    }
+
+    fn report(&self, e: SeqEvent) {
+        if let Some(tx) = &self.progress {
+            let _ = tx.send(e);
+        }
+    }
+
+    fn paused(&self) -> bool {
+        self.pause.as_ref().is_some_and(|p| *p.borrow())
+    }
+
+    /// While paused, holds before step `next`: keeps the stream drained and the table polled (which also
+    /// feeds its watchdog) until resumed or cancelled.
+    async fn hold(&mut self, next: usize) -> Result<(), Stop> {
+        if !self.paused() {
+            return Ok(());
+        }
+        self.event("paused", None, None);
+        self.report(SeqEvent::Holding(next));
+        let mut next_poll = tokio::time::Instant::now();
+        while self.paused() {
+            if tokio::time::Instant::now() >= next_poll {
+                let st = self.table.read_state().await?;
+                self.recorder.table_state(self.time_ns(), st);
+                next_poll = tokio::time::Instant::now() + POLL_HOLDING;
+            }
+            let Some(mut pause) = self.pause.clone() else { break };
+            tokio::select! {
+                s = self.next_sample() => { s?; }
+                _ = pause.changed() => {}
+                _ = tokio::time::sleep_until(next_poll), if self.pending.is_empty() => {}
+            }
+        }
+        self.event("resumed", None, None);
+        self.report(SeqEvent::Resumed);
+        Ok(())
     }
 
     fn time_ns(&self) -> u64 {
@@ -169,9 +254,17 @@ impl<'a> Sequencer<'a> {
         self.prepare().await?;
         self.baseline = Some(self.take_baseline().await?);
         self.event("run_start", None, Some(self.procedure.name.clone()));
+        self.report(SeqEvent::Started);
         let mut out = Vec::with_capacity(self.procedure.steps.len());
-        for step in &self.procedure.steps {
-            out.push(self.run_step(step).await?);
+        for (i, step) in self.procedure.steps.iter().enumerate() {
+            self.hold(i).await?;
+            self.current = i;
+            self.report(SeqEvent::StepStarted(i));
+            let data = self.run_step(step).await?;
+            if self.progress.is_some() {
+                self.report(SeqEvent::StepDone(i, data.clone()));
+            }
+            out.push(data);
         }
         self.event("run_end", None, None);
         Ok(out)
@@ -267,6 +360,7 @@ impl<'a> Sequencer<'a> {
             at_target_since: None,
         };
         let mut phase = new_moving(self, &state, needs_departure);
+        self.report(SeqEvent::Phase(self.current, StepPhase::Moving));
         let mut data = StepData {
             index: step.index,
             kind: step.kind,
@@ -301,6 +395,7 @@ impl<'a> Sequencer<'a> {
                         data.gyro_dps.clear();
                         data.accel_g.clear();
                         phase = new_moving(self, &st, true);
+                        self.report(SeqEvent::Phase(self.current, StepPhase::Moving));
                     }
                     _ => {}
                 }
@@ -332,6 +427,7 @@ impl<'a> Sequencer<'a> {
                         phase = Phase::Settling {
                             until: s.counter + step.settle_samples,
                         };
+                        self.report(SeqEvent::Phase(self.current, StepPhase::Settling));
                         continue;
                     }
                     if s.counter > *deadline {
@@ -353,6 +449,7 @@ impl<'a> Sequencer<'a> {
                             restarts: 0,
                         };
                         self.event_at("dwell_start", Some(step), None, s.counter + 1);
+                        self.report(SeqEvent::Phase(self.current, StepPhase::Dwelling));
                     }
                 }
                 Phase::Dwelling { first, restarts } => {
@@ -398,6 +495,7 @@ impl<'a> Sequencer<'a> {
     fn flag(&mut self, step: &Step, why: String) {
         tracing::warn!("step {}: {why}; measuring it again", step.index);
         self.event("step_flagged", Some(step), Some(why.clone()));
+        self.report(SeqEvent::Flagged(self.current, why.clone()));
         self.flagged_steps.push((step.index, why));
     }
 }

@@ -6,7 +6,9 @@
 //! terminal or a table. Every demand typed into a form is checked against the configured limits here,
 //! before any effect is produced; the table task checks it again through [`crate::safety::Supervised`].
 
+use super::procedure::{ProcView, RunState};
 use crate::config::Limits;
+use crate::sequencer::SeqEvent;
 use ratatui::crossterm::event::{KeyCode, KeyEvent, KeyEventKind, KeyModifiers};
 use ratectl_drivers::bridge::{BridgeStats, ImuSample};
 use ratectl_drivers::table::{AxisState, Interlock, Mode};
@@ -68,8 +70,13 @@ impl std::fmt::Display for TableCmd {
 pub enum Effect {
     /// Send these commands to the table task, in order.
     Send(Vec<TableCmd>),
-    /// The priority stop path: every axis to rest, interlocks open. Cancels whatever is pending.
+    /// The priority stop path: every axis to rest, interlocks open. Cancels whatever is pending, and a
+    /// running procedure.
     EStop,
+    /// Start the procedure (confirmed): lend the table to the sequencer.
+    StartProcedure,
+    /// Pause (`true`: hold before the next step) or resume the procedure.
+    Pause(bool),
 }
 
 /// What the table task reports back.
@@ -104,20 +111,13 @@ pub enum TableEvent {
 pub enum Panel {
     Axes,
     Imu,
+    Procedure,
+    Results,
     Log,
 }
 
 impl Panel {
-    fn next(self) -> Panel {
-        match self {
-            Panel::Axes => Panel::Imu,
-            Panel::Imu => Panel::Log,
-            Panel::Log => Panel::Axes,
-        }
-    }
-    fn prev(self) -> Panel {
-        self.next().next()
-    }
+    const ALL: [Panel; 5] = [Panel::Axes, Panel::Imu, Panel::Procedure, Panel::Results, Panel::Log];
 }
 
 /// Which demand a form asks for.
@@ -150,6 +150,8 @@ pub enum Overlay {
     },
     /// "The table moves: stop it and quit?"
     ConfirmQuit,
+    /// "Start the procedure? It moves the table": started only on `y`.
+    ConfirmStart(String),
 }
 
 /// E-stop progress.
@@ -231,6 +233,12 @@ pub struct App {
     /// Commands sent and not yet answered.
     pub pending: usize,
     pub quit: bool,
+    /// The procedure and its results, with `--procedure`.
+    pub proc: Option<ProcView>,
+    /// The focused panel fills the middle of the screen.
+    pub zoom: bool,
+    /// Seconds since the UI started (for the ETA).
+    pub now_s: f64,
 }
 
 fn is_at_rest(st: &[AxisState; 3]) -> bool {
@@ -267,6 +275,121 @@ impl App {
             status: None,
             pending: 0,
             quit: false,
+            proc: None,
+            zoom: false,
+            now_s: 0.0,
+        }
+    }
+
+    /// With a procedure loaded: the procedure and results panels appear.
+    pub fn with_procedure(mut self, p: ProcView) -> App {
+        self.proc = Some(p);
+        self
+    }
+
+    /// True while a procedure holds the table.
+    pub fn procedure_active(&self) -> bool {
+        self.proc.as_ref().is_some_and(|p| p.run.active())
+    }
+
+    pub fn tick(&mut self, now_s: f64) {
+        self.now_s = now_s;
+    }
+
+    fn panels(&self) -> Vec<Panel> {
+        Panel::ALL
+            .into_iter()
+            .filter(|p| self.proc.is_some() || !matches!(p, Panel::Procedure | Panel::Results))
+            .collect()
+    }
+
+    fn cycle_focus(&mut self, forward: bool) {
+        let ps = self.panels();
+        let i = ps.iter().position(|p| *p == self.focus).unwrap_or(0);
+        let n = ps.len();
+        self.focus = ps[if forward { (i + 1) % n } else { (i + n - 1) % n }];
+    }
+
+    /// Why a manual command is refused now, if it is.
+    fn manual_refused(&mut self) -> bool {
+        if self.procedure_active() {
+            self.status = Some("refused: the procedure drives the table (h pauses, a or Space aborts it)".into());
+            return true;
+        }
+        false
+    }
+
+    /// A progress event from the sequencer.
+    pub fn on_seq(&mut self, ev: SeqEvent) {
+        let now = self.now_s;
+        if let Some(p) = self.proc.as_mut() {
+            if let SeqEvent::Flagged(i, why) = &ev {
+                self.status = Some(format!("step {} flagged: {why}; measuring it again", i + 1));
+            }
+            p.on_seq(ev, now);
+        }
+    }
+
+    /// The procedure run has ended (`Err((interrupted, why))` when it stopped early).
+    pub fn on_proc_finished(&mut self, outcome: Result<(), (bool, String)>, recording: Option<String>) {
+        let now = self.now_s;
+        let Some(p) = self.proc.as_mut() else { return };
+        self.status = Some(match &outcome {
+            Ok(()) => format!("procedure {} finished: every step done, the table at rest", p.name),
+            Err((true, why)) => format!("procedure {} aborted: {why}", p.name),
+            Err((false, why)) => format!("procedure {} failed: {why}", p.name),
+        });
+        let ok = outcome.is_ok();
+        p.on_finished(outcome, recording, now);
+        if ok {
+            self.focus = Panel::Results;
+        }
+    }
+
+    fn start_procedure(&mut self) -> Vec<Effect> {
+        let Some(p) = self.proc.as_ref() else {
+            self.status = Some("no procedure loaded: start the TUI with --procedure".into());
+            return Vec::new();
+        };
+        match &p.run {
+            RunState::Pausing | RunState::Paused => {
+                let p = self.proc.as_mut().map(|p| {
+                    p.run = RunState::Running;
+                    p.name.clone()
+                });
+                self.status = Some(format!("resuming {}", p.unwrap_or_default()));
+                return vec![Effect::Pause(false)];
+            }
+            RunState::Starting | RunState::Running => {
+                self.status = Some("the procedure is running already".into());
+                return Vec::new();
+            }
+            _ => {}
+        }
+        if self.pending > 0 {
+            self.status = Some("refused: manual commands are still pending".into());
+            return Vec::new();
+        }
+        let q = format!(
+            "start procedure {} ({} steps)? It servos every axis and moves the table.",
+            p.name,
+            p.steps.len()
+        );
+        self.overlay = Overlay::ConfirmStart(q);
+        Vec::new()
+    }
+
+    fn pause_procedure(&mut self) -> Vec<Effect> {
+        match self.proc.as_mut() {
+            Some(p) if matches!(p.run, RunState::Running | RunState::Starting) => {
+                p.run = RunState::Pausing;
+                self.status = Some("pausing: the current step finishes, then the run holds (g resumes)".into());
+                vec![Effect::Pause(true)]
+            }
+            _ => {
+                self.status = Some("nothing to pause: no procedure runs".into());
+                Vec::new()
+            }
         }
     }
 
@@ -369,6 +492,26 @@ impl App {
                     Vec::new()
                 }
             },
+            Overlay::ConfirmStart(q) => match key.code {
+                KeyCode::Char('y') | KeyCode::Char('Y') => {
+                    if let Some(p) = self.proc.as_mut() {
+                        p.reset();
+                        p.run = RunState::Starting;
+                    }
+                    self.estop = EStop::Idle;
+                    self.focus = Panel::Procedure;
+                    self.status = Some("starting: preparing the table, then the baseline at rest".into());
+                    vec![Effect::StartProcedure]
+                }
+                KeyCode::Char('n') | KeyCode::Char('N') | KeyCode::Esc => {
+                    self.status = Some("cancelled: the procedure was not started".into());
+                    Vec::new()
+                }
+                _ => {
+                    self.overlay = Overlay::ConfirmStart(q);
+                    Vec::new()
+                }
+            },
             Overlay::ConfirmQuit => match key.code {
                 KeyCode::Char('y') | KeyCode::Char('Y') => {
                     self.quit = true;
@@ -399,7 +542,7 @@ impl App {
     }
 
     fn request_quit(&mut self) -> Vec<Effect> {
-        if self.moving() {
+        if self.moving() || self.procedure_active() {
             self.overlay = Overlay::ConfirmQuit;
         } else {
             self.quit = true;
@@ -416,8 +559,28 @@ impl App {
         match key.code {
             KeyCode::Char('?') => self.overlay = Overlay::Help,
             KeyCode::Char('q') => return self.request_quit(),
-            KeyCode::Tab => self.focus = self.focus.next(),
-            KeyCode::BackTab => self.focus = self.focus.prev(),
+            KeyCode::Tab => self.cycle_focus(true),
+            KeyCode::BackTab => self.cycle_focus(false),
+            KeyCode::Char('z') => self.zoom = !self.zoom,
+            KeyCode::Char('g') => return self.start_procedure(),
+            KeyCode::Char('h') => return self.pause_procedure(),
+            KeyCode::Char('a') if self.proc.is_some() => {
+                if self.procedure_active() {
+                    return self.request_estop();
+                }
+                self.status = Some("nothing to abort: no procedure runs".into());
+            }
+            KeyCode::Up if self.focus == Panel::Results => {
+                if let Some(p) = self.proc.as_mut() {
+                    p.scroll = p.scroll.saturating_sub(1);
+                }
+            }
+            KeyCode::Down if self.focus == Panel::Results => {
+                if let Some(p) = self.proc.as_mut() {
+                    p.scroll = (p.scroll + 1).min(40);
+                }
+            }
+            KeyCode::Char('s' | 'm' | 'p' | 'r' | '[' | ']' | '{' | '}' | 'c') if self.manual_refused() => {}
             KeyCode::Char(c @ '1'..='6') if self.focus == Panel::Imu => {
                 let i = usize::from(c as u8 - b'1');
                 self.imu.shown[i] = !self.imu.shown[i];
@@ -647,7 +810,9 @@ impl App {
         match &self.overlay {
             Overlay::Help => vec![("?/Esc", "close help")],
             Overlay::Form(_) => vec![("0-9 . -", "type value"), ("Enter", "check"), ("Esc", "cancel")],
-            Overlay::Confirm { .. } | Overlay::ConfirmQuit => vec![("y", "yes"), ("n/Esc", "no")],
+            Overlay::Confirm { .. } | Overlay::ConfirmQuit | Overlay::ConfirmStart(_) => {
+                vec![("y", "yes"), ("n/Esc", "no")]
+            }
             Overlay::None => match self.focus {
                 Panel::Axes => vec![
                     ("1-3/↑↓", "axis"),
@@ -668,6 +833,18 @@ impl App {
                     ("?", "help"),
                     ("q", "quit"),
                 ],
+                Panel::Procedure | Panel::Results => {
+                    let mut v = match self.proc.as_ref().map(|p| &p.run) {
+                        Some(RunState::Running | RunState::Starting) => vec![("h", "pause"), ("a", "abort")],
+                        Some(RunState::Pausing | RunState::Paused) => vec![("g", "resume"), ("a", "abort")],
+                        _ => vec![("g", "start")],
+                    };
+                    if self.focus == Panel::Results {
+                        v.push(("↑↓", "scroll"));
+                    }
+                    v.extend([("z", "zoom"), ("Tab", "panel"), ("?", "help"), ("q", "quit")]);
+                    v
+                }
                 Panel::Log => vec![("Tab", "panel"), ("?", "help"), ("q", "quit")],
             },
         }
@@ -699,6 +876,11 @@ pub const HELP: &[(&str, &str)] = &[
         "jog the selected axis by ∓1° or ∓1 deg/s (confirmed when it starts from rest)",
     ),
     ("{ }", "jog by ∓10"),
+    ("g", "start the procedure (confirmed: it moves the table), or resume it"),
+    ("h", "pause the procedure: the current step finishes, then it holds"),
+    ("a", "abort the procedure: E-stop, every axis to rest"),
+    ("z", "zoom the focused panel"),
+    ("↑ ↓", "results panel: scroll the fit table"),
     ("c", "clear latched table faults"),
     ("1-6", "IMU panel: show/hide gx gy gz ax ay az"),
     ("+ -", "IMU panel: longer / shorter chart window"),
@@ -716,6 +898,9 @@ fn describe(kind: FormKind, v: f64) -> String {
 #[cfg(test)]
 pub(crate) mod tests {
     use super::*;
+    use crate::sequencer::StepPhase;
+    use crate::tui::procedure::{FitView, StepState};
+    use ratectl_procedures::model::Calibration;
 
     pub fn key(c: KeyCode) -> KeyEvent {
         KeyEvent::new(c, KeyModifiers::NONE)
@@ -941,5 +1126,215 @@ pub(crate) mod tests {
         // Points older than the longest window are dropped.
         a.on_imu(&[sample(5000)], BridgeStats::default(), 100.0);
         assert_eq!(a.imu.history.len(), 1);
+    }
+
+    /// A procedure of 6 static steps (±x, ±y, ±z up) and 6 rate steps (±50 deg/s about each IMU axis).
+    pub fn twelve_steps() -> ratectl_procedures::procedure::Procedure {
+        let mut t = String::from("name = \"twelve\"\ndwell_samples = 50\n");
+        for up in [
+            "[1, 0, 0]",
+            "[-1, 0, 0]",
+            "[0, 1, 0]",
+            "[0, -1, 0]",
+            "[0, 0, 1]",
+            "[0, 0, -1]",
+        ] {
+            t += &format!("[[step]]\nimu_up = {up}\n");
+        }
+        for up in ["[1, 0, 0]", "[0, 1, 0]", "[0, 0, 1]"] {
+            for r in [50, -50] {
+                t += &format!("[[step]]\nimu_up = {up}\nrate_dps = {r}\n");
+            }
+        }
+        let ctx = crate::config::Config::default().context();
+        ratectl_procedures::procedure::Procedure::from_toml(&t, "twelve.toml", &ctx).unwrap()
+    }
+
+    /// Exact dwell data of step `i` for `cal`: what a noise-free IMU with that calibration reads.
+    pub fn step_data(
+        p: &ratectl_procedures::procedure::Procedure,
+        i: usize,
+        cal: &ratectl_procedures::model::Calibration,
+    ) -> ratectl_procedures::fit::StepData {
+        let s = &p.steps[i];
+        let m = cal.model();
+        let f = m.accel_output_g(&s.specific_force_g);
+        let w = m.gyro_output_dps(&s.angular_rate_dps, &s.specific_force_g);
+        ratectl_procedures::fit::StepData {
+            index: s.index,
+            kind: s.kind,
+            specific_force_g: s.specific_force_g,
+            angular_rate_dps: s.angular_rate_dps,
+            gyro_dps: vec![w.into(); 10],
+            accel_g: vec![f.into(); 10],
+        }
+    }
+
+    pub fn proc_app() -> App {
+        let p = twelve_steps();
+        let truth = ratectl_procedures::model::Calibration::thesis_table6();
+        let mut a = app().with_procedure(ProcView::new(&p, Some(truth)));
+        a.focus = Panel::Procedure;
+        a
+    }
+
+    #[test]
+    fn starting_a_procedure_needs_confirmation() {
+        let mut a = proc_app();
+        assert!(a.on_key(ch('g')).is_empty(), "g only asks");
+        assert!(matches!(&a.overlay, Overlay::ConfirmStart(q) if q.contains("start procedure twelve (12 steps)")));
+        // Other keys leave the question open; n cancels with nothing started.
+        assert!(a.on_key(ch('x')).is_empty());
+        assert!(matches!(a.overlay, Overlay::ConfirmStart(_)));
+        assert!(a.on_key(ch('n')).is_empty());
+        assert_eq!(a.overlay, Overlay::None);
+        assert_eq!(a.proc.as_ref().unwrap().run, RunState::Ready);
+        a.on_key(ch('g'));
+        assert_eq!(a.on_key(ch('y')), vec![Effect::StartProcedure]);
+        assert_eq!(a.proc.as_ref().unwrap().run, RunState::Starting);
+        assert!(a.procedure_active());
+        // Not while commands are pending.
+        let mut b = proc_app();
+        b.pending = 1;
+        assert!(b.on_key(ch('g')).is_empty());
+        assert_eq!(b.overlay, Overlay::None);
+        assert!(b.status.as_deref().unwrap().contains("pending"));
+        // Without --procedure, g explains.
+        let mut c = app();
+        assert!(c.on_key(ch('g')).is_empty());
+        assert!(c.status.as_deref().unwrap().contains("--procedure"));
+    }
+
+    #[test]
+    fn manual_commands_are_refused_while_the_procedure_runs() {
+        let mut a = proc_app();
+        let mut st = idle();
+        st[0] = axis(Mode::Rate, Interlock::Close, 0.0, 5.0);
+        a.on_table(TableEvent::State(st));
+        a.on_key(ch('g'));
+        a.on_key(ch('y'));
+        a.on_seq(SeqEvent::Started);
+        for k in ['s', 'm', 'p', 'r', '[', ']', '{', '}', 'c'] {
+            a.status = None;
+            assert!(a.on_key(ch(k)).is_empty(), "{k} sent something");
+            assert_eq!(a.overlay, Overlay::None, "{k} opened {:?}", a.overlay);
+            assert!(
+                a.status
+                    .as_deref()
+                    .unwrap()
+                    .contains("refused: the procedure drives the table"),
+                "{k}: {:?}",
+                a.status
+            );
+        }
+        assert_eq!(a.pending, 0);
+        // The E-stop always works, and so does abort (the same path).
+        assert_eq!(a.on_key(ch('a')), vec![Effect::EStop]);
+        assert_eq!(a.on_key(ch(' ')), vec![Effect::EStop]);
+        // Quitting asks first while the procedure runs.
+        a.on_key(ch('q'));
+        assert_eq!(a.overlay, Overlay::ConfirmQuit);
+        a.on_key(ch('n'));
+        // Once it ended, manual control is back.
+        a.on_proc_finished(Err((true, "E-stop".into())), None);
+        assert!(matches!(a.proc.as_ref().unwrap().run, RunState::Aborted(_)));
+        assert!(!a.procedure_active());
+        assert_eq!(
+            a.on_key(ch('s')),
+            vec![Effect::Send(vec![TableCmd::Servo { axis: 1, on: false }])]
+        );
+    }
+
+    #[test]
+    fn pause_and_resume() {
+        let mut a = proc_app();
+        assert!(a.on_key(ch('h')).is_empty(), "nothing to pause before the start");
+        a.on_key(ch('g'));
+        a.on_key(ch('y'));
+        a.on_seq(SeqEvent::Started);
+        a.on_seq(SeqEvent::StepStarted(0));
+        assert_eq!(a.on_key(ch('h')), vec![Effect::Pause(true)]);
+        let p = a.proc.as_ref().unwrap();
+        assert_eq!(p.run, RunState::Pausing, "the current step finishes first");
+        assert_eq!(p.steps[0].state, StepState::Moving);
+        a.on_seq(SeqEvent::StepDone(
+            0,
+            step_data(&twelve_steps(), 0, &Calibration::thesis_table6()),
+        ));
+        a.on_seq(SeqEvent::Holding(1));
+        let p = a.proc.as_ref().unwrap();
+        assert_eq!(p.run, RunState::Paused);
+        assert_eq!(p.steps[0].state, StepState::Done);
+        assert_eq!(p.steps[1].state, StepState::Pending);
+        assert!(a.procedure_active(), "paused still holds the table");
+        assert!(a.on_key(ch('r')).is_empty(), "manual commands are refused while paused");
+        assert_eq!(a.on_key(ch('g')), vec![Effect::Pause(false)]);
+        assert_eq!(a.proc.as_ref().unwrap().run, RunState::Running);
+        a.on_seq(SeqEvent::Resumed);
+        assert_eq!(a.proc.as_ref().unwrap().run, RunState::Running);
+        assert!(a.on_key(ch('g')).is_empty(), "running already");
+    }
+
+    #[test]
+    fn step_states_follow_the_sequencer_and_the_fit_fills_in() {
+        let p = twelve_steps();
+        let truth = Calibration::thesis_table6();
+        let mut a = proc_app();
+        a.on_key(ch('g'));
+        a.on_key(ch('y'));
+        a.tick(10.0);
+        a.on_seq(SeqEvent::Started);
+        let state = |a: &App, i: usize| a.proc.as_ref().unwrap().steps[i].state.clone();
+        a.on_seq(SeqEvent::StepStarted(0));
+        assert_eq!(state(&a, 0), StepState::Moving);
+        assert_eq!(a.proc.as_ref().unwrap().current, Some(0));
+        a.on_seq(SeqEvent::Phase(0, StepPhase::Settling));
+        assert_eq!(state(&a, 0), StepState::Settling);
+        a.on_seq(SeqEvent::Phase(0, StepPhase::Dwelling));
+        assert_eq!(state(&a, 0), StepState::Dwelling);
+        // A flagged step stays flagged until its new dwell starts.
+        a.on_seq(SeqEvent::Flagged(0, "the table left the target".into()));
+        assert_eq!(state(&a, 0), StepState::Flagged("the table left the target".into()));
+        assert!(a.status.as_deref().unwrap().contains("step 1 flagged"));
+        a.on_seq(SeqEvent::Phase(0, StepPhase::Moving));
+        a.on_seq(SeqEvent::Phase(0, StepPhase::Settling));
+        assert!(matches!(state(&a, 0), StepState::Flagged(_)));
+        a.on_seq(SeqEvent::Phase(0, StepPhase::Dwelling));
+        assert_eq!(state(&a, 0), StepState::Dwelling);
+        a.tick(12.0);
+        a.on_seq(SeqEvent::StepDone(0, step_data(&p, 0, &truth)));
+        let v = a.proc.as_ref().unwrap();
+        assert_eq!((v.steps[0].state.clone(), v.steps[0].flags), (StepState::Done, 1));
+        assert_eq!(v.fit, FitView::Needs { statics: 3, rates: 5 });
+        assert_eq!(v.eta_s(12.0), Some(2.0 * 11.0), "2 s per step, 11 to go");
+        for i in 1..12 {
+            a.on_seq(SeqEvent::StepStarted(i));
+            a.on_seq(SeqEvent::StepDone(i, step_data(&p, i, &truth)));
+            let v = a.proc.as_ref().unwrap();
+            let need = match i + 1 {
+                n if n < 6 => Some((4usize.saturating_sub(n), 5)),
+                n if n < 11 => Some((0, 5 - (n - 6))),
+                _ => None,
+            };
+            match (need, &v.fit) {
+                // 5 rate steps, but only one about z: enough by count, still rank deficient, and said so.
+                (None, FitView::Failed(why)) if i + 1 == 11 => assert!(why.contains("rank deficient"), "{why}"),
+                (Some((s, r)), FitView::Needs { statics, rates }) => assert_eq!((*statics, *rates), (s, r), "{i}"),
+                (None, FitView::Fitted(cal)) => {
+                    for ((n, e), (_, t)) in cal.named_values().iter().zip(truth.named_values()) {
+                        assert!((e - t).abs() <= 1e-6 * t.abs().max(1.0), "{n}: {e} vs {t}");
+                    }
+                }
+                (need, fit) => panic!("after {} steps: expected {need:?}, got {fit:?}", i + 1),
+            }
+        }
+        a.on_proc_finished(Ok(()), Some("r.mcap (closed, readable)".into()));
+        let v = a.proc.as_ref().unwrap();
+        assert_eq!(v.run, RunState::Finished);
+        let ver = v.verification.expect("the verification after the run");
+        assert_eq!(ver.steps, 12);
+        assert!(ver.accelerometer.after.rms_mg.iter().all(|x| *x < 1e-6), "{ver:?}");
+        assert_eq!(a.focus, Panel::Results, "the results come to the front");
+        assert!(!a.procedure_active());
     }
 }

@@ -12,20 +12,29 @@
 
 pub mod app;
 pub mod log;
+pub mod procedure;
 pub mod ui;
 pub mod worker;
 
 use crate::config::Config;
+use crate::recorder::{RecorderHandle, RecorderThread};
 use crate::safety;
+use crate::sequencer::{run_safely, ImuMsg, SeqEvent, Sequencer, Stop};
 use anyhow::{bail, Context as _, Result};
 use app::{App, Effect, TableEvent};
 use clap::Args;
 use ratatui::crossterm::event::{self, Event, KeyEventKind};
 use ratectl_drivers::bridge::{BridgeStats, ImuSample};
+use ratectl_procedures::model::Calibration;
+use ratectl_procedures::procedure::Procedure;
+use ratectl_recordings::RunMeta;
+use std::collections::BTreeMap;
 use std::path::PathBuf;
 use std::process::ExitCode;
 use std::time::{Duration, Instant};
-use tokio::sync::mpsc;
+use tokio::sync::{mpsc, watch};
+use tokio_util::sync::CancellationToken;
+use worker::TableHandle;
 
 /// Redraw period: 20 frames per second.
 const FRAME: Duration = Duration::from_millis(50);
@@ -37,11 +46,138 @@ pub struct TuiArgs {
     /// Where the logs go while the TUI owns the screen.
     #[arg(long, value_name = "FILE", default_value = "ratectl-tui.log")]
     pub log: PathBuf,
+    /// A procedure to run from the TUI: a built-in (thesis, six-position) or a TOML file.
+    #[arg(long, value_name = "P")]
+    pub procedure: Option<String>,
+    /// The MCAP recording of the procedure run; default ratectl-<procedure>-<unix time>.mcap, as `run`.
+    #[arg(long, value_name = "FILE.mcap", requires = "procedure")]
+    pub record: Option<PathBuf>,
 }
 
 enum ImuUpdate {
     Batch(Vec<ImuSample>, BridgeStats),
     Failed(String),
+}
+
+/// A procedure run's subscription to the IMU stream: its samples, and the recorder.
+struct ImuFeed {
+    tx: mpsc::UnboundedSender<ImuMsg>,
+    rec: RecorderHandle,
+}
+
+/// What the procedure task reports back to the UI.
+enum ProcUpdate {
+    Seq(SeqEvent),
+    /// The run ended: `Err((interrupted, why))` when it stopped early; where it was recorded.
+    Finished(Result<(), (bool, String)>, Option<String>),
+}
+
+/// Everything a procedure run needs, kept by the UI between runs.
+struct ProcSetup {
+    procedure: Procedure,
+    cfg: Config,
+    record: Option<PathBuf>,
+    meta_extra: BTreeMap<String, String>,
+    truth: Option<Calibration>,
+}
+
+/// One procedure run: borrows the table from the table task, records, runs the sequencer (the same one
+/// `ratectl run` uses) with a progress hook and a pause control, and gives the table back.
+async fn run_procedure(
+    setup: std::sync::Arc<ProcSetup>,
+    handle: TableHandle,
+    feed: mpsc::UnboundedSender<ImuFeed>,
+    pause: watch::Receiver<bool>,
+    cancel: CancellationToken,
+    out: mpsc::UnboundedSender<ProcUpdate>,
+) {
+    let finished = |r: Result<(), (bool, String)>, rec: Option<String>| {
+        let _ = out.send(ProcUpdate::Finished(r, rec));
+    };
+    let p = &setup.procedure;
+    let path = setup
+        .record
+        .clone()
+        .unwrap_or_else(|| crate::run::default_record_path(&p.name));
+    let meta = RunMeta {
+        procedure: p.name.clone(),
+        sample_rate_hz: p.sample_rate_hz,
+        extra: setup.meta_extra.clone(),
+    };
+    let recorder = match RecorderThread::start(&path, meta) {
+        Ok(r) => r,
+        Err(e) => return finished(Err((false, format!("{e:#}"))), None),
+    };
+    let rec = recorder.handle();
+    let (imu_tx, imu_rx) = mpsc::unbounded_channel();
+    if feed
+        .send(ImuFeed {
+            tx: imu_tx,
+            rec: rec.clone(),
+        })
+        .is_err()
+    {
+        return finished(Err((false, "the IMU stream has ended".into())), None);
+    }
+    let Ok(mut lease) = handle.lend(cancel.clone()).await else {
+        return finished(Err((false, "the table task has stopped".into())), None);
+    };
+    let (progress_tx, mut progress_rx) = mpsc::unbounded_channel();
+    let fwd_out = out.clone();
+    let forward = tokio::spawn(async move {
+        while let Some(ev) = progress_rx.recv().await {
+            let _ = fwd_out.send(ProcUpdate::Seq(ev));
+        }
+    });
+    let mut seq = Sequencer::new(lease.table(), imu_rx, rec.clone(), p, &setup.cfg, cancel)
+        .with_progress(progress_tx)
+        .with_pause(pause);
+    let (outcome, rest) = run_safely(&mut seq).await;
+    drop(seq);
+    drop(lease);
+    let _ = forward.await;
+    let outcome = match (outcome, rest) {
+        (Ok(steps), Ok(())) => Ok(steps),
+        (Ok(_), Err(e)) => Err((false, format!("{:#}", e.context("after the last step")))),
+        (Err(Stop::Interrupted), Ok(())) => Err((true, "E-stop: the table is at rest, interlocks open".into())),
+        (Err(stop), Ok(())) => Err((false, format!("{stop:#}; the table is at rest"))),
+        (Err(stop), Err(e)) => Err((
+            stop_is_interrupt(&stop),
+            format!("{stop:#}; the table could NOT be brought to rest: {e:#}"),
+        )),
+    };
+    if let Ok(steps) = &outcome {
+        if let Ok(r) = ratectl_procedures::fit::fit(steps) {
+            let attach = |name: &str, v: serde_json::Result<serde_json::Value>| match v {
+                Ok(v) => rec.attach_json(name, v),
+                Err(e) => tracing::warn!("cannot attach {name}: {e}"),
+            };
+            attach("calibration.json", serde_json::to_value(r.model.calibration()));
+            attach(
+                "verification.json",
+                serde_json::to_value(ratectl_procedures::verify::verify(steps, &r.model)),
+            );
+        }
+    }
+    if let Some(t) = &setup.truth {
+        if let Ok(v) = serde_json::to_value(t) {
+            rec.attach_json("truth.json", v);
+        }
+    }
+    drop(rec);
+    // The IMU task drops its recorder handle at its next batch, when the sequencer's stream is gone.
+    let closed = tokio::task::spawn_blocking(move || recorder.finish()).await;
+    let recording = match closed {
+        Ok(Ok(p)) => format!("{} (closed, readable)", p.display()),
+        Ok(Err(e)) => format!("{} could not be closed: {e:#}", path.display()),
+        Err(e) => format!("{} could not be closed: {e}", path.display()),
+    };
+    tracing::info!("recording: {recording}");
+    finished(outcome.map(|_| ()), Some(recording));
+}
+
+fn stop_is_interrupt(s: &Stop) -> bool {
+    matches!(s, Stop::Interrupted)
 }
 
 /// Reads keys on a plain thread (crossterm's `read` blocks) and forwards them.
@@ -73,13 +209,24 @@ fn spawn_key_reader(tx: mpsc::UnboundedSender<Event>) {
 }
 
 pub async fn run(args: TuiArgs, cfg: Config) -> Result<ExitCode> {
+    let procedure = match &args.procedure {
+        Some(p) => {
+            let procedure = Procedure::load(p, &cfg.context())?;
+            safety::check_procedure(&procedure, &cfg.limits)?;
+            Some(procedure)
+        }
+        None => None,
+    };
+    let rate = procedure
+        .as_ref()
+        .map_or(ratectl_procedures::procedure::DEFAULT_SAMPLE_RATE_HZ, |p| {
+            p.sample_rate_hz
+        });
     let crate::links::Links {
         table_uri,
         imu_uri,
         sim,
-    } = args
-        .links
-        .links(&cfg, ratectl_procedures::procedure::DEFAULT_SAMPLE_RATE_HZ)?;
+    } = args.links.links(&cfg, rate)?;
     let reply_timeout = Duration::from_millis(cfg.table.reply_timeout_ms);
     let table = ratectl_drivers::open_table(&table_uri, reply_timeout)
         .await
@@ -102,26 +249,62 @@ pub async fn run(args: TuiArgs, cfg: Config) -> Result<ExitCode> {
     let (ev_tx, mut ev_rx) = mpsc::unbounded_channel::<TableEvent>();
     let (handle, task) = worker::spawn(Box::new(table), ev_tx);
 
+    // The IMU task fans out: every batch goes to the charts and, while a procedure runs, to its sequencer
+    // and its recording.
     let (imu_tx, mut imu_rx) = mpsc::unbounded_channel();
+    let (feed_tx, mut feed_rx) = mpsc::unbounded_channel::<ImuFeed>();
     let imu_task = tokio::spawn(async move {
         let mut buf = Vec::with_capacity(4096);
+        let mut feed: Option<ImuFeed> = None;
         loop {
             match imu.read_samples(&mut buf).await {
                 Ok(()) => {
-                    if imu_tx
-                        .send(ImuUpdate::Batch(std::mem::take(&mut buf), imu.stats()))
-                        .is_err()
-                    {
+                    while let Ok(f) = feed_rx.try_recv() {
+                        feed = Some(f);
+                    }
+                    let batch = std::mem::take(&mut buf);
+                    if let Some(f) = &feed {
+                        f.rec.imu(batch.clone());
+                        if f.tx.send(ImuMsg::Samples(batch.clone())).is_err() {
+                            feed = None;
+                        }
+                    }
+                    if imu_tx.send(ImuUpdate::Batch(batch, imu.stats())).is_err() {
                         break;
                     }
                 }
                 Err(e) => {
+                    if let Some(f) = &feed {
+                        let _ = f.tx.send(ImuMsg::Failed(e.to_string()));
+                    }
                     let _ = imu_tx.send(ImuUpdate::Failed(e.to_string()));
                     break;
                 }
             }
         }
     });
+    let truth = sim.as_ref().map(|h| h.truth());
+    let setup = procedure.map(|procedure| {
+        let mut extra = BTreeMap::from([
+            ("table".to_string(), table_uri.clone()),
+            ("imu".to_string(), imu_uri.clone()),
+            ("ui".to_string(), "tui".to_string()),
+        ]);
+        if args.links.sim {
+            extra.insert("sim_seed".into(), args.links.seed.to_string());
+            extra.insert("sim_time_scale".into(), args.links.time_scale.to_string());
+        }
+        std::sync::Arc::new(ProcSetup {
+            procedure,
+            cfg: cfg.clone(),
+            record: args.record.clone(),
+            meta_extra: extra,
+            truth,
+        })
+    });
+    let (proc_tx, mut proc_rx) = mpsc::unbounded_channel::<ProcUpdate>();
+    let (pause_tx, pause_rx) = watch::channel(false);
+    let mut proc_task: Option<tokio::task::JoinHandle<()>> = None;
 
     let mut log_rx = log::take_lines();
     let (key_tx, mut key_rx) = mpsc::unbounded_channel();
@@ -136,6 +319,10 @@ pub async fn run(args: TuiArgs, cfg: Config) -> Result<ExitCode> {
         table_uri.clone()
     };
     let mut app = App::new(cfg.limits.clone(), name);
+    if let Some(s) = &setup {
+        app = app.with_procedure(procedure::ProcView::new(&s.procedure, truth));
+    }
+    let panic_after = panic_trigger();
     let mut terminal = ratatui::try_init().context("cannot set up the terminal")?;
     spawn_key_reader(key_tx);
     let started = Instant::now();
@@ -157,12 +344,34 @@ pub async fn run(args: TuiArgs, cfg: Config) -> Result<ExitCode> {
                                         }
                                     }
                                 }
+                                Effect::Pause(on) => {
+                                    pause_tx.send_replace(on);
+                                }
+                                Effect::StartProcedure => match &setup {
+                                    Some(s) if proc_task.as_ref().is_none_or(|t| t.is_finished()) => {
+                                        pause_tx.send_replace(false);
+                                        proc_task = Some(tokio::spawn(run_procedure(
+                                            s.clone(),
+                                            handle.clone(),
+                                            feed_tx.clone(),
+                                            pause_rx.clone(),
+                                            CancellationToken::new(),
+                                            proc_tx.clone(),
+                                        )));
+                                    }
+                                    Some(_) => app.status = Some("the previous run is still ending".into()),
+                                    None => app.status = Some("no procedure loaded".into()),
+                                },
                             }
                         }
                     }
                 }
             }
             Some(ev) = ev_rx.recv() => app.on_table(ev),
+            Some(u) = proc_rx.recv() => match u {
+                ProcUpdate::Seq(ev) => app.on_seq(ev),
+                ProcUpdate::Finished(outcome, recording) => app.on_proc_finished(outcome, recording),
+            },
             Some(u) = imu_rx.recv() => match u {
                 ImuUpdate::Batch(b, stats) => app.on_imu(&b, stats, started.elapsed().as_secs_f64()),
                 ImuUpdate::Failed(why) => app.on_imu_failed(why),
@@ -171,6 +380,10 @@ pub async fn run(args: TuiArgs, cfg: Config) -> Result<ExitCode> {
             _ = term_signal.recv() => { signalled = true; app.quit = true; }
             _ = int_signal.recv() => { signalled = true; app.quit = true; }
             _ = frame.tick() => {
+                app.tick(started.elapsed().as_secs_f64());
+                if panic_after.is_some_and(|d| started.elapsed() >= d) {
+                    panic!("RATECTL_TUI_PANIC_AFTER_MS: the deliberate test panic");
+                }
                 if let Err(e) = terminal.draw(|f| f.render_widget(&app, f.area())) {
                     draw_error = Some(e);
                     app.quit = true;
@@ -183,6 +396,13 @@ pub async fn run(args: TuiArgs, cfg: Config) -> Result<ExitCode> {
     // The way out always stops the table: E-stop first (cancels anything pending), then wait for rest.
     handle.estop();
     drop(handle);
+    // A running procedure sees the E-stop through the table task, brings the table to rest, closes its
+    // recording and gives the table back.
+    if let Some(t) = proc_task.take() {
+        if tokio::time::timeout(Duration::from_secs(60), t).await.is_err() {
+            eprintln!("ratectl tui: the procedure run did not end within 60 s");
+        }
+    }
     let mut table = task.await.context("the table task failed")?;
     eprintln!("ratectl tui: bringing the table to rest…");
     let rest = worker::stop_on_exit(table.as_mut()).await;
@@ -210,4 +430,16 @@ pub async fn run(args: TuiArgs, cfg: Config) -> Result<ExitCode> {
     } else {
         ExitCode::SUCCESS
     })
+}
+
+/// The deliberate panic for the test that the terminal is restored on a panic: `RATECTL_TUI_PANIC_AFTER_MS=N`
+/// makes the UI panic N ms after it starts. Only in debug builds, or with the env var and the
+/// `RATECTL_TUI_TEST_HOOKS=1` guard in release builds, so it cannot fire by accident.
+fn panic_trigger() -> Option<Duration> {
+    let hooks = cfg!(debug_assertions) || std::env::var("RATECTL_TUI_TEST_HOOKS").is_ok_and(|v| v == "1");
+    if !hooks {
+        return None;
+    }
+    let ms: u64 = std::env::var("RATECTL_TUI_PANIC_AFTER_MS").ok()?.trim().parse().ok()?;
+    Some(Duration::from_millis(ms))
 }

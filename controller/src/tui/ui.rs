@@ -1,17 +1,22 @@
 //! Rendering: `impl Widget for &App` draws the whole screen from the state, and nothing else.
 //!
 //! Layout, top to bottom: the title bar with the E-stop key (always on screen), the axes panel beside the
-//! IMU panel, the log panel, the status line, and the footer with the keys that apply now. Overlays (help,
-//! the demand form, questions) are drawn last, over the middle of the screen.
+//! IMU panel, with `--procedure` the procedure panel beside the results panel, the log panel, the status
+//! line, and the footer with the keys that apply now. `z` zooms the focused panel over the middle. Overlays
+//! (help, the demand form, questions) are drawn last, over the middle of the screen.
 
 use super::app::{App, EStop, FormKind, Overlay, Panel, CHANNELS, HELP};
+use super::procedure::{FitView, ProcView, RunState, StepState};
 use ratatui::buffer::Buffer;
 use ratatui::layout::{Constraint, Layout, Rect};
 use ratatui::style::{Color, Modifier, Style, Stylize};
 use ratatui::symbols::Marker;
 use ratatui::text::{Line, Span};
-use ratatui::widgets::{Axis, Block, Borders, Chart, Clear, Dataset, GraphType, LineGauge, Paragraph, Widget, Wrap};
+use ratatui::widgets::{
+    Axis, Block, Borders, Cell, Chart, Clear, Dataset, GraphType, LineGauge, Paragraph, Row, Table, Widget, Wrap,
+};
 use ratectl_drivers::table::{Interlock, Mode, AXIS_NAMES};
+use ratectl_procedures::procedure::StepKind;
 
 const CHANNEL_COLORS: [Color; 6] = [
     Color::Red,
@@ -48,10 +53,32 @@ impl Widget for &App {
         ])
         .areas(area);
         render_title(self, title, buf);
-        let axes_w = (main.width * 45 / 100).max(main.width.min(56));
-        let [axes, imu] = Layout::horizontal([Constraint::Length(axes_w), Constraint::Fill(1)]).areas(main);
-        render_axes(self, axes, buf);
-        render_imu(self, imu, buf);
+        let (main, log) = if self.zoom && self.focus == Panel::Log {
+            (Rect::new(main.x, main.y, main.width, 0), main.union(log))
+        } else {
+            (main, log)
+        };
+        if self.zoom && self.focus != Panel::Log {
+            render_panel(self, self.focus, main, buf);
+        } else {
+            let (top, bottom) = match &self.proc {
+                Some(_) => {
+                    let top_h = if main.height >= 36 { 19 } else { main.height / 2 };
+                    let [t, b] = Layout::vertical([Constraint::Length(top_h), Constraint::Fill(1)]).areas(main);
+                    (t, Some(b))
+                }
+                None => (main, None),
+            };
+            let axes_w = (top.width * 45 / 100).max(top.width.min(56));
+            let [axes, imu] = Layout::horizontal([Constraint::Length(axes_w), Constraint::Fill(1)]).areas(top);
+            render_axes(self, axes, buf);
+            render_imu(self, imu, buf);
+            if let Some(b) = bottom {
+                let [p, r] = Layout::horizontal([Constraint::Length(axes_w), Constraint::Fill(1)]).areas(b);
+                render_procedure(self, p, buf);
+                render_results(self, r, buf);
+            }
+        }
         render_log(self, log, buf);
         let status_text = self.status.clone().unwrap_or_default();
         let status_style = if status_text.starts_with("refused") || status_text.contains("failed") {
@@ -70,6 +97,265 @@ impl Widget for &App {
         }
         Paragraph::new(Line::from(spans)).render(footer, buf);
         render_overlay(self, area, buf);
+    }
+}
+
+fn render_panel(app: &App, panel: Panel, area: Rect, buf: &mut Buffer) {
+    match panel {
+        Panel::Axes => render_axes(app, area, buf),
+        Panel::Imu => render_imu(app, area, buf),
+        Panel::Procedure => render_procedure(app, area, buf),
+        Panel::Results => render_results(app, area, buf),
+        Panel::Log => render_log(app, area, buf),
+    }
+}
+
+fn fmt_duration(s: f64) -> String {
+    let s = s.max(0.0).round() as u64;
+    if s >= 3600 {
+        format!("{}h{:02}m{:02}s", s / 3600, s / 60 % 60, s % 60)
+    } else {
+        format!("{}m{:02}s", s / 60, s % 60)
+    }
+}
+
+fn run_label(p: &ProcView) -> (String, Style) {
+    match &p.run {
+        RunState::Ready => ("ready: g starts".into(), Style::new()),
+        RunState::Starting => (
+            "starting: preparing the table".into(),
+            Style::new().fg(Color::Cyan).bold(),
+        ),
+        RunState::Running => ("RUNNING".into(), Style::new().fg(Color::Cyan).bold()),
+        RunState::Pausing => ("PAUSING after this step".into(), Style::new().fg(Color::Yellow).bold()),
+        RunState::Paused => ("PAUSED: g resumes".into(), Style::new().fg(Color::Yellow).bold()),
+        RunState::Finished => ("FINISHED".into(), Style::new().fg(Color::Green).bold()),
+        RunState::Aborted(why) => (format!("ABORTED: {why}"), Style::new().fg(Color::Red).bold()),
+        RunState::Failed(why) => (format!("FAILED: {why}"), Style::new().fg(Color::Red).bold()),
+    }
+}
+
+fn render_procedure(app: &App, area: Rect, buf: &mut Buffer) {
+    let Some(p) = &app.proc else { return };
+    let block = panel_block(app, Panel::Procedure, &format!("Procedure {}", p.name));
+    let inner = block.inner(area);
+    block.render(area, buf);
+    if inner.height < 3 {
+        return;
+    }
+    let (label, style) = run_label(p);
+    let done = p.done();
+    let total = p.steps.len();
+    let eta = p.eta_s(app.now_s).map_or("—".to_string(), fmt_duration);
+    let elapsed = match (p.started_s, p.ended_s) {
+        (Some(a), Some(b)) => fmt_duration(b - a),
+        (Some(a), None) => fmt_duration(app.now_s - a),
+        _ => "—".into(),
+    };
+    let head = vec![
+        Line::styled(label, style),
+        Line::raw(format!("{done}/{total} steps done · elapsed {elapsed} · ETA {eta}")),
+    ];
+    Paragraph::new(head)
+        .wrap(Wrap { trim: false })
+        .render(Rect::new(inner.x, inner.y, inner.width, 2), buf);
+    let ratio = if total == 0 { 0.0 } else { done as f64 / total as f64 };
+    LineGauge::default()
+        .ratio(ratio.clamp(0.0, 1.0))
+        .label(format!("{:3.0}% ", ratio * 100.0))
+        .filled_symbol("━")
+        .unfilled_symbol("─")
+        .filled_style(Style::new().fg(Color::Green))
+        .render(Rect::new(inner.x, inner.y + 2, inner.width, 1), buf);
+    let list = Rect::new(inner.x, inner.y + 3, inner.width, inner.height - 3);
+    let n = usize::from(list.height);
+    // Keep the current step in view, a few rows from the top.
+    let focus = p.current.unwrap_or_else(|| done.min(total.saturating_sub(1)));
+    let first = focus.saturating_sub(n / 3).min(total.saturating_sub(n));
+    let rows: Vec<Line> = p
+        .steps
+        .iter()
+        .enumerate()
+        .skip(first)
+        .take(n)
+        .map(|(i, s)| {
+            let current = p.current == Some(i);
+            let state_style = match &s.state {
+                StepState::Pending => Style::new().dim(),
+                StepState::Moving | StepState::Settling | StepState::Dwelling => Style::new().fg(Color::Cyan).bold(),
+                StepState::Done if s.flags > 0 => Style::new().fg(Color::Yellow),
+                StepState::Done => Style::new().fg(Color::Green),
+                StepState::Flagged(_) => Style::new().fg(Color::Yellow).bold(),
+            };
+            let kind = match s.kind {
+                StepKind::Static => "static",
+                StepKind::Rate => "rate",
+            };
+            let flags = if s.flags > 0 {
+                format!(" ⚑{}", s.flags)
+            } else {
+                String::new()
+            };
+            let line = Line::from(vec![
+                Span::raw(format!("{} {:>3} ", if current { "▶" } else { " " }, i + 1)),
+                Span::styled(format!("{:<9}", s.state.label()), state_style),
+                Span::raw(format!("{kind:<7}")),
+                Span::raw(s.label.clone()),
+                Span::styled(flags, Style::new().fg(Color::Yellow)),
+            ]);
+            if current {
+                line.style(Style::new().bg(Color::DarkGray).add_modifier(Modifier::BOLD))
+            } else {
+                line
+            }
+        })
+        .collect();
+    Paragraph::new(rows).render(list, buf);
+}
+
+/// Shorter parameter names for the results table.
+fn short_name(n: &str) -> String {
+    n.replace("accelerometer.", "acc ")
+        .replace("gyroscope.", "gyro ")
+        .replace("g_sensitivity_dps_per_g", "g_sens_dps/g")
+}
+
+fn render_results(app: &App, area: Rect, buf: &mut Buffer) {
+    let Some(p) = &app.proc else { return };
+    let block = panel_block(app, Panel::Results, "Results");
+    let inner = block.inner(area);
+    block.render(area, buf);
+    let (fit_area, ver_area) = match (&p.verification, inner.width >= 130) {
+        (Some(_), true) => {
+            let [a, b] = Layout::horizontal([Constraint::Fill(1), Constraint::Length(62)])
+                .spacing(3)
+                .areas(inner);
+            (a, Some(b))
+        }
+        (Some(_), false) => {
+            let h = inner.height.saturating_sub(11);
+            let [a, b] = Layout::vertical([Constraint::Length(h), Constraint::Fill(1)]).areas(inner);
+            (a, Some(b))
+        }
+        (None, _) => (inner, None),
+    };
+    let statics = p.data.iter().filter(|s| s.kind == StepKind::Static).count();
+    let summary = format!(
+        "fit over {} steps ({statics} static, {} rate)",
+        p.data.len(),
+        p.data.len() - statics
+    );
+    match &p.fit {
+        FitView::Needs { statics, rates } => {
+            let mut need = Vec::new();
+            if *statics > 0 {
+                need.push(format!("{statics} more static"));
+            }
+            if *rates > 0 {
+                need.push(format!("{rates} more rate"));
+            }
+            Paragraph::new(vec![
+                Line::raw(summary),
+                Line::styled(
+                    format!("the fit needs {} steps", need.join(" and ")),
+                    Style::new().fg(Color::Yellow),
+                ),
+            ])
+            .wrap(Wrap { trim: false })
+            .render(fit_area, buf);
+        }
+        FitView::Failed(why) => {
+            Paragraph::new(vec![
+                Line::raw(summary),
+                Line::styled(format!("no fit yet: {why}"), Style::new().fg(Color::Yellow)),
+            ])
+            .wrap(Wrap { trim: false })
+            .render(fit_area, buf);
+        }
+        FitView::Fitted(cal) => {
+            let truth = p.truth.as_ref().map(|t| t.named_values());
+            let header = match truth {
+                Some(_) => Row::new(["parameter", "estimated", "truth", "error"]),
+                None => Row::new(["parameter", "estimated"]),
+            }
+            .style(Style::new().bold().fg(Color::Cyan));
+            let rows: Vec<Row> = cal
+                .named_values()
+                .into_iter()
+                .enumerate()
+                .skip(p.scroll)
+                .map(|(i, (name, v))| {
+                    let mut cells = vec![Cell::from(short_name(&name)), Cell::from(format!("{v:>12.6}"))];
+                    if let Some(t) = truth.as_ref().and_then(|t| t.get(i)) {
+                        cells.push(Cell::from(format!("{:>12.6}", t.1)));
+                        cells.push(Cell::from(format!("{:>11.6}", v - t.1)));
+                    }
+                    Row::new(cells)
+                })
+                .collect();
+            let widths = [
+                Constraint::Min(22),
+                Constraint::Length(12),
+                Constraint::Length(12),
+                Constraint::Length(11),
+            ];
+            let [sum_area, table_area] = Layout::vertical([Constraint::Length(1), Constraint::Fill(1)]).areas(fit_area);
+            let more = if p.scroll > 0 {
+                format!(" · from row {} (↑↓)", p.scroll + 1)
+            } else {
+                String::new()
+            };
+            Paragraph::new(Line::raw(format!("{summary}{more}")).dim()).render(sum_area, buf);
+            Table::new(rows, widths)
+                .header(header)
+                .column_spacing(1)
+                .render(table_area, buf);
+        }
+    }
+    if let (Some(v), Some(area)) = (&p.verification, ver_area) {
+        let header = Row::new(["verification", "x", "y", "z"]).style(Style::new().bold().fg(Color::Cyan));
+        let g = &v.gyroscope;
+        let a = &v.accelerometer;
+        let row = |name: &str, x: [f64; 3]| {
+            Row::new([
+                Cell::from(name.to_string()),
+                Cell::from(format!("{:>9.4}", x[0])),
+                Cell::from(format!("{:>9.4}", x[1])),
+                Cell::from(format!("{:>9.4}", x[2])),
+            ])
+        };
+        let rows = vec![
+            row("gyro RMS before (deg/h)", g.before.rms_dph),
+            row("gyro RMS after (deg/h)", g.after.rms_dph),
+            row("gyro repeat. before (deg/h)", g.before.repeatability_dph),
+            row("gyro repeat. after (deg/h)", g.after.repeatability_dph),
+            row("accel RMS before (mg)", a.before.rms_mg),
+            row("accel RMS after (mg)", a.after.rms_mg),
+            row("accel repeat. before (mg)", a.before.repeatability_mg),
+            row("accel repeat. after (mg)", a.after.repeatability_mg),
+        ];
+        let [t, foot] = Layout::vertical([Constraint::Length(10), Constraint::Fill(1)]).areas(area);
+        Table::new(
+            rows,
+            [
+                Constraint::Min(28),
+                Constraint::Length(9),
+                Constraint::Length(9),
+                Constraint::Length(9),
+            ],
+        )
+        .header(header)
+        .column_spacing(1)
+        .render(t, buf);
+        let mut lines = vec![Line::raw(format!(
+            "over {} steps, {} samples (output − reference)",
+            v.steps, v.samples
+        ))
+        .dim()];
+        if let Some(r) = &p.recording {
+            lines.push(Line::raw(format!("recording: {r}")).dim());
+        }
+        Paragraph::new(lines).wrap(Wrap { trim: false }).render(foot, buf);
     }
 }
 
@@ -380,6 +666,14 @@ fn render_overlay(app: &App, area: Rect, buf: &mut Buffer) {
             vec![Line::raw(question.clone()).bold(), Line::raw("y: send · n/Esc: cancel")],
             90,
         ),
+        Overlay::ConfirmStart(q) => (
+            "Start procedure",
+            vec![
+                Line::raw(q.clone()).bold(),
+                Line::raw("y: start · n/Esc: cancel · Space stops it at any time"),
+            ],
+            90,
+        ),
         Overlay::ConfirmQuit => (
             "Quit",
             vec![
@@ -437,6 +731,12 @@ mod tests {
 
     fn squash(s: &str) -> String {
         s.split_whitespace().collect::<Vec<_>>().join(" ")
+    }
+
+    /// The text of the panel cell (between `│` borders) of the line holding `needle`, squashed.
+    fn seg(lines: &[String], needle: &str) -> String {
+        let l = find(lines, needle);
+        squash(l.split('│').find(|c| c.contains(needle)).unwrap_or(l))
     }
 
     #[test]
@@ -576,6 +876,144 @@ mod tests {
         let mut a = app();
         a.on_key(ch('?'));
         for (w, h) in [(20, 5), (1, 1), (80, 24), (0, 0)] {
+            screen(&a, w, h);
+        }
+    }
+
+    #[test]
+    fn procedure_running_screen() {
+        use crate::sequencer::{SeqEvent, StepPhase};
+        use crate::tui::app::tests::{proc_app, step_data, twelve_steps};
+        let p = twelve_steps();
+        let truth = ratectl_procedures::model::Calibration::thesis_table6();
+        let mut a = proc_app();
+        a.on_key(ch('g'));
+        a.on_key(ch('y'));
+        a.tick(100.0);
+        a.on_seq(SeqEvent::Started);
+        for i in 0..3 {
+            a.on_seq(SeqEvent::StepStarted(i));
+            if i == 1 {
+                a.on_seq(SeqEvent::Flagged(1, "the table left the target".into()));
+            }
+            a.on_seq(SeqEvent::StepDone(i, step_data(&p, i, &truth)));
+        }
+        a.on_seq(SeqEvent::StepStarted(3));
+        a.on_seq(SeqEvent::Phase(3, StepPhase::Settling));
+        a.tick(106.0);
+        let mut st = idle();
+        st[0] = axis(Mode::Position, Interlock::Close, 90.0, 3.0);
+        a.on_table(TableEvent::State(st));
+        a.on_key(ch('r'));
+        let s = screen(&a, 160, 48);
+        find(&s, "Procedure twelve ◀");
+        find(&s, "RUNNING");
+        find(&s, "3/12 steps done · elapsed 0m06s · ETA 0m18s");
+        find(&s, " 25% ");
+        for (n, state, kind) in [(1, "done", "static"), (3, "done", "static"), (4, "settling", "static")] {
+            let l = squash(find(&s, &format!("step {n} ")));
+            assert!(l.contains(&format!("{n} {state} {kind} step {n}")), "{l}");
+        }
+        assert!(
+            squash(find(&s, "step 2 ")).contains("2 done static step 2 ⚑1"),
+            "flagged once"
+        );
+        assert!(squash(find(&s, "step 12")).contains("12 pending rate step 12"));
+        // The current step is marked and highlighted.
+        let row = s.iter().position(|l| l.contains("step 4 ")).unwrap();
+        assert!(s[row].contains("▶   4 settling"), "{}", s[row]);
+        let x = s[row].find("▶").unwrap();
+        let buf_row = u16::try_from(row).unwrap();
+        let mut t = ratatui::Terminal::new(TestBackend::new(160, 48)).unwrap();
+        t.draw(|f| f.render_widget(&a, f.area())).unwrap();
+        let cell = &t.backend().buffer()[(u16::try_from(s[row][..x].chars().count()).unwrap(), buf_row)];
+        assert_eq!(cell.bg, Color::DarkGray, "the current step is highlighted");
+        // Results so far: what the fit still needs.
+        find(&s, "fit over 3 steps (3 static, 0 rate)");
+        find(&s, "the fit needs 1 more static and 5 more rate steps");
+        // Manual commands are refused with the reason, the E-stop is on screen, the footer is in context.
+        assert_eq!(
+            s[46],
+            "refused: the procedure drives the table (h pauses, a or Space aborts it)"
+        );
+        assert!(s[0].contains("[Space] E-STOP"));
+        assert!(s[47].contains("h pause") && s[47].contains("a abort"), "{}", s[47]);
+    }
+
+    #[test]
+    fn results_screen() {
+        use crate::sequencer::SeqEvent;
+        use crate::tui::app::tests::{proc_app, step_data, twelve_steps};
+        let p = twelve_steps();
+        let truth = ratectl_procedures::model::Calibration::thesis_table6();
+        let mut a = proc_app();
+        a.on_key(ch('g'));
+        a.on_key(ch('y'));
+        a.on_seq(SeqEvent::Started);
+        // The estimate: the truth with the accelerometer x bias off by 0.5 mg.
+        let mut est = truth;
+        est.accelerometer.bias_mg[0] += 0.5;
+        for i in 0..12 {
+            a.on_seq(SeqEvent::StepStarted(i));
+            a.on_seq(SeqEvent::StepDone(i, step_data(&p, i, &est)));
+        }
+        a.on_proc_finished(Ok(()), Some("/tmp/r.mcap (closed, readable)".into()));
+        a.on_key(ch('z'));
+        let s = screen(&a, 160, 48);
+        find(&s, "Results ◀");
+        find(&s, "fit over 12 steps (6 static, 6 rate)");
+        assert!(squash(find(&s, "parameter")).contains("parameter estimated truth error"));
+        let bias = seg(&s, "acc bias_mg.x");
+        let want = format!(
+            "acc bias_mg.x {:.6} {:.6} 0.500000",
+            est.accelerometer.bias_mg[0], truth.accelerometer.bias_mg[0]
+        );
+        assert!(
+            bias.starts_with(&format!("{want} ")) || bias == want,
+            "{bias} vs {want}"
+        );
+        let names = truth.named_values();
+        assert_eq!(names.len(), 27, "every parameter fits on the zoomed screen");
+        for (n, v) in &names[1..] {
+            let row = seg(&s, &format!("{} ", short_name(n)));
+            // The name's words, then estimated, truth and error (the verification may follow on the right).
+            let words = short_name(n).split_whitespace().count();
+            let cols: Vec<&str> = row.split(' ').skip(words).take(3).collect();
+            let want = [format!("{v:.6}"), format!("{v:.6}")];
+            assert_eq!(cols[..2], want, "{n}: {row}");
+            assert!(cols[2] == "0.000000" || cols[2] == "-0.000000", "{n}: {row}");
+        }
+        assert!(squash(find(&s, "verification")).contains("verification x y z"));
+        let ver = a.proc.as_ref().unwrap().verification.unwrap();
+        let row = seg(&s, "accel RMS before (mg)");
+        let want = format!(
+            "accel RMS before (mg) {:.4} {:.4} {:.4}",
+            ver.accelerometer.before.rms_mg[0], ver.accelerometer.before.rms_mg[1], ver.accelerometer.before.rms_mg[2]
+        );
+        assert!(row.ends_with(&want), "{row} vs {want}");
+        for r in [
+            "gyro RMS before (deg/h)",
+            "gyro RMS after (deg/h)",
+            "gyro repeat. before (deg/h)",
+            "gyro repeat. after (deg/h)",
+            "accel RMS after (mg)",
+            "accel repeat. before (mg)",
+            "accel repeat. after (mg)",
+        ] {
+            find(&s, r);
+        }
+        find(&s, "over 12 steps, 120 samples (output − reference)");
+        find(&s, "recording: /tmp/r.mcap (closed, readable)");
+        assert_eq!(s[46], "procedure twelve finished: every step done, the table at rest");
+        // Unzoomed, every panel is back and the procedure shows it finished.
+        a.on_key(ch('z'));
+        let s = screen(&a, 160, 48);
+        find(&s, "FINISHED");
+        find(&s, "12/12 steps done");
+        find(&s, "1 inner");
+        find(&s, "acc bias_mg.x");
+        // A small terminal does not panic with the panels on.
+        for (w, h) in [(20, 5), (1, 1), (80, 24), (0, 0), (160, 12)] {
             screen(&a, w, h);
         }
     }
