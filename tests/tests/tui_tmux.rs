@@ -29,9 +29,14 @@ impl Tmux {
     /// Starts `ratectl tui --sim` in a 160×48 tmux session; after it exits the shell prints its exit status
     /// and whether the terminal is back in canonical mode, then waits.
     fn start(name: &str, log: &Path) -> Tmux {
+        Tmux::start_with(name, log, "", "")
+    }
+
+    /// As [`Tmux::start`], with `env` (`VAR=value …`) before the command and `extra` arguments after it.
+    fn start_with(name: &str, log: &Path, env: &str, extra: &str) -> Tmux {
         let session = format!("ratectl-{name}-{}", std::process::id());
         let cmd = format!(
-            "{} tui --sim --sim-acl-tcp 127.0.0.1:0 --log {}; echo EXIT=$?; stty -a | tr ' ;' '\\n\\n' | grep -x -- '-*icanon'; sleep 600",
+            "{env} {} tui --sim --sim-acl-tcp 127.0.0.1:0 --log {} {extra}; echo EXIT=$?; stty -a | tr ' ;' '\\n\\n' | grep -x -- '-*icanon'; sleep 600",
             bin("ratectl").display(),
             log.display()
         );
@@ -54,7 +59,11 @@ impl Tmux {
 
     /// Waits (up to 20 s) until `pred` holds for the screen; returns that screen.
     fn wait(&self, what: &str, pred: impl Fn(&[String]) -> bool) -> Vec<String> {
-        let deadline = Instant::now() + Duration::from_secs(20);
+        self.wait_for(Duration::from_secs(20), what, pred)
+    }
+
+    fn wait_for(&self, limit: Duration, what: &str, pred: impl Fn(&[String]) -> bool) -> Vec<String> {
+        let deadline = Instant::now() + limit;
         loop {
             let s = self.screen();
             if pred(&s) {
@@ -227,5 +236,218 @@ fn tui_sigterm_stops_the_table_and_restores_the_terminal() {
     assert!(
         s.iter().any(|l| l.trim() == "icanon"),
         "the terminal is left raw:\n{all}"
+    );
+}
+
+/// Waits for the exit line and the shell's `stty` report after it; returns the screen then.
+fn exited(t: &Tmux) -> Vec<String> {
+    let s = t.wait("the exit", |s| s.iter().any(|l| l.trim().starts_with("EXIT=")));
+    if s.iter().any(|l| l.contains("icanon")) {
+        s
+    } else {
+        t.wait("stty", |s| s.iter().any(|l| l.contains("icanon")))
+    }
+}
+
+/// 6 static steps (±x, ±y, ±z up) and 6 rate steps (±50 deg/s about each IMU axis), 500 samples each.
+const TWELVE: &str = "name = \"twelve\"\ndwell_samples = 500\n\
+[[step]]\nimu_up = [1, 0, 0]\n[[step]]\nimu_up = [-1, 0, 0]\n[[step]]\nimu_up = [0, 1, 0]\n\
+[[step]]\nimu_up = [0, -1, 0]\n[[step]]\nimu_up = [0, 0, 1]\n[[step]]\nimu_up = [0, 0, -1]\n\
+[[step]]\nimu_up = [1, 0, 0]\nrate_dps = 50\n[[step]]\nimu_up = [1, 0, 0]\nrate_dps = -50\n\
+[[step]]\nimu_up = [0, 1, 0]\nrate_dps = 50\n[[step]]\nimu_up = [0, 1, 0]\nrate_dps = -50\n\
+[[step]]\nimu_up = [0, 0, 1]\nrate_dps = 50\n[[step]]\nimu_up = [0, 0, 1]\nrate_dps = -50\n";
+
+/// "N/12 steps done" on screen.
+fn steps_done(s: &[String]) -> Option<usize> {
+    s.iter()
+        .find_map(|l| {
+            l.split("/12 steps done")
+                .next()
+                .filter(|_| l.contains("/12 steps done"))
+        })
+        .and_then(|head| head.rsplit(|c: char| !c.is_ascii_digit()).next())
+        .and_then(|n| n.parse().ok())
+}
+
+#[test]
+fn tui_procedure_runs_to_the_fit_table_and_quits() {
+    let dir = tempfile::tempdir().unwrap();
+    let log = dir.path().join("tui.log");
+    let proc_path = dir.path().join("twelve.toml");
+    std::fs::write(&proc_path, TWELVE).unwrap();
+    let rec = dir.path().join("run.mcap");
+    let t = Tmux::start_with(
+        "procedure",
+        &log,
+        "",
+        &format!(
+            "--time-scale 100 --procedure {} --record {}",
+            proc_path.display(),
+            rec.display()
+        ),
+    );
+    let addr = sim_addr(&log);
+    t.wait("the procedure panel, ready", |s| {
+        s.iter().any(|l| l.contains("Procedure twelve")) && s.iter().any(|l| l.contains("ready: g starts"))
+    });
+    t.keys(&["g"]);
+    t.wait("the start confirmation", |s| {
+        s.iter().any(|l| l.contains("start procedure twelve (12 steps)?"))
+    });
+    assert_eq!(
+        acl(&addr, ":Interlock? 1"),
+        "Open",
+        "nothing moves before the confirmation"
+    );
+    t.keys(&["y"]);
+    let s = t.wait_for(Duration::from_secs(90), "the run finished", |s| {
+        s.iter().any(|l| l.contains("FINISHED"))
+    });
+    let all = s.join("\n");
+    assert_eq!(steps_done(&s), Some(12), "{all}");
+    assert!(
+        s.iter().any(|l| squash(l).contains("parameter estimated truth error")),
+        "no fit table:\n{all}"
+    );
+    assert!(s.iter().any(|l| l.contains("acc bias_mg.x")), "{all}");
+    assert!(
+        s.iter().any(|l| l.contains("gyro RMS after (deg/h)")),
+        "no verification:\n{all}"
+    );
+    assert!(
+        s.iter()
+            .any(|l| l.contains("procedure twelve finished: every step done, the table at rest")),
+        "{all}"
+    );
+    // Zoomed, the whole fit table is on screen.
+    t.keys(&["z"]);
+    let s = t.wait("the zoomed results", |s| {
+        s.iter().any(|l| l.contains("gyro g_sens_dps/g.z"))
+    });
+    assert!(s.iter().any(|l| l.contains("acc bias_mg.x")), "{}", s.join("\n"));
+    assert_eq!(table_rates(&addr), vec![0.0, 0.0, 0.0]);
+    for a in 1..=3 {
+        assert_eq!(acl(&addr, &format!(":Interlock? {a}")), "Open");
+    }
+    t.keys(&["q"]);
+    let s = exited(&t);
+    let all = s.join("\n");
+    assert!(s.iter().any(|l| l.trim() == "EXIT=0"), "{all}");
+    assert!(
+        s.iter().any(|l| l.trim() == "icanon"),
+        "the terminal is left raw:\n{all}"
+    );
+    let text = std::fs::read_to_string(&log).unwrap();
+    assert!(text.contains("(closed, readable)"), "{text}");
+    assert!(
+        std::fs::metadata(&rec).map(|m| m.len() > 1000).unwrap_or(false),
+        "no recording at {}",
+        rec.display()
+    );
+}
+
+#[test]
+fn tui_procedure_pause_refuses_manual_commands_resume_then_estop() {
+    let dir = tempfile::tempdir().unwrap();
+    let log = dir.path().join("tui.log");
+    let proc_path = dir.path().join("twelve.toml");
+    std::fs::write(&proc_path, TWELVE).unwrap();
+    let rec = dir.path().join("run.mcap");
+    let t = Tmux::start_with(
+        "pause",
+        &log,
+        "",
+        &format!(
+            "--time-scale 5 --procedure {} --record {}",
+            proc_path.display(),
+            rec.display()
+        ),
+    );
+    let addr = sim_addr(&log);
+    t.wait("ready", |s| s.iter().any(|l| l.contains("ready: g starts")));
+    t.keys(&["g"]);
+    t.wait("the start confirmation", |s| {
+        s.iter().any(|l| l.contains("start procedure twelve"))
+    });
+    t.keys(&["y", "h"]);
+    let s = t.wait_for(Duration::from_secs(60), "paused", |s| {
+        s.iter().any(|l| l.contains("PAUSED: g resumes"))
+    });
+    let held = steps_done(&s).unwrap();
+    assert!(held < 12, "{}", s.join("\n"));
+    std::thread::sleep(Duration::from_millis(1500));
+    let s = t.screen();
+    assert_eq!(
+        steps_done(&s),
+        Some(held),
+        "the run went on while paused:\n{}",
+        s.join("\n")
+    );
+    assert!(s.iter().any(|l| l.contains("PAUSED")), "{}", s.join("\n"));
+    // Manual commands are refused while the procedure holds the table.
+    t.keys(&["1", "s"]);
+    t.wait("the refusal", |s| {
+        s.iter()
+            .any(|l| l.contains("refused: the procedure drives the table (h pauses, a or Space aborts it)"))
+    });
+    t.keys(&["g"]);
+    t.wait_for(Duration::from_secs(60), "the run going on", |s| {
+        steps_done(s).is_some_and(|n| n > held) && s.iter().any(|l| l.contains("RUNNING"))
+    });
+    t.keys(&["Space"]);
+    let s = t.wait_for(Duration::from_secs(30), "aborted and at rest", |s| {
+        s.iter().any(|l| l.contains("ABORTED")) && s.iter().any(|l| l.contains("E-STOP: at rest, interlocks open"))
+    });
+    for axis in 1..=3 {
+        assert_eq!(screen_rate(&s, axis), Some(0.0), "{}", s.join("\n"));
+    }
+    assert_eq!(table_rates(&addr), vec![0.0, 0.0, 0.0]);
+    for a in 1..=3 {
+        assert_eq!(acl(&addr, &format!(":Interlock? {a}")), "Open");
+    }
+    let text = std::fs::read_to_string(&log).unwrap();
+    let ms: f64 = text
+        .split("E-stop reached the table driver ")
+        .nth(1)
+        .and_then(|r| r.split(" ms").next())
+        .and_then(|v| v.parse().ok())
+        .unwrap_or_else(|| panic!("no E-stop latency in the log:\n{text}"));
+    eprintln!("E-stop during a procedure, key press to driver: {ms} ms");
+    assert!(ms < 50.0, "{ms} ms");
+    t.keys(&["q"]);
+    let s = exited(&t);
+    let all = s.join("\n");
+    assert!(s.iter().any(|l| l.trim() == "EXIT=0"), "{all}");
+    assert!(s.iter().any(|l| l.trim() == "icanon"), "{all}");
+}
+
+#[test]
+fn tui_panic_restores_the_terminal() {
+    let dir = tempfile::tempdir().unwrap();
+    let log = dir.path().join("tui.log");
+    let t = Tmux::start_with(
+        "panic",
+        &log,
+        "RATECTL_TUI_TEST_HOOKS=1 RATECTL_TUI_PANIC_AFTER_MS=2000",
+        "",
+    );
+    t.wait("the TUI", |s| s.iter().any(|l| l.contains("[Space] E-STOP")));
+    let s = exited(&t);
+    let all = s.join("\n");
+    assert!(
+        s.iter().any(|l| l.trim() == "EXIT=101"),
+        "a panic exits with 101:\n{all}"
+    );
+    assert!(
+        all.contains("RATECTL_TUI_PANIC_AFTER_MS: the deliberate test panic"),
+        "{all}"
+    );
+    assert!(
+        s.iter().any(|l| l.trim() == "icanon"),
+        "the terminal is left raw:\n{all}"
+    );
+    assert!(
+        !all.contains("[Space] E-STOP"),
+        "the TUI is still on screen (alternate screen):\n{all}"
     );
 }
