@@ -182,24 +182,35 @@ impl<'a> Sequencer<'a> {
         if !self.paused() {
             return Ok(());
         }
+        let Some(mut pause) = self.pause.take() else {
+            return Ok(());
+        };
         self.event("paused", None, None);
         self.report(SeqEvent::Holding(next));
+        let r = self.hold_until_resumed(&mut pause).await;
+        self.pause = Some(pause);
+        r?;
+        self.event("resumed", None, None);
+        self.report(SeqEvent::Resumed);
+        Ok(())
+    }
+
+    async fn hold_until_resumed(&mut self, pause: &mut watch::Receiver<bool>) -> Result<(), Stop> {
         let mut next_poll = tokio::time::Instant::now();
-        while self.paused() {
+        // Without a sender the pause can no longer change: hold until cancelled.
+        let mut open = true;
+        while *pause.borrow_and_update() {
             if tokio::time::Instant::now() >= next_poll {
                 let st = self.table.read_state().await?;
                 self.recorder.table_state(self.time_ns(), st);
                 next_poll = tokio::time::Instant::now() + POLL_HOLDING;
             }
-            let Some(mut pause) = self.pause.clone() else { break };
             tokio::select! {
                 s = self.next_sample() => { s?; }
-                _ = pause.changed() => {}
+                r = pause.changed(), if open => open = r.is_ok(),
                 _ = tokio::time::sleep_until(next_poll), if self.pending.is_empty() => {}
             }
         }
-        self.event("resumed", None, None);
-        self.report(SeqEvent::Resumed);
         Ok(())
     }
 

@@ -451,3 +451,52 @@ fn tui_panic_restores_the_terminal() {
         "the TUI is still on screen (alternate screen):\n{all}"
     );
 }
+
+#[test]
+fn tui_sigterm_during_a_procedure_stops_the_run_closes_the_recording_and_restores_the_terminal() {
+    let dir = tempfile::tempdir().unwrap();
+    let log = dir.path().join("tui.log");
+    let proc_path = dir.path().join("twelve.toml");
+    std::fs::write(&proc_path, TWELVE).unwrap();
+    let rec = dir.path().join("run.mcap");
+    let t = Tmux::start_with(
+        "procterm",
+        &log,
+        "",
+        &format!(
+            "--time-scale 5 --procedure {} --record {}",
+            proc_path.display(),
+            rec.display()
+        ),
+    );
+    sim_addr(&log);
+    t.wait("ready", |s| s.iter().any(|l| l.contains("ready: g starts")));
+    t.keys(&["g"]);
+    t.wait("the start confirmation", |s| {
+        s.iter().any(|l| l.contains("start procedure twelve"))
+    });
+    t.keys(&["y"]);
+    t.wait_for(Duration::from_secs(60), "a step done", |s| {
+        steps_done(s).is_some_and(|n| n >= 1) && s.iter().any(|l| l.contains("RUNNING"))
+    });
+    let pid = t.child_pid();
+    assert!(Command::new("kill")
+        .args(["-TERM", &pid.to_string()])
+        .status()
+        .unwrap()
+        .success());
+    let s = exited(&t);
+    let all = s.join("\n");
+    assert!(s.iter().any(|l| l.trim() == "EXIT=130"), "{all}");
+    assert!(all.contains("the table is at rest with its interlocks open"), "{all}");
+    assert!(
+        s.iter().any(|l| l.trim() == "icanon"),
+        "the terminal is left raw:\n{all}"
+    );
+    let text = std::fs::read_to_string(&log).unwrap();
+    assert!(
+        text.contains("(closed, readable)"),
+        "the recording was not closed:\n{text}"
+    );
+    assert!(std::fs::metadata(&rec).map(|m| m.len() > 1000).unwrap_or(false));
+}

@@ -305,6 +305,9 @@ pub async fn run(args: TuiArgs, cfg: Config) -> Result<ExitCode> {
     let (proc_tx, mut proc_rx) = mpsc::unbounded_channel::<ProcUpdate>();
     let (pause_tx, pause_rx) = watch::channel(false);
     let mut proc_task: Option<tokio::task::JoinHandle<()>> = None;
+    // The current run's token: the E-stop cancels it here too, so a press that comes before the table
+    // task has lent the table still stops the run.
+    let mut run_cancel: Option<CancellationToken> = None;
 
     let mut log_rx = log::take_lines();
     let (key_tx, mut key_rx) = mpsc::unbounded_channel();
@@ -336,7 +339,12 @@ pub async fn run(args: TuiArgs, cfg: Config) -> Result<ExitCode> {
                     if k.kind != KeyEventKind::Release {
                         for fx in app.on_key(k) {
                             match fx {
-                                Effect::EStop => handle.estop(),
+                                Effect::EStop => {
+                                    handle.estop();
+                                    if let Some(c) = &run_cancel {
+                                        c.cancel();
+                                    }
+                                }
                                 Effect::Send(cmds) => {
                                     for c in cmds {
                                         if !handle.send(c) {
@@ -350,12 +358,14 @@ pub async fn run(args: TuiArgs, cfg: Config) -> Result<ExitCode> {
                                 Effect::StartProcedure => match &setup {
                                     Some(s) if proc_task.as_ref().is_none_or(|t| t.is_finished()) => {
                                         pause_tx.send_replace(false);
+                                        let cancel = CancellationToken::new();
+                                        run_cancel = Some(cancel.clone());
                                         proc_task = Some(tokio::spawn(run_procedure(
                                             s.clone(),
                                             handle.clone(),
                                             feed_tx.clone(),
                                             pause_rx.clone(),
-                                            CancellationToken::new(),
+                                            cancel,
                                             proc_tx.clone(),
                                         )));
                                     }
@@ -395,6 +405,9 @@ pub async fn run(args: TuiArgs, cfg: Config) -> Result<ExitCode> {
     imu_task.abort();
     // The way out always stops the table: E-stop first (cancels anything pending), then wait for rest.
     handle.estop();
+    if let Some(c) = &run_cancel {
+        c.cancel();
+    }
     drop(handle);
     // A running procedure sees the E-stop through the table task, brings the table to rest, closes its
     // recording and gives the table back.

@@ -677,7 +677,12 @@ fn render_overlay(app: &App, area: Rect, buf: &mut Buffer) {
         Overlay::ConfirmQuit => (
             "Quit",
             vec![
-                Line::raw("The table is moving. Stop every axis (E-stop) and quit?").bold(),
+                Line::raw(if app.procedure_active() {
+                    "A procedure runs. Stop it and every axis (E-stop) and quit?"
+                } else {
+                    "The table is moving. Stop every axis (E-stop) and quit?"
+                })
+                .bold(),
                 Line::raw("y: stop and quit · n: stay"),
             ],
             70,
