@@ -123,3 +123,24 @@ fn bad_config_names_the_key() {
         &["step 36", "exceeds the limit 100"],
     );
 }
+
+#[test]
+fn tui_refuses_a_bad_procedure_before_it_takes_the_screen() {
+    let dir = tempfile::tempdir().unwrap();
+    let log = dir.path().join("tui.log");
+    let log = log.to_str().unwrap();
+    fails_with(
+        &["tui", "--sim", "--log", log, "--procedure", "nope"],
+        &["unknown procedure 'nope'"],
+    );
+    let p = dir.path().join("fast.toml");
+    std::fs::write(&p, "[[step]]\nimu_up = [0, 0, 1]\nrate_dps = 9999\n").unwrap();
+    fails_with(
+        &["tui", "--sim", "--log", log, "--procedure", p.to_str().unwrap()],
+        &[
+            "violates the table limits",
+            "rate 9999 deg/s exceeds the limit 300 deg/s",
+        ],
+    );
+    fails_with(&["tui", "--sim", "--log", log, "--record", "x.mcap"], &["--procedure"]);
+}
