@@ -53,7 +53,7 @@ pub const PROCEDURE_EVENT_SCHEMA: &str = r#"{
   "properties": {
     "event": {
       "type": "string",
-      "enum": ["run_start", "step_start", "settled", "dwell_start", "dwell_end", "step_flagged", "run_end", "aborted"]
+      "enum": ["run_start", "step_start", "settled", "dwell_start", "dwell_end", "step_flagged", "paused", "resumed", "run_end", "aborted"]
     },
     "step": { "type": "integer", "minimum": 0 },
     "kind": { "type": "string", "enum": ["static", "rate"] },
