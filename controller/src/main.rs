@@ -186,7 +186,8 @@ fn dispatch(cli: Cli) -> Result<ExitCode> {
     }
 }
 
-/// Reads a calibration file: the calibration JSON itself, or a `fit --json`/`run --json` document.
+/// Reads a calibration file: the calibration JSON itself, or a `fit --json`/`run --json` document. Used by
+/// `verify` and `tui --calibration`.
 fn load_calibration(path: &std::path::Path) -> Result<Calibration> {
     let text = std::fs::read_to_string(path).with_context(|| format!("cannot read {}", path.display()))?;
     let v: serde_json::Value = serde_json::from_str(&text).with_context(|| format!("{}: not JSON", path.display()))?;

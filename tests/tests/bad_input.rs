@@ -144,3 +144,27 @@ fn tui_refuses_a_bad_procedure_before_it_takes_the_screen() {
     );
     fails_with(&["tui", "--sim", "--log", log, "--record", "x.mcap"], &["--procedure"]);
 }
+
+#[test]
+fn tui_refuses_a_missing_calibration_before_it_takes_the_screen() {
+    let dir = tempfile::tempdir().unwrap();
+    let log = dir.path().join("tui.log");
+    let log = log.to_str().unwrap();
+    // stdin is not a terminal (`ratectl` gives it /dev/null) and stdout is a pipe: had it tried to take the
+    // screen, it would fail otherwise.
+    let out = ratectl_tests::ratectl(&["tui", "--calibration", "/nonexistent.json", "--sim", "--log", log]);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success(), "succeeded:\n{stderr}");
+    assert!(stderr.contains("cannot read /nonexistent.json"), "{stderr}");
+    assert!(!stderr.contains("terminal"), "it tried the terminal:\n{stderr}");
+    assert!(
+        !String::from_utf8_lossy(&out.stdout).contains('\x1b'),
+        "escape codes on stdout"
+    );
+    let bad = dir.path().join("bad.json");
+    std::fs::write(&bad, "{\"accelerometer\": 1}").unwrap();
+    fails_with(
+        &["tui", "--sim", "--log", log, "--calibration", bad.to_str().unwrap()],
+        &["bad.json: not a calibration JSON"],
+    );
+}

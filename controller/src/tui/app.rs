@@ -6,12 +6,14 @@
 //! terminal or a table. Every demand typed into a form is checked against the configured limits here,
 //! before any effect is produced; the table task checks it again through [`crate::safety::Supervised`].
 
-use super::procedure::{ProcView, RunState};
+use super::procedure::{FitView, ProcView, RunState};
 use crate::config::Limits;
 use crate::sequencer::SeqEvent;
+use nalgebra::Vector3;
 use ratatui::crossterm::event::{KeyCode, KeyEvent, KeyEventKind, KeyModifiers};
 use ratectl_drivers::bridge::{BridgeStats, ImuSample};
 use ratectl_drivers::table::{AxisState, Interlock, Mode};
+use ratectl_procedures::model::{Calibration, ErrorModel};
 use std::collections::VecDeque;
 
 /// An axis rate below this (deg/s) counts as at rest.
@@ -186,6 +188,8 @@ pub struct ImuView {
     pub window_s: f64,
     pub shown: [bool; 6],
     pub last: Option<ImuSample>,
+    /// The mean of the latest batch, in [`CHANNELS`] order: the readouts (raw and calibrated) show it.
+    pub mean: Option<[f64; 6]>,
     pub stats: BridgeStats,
     /// Measured from the frame counter over about one second of wall time.
     pub sample_rate_hz: Option<f64>,
@@ -201,12 +205,28 @@ impl Default for ImuView {
             window_s: 10.0,
             shown: [true, true, true, false, false, false],
             last: None,
+            mean: None,
             stats: BridgeStats::default(),
             sample_rate_hz: None,
             rate_mark: None,
             failed: None,
         }
     }
+}
+
+/// A calibration applied to the live IMU readouts (thesis eq. 5.17/5.18).
+#[derive(Debug, Clone, PartialEq)]
+pub struct LiveCal {
+    /// Where it comes from: the `--calibration` file, or the procedure run that fitted it.
+    pub source: String,
+    pub model: ErrorModel,
+}
+
+/// The compensated readouts: gyro (deg/s) and accel (g).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Calibrated {
+    pub gyro_dps: [f64; 3],
+    pub accel_g: [f64; 3],
 }
 
 /// The whole UI state.
@@ -239,6 +259,8 @@ pub struct App {
     pub zoom: bool,
     /// Seconds since the UI started (for the ETA).
     pub now_s: f64,
+    /// With `--calibration`, or once `u` applied a finished run's fit: the IMU panel shows calibrated values.
+    pub calibration: Option<LiveCal>,
 }
 
 fn is_at_rest(st: &[AxisState; 3]) -> bool {
@@ -278,6 +300,7 @@ impl App {
             proc: None,
             zoom: false,
             now_s: 0.0,
+            calibration: None,
         }
     }
 
@@ -285,6 +308,49 @@ impl App {
     pub fn with_procedure(mut self, p: ProcView) -> App {
         self.proc = Some(p);
         self
+    }
+
+    /// With a calibration (from `source`, e.g. its file): the IMU panel shows calibrated values too.
+    pub fn with_calibration(mut self, cal: &Calibration, source: impl Into<String>) -> App {
+        self.calibration = Some(LiveCal {
+            source: source.into(),
+            model: cal.model(),
+        });
+        self
+    }
+
+    /// The latest batch mean compensated with the calibration in use (eq. 5.17, then 5.18 with the
+    /// compensated accel); `None` without a calibration or before the first samples.
+    pub fn calibrated(&self) -> Option<Calibrated> {
+        let m = &self.calibration.as_ref()?.model;
+        let v = self.imu.mean?;
+        let accel = m.compensate_accel_g(&Vector3::new(v[3], v[4], v[5]));
+        let gyro = m.compensate_gyro_dps(&Vector3::new(v[0], v[1], v[2]), &accel);
+        Some(Calibrated {
+            gyro_dps: gyro.into(),
+            accel_g: accel.into(),
+        })
+    }
+
+    /// The fit of the finished run, when there is one to apply.
+    fn finished_fit(&self) -> Option<(&str, &Calibration)> {
+        let p = self.proc.as_ref()?;
+        match (&p.run, &p.fit) {
+            (RunState::Finished, FitView::Fitted(cal)) => Some((&p.name, cal)),
+            _ => None,
+        }
+    }
+
+    /// `u`: the finished run's fit becomes the calibration of the live readouts.
+    fn apply_fit(&mut self) {
+        let Some((name, cal)) = self.finished_fit() else {
+            self.status = Some("no fit to apply: u applies the fit of a procedure run that finished".into());
+            return;
+        };
+        let source = format!("the fit of this {name} run");
+        let model = cal.model();
+        self.status = Some(format!("IMU panel: calibrated with {source}"));
+        self.calibration = Some(LiveCal { source, model });
     }
 
     /// True while a procedure holds the table.
@@ -564,6 +630,7 @@ impl App {
             KeyCode::Char('z') => self.zoom = !self.zoom,
             KeyCode::Char('g') => return self.start_procedure(),
             KeyCode::Char('h') => return self.pause_procedure(),
+            KeyCode::Char('u') => self.apply_fit(),
             KeyCode::Char('a') if self.proc.is_some() => {
                 if self.procedure_active() {
                     return self.request_estop();
@@ -791,6 +858,7 @@ impl App {
             Some(_) => {}
         }
         self.imu.last = Some(*last);
+        self.imu.mean = Some(mean);
     }
 
     pub fn on_imu_failed(&mut self, why: String) {
@@ -826,19 +894,23 @@ impl App {
                     ("?", "help"),
                     ("q", "quit"),
                 ],
-                Panel::Imu => vec![
-                    ("1-6", "channels"),
-                    ("+/-", "window"),
-                    ("Tab", "panel"),
-                    ("?", "help"),
-                    ("q", "quit"),
-                ],
+                Panel::Imu => {
+                    let mut v = vec![("1-6", "channels"), ("+/-", "window")];
+                    if self.finished_fit().is_some() {
+                        v.push(("u", "apply fit"));
+                    }
+                    v.extend([("Tab", "panel"), ("?", "help"), ("q", "quit")]);
+                    v
+                }
                 Panel::Procedure | Panel::Results => {
                     let mut v = match self.proc.as_ref().map(|p| &p.run) {
                         Some(RunState::Running | RunState::Starting) => vec![("h", "pause"), ("a", "abort")],
                         Some(RunState::Pausing | RunState::Paused) => vec![("g", "resume"), ("a", "abort")],
                         _ => vec![("g", "start")],
                     };
+                    if self.finished_fit().is_some() {
+                        v.push(("u", "apply fit to IMU"));
+                    }
                     if self.focus == Panel::Results {
                         v.push(("↑↓", "scroll"));
                     }
@@ -879,6 +951,10 @@ pub const HELP: &[(&str, &str)] = &[
     ("g", "start the procedure (confirmed: it moves the table), or resume it"),
     ("h", "pause the procedure: the current step finishes, then it holds"),
     ("a", "abort the procedure: E-stop, every axis to rest"),
+    (
+        "u",
+        "apply the finished run's fit to the live IMU readouts (calibrated row)",
+    ),
     ("z", "zoom the focused panel"),
     ("↑ ↓", "results panel: scroll the fit table"),
     ("c", "clear latched table faults"),
@@ -1336,5 +1412,85 @@ pub(crate) mod tests {
         assert!(ver.accelerometer.after.rms_mg.iter().all(|x| *x < 1e-6), "{ver:?}");
         assert_eq!(a.focus, Panel::Results, "the results come to the front");
         assert!(!a.procedure_active());
+    }
+
+    fn sample(gyro_dps: [f64; 3], accel_g: [f64; 3]) -> ImuSample {
+        ImuSample {
+            counter: 0,
+            gyro_dps,
+            accel_g,
+            temp_c: 25.0,
+            diag: 0,
+        }
+    }
+
+    #[test]
+    fn calibrated_readouts_are_the_compensated_means_of_the_latest_batch() {
+        let cal = Calibration::thesis_table6();
+        let mut a = app().with_calibration(&cal, "cal.json");
+        assert_eq!(a.calibrated(), None, "no samples yet");
+        let batch = [
+            sample([1.5, 2.0, 3.0], [0.1, 0.2, 1.0]),
+            sample([3.5, -2.0, 5.0], [0.3, 0.0, 1.1]),
+        ];
+        a.on_imu(&batch[..1], BridgeStats::default(), 0.0);
+        a.on_imu(&batch, BridgeStats::default(), 0.1);
+        // The raw means of the latest batch, compensated here from the model: eq. 5.17, then 5.18.
+        let m = cal.model();
+        let raw_g = Vector3::new(2.5, 0.0, 4.0);
+        let raw_a = Vector3::new(0.2, 0.1, 1.05);
+        let acc = m.compensate_accel_g(&raw_a);
+        let gyro = m.compensate_gyro_dps(&raw_g, &acc);
+        let c = a.calibrated().unwrap();
+        for k in 0..3 {
+            assert!((c.accel_g[k] - acc[k]).abs() < 1e-12, "accel {k}: {c:?} vs {acc}");
+            assert!((c.gyro_dps[k] - gyro[k]).abs() < 1e-12, "gyro {k}: {c:?} vs {gyro}");
+        }
+        // Not the identity: the thesis biases (about 1 deg/s, 0.35 g) come off.
+        assert!((c.gyro_dps[0] - raw_g[0]).abs() > 0.5 && (c.accel_g[0] - raw_a[0]).abs() > 0.3);
+        let mean = a.imu.mean.unwrap();
+        assert!(
+            (mean[0] - 2.5).abs() < 1e-12 && (mean[5] - 1.05).abs() < 1e-12,
+            "{mean:?}"
+        );
+        // Without a calibration there is nothing calibrated to show.
+        let mut b = app();
+        b.on_imu(&batch, BridgeStats::default(), 0.0);
+        assert_eq!(b.calibrated(), None);
+    }
+
+    #[test]
+    fn u_applies_the_fit_of_a_finished_run_to_the_live_readouts() {
+        let p = twelve_steps();
+        let truth = Calibration::thesis_table6();
+        let mut a = proc_app();
+        assert!(a.on_key(ch('u')).is_empty());
+        assert!(a.calibration.is_none());
+        assert!(
+            a.status.as_deref().unwrap().starts_with("no fit to apply"),
+            "{:?}",
+            a.status
+        );
+        a.on_key(ch('g'));
+        a.on_key(ch('y'));
+        a.on_seq(SeqEvent::Started);
+        for i in 0..12 {
+            a.on_seq(SeqEvent::StepStarted(i));
+            a.on_seq(SeqEvent::StepDone(i, step_data(&p, i, &truth)));
+        }
+        // Fitted, but the run has not finished: not yet.
+        a.on_key(ch('u'));
+        assert!(a.calibration.is_none());
+        assert!(!a.context_keys().contains(&("u", "apply fit to IMU")));
+        a.on_proc_finished(Ok(()), None);
+        assert!(a.context_keys().contains(&("u", "apply fit to IMU")));
+        assert!(a.on_key(ch('u')).is_empty(), "no table command");
+        let c = a.calibration.as_ref().expect("the fit applied");
+        assert_eq!(c.source, "the fit of this twelve run");
+        for ((n, e), (_, t)) in c.model.calibration().named_values().iter().zip(truth.named_values()) {
+            assert!((e - t).abs() <= 1e-6 * t.abs().max(1.0), "{n}: {e} vs {t}");
+        }
+        a.on_imu(&[sample([1.0, 2.0, 3.0], [0.0, 0.0, 1.0])], BridgeStats::default(), 0.0);
+        assert!(a.calibrated().is_some());
     }
 }

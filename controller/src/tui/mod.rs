@@ -52,6 +52,10 @@ pub struct TuiArgs {
     /// The MCAP recording of the procedure run; default ratectl-<procedure>-<unix time>.mcap, as `run`.
     #[arg(long, value_name = "FILE.mcap", requires = "procedure")]
     pub record: Option<PathBuf>,
+    /// A calibration (its JSON, or a `fit --json`/`run --json` document): the IMU panel shows calibrated
+    /// values beside the raw ones.
+    #[arg(long, value_name = "FILE")]
+    pub calibration: Option<PathBuf>,
 }
 
 enum ImuUpdate {
@@ -209,6 +213,11 @@ fn spawn_key_reader(tx: mpsc::UnboundedSender<Event>) {
 }
 
 pub async fn run(args: TuiArgs, cfg: Config) -> Result<ExitCode> {
+    // Read before anything connects or takes the screen: a bad file is refused with its name.
+    let calibration = match &args.calibration {
+        Some(path) => Some((crate::load_calibration(path)?, path.display().to_string())),
+        None => None,
+    };
     let procedure = match &args.procedure {
         Some(p) => {
             let procedure = Procedure::load(p, &cfg.context())?;
@@ -324,6 +333,9 @@ pub async fn run(args: TuiArgs, cfg: Config) -> Result<ExitCode> {
     let mut app = App::new(cfg.limits.clone(), name);
     if let Some(s) = &setup {
         app = app.with_procedure(procedure::ProcView::new(&s.procedure, truth));
+    }
+    if let Some((cal, source)) = &calibration {
+        app = app.with_calibration(cal, source.clone());
     }
     let panic_after = panic_trigger();
     let mut terminal = ratatui::try_init().context("cannot set up the terminal")?;

@@ -491,26 +491,37 @@ fn render_imu(app: &App, area: Rect, buf: &mut Buffer) {
             Style::new().fg(Color::Red).bold(),
         ));
     }
-    match &imu.last {
-        Some(s) => {
-            let mut gyro = vec![Span::raw("gyro  ")];
-            let mut acc = vec![Span::raw("accel ")];
-            for k in 0..3 {
-                gyro.push(Span::styled(
-                    format!("{} {:+9.4} ", CHANNELS[k], s.gyro_dps[k]),
-                    Style::new().fg(CHANNEL_COLORS[k]),
-                ));
-                acc.push(Span::styled(
-                    format!("{} {:+9.5} ", CHANNELS[k + 3], s.accel_g[k]),
-                    Style::new().fg(CHANNEL_COLORS[k + 3]),
-                ));
-            }
-            gyro.push(Span::raw("°/s"));
-            acc.push(Span::raw("g"));
-            lines.push(Line::from(gyro));
-            lines.push(Line::from(acc));
+    // The readouts: the latest batch mean, raw, and compensated when a calibration is in use.
+    let readouts = |gyro_dps: [f64; 3], accel_g: [f64; 3], lines: &mut Vec<Line>| {
+        let mut gyro = vec![Span::raw("gyro  ")];
+        let mut acc = vec![Span::raw("accel ")];
+        for k in 0..3 {
+            gyro.push(Span::styled(
+                format!("{} {:+9.4} ", CHANNELS[k], gyro_dps[k]),
+                Style::new().fg(CHANNEL_COLORS[k]),
+            ));
+            acc.push(Span::styled(
+                format!("{} {:+9.5} ", CHANNELS[k + 3], accel_g[k]),
+                Style::new().fg(CHANNEL_COLORS[k + 3]),
+            ));
         }
+        gyro.push(Span::raw("°/s"));
+        acc.push(Span::raw("g"));
+        lines.push(Line::from(gyro));
+        lines.push(Line::from(acc));
+    };
+    match &imu.mean {
+        Some(m) => readouts([m[0], m[1], m[2]], [m[3], m[4], m[5]], &mut lines),
         None => lines.push(Line::raw("waiting for IMU samples…")),
+    }
+    if let Some(c) = &app.calibration {
+        lines.push(Line::styled(
+            format!("calibrated (eq. 5.17/5.18) with {}:", c.source),
+            Style::new().fg(Color::Green).bold(),
+        ));
+        if let Some(c) = app.calibrated() {
+            readouts(c.gyro_dps, c.accel_g, &mut lines);
+        }
     }
     let rate = imu.sample_rate_hz.map_or("—".to_string(), |r| format!("{r:.0} Hz"));
     let st = &imu.stats;
@@ -1021,5 +1032,53 @@ mod tests {
         for (w, h) in [(20, 5), (1, 1), (80, 24), (0, 0), (160, 12)] {
             screen(&a, w, h);
         }
+    }
+
+    #[test]
+    fn the_imu_panel_shows_the_calibrated_readouts_and_names_the_file() {
+        let cal = ratectl_procedures::model::Calibration::thesis_table6();
+        let mut a = app().with_calibration(&cal, "/tmp/x/cal.json");
+        let s = screen(&a, 120, 40);
+        find(&s, "calibrated (eq. 5.17/5.18) with /tmp/x/cal.json:");
+        let sample = ImuSample {
+            counter: 5,
+            gyro_dps: [11.25, 1.5, -1.75],
+            accel_g: [0.25, 0.5, 1.0],
+            temp_c: 25.0,
+            diag: 0,
+        };
+        a.on_imu(&[sample], BridgeStats::default(), 0.0);
+        let c = a.calibrated().unwrap();
+        let s = screen(&a, 120, 40);
+        let row = s
+            .iter()
+            .position(|l| l.contains("calibrated (eq. 5.17/5.18) with /tmp/x/cal.json:"))
+            .unwrap_or_else(|| panic!("no calibrated row:\n{}", s.join("\n")));
+        // Raw above, calibrated below the label.
+        assert!(
+            squash(&s[row - 2]).contains("gyro gx +11.2500 gy +1.5000 gz -1.7500 °/s"),
+            "{}",
+            s[row - 2]
+        );
+        let want_g = format!(
+            "gyro gx {:+9.4} gy {:+9.4} gz {:+9.4} °/s",
+            c.gyro_dps[0], c.gyro_dps[1], c.gyro_dps[2]
+        );
+        let want_a = format!(
+            "accel ax {:+9.5} ay {:+9.5} az {:+9.5} g",
+            c.accel_g[0], c.accel_g[1], c.accel_g[2]
+        );
+        assert!(
+            squash(&s[row + 1]).contains(&squash(&want_g)),
+            "{} vs {want_g}",
+            s[row + 1]
+        );
+        assert!(
+            squash(&s[row + 2]).contains(&squash(&want_a)),
+            "{} vs {want_a}",
+            s[row + 2]
+        );
+        // The chart still has its header and room.
+        find(&s, "chart: last 10 s of gx gy gz");
     }
 }
