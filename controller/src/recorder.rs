@@ -6,6 +6,9 @@
 use anyhow::{anyhow, Context as _, Result};
 use ratectl_drivers::bridge::ImuSample;
 use ratectl_drivers::table::AxisState;
+use ratectl_procedures::fit::{fit, StepData};
+use ratectl_procedures::model::Calibration;
+use ratectl_procedures::verify::{verify, Verification};
 use ratectl_recordings::{ProcedureEvent, Recorder, RunMeta};
 use std::path::{Path, PathBuf};
 use std::sync::mpsc;
@@ -93,5 +96,29 @@ impl RecorderHandle {
     }
     pub fn attach_json(&self, name: &str, v: serde_json::Value) {
         let _ = self.tx.send(Msg::Json(name.to_string(), v));
+    }
+
+    fn attach_value(&self, name: &str, v: serde_json::Result<serde_json::Value>) {
+        match v {
+            Ok(v) => self.attach_json(name, v),
+            Err(e) => tracing::warn!("cannot attach {name}: {e}"),
+        }
+    }
+
+    /// On the simulator: attaches its truth as `truth.json`, for comparison offline.
+    pub fn attach_truth(&self, truth: Option<&Calibration>) {
+        if let Some(t) = truth {
+            self.attach_value("truth.json", serde_json::to_value(t));
+        }
+    }
+
+    /// Fits the steps, verifies the fit on them, and attaches `calibration.json` and `verification.json`:
+    /// the results of a run, kept with its data.
+    pub fn fit_and_attach(&self, steps: &[StepData]) -> ratectl_procedures::Result<(Calibration, Verification)> {
+        let r = fit(steps)?;
+        let (cal, ver) = (r.model.calibration(), verify(steps, &r.model));
+        self.attach_value("calibration.json", serde_json::to_value(cal));
+        self.attach_value("verification.json", serde_json::to_value(ver));
+        Ok((cal, ver))
     }
 }

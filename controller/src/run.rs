@@ -6,10 +6,8 @@ use crate::sequencer::{run_safely, ImuMsg, Sequencer, Stop};
 use crate::{report, safety};
 use anyhow::{Context as _, Result};
 use clap::Args;
-use ratectl_procedures::fit::fit;
 use ratectl_procedures::model::Calibration;
 use ratectl_procedures::procedure::Procedure;
-use ratectl_procedures::verify::verify;
 use ratectl_recordings::RunMeta;
 use std::collections::BTreeMap;
 use std::path::PathBuf;
@@ -145,25 +143,14 @@ pub async fn run(args: RunArgs, cfg: Config) -> Result<ExitCode> {
         }
     };
 
-    let result = fit(&steps);
-    let (cal, ver) = match &result {
-        Ok(r) => (Some(r.model.calibration()), Some(verify(&steps, &r.model))),
-        Err(_) => (None, None),
-    };
-    if let (Some(cal), Some(ver)) = (&cal, &ver) {
-        rec.attach_json("calibration.json", serde_json::to_value(cal)?);
-        rec.attach_json("verification.json", serde_json::to_value(ver)?);
-    }
-    if let Some(t) = &truth {
-        rec.attach_json("truth.json", serde_json::to_value(t)?);
-    }
+    let result = rec.fit_and_attach(&steps);
+    rec.attach_truth(truth.as_ref());
     drop(rec);
     let path = recorder.finish()?;
     if let Some(h) = sim {
         h.shutdown();
     }
-    let r = result.context("the fit failed")?;
-    let (cal, ver) = (r.model.calibration(), verify(&steps, &r.model));
+    let (cal, ver) = result.context("the fit failed")?;
     report::print_result(&cal, &ver, truth.as_ref(), Some(&path), args.json)?;
     Ok(ExitCode::SUCCESS)
 }

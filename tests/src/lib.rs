@@ -288,3 +288,11 @@ pub fn table_rates(addr: &str) -> Vec<f64> {
         .map(|a| acl(addr, &format!(":Read:Rate? {a}")).parse().unwrap())
         .collect()
 }
+
+/// Asserts, through the simulator's own ACL on TCP, that every axis is at rest with its interlock open.
+pub fn assert_at_rest_and_open(addr: &str) {
+    assert_eq!(table_rates(addr), vec![0.0, 0.0, 0.0]);
+    for a in 1..=3 {
+        assert_eq!(acl(addr, &format!(":Interlock? {a}")), "Open", "axis {a}");
+    }
+}

@@ -1,7 +1,7 @@
 //! Every path that can leave the table moving ends with the table at rest: Ctrl-C (SIGINT), SIGTERM, and a
 //! controller that dies outright (the table's own host watchdog, armed by ratectl, stops it).
 
-use ratectl_tests::{acl, table_rates, Running, Sim};
+use ratectl_tests::{acl, assert_at_rest_and_open, table_rates, Running, Sim};
 use std::time::Duration;
 
 /// Starts `ratectl run thesis` on the simulator and returns once it is in a rate step (50 deg/s, step 34).
@@ -38,10 +38,7 @@ fn assert_stopped_by_ratectl(sig: &str) {
     let (status, _) = run.finish();
     assert_eq!(status.code(), Some(130), "exit status after {sig}");
     // ratectl waited for rest before exiting: no delay needed here.
-    assert_eq!(table_rates(&tcp), vec![0.0, 0.0, 0.0]);
-    for a in 1..=3 {
-        assert_eq!(acl(&tcp, &format!(":Interlock? {a}")), "Open");
-    }
+    assert_at_rest_and_open(&tcp);
     let r = ratectl_recordings::read(&rec).expect("the interrupted recording is readable");
     assert!(r.events.iter().any(|(_, e)| e.event == "aborted"));
     assert!(!r.imu.is_empty());

@@ -3,7 +3,7 @@
 //!
 //! These tests need tmux and FAIL without it (tests/run.sh installs it).
 
-use ratectl_tests::{acl, bin, table_rates};
+use ratectl_tests::{acl, assert_at_rest_and_open, bin};
 use std::path::Path;
 use std::process::Command;
 use std::time::{Duration, Instant};
@@ -177,17 +177,8 @@ fn tui_servo_rate_estop_quit() {
         );
         assert!(axis_row(&s, name).contains("interlock Open"), "{}", axis_row(&s, name));
     }
-    assert_eq!(table_rates(&addr), vec![0.0, 0.0, 0.0]);
-    for a in 1..=3 {
-        assert_eq!(acl(&addr, &format!(":Interlock? {a}")), "Open");
-    }
-    let text = std::fs::read_to_string(&log).unwrap();
-    let ms: f64 = text
-        .split("E-stop reached the table driver ")
-        .nth(1)
-        .and_then(|r| r.split(" ms").next())
-        .and_then(|v| v.parse().ok())
-        .unwrap_or_else(|| panic!("no E-stop latency in the log:\n{text}"));
+    assert_at_rest_and_open(&addr);
+    let ms = estop_latency_ms(&log);
     eprintln!("E-stop latency, key press to driver: {ms} ms");
     assert!(ms < 50.0, "{ms} ms");
 
@@ -325,10 +316,7 @@ fn tui_procedure_runs_to_the_fit_table_and_quits() {
         s.iter().any(|l| l.contains("gyro g_sens_dps/g.z"))
     });
     assert!(s.iter().any(|l| l.contains("acc bias_mg.x")), "{}", s.join("\n"));
-    assert_eq!(table_rates(&addr), vec![0.0, 0.0, 0.0]);
-    for a in 1..=3 {
-        assert_eq!(acl(&addr, &format!(":Interlock? {a}")), "Open");
-    }
+    assert_at_rest_and_open(&addr);
     t.keys(&["q"]);
     let s = exited(&t);
     let all = s.join("\n");
@@ -401,17 +389,8 @@ fn tui_procedure_pause_refuses_manual_commands_resume_then_estop() {
     for axis in 1..=3 {
         assert_eq!(screen_rate(&s, axis), Some(0.0), "{}", s.join("\n"));
     }
-    assert_eq!(table_rates(&addr), vec![0.0, 0.0, 0.0]);
-    for a in 1..=3 {
-        assert_eq!(acl(&addr, &format!(":Interlock? {a}")), "Open");
-    }
-    let text = std::fs::read_to_string(&log).unwrap();
-    let ms: f64 = text
-        .split("E-stop reached the table driver ")
-        .nth(1)
-        .and_then(|r| r.split(" ms").next())
-        .and_then(|v| v.parse().ok())
-        .unwrap_or_else(|| panic!("no E-stop latency in the log:\n{text}"));
+    assert_at_rest_and_open(&addr);
+    let ms = estop_latency_ms(&log);
     eprintln!("E-stop during a procedure, key press to driver: {ms} ms");
     assert!(ms < 50.0, "{ms} ms");
     t.keys(&["q"]);
@@ -499,4 +478,14 @@ fn tui_sigterm_during_a_procedure_stops_the_run_closes_the_recording_and_restore
         "the recording was not closed:\n{text}"
     );
     assert!(std::fs::metadata(&rec).map(|m| m.len() > 1000).unwrap_or(false));
+}
+
+/// The E-stop latency (key press to driver, ms) that the TUI logs.
+fn estop_latency_ms(log: &std::path::Path) -> f64 {
+    let text = std::fs::read_to_string(log).unwrap();
+    text.split("E-stop reached the table driver ")
+        .nth(1)
+        .and_then(|r| r.split(" ms").next())
+        .and_then(|v| v.parse().ok())
+        .unwrap_or_else(|| panic!("no E-stop latency in the log:\n{text}"))
 }

@@ -151,23 +151,10 @@ async fn run_procedure(
         )),
     };
     if let Ok(steps) = &outcome {
-        if let Ok(r) = ratectl_procedures::fit::fit(steps) {
-            let attach = |name: &str, v: serde_json::Result<serde_json::Value>| match v {
-                Ok(v) => rec.attach_json(name, v),
-                Err(e) => tracing::warn!("cannot attach {name}: {e}"),
-            };
-            attach("calibration.json", serde_json::to_value(r.model.calibration()));
-            attach(
-                "verification.json",
-                serde_json::to_value(ratectl_procedures::verify::verify(steps, &r.model)),
-            );
-        }
+        // A fit failure is the results panel's to show; the recording keeps the data either way.
+        let _ = rec.fit_and_attach(steps);
     }
-    if let Some(t) = &setup.truth {
-        if let Ok(v) = serde_json::to_value(t) {
-            rec.attach_json("truth.json", v);
-        }
-    }
+    rec.attach_truth(setup.truth.as_ref());
     drop(rec);
     // The IMU task drops its recorder handle at its next batch, when the sequencer's stream is gone.
     let closed = tokio::task::spawn_blocking(move || recorder.finish()).await;
