@@ -7,11 +7,13 @@
 //! - [`fit`]: least-squares estimation of the error model from step means (thesis section 5.1.5).
 //! - [`verify`]: compensation (thesis eq. 5.17, 5.18) and the residual statistics of thesis Tables 12, 16, 17.
 //! - [`csv`]: the offline CSV input of `ratectl fit --csv`.
+//! - [`noise`]: stochastic characterisation: Allan deviation, noise parameters, Kalman bias estimation, tests.
 
 pub mod csv;
 pub mod fit;
 pub mod frames;
 pub mod model;
+pub mod noise;
 pub mod procedure;
 pub mod site;
 pub mod verify;
@@ -32,6 +34,9 @@ pub enum Error {
     Csv { path: String, line: usize, message: String },
     #[error("fit: {0}")]
     Fit(String),
+    /// Bad input to an analysis (noise, statistics): the message names the channel, sample or τ.
+    #[error("{0}")]
+    Analysis(String),
     #[error("{0}: {1}")]
     Io(String, #[source] std::io::Error),
 }
