@@ -7,6 +7,7 @@
 mod config;
 mod dataset;
 mod links;
+mod plot;
 mod recorder;
 mod report;
 mod run;
