@@ -26,7 +26,7 @@ pub const G0_MPS2: f64 = 9.80665;
 /// Errors of this crate.
 #[derive(Debug, thiserror::Error)]
 pub enum Error {
-    #[error("unknown procedure '{0}': expected a built-in name (thesis, six-position) or a path to a .toml file")]
+    #[error("unknown procedure '{0}': expected a built-in name (thesis, six-position, noise, rotation-modulation) or a path to a .toml file")]
     UnknownProcedure(String),
     #[error("{path}: {message}")]
     Procedure { path: String, message: String },

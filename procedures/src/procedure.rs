@@ -72,7 +72,15 @@ pub struct Procedure {
 }
 
 /// The built-in procedure names.
-pub const BUILTINS: [&str; 2] = ["thesis", "six-position"];
+pub const BUILTINS: [&str; 4] = ["thesis", "six-position", "noise", "rotation-modulation"];
+
+/// The `noise` procedure: one hour static, IMU z up (`--dwell-s` changes it; a TOML script holds several
+/// orientations).
+pub const NOISE_DWELL_S: f64 = 3600.0;
+/// The `rotation-modulation` procedure: this long static, then as long turning about IMU z at
+/// [`MODULATION_RATE_DPS`].
+pub const MODULATION_DWELL_S: f64 = 1800.0;
+pub const MODULATION_RATE_DPS: f64 = 30.0;
 
 /// Default sample counts: thesis chapter 5, 3 s at 1 kHz per step; half a second of settling.
 pub const DEFAULT_DWELL_SAMPLES: u64 = 3000;
@@ -117,6 +125,12 @@ impl<'a> Builder<'a> {
             AxisDemand::RateDps(rate_dps),
         ];
         self.push(label, demand, DEFAULT_SETTLE_SAMPLES, DEFAULT_DWELL_SAMPLES);
+    }
+
+    fn with_dwell(&mut self, dwell_samples: u64) {
+        if let Some(s) = self.steps.last_mut() {
+            s.dwell_samples = dwell_samples;
+        }
     }
 
     fn push(&mut self, label: String, demand: [AxisDemand; 3], settle_samples: u64, dwell_samples: u64) {
@@ -226,6 +240,31 @@ pub fn six_position(ctx: &Context) -> Procedure {
     b.finish("six-position")
 }
 
+/// A long static run for noise analysis (Allan deviation, Kalman bias estimation): IMU z up.
+pub fn noise(ctx: &Context) -> Procedure {
+    let mut b = Builder::new(ctx);
+    b.static_up("static, z up".into(), Vector3::z());
+    b.with_dwell((NOISE_DWELL_S * DEFAULT_SAMPLE_RATE_HZ) as u64);
+    b.finish("noise")
+}
+
+/// The rotation-modulation experiment (`rotating-mems-imu` seed): static with IMU z up, then turning
+/// continuously about that vertical axis. Seen from the table base, the body-fixed biases of x and y are
+/// modulated at the turn rate and average out; white noise is not. `ratectl modulation` compares the two.
+pub fn rotation_modulation(ctx: &Context) -> Procedure {
+    let mut b = Builder::new(ctx);
+    let dwell = (MODULATION_DWELL_S * DEFAULT_SAMPLE_RATE_HZ) as u64;
+    b.static_up("static, z up".into(), Vector3::z());
+    b.with_dwell(dwell);
+    b.rate_about(
+        format!("z at {MODULATION_RATE_DPS:+} deg/s"),
+        Vector3::z(),
+        MODULATION_RATE_DPS,
+    );
+    b.with_dwell(dwell);
+    b.finish("rotation-modulation")
+}
+
 /// A custom procedure file.
 #[derive(Debug, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -259,6 +298,8 @@ impl Procedure {
         match name_or_path {
             "thesis" => Ok(thesis(ctx)),
             "six-position" => Ok(six_position(ctx)),
+            "noise" => Ok(noise(ctx)),
+            "rotation-modulation" => Ok(rotation_modulation(ctx)),
             p if p.ends_with(".toml") || Path::new(p).exists() => Self::from_file(Path::new(p), ctx),
             other => Err(Error::UnknownProcedure(other.to_string())),
         }
@@ -345,6 +386,24 @@ impl Procedure {
         Ok(p)
     }
 
+    /// Sets every step's dwell to `dwell_s` seconds (whole samples, at least one).
+    pub fn set_dwell_s(&mut self, dwell_s: f64) -> Result<()> {
+        let samples = (dwell_s * self.sample_rate_hz).round();
+        if !(dwell_s.is_finite() && samples >= 1.0 && samples <= 1e12) {
+            return Err(Error::Procedure {
+                path: self.name.clone(),
+                message: format!(
+                    "dwell {dwell_s} s is not a usable dwell at {} Hz (at least one sample)",
+                    self.sample_rate_hz
+                ),
+            });
+        }
+        for s in &mut self.steps {
+            s.dwell_samples = samples as u64;
+        }
+        Ok(())
+    }
+
     pub fn step(&self, index: u32) -> Option<&Step> {
         index.checked_sub(1).and_then(|i| self.steps.get(i as usize))
     }
@@ -390,6 +449,29 @@ mod tests {
 
     fn ctx() -> Context {
         Context::default()
+    }
+
+    #[test]
+    fn noise_procedures_hold_z_up_and_turn_about_it() {
+        let n = Procedure::load("noise", &ctx()).unwrap();
+        assert_eq!(n.steps.len(), 1);
+        assert_eq!(n.steps[0].kind, StepKind::Static);
+        assert_eq!(n.steps[0].dwell_samples, 3_600_000);
+        assert!(
+            (n.steps[0].specific_force_g - Vector3::z()).norm() < 1e-3,
+            "z up sees +1 g on z"
+        );
+        let m = Procedure::load("rotation-modulation", &ctx()).unwrap();
+        assert_eq!(m.steps.len(), 2);
+        assert_eq!(m.steps[1].rate_axis(), Some(2));
+        // Turning about IMU z: the reference rate is on z, the specific force still +1 g on z.
+        assert!((m.steps[1].angular_rate_dps.z - MODULATION_RATE_DPS).abs() < 0.01);
+        assert!((m.steps[1].specific_force_g - Vector3::z()).norm() < 1e-3);
+        let mut n = n;
+        n.set_dwell_s(12.5).unwrap();
+        assert_eq!(n.steps[0].dwell_samples, 12_500);
+        let e = n.set_dwell_s(0.0).unwrap_err().to_string();
+        assert!(e.contains("dwell 0 s"), "{e}");
     }
 
     #[test]
