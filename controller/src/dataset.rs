@@ -1,15 +1,31 @@
-//! Rebuilds the fit's step data from a recording: the dwell segments that the procedure events delimit.
+//! Rebuilds the data of a run from its recording: the dwell segments that the procedure events delimit, as
+//! the fit's step data or as contiguous sample series for the noise analyses.
 //!
 //! A `dwell_start` event names the first sample of a dwell and a `dwell_end` its last; a dwell that was
 //! measured again after a gap has several `dwell_start`s, and the last one before its `dwell_end` counts.
 
 use anyhow::{bail, Result};
+use ratectl_drivers::bridge::ImuSample;
 use ratectl_procedures::fit::StepData;
 use ratectl_procedures::procedure::StepKind;
 use ratectl_recordings::Recording;
 use std::collections::HashMap;
 
-pub fn steps_from_recording(rec: &Recording, name: &str) -> Result<Vec<StepData>> {
+/// One complete dwell of a recording.
+#[derive(Debug, Clone)]
+pub struct Dwell<'a> {
+    pub step: u32,
+    pub kind: StepKind,
+    pub specific_force_g: [f64; 3],
+    pub angular_rate_dps: [f64; 3],
+    /// IMU sample counter of the first sample.
+    pub first_sample: u64,
+    /// The samples, contiguous.
+    pub samples: &'a [ImuSample],
+}
+
+/// Every complete dwell, in recording order.
+pub fn dwells<'a>(rec: &'a Recording, name: &str) -> Result<Vec<Dwell<'a>>> {
     let index: HashMap<u64, usize> = rec.imu.iter().enumerate().map(|(i, s)| (s.counter, i)).collect();
     let mut starts: HashMap<u32, u64> = HashMap::new();
     let mut out = Vec::new();
@@ -52,18 +68,33 @@ pub fn steps_from_recording(rec: &Recording, name: &str) -> Result<Vec<StepData>
                         e.sample - first + 1
                     );
                 }
-                out.push(StepData {
-                    index: e.step,
+                out.push(Dwell {
+                    step: e.step,
                     kind,
-                    specific_force_g: f.into(),
-                    angular_rate_dps: w.into(),
-                    gyro_dps: seg.iter().map(|s| s.gyro_dps).collect(),
-                    accel_g: seg.iter().map(|s| s.accel_g).collect(),
+                    specific_force_g: f,
+                    angular_rate_dps: w,
+                    first_sample: first,
+                    samples: seg,
                 });
             }
             _ => {}
         }
     }
+    Ok(out)
+}
+
+pub fn steps_from_recording(rec: &Recording, name: &str) -> Result<Vec<StepData>> {
+    let out: Vec<StepData> = dwells(rec, name)?
+        .into_iter()
+        .map(|d| StepData {
+            index: d.step,
+            kind: d.kind,
+            specific_force_g: d.specific_force_g.into(),
+            angular_rate_dps: d.angular_rate_dps.into(),
+            gyro_dps: d.samples.iter().map(|s| s.gyro_dps).collect(),
+            accel_g: d.samples.iter().map(|s| s.accel_g).collect(),
+        })
+        .collect();
     if out.is_empty() {
         bail!("{name}: the recording has no complete dwell (no dwell_start/dwell_end events on /procedure/events)");
     }
