@@ -63,10 +63,24 @@ pub struct Context {
     pub mount: Mount,
 }
 
+/// What a run of the procedure is analysed for once its data are in.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Analysis {
+    /// Fit and verify the deterministic error model (thesis chapter 5).
+    #[default]
+    Calibration,
+    /// Allan deviation and noise parameters of every static dwell.
+    Noise,
+    /// The rotation-modulation comparison of a static and a turning dwell.
+    RotationModulation,
+}
+
 /// A whole procedure.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Procedure {
     pub name: String,
+    pub analysis: Analysis,
     pub sample_rate_hz: f64,
     pub steps: Vec<Step>,
 }
@@ -161,6 +175,7 @@ impl<'a> Builder<'a> {
     fn finish(self, name: &str) -> Procedure {
         Procedure {
             name: name.to_string(),
+            analysis: Analysis::Calibration,
             sample_rate_hz: DEFAULT_SAMPLE_RATE_HZ,
             steps: self.steps,
         }
@@ -245,7 +260,10 @@ pub fn noise(ctx: &Context) -> Procedure {
     let mut b = Builder::new(ctx);
     b.static_up("static, z up".into(), Vector3::z());
     b.with_dwell((NOISE_DWELL_S * DEFAULT_SAMPLE_RATE_HZ) as u64);
-    b.finish("noise")
+    Procedure {
+        analysis: Analysis::Noise,
+        ..b.finish("noise")
+    }
 }
 
 /// The rotation-modulation experiment (`rotating-mems-imu` seed): static with IMU z up, then turning
@@ -262,7 +280,10 @@ pub fn rotation_modulation(ctx: &Context) -> Procedure {
         MODULATION_RATE_DPS,
     );
     b.with_dwell(dwell);
-    b.finish("rotation-modulation")
+    Procedure {
+        analysis: Analysis::RotationModulation,
+        ..b.finish("rotation-modulation")
+    }
 }
 
 /// A custom procedure file.
@@ -271,6 +292,8 @@ pub fn rotation_modulation(ctx: &Context) -> Procedure {
 struct ProcedureFile {
     name: Option<String>,
     sample_rate_hz: Option<f64>,
+    /// `calibration` (default), `noise` or `rotation-modulation`.
+    analysis: Option<Analysis>,
     dwell_samples: Option<u64>,
     settle_samples: Option<u64>,
     #[serde(default)]
@@ -383,6 +406,7 @@ impl Procedure {
         });
         let mut p = b.finish(&name);
         p.sample_rate_hz = rate;
+        p.analysis = file.analysis.unwrap_or_default();
         Ok(p)
     }
 
@@ -439,7 +463,7 @@ impl Procedure {
                 })
             })
             .collect();
-        serde_json::json!({"name": self.name, "sample_rate_hz": self.sample_rate_hz, "steps": steps})
+        serde_json::json!({"name": self.name, "analysis": self.analysis, "sample_rate_hz": self.sample_rate_hz, "steps": steps})
     }
 }
 
@@ -461,12 +485,21 @@ mod tests {
             (n.steps[0].specific_force_g - Vector3::z()).norm() < 1e-3,
             "z up sees +1 g on z"
         );
+        assert_eq!(n.analysis, Analysis::Noise);
         let m = Procedure::load("rotation-modulation", &ctx()).unwrap();
+        assert_eq!(m.analysis, Analysis::RotationModulation);
         assert_eq!(m.steps.len(), 2);
         assert_eq!(m.steps[1].rate_axis(), Some(2));
         // Turning about IMU z: the reference rate is on z, the specific force still +1 g on z.
         assert!((m.steps[1].angular_rate_dps.z - MODULATION_RATE_DPS).abs() < 0.01);
         assert!((m.steps[1].specific_force_g - Vector3::z()).norm() < 1e-3);
+        let t = "analysis = \"noise\"\n[[step]]\nimu_up = [1, 0, 0]\n[[step]]\nimu_up = [0, 1, 0]\n";
+        assert_eq!(
+            Procedure::from_toml(t, "n.toml", &ctx()).unwrap().analysis,
+            Analysis::Noise
+        );
+        let e = Procedure::from_toml("analysis = \"fft\"\n[[step]]\nimu_up = [1, 0, 0]\n", "n.toml", &ctx());
+        assert!(e.unwrap_err().to_string().contains("fft"));
         let mut n = n;
         n.set_dwell_s(12.5).unwrap();
         assert_eq!(n.steps[0].dwell_samples, 12_500);
