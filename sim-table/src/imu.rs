@@ -298,6 +298,12 @@ impl Imu {
         self.index
     }
 
+    /// The Gauss-Markov bias states (gyroscopes deg/s, accelerometers g): after [`Imu::sample`], the ones that
+    /// sample contains. The truth a bias estimator is compared with.
+    pub fn bias_state(&self) -> ([f64; 3], [f64; 3]) {
+        (self.gyro_gm.x, self.accel_gm.x)
+    }
+
     /// The next sample for the table at `angles_deg` turning at `rates_dps`, in engineering units.
     pub fn sample(&mut self, angles_deg: &AxisTriple, rates_dps: &AxisTriple) -> RawSample {
         let inputs = imu_inputs(&self.site, &self.mount, angles_deg, rates_dps);
