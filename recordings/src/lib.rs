@@ -624,3 +624,79 @@ mod tests {
         }
     }
 }
+
+/// Copies the recording `src` to `dst` (every message, metadata record and attachment) and adds `rows` as
+/// JSON messages on a new channel `topic`, each logged at its IMU sample counter's time: derived data (a
+/// Kalman estimate, say) kept with the data it came from, without touching the original.
+pub fn copy_with_json_channel(
+    src: &Path,
+    dst: &Path,
+    topic: &str,
+    schema_name: &str,
+    sample_rate_hz: f64,
+    rows: impl IntoIterator<Item = (u64, serde_json::Value)>,
+) -> Result<()> {
+    let format = |reason: String| Error::Format {
+        path: src.to_path_buf(),
+        reason,
+    };
+    let bytes = std::fs::read(src).map_err(|source| Error::Read {
+        path: src.to_path_buf(),
+        source,
+    })?;
+    let file = File::create(dst).map_err(|source| Error::Create {
+        path: dst.to_path_buf(),
+        source,
+    })?;
+    let wr = |source| Error::Write {
+        path: dst.to_path_buf(),
+        source,
+    };
+    let mut writer = mcap::WriteOptions::new()
+        .compression(Some(mcap::Compression::Zstd))
+        .profile("ros2")
+        .library(concat!("ratectl-recordings ", env!("CARGO_PKG_VERSION")))
+        .create(BufWriter::new(file))
+        .map_err(wr)?;
+    for record in mcap::read::ChunkFlattener::new(&bytes).map_err(|e| format(e.to_string()))? {
+        match record.map_err(|e| format(format!("corrupt or truncated ({e})")))? {
+            Record::Metadata(m) => writer.write_metadata(&m).map_err(wr)?,
+            Record::Attachment { header, data, .. } => writer
+                .attach(&mcap::Attachment {
+                    log_time: header.log_time,
+                    create_time: header.create_time,
+                    name: header.name,
+                    media_type: header.media_type,
+                    data,
+                })
+                .map_err(wr)?,
+            _ => {}
+        }
+    }
+    for m in mcap::MessageStream::new(&bytes).map_err(|e| format(e.to_string()))? {
+        writer.write(&m.map_err(|e| format(e.to_string()))?).map_err(wr)?;
+    }
+    let schema = writer
+        .add_schema(schema_name, "jsonschema", br#"{"type":"object"}"#)
+        .map_err(wr)?;
+    let channel = writer
+        .add_channel(schema, topic, "json", &BTreeMap::new())
+        .map_err(wr)?;
+    for (sequence, (counter, v)) in rows.into_iter().enumerate() {
+        let t = counter_to_ns(counter, sample_rate_hz);
+        let data = serde_json::to_vec(&v).map_err(|e| Error::Invalid {
+            path: dst.to_path_buf(),
+            reason: format!("{topic}: {e}"),
+        })?;
+        let header = MessageHeader {
+            channel_id: channel,
+            sequence: sequence as u32,
+            log_time: t,
+            publish_time: t,
+        };
+        writer.write_to_known_channel(&header, &data).map_err(wr)?;
+    }
+    writer.finish().map_err(wr)?;
+    writer.into_inner().flush().map_err(|e| wr(e.into()))?;
+    Ok(())
+}

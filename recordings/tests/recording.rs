@@ -137,6 +137,42 @@ fn round_trip() {
 }
 
 #[test]
+fn a_copy_with_a_derived_channel_keeps_everything_and_adds_the_rows() {
+    let dir = tempfile::tempdir().unwrap();
+    let src = write_recording(dir.path(), true);
+    let dst = dir.path().join("copy.mcap");
+    let rows = (0..5u64).map(|i| (FIRST + 10 * i, serde_json::json!({"i": i})));
+    ratectl_recordings::copy_with_json_channel(&src, &dst, "/kalman/bias", "ratectl.KalmanBias", RATE_HZ, rows)
+        .unwrap();
+    let (a, b) = (read(&src).unwrap(), read(&dst).unwrap());
+    assert_eq!(
+        a, b,
+        "the copy holds the same samples, states, events, metadata and attachments"
+    );
+    let bytes = std::fs::read(&dst).unwrap();
+    let added: Vec<_> = mcap::MessageStream::new(&bytes)
+        .unwrap()
+        .map(Result::unwrap)
+        .filter(|m| m.channel.topic == "/kalman/bias")
+        .collect();
+    assert_eq!(added.len(), 5);
+    assert_eq!(added[3].log_time, ((FIRST + 30) as f64 / RATE_HZ * 1e9).round() as u64);
+    let v: serde_json::Value = serde_json::from_slice(&added[3].data).unwrap();
+    assert_eq!(v["i"], 3);
+    let e = ratectl_recordings::copy_with_json_channel(
+        &dir.path().join("missing.mcap"),
+        &dst,
+        "/x",
+        "x",
+        RATE_HZ,
+        std::iter::empty(),
+    )
+    .unwrap_err()
+    .to_string();
+    assert!(e.contains("missing.mcap"), "{e}");
+}
+
+#[test]
 fn dropped_recorder_still_leaves_a_readable_file() {
     let dir = tempfile::tempdir().unwrap();
     let rec = read(&write_recording(dir.path(), false)).unwrap();
