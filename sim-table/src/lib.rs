@@ -15,7 +15,7 @@ pub mod serve;
 pub mod table;
 
 pub use imu::ImuProfile;
-pub use serve::{start, ServeOptions, SimConfig, SimHandle};
+pub use serve::{start, BiasTruthRow, ServeOptions, SimConfig, SimHandle, BIAS_TRUTH_EVERY};
 pub use table::{AxisSnapshot, Interlock, Mode, TableConfig};
 
 /// Errors of the simulator library.

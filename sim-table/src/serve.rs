@@ -88,7 +88,18 @@ struct State {
     table: Table,
     acl: AclServer,
     imu: Imu,
+    bias_truth: Vec<BiasTruthRow>,
 }
+
+/// The true Gauss-Markov bias states are kept every this many samples (10 Hz at 1 kHz: enough to compare a
+/// bias estimate with, small enough to keep for hours)…
+pub const BIAS_TRUTH_EVERY: u64 = 100;
+/// …up to this many rows (about 28 h at 1 kHz); later rows are not kept.
+pub const BIAS_TRUTH_MAX_ROWS: usize = 1_000_000;
+
+/// One row of the simulator's bias truth: the IMU sample counter, then the Gauss-Markov states of gx, gy,
+/// gz (deg/s) and ax, ay, az (g) in that sample.
+pub type BiasTruthRow = (u64, [f64; 6]);
 
 type Batch = Arc<[u8]>;
 
@@ -190,6 +201,13 @@ impl SimHandle {
     pub fn axes(&self) -> [AxisSnapshot; 3] {
         self.shared.lock().table.snapshot()
     }
+    /// The true Gauss-Markov bias states of the samples `from..=to` (every [`BIAS_TRUTH_EVERY`]th one).
+    pub fn bias_truth(&self, from: u64, to: u64) -> Vec<BiasTruthRow> {
+        let st = self.shared.lock();
+        let a = st.bias_truth.partition_point(|r| r.0 < from);
+        let b = st.bias_truth.partition_point(|r| r.0 <= to);
+        st.bias_truth[a..b].to_vec()
+    }
     /// Samples generated so far (the unwrapped frame counter of the next frame).
     pub fn samples(&self) -> u64 {
         self.shared.samples.load(Ordering::Relaxed)
@@ -245,6 +263,7 @@ pub fn start(config: SimConfig, serve: ServeOptions) -> Result<SimHandle> {
             table: Table::new(&config.table),
             acl: AclServer::new(),
             imu,
+            bias_truth: Vec::new(),
         }),
         stop: AtomicBool::new(false),
         outputs: Mutex::new(Vec::new()),
@@ -338,6 +357,10 @@ fn physics(shared: Arc<Shared>, rate_hz: f64, time_scale: f64) {
                 // The sample shows the state at its instant; then physics advances to the next one.
                 let (angles, rates) = st.table.kinematics();
                 let s = st.imu.sample(&angles, &rates);
+                if s.index % BIAS_TRUTH_EVERY == 0 && st.bias_truth.len() < BIAS_TRUTH_MAX_ROWS {
+                    let (g, a) = st.imu.bias_state();
+                    st.bias_truth.push((s.index, [g[0], g[1], g[2], a[0], a[1], a[2]]));
+                }
                 buf.extend_from_slice(&st.imu.frame(&s));
                 st.table.step(dt);
             }
@@ -561,6 +584,35 @@ mod tests {
         lb.feed(b"a\rb\nc\r\n\r\n\nd", |l| got.push(l.to_string()));
         lb.feed(b"e\r", |l| got.push(l.to_string()));
         assert_eq!(got, ["a", "b", "c", "de"]);
+    }
+
+    #[test]
+    fn bias_truth_rows_are_the_states_of_every_hundredth_sample() {
+        let config = SimConfig {
+            time_scale: 50.0,
+            ..SimConfig::default()
+        };
+        let h = start(config.clone(), ServeOptions::default()).unwrap();
+        while h.samples() < 2_000 {
+            std::thread::sleep(Duration::from_millis(5));
+        }
+        let rows = h.bias_truth(150, 1_000);
+        assert_eq!(
+            rows.iter().map(|r| r.0).collect::<Vec<_>>(),
+            (2..=10).map(|k| k * 100).collect::<Vec<_>>()
+        );
+        // The same seed replays the same states: sample 200's are those of a fresh IMU after 201 samples.
+        let mut imu = Imu::new(config.site, config.mount, &config.profile, config.seed);
+        for _ in 0..=200 {
+            imu.sample(&[0.0; 3], &[0.0; 3]);
+        }
+        let (g, a) = imu.bias_state();
+        assert_eq!(rows[0].1, [g[0], g[1], g[2], a[0], a[1], a[2]]);
+        assert!(
+            rows[0].1.iter().all(|v| *v != 0.0),
+            "the thesis profile has a bias on every channel"
+        );
+        h.shutdown();
     }
 }
 
