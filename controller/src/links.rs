@@ -37,6 +37,8 @@ pub struct Links {
     pub table_uri: String,
     pub imu_uri: String,
     pub sim: Option<sim_table::SimHandle>,
+    /// The simulated IMU's profile, with `sim`.
+    pub sim_profile: Option<sim_table::ImuProfile>,
 }
 
 impl LinkArgs {
@@ -47,6 +49,7 @@ impl LinkArgs {
                 table_uri: self.table.clone().unwrap_or_default(),
                 imu_uri: self.imu.clone().unwrap_or_default(),
                 sim: None,
+                sim_profile: None,
             });
         }
         if !(self.time_scale.is_finite() && self.time_scale > 0.0) {
@@ -67,7 +70,7 @@ impl LinkArgs {
         let config = sim_table::SimConfig {
             site: ctx.site,
             mount: ctx.mount,
-            profile,
+            profile: profile.clone(),
             seed: self.seed,
             time_scale: self.time_scale,
             ..Default::default()
@@ -91,6 +94,7 @@ impl LinkArgs {
                 h.imu_pty().context("the simulator has no IMU pty")?.display()
             ),
             sim: Some(h),
+            sim_profile: Some(profile),
         })
     }
 }

@@ -222,6 +222,7 @@ pub async fn run(args: TuiArgs, cfg: Config) -> Result<ExitCode> {
         table_uri,
         imu_uri,
         sim,
+        ..
     } = args.links.links(&cfg, rate)?;
     let reply_timeout = Duration::from_millis(cfg.table.reply_timeout_ms);
     let table = ratectl_drivers::open_table(&table_uri, reply_timeout)
