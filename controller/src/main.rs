@@ -2,8 +2,10 @@
 //!
 //! Subcommands: `run` (sequence a procedure on a table and fit the IMU on the spot), `fit` (offline, from a
 //! recording or a CSV), `verify` (apply a calibration to a recording), `procedure show` (print a plan),
-//! `tui` (the terminal UI for manual control).
+//! `tui` (the terminal UI for manual control), and the noise analyses `allan`, `stats`, `kalman`,
+//! `modulation`, with `bench` for their speed.
 
+mod analysis;
 mod config;
 mod dataset;
 mod links;
@@ -65,6 +67,15 @@ enum Command {
     },
     /// The terminal UI: live table and IMU state, manual control with an E-stop.
     Tui(tui::TuiArgs),
+    /// Allan deviation and noise parameters of static data.
+    Allan(analysis::AllanArgs),
+    /// Statistical tests of static data: normality, stationarity, equal variances, whiteness, PSD slope,
+    /// strapdown error growth.
+    Stats(analysis::StatsArgs),
+    /// Kalman estimation of the Gauss-Markov bias instability (thesis chapter 6) on compensated data.
+    Kalman(analysis::KalmanArgs),
+    /// The rotation-modulation comparison: ADEV of x and y static against turning about z.
+    Modulation(analysis::ModulationArgs),
     /// Procedure definitions.
     Procedure {
         #[command(subcommand)]
@@ -76,8 +87,11 @@ enum Command {
 enum ProcedureCommand {
     /// Print a procedure's steps, table demands and reference inputs.
     Show {
-        /// A built-in name (thesis, six-position) or a TOML file.
+        /// A built-in name (thesis, six-position, noise, rotation-modulation) or a TOML file.
         name: String,
+        /// Dwell this long at every step instead of the procedure's own dwell.
+        #[arg(long, value_name = "S")]
+        dwell_s: Option<f64>,
         #[arg(long)]
         json: bool,
     },
@@ -173,10 +187,17 @@ fn dispatch(cli: Cli) -> Result<ExitCode> {
             }
             Ok(ExitCode::SUCCESS)
         }
+        Command::Allan(args) => analysis::allan(args).map(|_| ExitCode::SUCCESS),
+        Command::Stats(args) => analysis::stats(args).map(|_| ExitCode::SUCCESS),
+        Command::Kalman(args) => analysis::kalman_cmd(args).map(|_| ExitCode::SUCCESS),
+        Command::Modulation(args) => analysis::modulation(args).map(|_| ExitCode::SUCCESS),
         Command::Procedure {
-            command: ProcedureCommand::Show { name, json },
+            command: ProcedureCommand::Show { name, json, dwell_s },
         } => {
-            let p = Procedure::load(&name, &cfg.context())?;
+            let mut p = Procedure::load(&name, &cfg.context())?;
+            if let Some(d) = dwell_s {
+                p.set_dwell_s(d)?;
+            }
             if json {
                 println!("{}", serde_json::to_string_pretty(&p.to_json())?);
             } else {

@@ -3,23 +3,28 @@
 use crate::config::Config;
 use crate::recorder::RecorderThread;
 use crate::sequencer::{run_safely, ImuMsg, Sequencer, Stop};
-use crate::{report, safety};
+use crate::{analysis, report, safety};
 use anyhow::{Context as _, Result};
 use clap::Args;
 use ratectl_procedures::model::Calibration;
-use ratectl_procedures::procedure::Procedure;
+use ratectl_procedures::procedure::{Analysis, Procedure};
 use ratectl_recordings::RunMeta;
 use std::collections::BTreeMap;
 use std::path::PathBuf;
 use std::process::ExitCode;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::Arc;
 use std::time::Duration;
 use tokio::sync::mpsc;
 use tokio_util::sync::CancellationToken;
 
 #[derive(Args)]
 pub struct RunArgs {
-    /// A built-in procedure (thesis, six-position) or a TOML file.
+    /// A built-in procedure (thesis, six-position, noise, rotation-modulation) or a TOML file.
     pub procedure: String,
+    /// Dwell this long at every step instead of the procedure's own dwell (e.g. a shorter noise run).
+    #[arg(long, value_name = "S")]
+    pub dwell_s: Option<f64>,
     #[command(flatten)]
     pub links: crate::links::LinkArgs,
     /// The MCAP recording; default ratectl-<procedure>-<unix time>.mcap in the current directory.
@@ -32,12 +37,16 @@ pub struct RunArgs {
 
 pub async fn run(args: RunArgs, cfg: Config) -> Result<ExitCode> {
     let ctx = cfg.context();
-    let procedure = Procedure::load(&args.procedure, &ctx)?;
+    let mut procedure = Procedure::load(&args.procedure, &ctx)?;
+    if let Some(d) = args.dwell_s {
+        procedure.set_dwell_s(d)?;
+    }
     safety::check_procedure(&procedure, &cfg.limits)?;
     let crate::links::Links {
         table_uri,
         imu_uri,
         sim,
+        sim_profile,
     } = args
         .links
         .links(&cfg, procedure.sample_rate_hz)
@@ -74,12 +83,18 @@ pub async fn run(args: RunArgs, cfg: Config) -> Result<ExitCode> {
 
     let (tx, rx) = mpsc::unbounded_channel();
     let imu_rec = rec.clone();
+    // The last sample counter received: lines the simulator's bias truth up with the recording.
+    let last_counter = Arc::new(AtomicU64::new(0));
+    let last_seen = last_counter.clone();
     let imu_task = tokio::spawn(async move {
         let mut buf = Vec::with_capacity(4096);
         loop {
             match imu.read_samples(&mut buf).await {
                 Ok(()) => {
                     let batch = std::mem::take(&mut buf);
+                    if let Some(s) = batch.last() {
+                        last_seen.store(s.counter, Ordering::Relaxed);
+                    }
                     imu_rec.imu(batch.clone());
                     if tx.send(ImuMsg::Samples(batch)).is_err() {
                         break;
@@ -99,6 +114,8 @@ pub async fn run(args: RunArgs, cfg: Config) -> Result<ExitCode> {
     drop(seq);
     imu_task.abort();
     let stats = imu_task.await.ok();
+    // Taken together, while the pipeline lag is all that separates them.
+    let sim_sync = sim.as_ref().map(|h| (h.samples(), last_counter.load(Ordering::Relaxed)));
     if let Some(s) = &stats {
         tracing::info!(
             "IMU link: {} frames, {} CRC errors, {} bytes dropped, {} gaps ({} samples missing)",
@@ -143,6 +160,52 @@ pub async fn run(args: RunArgs, cfg: Config) -> Result<ExitCode> {
         }
     };
 
+    if procedure.analysis != Analysis::Calibration {
+        let report = match procedure.analysis {
+            Analysis::Noise => analysis::noise_report(&steps, procedure.sample_rate_hz, &procedure.name),
+            _ => analysis::modulation_report(&steps, procedure.sample_rate_hz, &procedure.name),
+        };
+        let name = match procedure.analysis {
+            Analysis::Noise => "noise.json",
+            _ => "modulation.json",
+        };
+        if let Ok(r) = &report {
+            rec.attach_json(name, r.clone());
+        }
+        if let (Some(h), Some(p)) = (&sim, &sim_profile) {
+            rec.attach_truth(truth.as_ref());
+            rec.attach_json("sim_profile.json", serde_json::to_value(p)?);
+            let bias = sim_bias_truth(h, sim_sync.unwrap_or_default());
+            rec.attach_json("truth_bias.json", serde_json::to_value(bias)?);
+        }
+        drop(rec);
+        let path = recorder.finish()?;
+        if let Some(h) = sim {
+            h.shutdown();
+        }
+        let report = report.context("the analysis failed (the recording is kept)")?;
+        if args.json {
+            let mut doc = serde_json::json!({ name.trim_end_matches(".json"): report, "recording": path });
+            if let Some(t) = &truth {
+                doc["truth"] = serde_json::to_value(t)?;
+            }
+            if let Some(p) = &sim_profile {
+                doc["sim_profile"] = serde_json::to_value(p)?;
+            }
+            if let Some(r) = doc.get_mut("noise") {
+                r.as_object_mut().map(|o| o.remove("text"));
+            }
+            println!("{}", serde_json::to_string_pretty(&doc)?);
+        } else {
+            match procedure.analysis {
+                Analysis::Noise => print!("{}", report["text"].as_str().unwrap_or_default()),
+                _ => print!("{}", analysis::modulation_text(&report)),
+            }
+            println!("recording: {}", path.display());
+        }
+        return Ok(ExitCode::SUCCESS);
+    }
+
     let result = rec.fit_and_attach(&steps);
     rec.attach_truth(truth.as_ref());
     drop(rec);
@@ -153,6 +216,21 @@ pub async fn run(args: RunArgs, cfg: Config) -> Result<ExitCode> {
     let (cal, ver) = result.context("the fit failed")?;
     report::print_result(&cal, &ver, truth.as_ref(), Some(&path), args.json)?;
     Ok(ExitCode::SUCCESS)
+}
+
+/// The simulator's bias truth in the recording's sample counters. The IMU frame counter is 16 bits: the
+/// controller unwraps it from the first frame it sees, so its counters may differ from the simulator's
+/// sample index by a multiple of 65536, found from the last counter received and the simulator's sample count
+/// taken at the same moment (the pipeline lags the simulator by far less than 65536 samples).
+fn sim_bias_truth(h: &sim_table::SimHandle, (next_index, last_counter): (u64, u64)) -> analysis::BiasTruth {
+    let now = next_index.saturating_sub(1);
+    let wraps = now.saturating_sub(last_counter) / 65_536;
+    let offset = wraps * 65_536;
+    let rows = h.bias_truth(offset, last_counter + offset);
+    analysis::BiasTruth {
+        sample: rows.iter().map(|r| r.0 - offset).collect(),
+        bias: rows.iter().map(|r| r.1).collect(),
+    }
 }
 
 pub(crate) fn default_record_path(name: &str) -> PathBuf {
