@@ -77,7 +77,7 @@ pub fn welch(x: &[f64], rate_hz: f64, segment_len: usize) -> Result<Psd> {
     let scale = 1.0 / (rate_hz * window_power * segments as f64);
     let last = psd.len() - 1;
     for (k, p) in psd.iter_mut().enumerate() {
-        let twin = k != 0 && !(len % 2 == 0 && k == last);
+        let twin = k != 0 && !(len.is_multiple_of(2) && k == last);
         *p *= if twin { 2.0 * scale } else { scale };
     }
     let freq_hz = (0..psd.len()).map(|k| k as f64 * rate_hz / len as f64).collect();
@@ -164,6 +164,10 @@ pub struct PsdSlope {
 }
 
 /// Fits the log-log slope of `psd` over the bins with f_lo ≤ f ≤ f_hi (DC excluded); needs 4 bins, all positive.
+///
+/// Every bin weighs the same, so the many high-frequency bins dominate a wide band. For a steep (red) spectrum
+/// start a few bins above DC: the Hann main lobe spreads ±2 bins and lifts the lowest ones, steepening a
+/// random walk's −2 by about 0.03 when the band starts at the first bin.
 pub fn slope(psd: &Psd, f_lo_hz: f64, f_hi_hz: f64) -> Result<PsdSlope> {
     if !(f_lo_hz.is_finite() && f_hi_hz.is_finite() && f_lo_hz < f_hi_hz) {
         return Err(Error::Analysis(format!(
@@ -213,4 +217,159 @@ pub fn slope(psd: &Psd, f_lo_hz: f64, f_hi_hz: f64) -> Result<PsdSlope> {
         bins: m,
         noise_type: NoiseType::nearest(kappa),
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::{Rng, SeedableRng};
+    use rand_chacha::ChaCha8Rng;
+    use rand_distr::StandardNormal;
+
+    fn gauss(seed: u64, n: usize, sigma: f64) -> Vec<f64> {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        (0..n).map(|_| sigma * rng.sample::<f64, _>(StandardNormal)).collect()
+    }
+
+    #[test]
+    fn one_segment_equals_a_direct_dft_periodogram() {
+        // O(L²) DFT of the windowed, mean-removed data, one-sided by doubling the interior bins.
+        let (fs, len) = (50.0, 64);
+        let x: Vec<f64> = gauss(1, len, 1.0)
+            .iter()
+            .enumerate()
+            .map(|(i, v)| v + 0.01 * i as f64)
+            .collect();
+        let p = welch(&x, fs, len).unwrap();
+        assert_eq!((p.segments, p.psd.len()), (1, len / 2 + 1));
+        let m = x.iter().sum::<f64>() / len as f64;
+        let w: Vec<f64> = (0..len)
+            .map(|i| (std::f64::consts::PI * i as f64 / len as f64).sin().powi(2))
+            .collect();
+        let u: f64 = w.iter().map(|v| v * v).sum();
+        for k in 0..=len / 2 {
+            let (mut re, mut im) = (0.0, 0.0);
+            for (i, (xi, wi)) in x.iter().zip(&w).enumerate() {
+                let a = -2.0 * std::f64::consts::PI * (k * i) as f64 / len as f64;
+                re += (xi - m) * wi * a.cos();
+                im += (xi - m) * wi * a.sin();
+            }
+            let two_sided = (re * re + im * im) / (fs * u);
+            let want = if k == 0 || k == len / 2 {
+                two_sided
+            } else {
+                2.0 * two_sided
+            };
+            assert!(
+                (p.psd[k] - want).abs() <= 1e-10 * want.max(1e-12),
+                "bin {k}: {} vs {want}",
+                p.psd[k]
+            );
+            assert!((p.freq_hz[k] - k as f64 * fs / len as f64).abs() < 1e-12);
+        }
+    }
+
+    #[test]
+    fn white_noise_is_flat_at_two_sigma_squared_over_fs_and_integrates_to_its_variance() {
+        let (fs, sigma, n, len) = (200.0, 0.3, 1 << 17, 512);
+        let x = gauss(2, n, sigma);
+        let p = welch(&x, fs, len).unwrap();
+        let df = fs / len as f64;
+        // Parseval: the rectangle sum over every bin (DC and Nyquist included) is the windowed variance; both
+        // estimate σ² from the same data, so they agree far better than either's own 2/√n ≈ 0.4 % scatter.
+        let var = x.iter().map(|v| v * v).sum::<f64>() / n as f64 - (x.iter().sum::<f64>() / n as f64).powi(2);
+        let integral: f64 = p.psd.iter().sum::<f64>() * df;
+        assert!((integral / var - 1.0).abs() < 0.01, "{integral} vs {var}");
+        // The mean level over the interior bins: each bin averages ~511 periodograms (≈ 256 independent), so the
+        // mean of 255 bins has a relative scatter near 1/√(256·255/2) ≈ 0.5 %; 3 % is generous.
+        let level = 2.0 * sigma * sigma / fs;
+        let interior = &p.psd[1..len / 2];
+        let mean = interior.iter().sum::<f64>() / interior.len() as f64;
+        assert!((mean / level - 1.0).abs() < 0.03, "{mean} vs {level}");
+        let s = slope(&p, df, fs / 2.0).unwrap();
+        assert!(s.kappa.abs() < 3.0 * s.sigma, "{s:?}");
+        assert_eq!(s.noise_type, NoiseType::White);
+    }
+
+    #[test]
+    fn slope_sigma_is_honest_over_many_white_records() {
+        // If σ is a standard error, κ/σ over independent white-noise records has RMS 1; 100 records estimate it
+        // to about ±7 %, and a σ ignoring the Hann correlation of neighbouring bins comes out near 1.3.
+        let mut sum2 = 0.0;
+        for seed in 0..100 {
+            let p = welch(&gauss(100 + seed, 8192, 1.0), 100.0, 256).unwrap();
+            let s = slope(&p, p.freq_hz[1], 50.0).unwrap();
+            sum2 += (s.kappa / s.sigma).powi(2);
+        }
+        let rms = (sum2 / 100.0).sqrt();
+        assert!((0.75..1.25).contains(&rms), "RMS of κ/σ is {rms}");
+    }
+
+    #[test]
+    fn a_random_walk_has_slope_minus_two() {
+        // The discrete random walk's PSD is ∝ 1/sin²(πf/fs), within 1 % of f⁻² below fs/20. The band starts at
+        // bin 8: below, the Hann main lobe lifts the steep spectrum's lowest bins (κ −2.026 on average from bin 1
+        // over 20 seeds, −2.001 from bin 8).
+        let mut y = 0.0;
+        let x: Vec<f64> = gauss(3, 1 << 16, 1.0)
+            .into_iter()
+            .map(|e| {
+                y += e;
+                y
+            })
+            .collect();
+        let (fs, len) = (100.0, 2048);
+        let p = welch(&x, fs, len).unwrap();
+        let s = slope(&p, 8.0 * fs / len as f64, fs / 20.0).unwrap();
+        assert!((s.kappa + 2.0).abs() < 3.0 * s.sigma, "{s:?}");
+        assert_eq!(s.noise_type, NoiseType::RandomWalk);
+    }
+
+    #[test]
+    fn a_sinusoid_peaks_at_its_frequency_with_its_power() {
+        // 12.5 Hz falls on bin 32 at fs = 100, L = 256; the Hann main lobe spreads A²/2 over bins 31–33.
+        let (fs, len, f0, amp) = (100.0, 256, 12.5, 2.0);
+        let noise = gauss(4, 8192, 0.01);
+        let x: Vec<f64> = noise
+            .iter()
+            .enumerate()
+            .map(|(i, e)| amp * (2.0 * std::f64::consts::PI * f0 * i as f64 / fs).sin() + e)
+            .collect();
+        let p = welch(&x, fs, len).unwrap();
+        let peak = (0..p.psd.len()).max_by(|&a, &b| p.psd[a].total_cmp(&p.psd[b])).unwrap();
+        assert_eq!(p.freq_hz[peak], f0);
+        let power: f64 = p.psd[peak - 2..=peak + 2].iter().sum::<f64>() * fs / len as f64;
+        assert!((power / (amp * amp / 2.0) - 1.0).abs() < 0.01, "{power}");
+    }
+
+    #[test]
+    fn table_2_names_the_nearest_slope() {
+        assert_eq!(NoiseType::nearest(0.3), NoiseType::White);
+        assert_eq!(NoiseType::nearest(-0.8), NoiseType::Flicker);
+        assert_eq!(NoiseType::nearest(-2.4), NoiseType::RandomWalk);
+        assert_eq!(NoiseType::nearest(-5.0), NoiseType::FlickerRandomWalk);
+        assert_eq!(NoiseType::nearest(1.7), NoiseType::Quantization);
+        assert_eq!(
+            serde_json::to_value(NoiseType::FlickerRandomWalk).unwrap(),
+            "flicker_random_walk"
+        );
+    }
+
+    #[test]
+    fn bad_input_is_named() {
+        let x = gauss(5, 100, 1.0);
+        assert!(welch(&x, 10.0, 200).unwrap_err().to_string().contains("100 samples"));
+        assert!(welch(&x, -1.0, 16).unwrap_err().to_string().contains("rate"));
+        assert!(welch(&x, 10.0, 4).unwrap_err().to_string().contains("too short"));
+        assert!(welch(&[2.0; 64], 10.0, 16)
+            .unwrap_err()
+            .to_string()
+            .contains("variance is zero"));
+        let mut y = x.clone();
+        y[42] = f64::NAN;
+        assert!(welch(&y, 10.0, 16).unwrap_err().to_string().contains("sample 42"));
+        let p = welch(&x, 10.0, 16).unwrap();
+        assert!(slope(&p, 3.0, 2.0).unwrap_err().to_string().contains("not an interval"));
+        assert!(slope(&p, 0.1, 1.0).unwrap_err().to_string().contains("need at least 4"));
+    }
 }

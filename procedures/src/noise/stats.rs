@@ -474,7 +474,7 @@ pub struct SegmentReport {
     pub adf: Adf,
     pub bartlett: Bartlett,
     pub ljung_box: LjungBox,
-    /// Welch PSD slope over every non-zero frequency up to Nyquist (segments of a power of two near n/8, at most
+    /// Welch PSD slope from the fourth frequency bin up to Nyquist (segments of a power of two near n/8, at most
     /// 2^16 samples).
     pub psd_slope: PsdSlope,
 }
@@ -500,7 +500,8 @@ pub fn analyse(x: &[f64], rate_hz: f64, segments: usize) -> Result<SegmentReport
     let ljung_box = ljung_box(x, LJUNG_BOX_LAGS, 0)?;
     let segment_len = (1usize << (n / 8).ilog2()).min(1 << 16);
     let spectrum = psd::welch(x, rate_hz, segment_len)?;
-    let psd_slope = psd::slope(&spectrum, spectrum.freq_hz[1], rate_hz / 2.0)?;
+    // From bin 4 up: the lowest bins of a red spectrum are lifted by the window's main lobe (see psd::slope).
+    let psd_slope = psd::slope(&spectrum, spectrum.freq_hz[4], rate_hz / 2.0)?;
     Ok(SegmentReport {
         n,
         rate_hz,
