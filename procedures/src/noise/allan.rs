@@ -203,11 +203,20 @@ fn deviation_into(
     let ms = averaging_factors(y.len(), rate_hz, taus, kind)?;
     to_phase(y, rate_hz, phase);
     let mut points: Vec<AllanPoint> = ms
-        .into_iter()
-        .map(|m| {
-            let (dev, n) = dev_at(phase, rate_hz, m, kind);
+        .iter()
+        .zip(sums(phase, &ms, kind))
+        .map(|(&m, (sum, n))| {
+            let mf = m as f64;
+            let dev = match kind {
+                Deviation::Oadev | Deviation::Adev => (sum / (2.0 * n as f64)).sqrt() / mf * rate_hz,
+                Deviation::Ohdev | Deviation::Hdev => (sum / 6.0 / n as f64).sqrt() / mf * rate_hz,
+                Deviation::Mdev => {
+                    let tau = mf / rate_hz;
+                    (sum / (2.0 * mf * mf * tau * tau * n as f64)).sqrt()
+                }
+            };
             AllanPoint {
-                tau_s: m as f64 / rate_hz,
+                tau_s: mf / rate_hz,
                 m,
                 dev,
                 n,
@@ -296,41 +305,67 @@ fn averaging_factors(samples: usize, rate_hz: f64, taus: &TauSpec, kind: Deviati
     Ok(ms)
 }
 
-/// The deviation at averaging factor `m` and its number of terms.
-fn dev_at(x: &[f64], rate_hz: f64, m: usize, kind: Deviation) -> (f64, usize) {
-    let mf = m as f64;
+fn second(x0: f64, x1: f64, x2: f64, _: f64) -> f64 {
+    x2 - 2.0 * x1 + x0
+}
+
+fn third(x0: f64, x1: f64, x2: f64, x3: f64) -> f64 {
+    x3 - 3.0 * x2 + 3.0 * x1 - x0
+}
+
+/// For each averaging factor, the sum of squares the deviation `kind` divides by its normalisation, and
+/// its number of terms.
+fn sums(x: &[f64], ms: &[usize], kind: Deviation) -> Vec<(f64, usize)> {
     match kind {
-        Deviation::Oadev | Deviation::Adev => {
-            let stride = if kind == Deviation::Oadev { 1 } else { m };
-            let (s, n) = sum_sq(x, m, stride, |x0, x1, x2, _| x2 - 2.0 * x1 + x0, 2);
-            ((s / (2.0 * n as f64)).sqrt() / mf * rate_hz, n)
-        }
-        Deviation::Ohdev | Deviation::Hdev => {
-            let stride = if kind == Deviation::Ohdev { 1 } else { m };
-            let (s, n) = sum_sq(x, m, stride, |x0, x1, x2, x3| x3 - 3.0 * x2 + 3.0 * x1 - x0, 3);
-            ((s / 6.0 / n as f64).sqrt() / mf * rate_hz, n)
-        }
-        Deviation::Mdev => {
-            // v_j = Σ_{i=j}^{j+m−1} (x_{i+2m} − 2x_{i+m} + x_i), updated by one third difference per step.
-            let v0: f64 = (0..m).map(|i| x[i + 2 * m] - 2.0 * x[i + m] + x[i]).sum();
-            let e = x.len() - 3 * m;
-            let mut s = v0 * v0;
-            let mut c = 0.0;
-            for (((x0, x1), x2), x3) in x[..e]
-                .iter()
-                .zip(&x[m..m + e])
-                .zip(&x[2 * m..2 * m + e])
-                .zip(&x[3 * m..])
-            {
-                c += x3 - 3.0 * x2 + 3.0 * x1 - x0;
-                let v = v0 + c;
-                s += v * v;
+        Deviation::Oadev => overlapping_sums(x, ms, second, 2),
+        Deviation::Ohdev => overlapping_sums(x, ms, third, 3),
+        Deviation::Adev => ms.iter().map(|&m| sum_sq(x, m, m, second, 2)).collect(),
+        Deviation::Hdev => ms.iter().map(|&m| sum_sq(x, m, m, third, 3)).collect(),
+        Deviation::Mdev => ms.iter().map(|&m| mdev_sum(x, m)).collect(),
+    }
+}
+
+/// The overlapping sums for every m in one sweep over the phase, block by block: a block's phase values
+/// serve every τ while they are in cache (the octave offsets 2m and m of consecutive τ coincide), so the
+/// array streams from memory about once instead of once per τ, the limit for long records.
+fn overlapping_sums(
+    x: &[f64],
+    ms: &[usize],
+    d: impl Fn(f64, f64, f64, f64) -> f64 + Copy,
+    order: usize,
+) -> Vec<(f64, usize)> {
+    const BLOCK: usize = 2048;
+    let terms: Vec<usize> = ms.iter().map(|&m| x.len().saturating_sub(order * m)).collect();
+    let mut out: Vec<(f64, usize)> = terms.iter().map(|&n| (0.0, n)).collect();
+    let longest = terms.iter().copied().max().unwrap_or(0);
+    for i0 in (0..longest).step_by(BLOCK) {
+        for ((&m, &n), acc) in ms.iter().zip(&terms).zip(out.iter_mut()) {
+            let end = (i0 + BLOCK).min(n);
+            if end > i0 {
+                acc.0 += sum_sq(&x[i0..end + order * m], m, 1, d, order).0;
             }
-            let n = e + 1;
-            let tau = mf / rate_hz;
-            ((s / (2.0 * mf * mf * tau * tau * n as f64)).sqrt(), n)
         }
     }
+    out
+}
+
+/// v_j = Σ_{i=j}^{j+m−1} (x_{i+2m} − 2x_{i+m} + x_i), updated by one third difference per step; Σ v_j².
+fn mdev_sum(x: &[f64], m: usize) -> (f64, usize) {
+    let v0: f64 = (0..m).map(|i| second(x[i], x[i + m], x[i + 2 * m], 0.0)).sum();
+    let e = x.len() - 3 * m;
+    let mut s = v0 * v0;
+    let mut c = 0.0;
+    for (((x0, x1), x2), x3) in x[..e]
+        .iter()
+        .zip(&x[m..m + e])
+        .zip(&x[2 * m..2 * m + e])
+        .zip(&x[3 * m..])
+    {
+        c += third(*x0, *x1, *x2, *x3);
+        let v = v0 + c;
+        s += v * v;
+    }
+    (s, e + 1)
 }
 
 /// Σ d(x_i, x_{i+m}, x_{i+2m}, x_{i+3m})² over i = 0, stride, 2·stride, … while x_{i+order·m} exists, and the
