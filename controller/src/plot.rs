@@ -713,5 +713,39 @@ mod tests {
         draw(&adev_figure(), Path::new("/tmp/plot-sample.svg")).unwrap();
         let figs: Vec<Figure> = ["x", "y", "z"].iter().map(|a| residual_figure(a)).collect();
         draw_panels(&figs, 2, Path::new("/tmp/plot-sample-panels.png")).unwrap();
+        let t: Vec<f64> = (0..3000).map(|i| i as f64 * 0.1).collect();
+        let truth: Vec<f64> = t.iter().map(|t| 0.004 * (t / 20.0).sin()).collect();
+        let est: Vec<f64> = truth
+            .iter()
+            .zip(&t)
+            .map(|(v, t)| v + 0.0015 * (t * 1.7).sin())
+            .collect();
+        let kalman = Figure {
+            title: "gx bias instability".into(),
+            x_label: "t (s)".into(),
+            y_label: "bias (deg/s)".into(),
+            log_x: false,
+            log_y: false,
+            series: vec![
+                Series {
+                    label: "estimate ±3σ".into(),
+                    x: t.clone(),
+                    y: est.clone(),
+                    band: Some((
+                        est.iter().map(|v| v - 0.0048).collect(),
+                        est.iter().map(|v| v + 0.0048).collect(),
+                    )),
+                    style: Style::Line,
+                },
+                Series {
+                    label: "truth".into(),
+                    x: t,
+                    y: truth,
+                    band: None,
+                    style: Style::Dashed,
+                },
+            ],
+        };
+        draw_panels(&[kalman.clone(), kalman], 1, Path::new("/tmp/plot-sample-kalman.png")).unwrap();
     }
 }
