@@ -14,7 +14,9 @@ use ratatui::crossterm::event::{KeyCode, KeyEvent, KeyEventKind, KeyModifiers};
 use ratectl_drivers::bridge::{BridgeStats, ImuSample};
 use ratectl_drivers::table::{AxisState, Interlock, Mode};
 use ratectl_procedures::model::{Calibration, ErrorModel};
+use ratectl_procedures::noise::allan::{self, AllanCurve, TauSpec};
 use std::collections::VecDeque;
+use std::sync::Arc;
 
 /// An axis rate below this (deg/s) counts as at rest.
 pub const REST_DPS: f64 = 1e-6;
@@ -28,6 +30,13 @@ pub const LOG_LINES: usize = 500;
 /// IMU chart window bounds, seconds.
 pub const WINDOW_MIN_S: f64 = 1.0;
 pub const WINDOW_MAX_S: f64 = 60.0;
+
+/// The Allan deviation view keeps at most this much static data, seconds of IMU time.
+pub const ADEV_BUFFER_S: f64 = 600.0;
+/// It is recomputed at most this often, seconds of wall time.
+pub const ADEV_PERIOD_S: f64 = 1.0;
+/// Fewest static samples before a curve is computed (a few octaves of τ).
+pub const ADEV_MIN_SAMPLES: usize = 64;
 
 /// IMU channel names, in [`ImuPoint::values`] order.
 pub const CHANNELS: [&str; 6] = ["gx", "gy", "gz", "ax", "ay", "az"];
@@ -214,6 +223,130 @@ impl Default for ImuView {
     }
 }
 
+/// The overlapping Allan deviation of the latest static data (`v` shows it in place of the IMU chart).
+///
+/// IMU batches are kept (shared, not copied) while the table is known to be at rest, up to
+/// [`ADEV_BUFFER_S`] of samples; any motion clears them, since the Allan deviation describes static noise.
+/// The curves are computed off the render path: [`App::adev_job`] hands out the data at most once per
+/// [`ADEV_PERIOD_S`] while the view is shown, the event loop runs [`AdevJob::run`] on a blocking thread and
+/// gives the result back through [`App::on_adev`]; a result for data cleared meanwhile is dropped.
+#[derive(Debug, Clone)]
+pub struct AdevView {
+    pub shown: bool,
+    /// The IMU's nominal sample rate: τ = m / rate.
+    pub rate_hz: f64,
+    batches: VecDeque<Arc<[[f64; 6]]>>,
+    /// Samples in `batches`.
+    samples: usize,
+    /// Bumped by every reset, so a job started before it is recognised.
+    generation: u64,
+    in_flight: bool,
+    last_start_s: Option<f64>,
+    /// The latest curves, gx … az, and how many samples they came from.
+    pub curves: Option<(Vec<AllanCurve>, usize)>,
+    /// Why the static record was last cleared.
+    pub reset_reason: Option<String>,
+    pub error: Option<String>,
+}
+
+impl AdevView {
+    pub fn new(rate_hz: f64) -> AdevView {
+        AdevView {
+            shown: false,
+            rate_hz,
+            batches: VecDeque::new(),
+            samples: 0,
+            generation: 0,
+            in_flight: false,
+            last_start_s: None,
+            curves: None,
+            reset_reason: None,
+            error: None,
+        }
+    }
+
+    /// Samples of static data kept.
+    pub fn samples(&self) -> usize {
+        self.samples.min(self.capacity())
+    }
+
+    /// The most samples kept: [`ADEV_BUFFER_S`] at the sample rate.
+    pub fn capacity(&self) -> usize {
+        (ADEV_BUFFER_S * self.rate_hz).max(1.0) as usize
+    }
+
+    fn push(&mut self, batch: &[ImuSample]) {
+        if batch.is_empty() {
+            return;
+        }
+        let values: Arc<[[f64; 6]]> = batch
+            .iter()
+            .map(|s| {
+                let (g, a) = (s.gyro_dps, s.accel_g);
+                [g[0], g[1], g[2], a[0], a[1], a[2]]
+            })
+            .collect();
+        self.samples += values.len();
+        self.batches.push_back(values);
+        // Whole batches go once the rest still fills the buffer; the job skips the few extra samples.
+        let cap = self.capacity();
+        while self.batches.front().is_some_and(|b| self.samples - b.len() >= cap) {
+            if let Some(b) = self.batches.pop_front() {
+                self.samples -= b.len();
+            }
+        }
+    }
+
+    /// Clears the static record (the table moved): the curves go with it.
+    pub fn reset(&mut self, why: &str) {
+        if self.samples > 0 || self.curves.is_some() {
+            self.reset_reason = Some(why.to_string());
+        }
+        self.batches.clear();
+        self.samples = 0;
+        self.generation += 1;
+        self.curves = None;
+        self.error = None;
+    }
+}
+
+/// The data of one Allan deviation computation: the buffer's batches, shared.
+#[derive(Debug)]
+pub struct AdevJob {
+    generation: u64,
+    batches: Vec<Arc<[[f64; 6]]>>,
+    /// Leading samples beyond the capacity, left out.
+    skip: usize,
+    rate_hz: f64,
+}
+
+/// What [`AdevJob::run`] gives back to [`App::on_adev`].
+#[derive(Debug)]
+pub struct AdevResult {
+    generation: u64,
+    samples: usize,
+    outcome: Result<Vec<AllanCurve>, String>,
+}
+
+impl AdevJob {
+    /// The overlapping Allan deviation (octave τ) of the six channels. Heavy: run it off the UI loop.
+    pub fn run(self) -> AdevResult {
+        let n: usize = self.batches.iter().map(|b| b.len()).sum::<usize>() - self.skip;
+        let mut channels: Vec<Vec<f64>> = (0..6).map(|_| Vec::with_capacity(n)).collect();
+        for v in self.batches.iter().flat_map(|b| b.iter()).skip(self.skip) {
+            for (c, x) in channels.iter_mut().zip(v) {
+                c.push(*x);
+            }
+        }
+        let refs: Vec<&[f64]> = channels.iter().map(Vec::as_slice).collect();
+        AdevResult {
+            generation: self.generation,
+            samples: n,
+            outcome: allan::oadev_channels(&refs, self.rate_hz, &TauSpec::Octave).map_err(|e| e.to_string()),
+        }
+    }
+}
+
 /// A calibration applied to the live IMU readouts (thesis eq. 5.17/5.18).
 #[derive(Debug, Clone, PartialEq)]
 pub struct LiveCal {
@@ -261,6 +394,7 @@ pub struct App {
     pub now_s: f64,
     /// With `--calibration`, or once `u` applied a finished run's fit: the IMU panel shows calibrated values.
     pub calibration: Option<LiveCal>,
+    pub adev: AdevView,
 }
 
 fn is_at_rest(st: &[AxisState; 3]) -> bool {
@@ -301,6 +435,48 @@ impl App {
             zoom: false,
             now_s: 0.0,
             calibration: None,
+            adev: AdevView::new(ratectl_procedures::procedure::DEFAULT_SAMPLE_RATE_HZ),
+        }
+    }
+
+    /// The IMU's nominal sample rate, for the τ of the Allan deviation view.
+    pub fn with_sample_rate(mut self, rate_hz: f64) -> App {
+        self.adev = AdevView::new(rate_hz);
+        self
+    }
+
+    /// The data for the next Allan deviation computation, when one is due at `now_s`: the view is shown,
+    /// no computation runs, [`ADEV_PERIOD_S`] has passed since the last one began, and enough static
+    /// samples are kept.
+    pub fn adev_job(&mut self, now_s: f64) -> Option<AdevJob> {
+        let v = &mut self.adev;
+        let due = v.last_start_s.is_none_or(|t| now_s - t >= ADEV_PERIOD_S);
+        if !v.shown || v.in_flight || !due || v.samples() < ADEV_MIN_SAMPLES {
+            return None;
+        }
+        v.in_flight = true;
+        v.last_start_s = Some(now_s);
+        Some(AdevJob {
+            generation: v.generation,
+            batches: v.batches.iter().cloned().collect(),
+            skip: v.samples - v.samples(),
+            rate_hz: v.rate_hz,
+        })
+    }
+
+    /// A finished Allan deviation computation.
+    pub fn on_adev(&mut self, r: AdevResult) {
+        let v = &mut self.adev;
+        v.in_flight = false;
+        if r.generation != v.generation {
+            return;
+        }
+        match r.outcome {
+            Ok(curves) => {
+                v.curves = Some((curves, r.samples));
+                v.error = None;
+            }
+            Err(e) => v.error = Some(e),
         }
     }
 
@@ -631,6 +807,12 @@ impl App {
             KeyCode::Char('g') => return self.start_procedure(),
             KeyCode::Char('h') => return self.pause_procedure(),
             KeyCode::Char('u') => self.apply_fit(),
+            KeyCode::Char('v') => {
+                self.adev.shown = !self.adev.shown;
+                if self.adev.shown {
+                    self.focus = Panel::Imu;
+                }
+            }
             KeyCode::Char('a') if self.proc.is_some() => {
                 if self.procedure_active() {
                     return self.request_estop();
@@ -794,6 +976,9 @@ impl App {
                         self.status = Some("E-STOP: every axis at rest, interlocks open".into());
                     }
                 }
+                if !is_at_rest(&st) {
+                    self.adev.reset("the table moved");
+                }
                 self.axes = Some(st);
             }
             TableEvent::Done(what) => {
@@ -859,6 +1044,10 @@ impl App {
         }
         self.imu.last = Some(*last);
         self.imu.mean = Some(mean);
+        // Only data known to be static: the table state read and at rest.
+        if self.axes.as_ref().is_some_and(is_at_rest) {
+            self.adev.push(batch);
+        }
     }
 
     pub fn on_imu_failed(&mut self, why: String) {
@@ -895,7 +1084,11 @@ impl App {
                     ("q", "quit"),
                 ],
                 Panel::Imu => {
-                    let mut v = vec![("1-6", "channels"), ("+/-", "window")];
+                    let mut v = if self.adev.shown {
+                        vec![("v", "live chart"), ("z", "zoom")]
+                    } else {
+                        vec![("1-6", "channels"), ("+/-", "window"), ("v", "Allan deviation")]
+                    };
                     if self.finished_fit().is_some() {
                         v.push(("u", "apply fit"));
                     }
@@ -960,6 +1153,7 @@ pub const HELP: &[(&str, &str)] = &[
     ("c", "clear latched table faults"),
     ("1-6", "IMU panel: show/hide gx gy gz ax ay az"),
     ("+ -", "IMU panel: longer / shorter chart window"),
+    ("v", "IMU panel: Allan deviation of the static data / live chart"),
     ("Enter / Esc", "form: check and confirm / cancel"),
     ("y / n", "answer a question"),
 ];
@@ -1492,5 +1686,126 @@ pub(crate) mod tests {
         }
         a.on_imu(&[sample([1.0, 2.0, 3.0], [0.0, 0.0, 1.0])], BridgeStats::default(), 0.0);
         assert!(a.calibrated().is_some());
+    }
+
+    /// `n` samples from counter `start` of deterministic white noise (a 64-bit LCG, uniform ±0.5·scale)
+    /// about gyro 0 deg/s and accel (0, 0, 1) g.
+    pub fn noise(start: u64, n: usize, gyro_scale: f64, accel_scale: f64) -> Vec<ImuSample> {
+        let mut state = start
+            .wrapping_mul(6364136223846793005)
+            .wrapping_add(1442695040888963407);
+        let mut u = move || {
+            state = state
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            (state >> 11) as f64 / (1u64 << 53) as f64 - 0.5
+        };
+        (0..n as u64)
+            .map(|i| ImuSample {
+                counter: start + i,
+                gyro_dps: [u() * gyro_scale, u() * gyro_scale, u() * gyro_scale],
+                accel_g: [u() * accel_scale, u() * accel_scale, 1.0 + u() * accel_scale],
+                temp_c: 25.0,
+                diag: 0,
+            })
+            .collect()
+    }
+
+    /// Feeds `batches` batches of `n` noise samples at rest.
+    pub fn feed(a: &mut App, batches: usize, n: usize) {
+        for b in 0..batches {
+            let t = b as f64 * 0.1;
+            a.on_imu(&noise((b * n) as u64, n, 0.01, 0.001), BridgeStats::default(), t);
+        }
+    }
+
+    #[test]
+    fn the_static_record_is_cleared_when_the_table_moves() {
+        let mut a = app().with_sample_rate(100.0);
+        a.on_table(TableEvent::State(idle()));
+        feed(&mut a, 5, 20);
+        assert_eq!(a.adev.samples(), 100);
+        assert_eq!(a.adev.reset_reason, None);
+        // Any axis turning clears it, and nothing is kept while it turns.
+        let mut st = idle();
+        st[2] = axis(Mode::Rate, Interlock::Close, 0.0, 5.0);
+        a.on_table(TableEvent::State(st));
+        assert_eq!(a.adev.samples(), 0);
+        assert_eq!(a.adev.reset_reason.as_deref(), Some("the table moved"));
+        feed(&mut a, 2, 20);
+        assert_eq!(a.adev.samples(), 0);
+        // At rest again it starts over.
+        a.on_table(TableEvent::State(idle()));
+        feed(&mut a, 3, 20);
+        assert_eq!(a.adev.samples(), 60);
+        // Before the table state is known nothing counts as static.
+        let mut b = App::new(Limits::default(), "sim");
+        feed(&mut b, 3, 20);
+        assert_eq!(b.adev.samples(), 0);
+    }
+
+    #[test]
+    fn a_result_for_data_cleared_meanwhile_is_dropped() {
+        let mut a = app().with_sample_rate(100.0);
+        a.on_table(TableEvent::State(idle()));
+        a.on_key(ch('v'));
+        feed(&mut a, 5, 20);
+        let job = a.adev_job(0.0).expect("due");
+        let mut st = idle();
+        st[0] = axis(Mode::Rate, Interlock::Close, 0.0, 1.0);
+        a.on_table(TableEvent::State(st));
+        a.on_adev(job.run());
+        assert!(a.adev.curves.is_none());
+        // The next job is handed out once there is data again.
+        a.on_table(TableEvent::State(idle()));
+        feed(&mut a, 5, 20);
+        assert!(a.adev_job(1.0).is_some());
+    }
+
+    #[test]
+    fn the_allan_deviation_is_computed_at_most_once_a_second_and_only_while_shown() {
+        let mut a = app().with_sample_rate(100.0);
+        a.on_table(TableEvent::State(idle()));
+        feed(&mut a, 2, 20);
+        assert!(a.adev_job(0.0).is_none(), "hidden");
+        a.on_key(ch('v'));
+        assert!(a.adev.shown && a.focus == Panel::Imu);
+        assert!(a.adev_job(0.0).is_none(), "40 samples are too few");
+        feed(&mut a, 3, 20);
+        let job = a.adev_job(0.0).expect("due");
+        assert!(a.adev_job(0.5).is_none(), "one at a time");
+        a.on_adev(job.run());
+        assert!(a.adev_job(0.9).is_none(), "not before a second has passed");
+        let (curves, n) = a.adev.curves.clone().unwrap();
+        assert_eq!(n, 100);
+        assert_eq!(curves.len(), 6);
+        // Octave τ at 100 Hz: m = 1, 2, 4, … while 2m ≤ N − 1.
+        let ms: Vec<usize> = curves[0].points.iter().map(|p| p.m).collect();
+        assert_eq!(ms, [1, 2, 4, 8, 16, 32]);
+        assert_eq!(curves[0].points[0].tau_s, 0.01);
+        assert!(a.adev_job(1.0).is_some());
+        a.on_key(ch('v'));
+        assert!(!a.adev.shown);
+    }
+
+    #[test]
+    fn the_record_keeps_the_latest_ten_minutes() {
+        // At 1 Hz the record holds 600 samples: the job takes exactly the latest 600.
+        let mut a = app().with_sample_rate(1.0);
+        a.on_table(TableEvent::State(idle()));
+        a.on_key(ch('v'));
+        feed(&mut a, 13, 50);
+        assert_eq!(a.adev.samples(), 600);
+        let r = a.adev_job(0.0).unwrap().run();
+        a.on_adev(r);
+        let (curves, n) = a.adev.curves.clone().unwrap();
+        assert_eq!(n, 600);
+        let latest: Vec<f64> = (0..13)
+            .flat_map(|b| noise(b * 50, 50, 0.01, 0.001))
+            .skip(650 - 600)
+            .map(|s| s.gyro_dps[1])
+            .collect();
+        let expected = allan::deviation(&latest, 1.0, &TauSpec::Octave, allan::Deviation::Oadev).unwrap();
+        assert_eq!(curves[1], expected);
     }
 }

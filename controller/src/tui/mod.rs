@@ -318,7 +318,9 @@ pub async fn run(args: TuiArgs, cfg: Config) -> Result<ExitCode> {
     } else {
         table_uri.clone()
     };
-    let mut app = App::new(cfg.limits.clone(), name);
+    let mut app = App::new(cfg.limits.clone(), name).with_sample_rate(rate);
+    // Allan deviations are computed on a blocking thread, at most one at a time (the app hands out jobs).
+    let (adev_tx, mut adev_rx) = mpsc::unbounded_channel();
     if let Some(s) = &setup {
         app = app.with_procedure(procedure::ProcView::new(&s.procedure, truth));
     }
@@ -386,11 +388,18 @@ pub async fn run(args: TuiArgs, cfg: Config) -> Result<ExitCode> {
                 ImuUpdate::Batch(b, stats) => app.on_imu(&b, stats, started.elapsed().as_secs_f64()),
                 ImuUpdate::Failed(why) => app.on_imu_failed(why),
             },
+            Some(r) = adev_rx.recv() => app.on_adev(r),
             Some(line) = async { match log_rx.as_mut() { Some(r) => r.recv().await, None => std::future::pending().await } } => app.on_log(line),
             _ = term_signal.recv() => { signalled = true; app.quit = true; }
             _ = int_signal.recv() => { signalled = true; app.quit = true; }
             _ = frame.tick() => {
                 app.tick(started.elapsed().as_secs_f64());
+                if let Some(job) = app.adev_job(started.elapsed().as_secs_f64()) {
+                    let tx = adev_tx.clone();
+                    tokio::task::spawn_blocking(move || {
+                        let _ = tx.send(job.run());
+                    });
+                }
                 if panic_after.is_some_and(|d| started.elapsed() >= d) {
                     panic!("RATECTL_TUI_PANIC_AFTER_MS: the deliberate test panic");
                 }

@@ -5,7 +5,7 @@
 //! line, and the footer with the keys that apply now. `z` zooms the focused panel over the middle. Overlays
 //! (help, the demand form, questions) are drawn last, over the middle of the screen.
 
-use super::app::{App, EStop, FormKind, Overlay, Panel, CHANNELS, HELP};
+use super::app::{App, EStop, FormKind, Overlay, Panel, ADEV_BUFFER_S, ADEV_MIN_SAMPLES, CHANNELS, HELP};
 use super::procedure::{FitView, ProcView, RunState, StepState};
 use ratatui::buffer::Buffer;
 use ratatui::layout::{Constraint, Layout, Rect};
@@ -13,7 +13,8 @@ use ratatui::style::{Color, Modifier, Style, Stylize};
 use ratatui::symbols::Marker;
 use ratatui::text::{Line, Span};
 use ratatui::widgets::{
-    Axis, Block, Borders, Cell, Chart, Clear, Dataset, GraphType, LineGauge, Paragraph, Row, Table, Widget, Wrap,
+    Axis, Block, Borders, Cell, Chart, Clear, Dataset, GraphType, LegendPosition, LineGauge, Paragraph, Row, Table,
+    Widget, Wrap,
 };
 use ratectl_drivers::table::{Interlock, Mode, AXIS_NAMES};
 use ratectl_procedures::procedure::StepKind;
@@ -480,6 +481,9 @@ fn render_axes(app: &App, area: Rect, buf: &mut Buffer) {
 }
 
 fn render_imu(app: &App, area: Rect, buf: &mut Buffer) {
+    if app.adev.shown {
+        return render_adev(app, area, buf);
+    }
     let block = panel_block(app, Panel::Imu, "IMU");
     let inner = block.inner(area);
     block.render(area, buf);
@@ -596,6 +600,124 @@ fn render_imu(app: &App, area: Rect, buf: &mut Buffer) {
                 .labels([format!("{lo:.3}"), format!("{hi:.3}")]),
         )
         .render(chart_area, buf);
+}
+
+/// `10^k` as a τ or deviation label: `0.01`, `1`, `100` within ±3 decades, else `1e-5`.
+fn decade_label(k: i32) -> String {
+    if (-3..=3).contains(&k) {
+        format!("{}", 10f64.powi(k))
+    } else {
+        format!("1e{k}")
+    }
+}
+
+/// The IMU panel's Allan deviation view: the state of the static record, then the overlapping ADEV of the
+/// gyros and of the accelerometers, log10 τ against log10 ADEV.
+fn render_adev(app: &App, area: Rect, buf: &mut Buffer) {
+    let block = panel_block(app, Panel::Imu, "IMU · Allan deviation");
+    let inner = block.inner(area);
+    block.render(area, buf);
+    let v = &app.adev;
+    let kept = v.samples();
+    let mut lines = vec![Line::raw(format!(
+        "static record {} of {} · {kept} samples at {} Hz",
+        fmt_duration(kept as f64 / v.rate_hz),
+        fmt_duration(ADEV_BUFFER_S),
+        v.rate_hz
+    ))];
+    if let Some(why) = &v.reset_reason {
+        lines.push(Line::styled(
+            format!("cleared: {why} (ADEV needs static data)"),
+            Style::new().fg(Color::Yellow),
+        ));
+    }
+    if let Some(e) = &v.error {
+        lines.push(Line::styled(format!("ADEV failed: {e}"), Style::new().fg(Color::Red)));
+    }
+    match &v.curves {
+        Some((_, n)) => lines.push(Line::raw(format!("overlapping ADEV, octave τ, of the latest {n} samples")).dim()),
+        None if kept < ADEV_MIN_SAMPLES => lines.push(Line::raw(format!(
+            "waiting for {ADEV_MIN_SAMPLES} samples at rest: {kept} so far"
+        ))),
+        None => lines.push(Line::raw("computing…")),
+    }
+    let head = lines.len() as u16;
+    Paragraph::new(lines).render(inner, buf);
+    if inner.height <= head + 4 {
+        return;
+    }
+    let charts = Rect::new(inner.x, inner.y + head, inner.width, inner.height - head);
+    let [gyro, accel] = if charts.width >= 2 * charts.height.max(30) {
+        Layout::horizontal([Constraint::Fill(1); 2]).spacing(2).areas(charts)
+    } else {
+        Layout::vertical([Constraint::Fill(1); 2]).areas(charts)
+    };
+    let curves = v.curves.as_ref().map(|(c, _)| c.as_slice()).unwrap_or_default();
+    render_adev_chart(curves, 0..3, "gyro", "°/s", gyro, buf);
+    render_adev_chart(curves, 3..6, "accel", "g", accel, buf);
+}
+
+fn render_adev_chart(
+    curves: &[ratectl_procedures::noise::allan::AllanCurve],
+    channels: std::ops::Range<usize>,
+    what: &str,
+    unit: &str,
+    area: Rect,
+    buf: &mut Buffer,
+) {
+    let series: Vec<(usize, Vec<(f64, f64)>)> = channels
+        .filter_map(|k| {
+            let pts: Vec<(f64, f64)> = curves
+                .get(k)?
+                .points
+                .iter()
+                .filter(|p| p.dev > 0.0)
+                .map(|p| (p.tau_s.log10(), p.dev.log10()))
+                .collect();
+            Some((k, pts))
+        })
+        .collect();
+    let range = |f: fn(&(f64, f64)) -> f64| {
+        let (lo, hi) = series
+            .iter()
+            .flat_map(|(_, p)| p.iter().map(f))
+            .fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), v| (lo.min(v), hi.max(v)));
+        if lo.is_finite() && hi.is_finite() {
+            let (lo, hi) = (lo.floor() as i32, hi.ceil() as i32);
+            (lo, hi.max(lo + 1))
+        } else {
+            (-3, 0)
+        }
+    };
+    let (x0, x1) = range(|p| p.0);
+    let (y0, y1) = range(|p| p.1);
+    let datasets = series
+        .iter()
+        .map(|(k, pts)| {
+            Dataset::default()
+                .name(CHANNELS[*k])
+                .marker(Marker::Braille)
+                .graph_type(GraphType::Line)
+                .style(Style::new().fg(CHANNEL_COLORS[*k]))
+                .data(pts)
+        })
+        .collect();
+    Chart::new(datasets)
+        .block(Block::new().title(format!(" {what} ADEV ({unit}) ")))
+        .x_axis(
+            Axis::default()
+                .title("τ s")
+                .bounds([f64::from(x0), f64::from(x1)])
+                .labels((x0..=x1).map(decade_label)),
+        )
+        .y_axis(
+            Axis::default()
+                .bounds([f64::from(y0), f64::from(y1)])
+                .labels((y0..=y1).map(decade_label)),
+        )
+        .legend_position(Some(LegendPosition::TopRight))
+        .hidden_legend_constraints((Constraint::Ratio(1, 2), Constraint::Ratio(1, 2)))
+        .render(area, buf);
 }
 
 fn render_log(app: &App, area: Rect, buf: &mut Buffer) {
@@ -1080,5 +1202,59 @@ mod tests {
         );
         // The chart still has its header and room.
         find(&s, "chart: last 10 s of gx gy gz");
+    }
+
+    /// The columns of the IMU panel on a 120-column screen without a procedure (right of the axes panel).
+    fn imu_columns(line: &str) -> String {
+        line.chars().skip(56).collect()
+    }
+
+    #[test]
+    fn the_allan_deviation_view_draws_both_charts_with_axes_and_legends() {
+        let mut a = app().with_sample_rate(100.0);
+        a.on_key(ch('v'));
+        let s = screen(&a, 120, 40);
+        find(&s, "IMU · Allan deviation");
+        find(&s, "waiting for 64 samples at rest: 0 so far");
+        assert!(s[39].contains("v live chart"), "{}", s[39]);
+        // 2000 samples of white noise at 100 Hz: τ = 0.01 … 5.12 s, ADEV ~1e-3 °/s and ~1e-4 g.
+        crate::tui::app::tests::feed(&mut a, 20, 100);
+        let job = a.adev_job(0.0).unwrap();
+        a.on_adev(job.run());
+        for (w, zoom) in [(120, false), (120, true)] {
+            a.zoom = zoom;
+            let s = screen(&a, w, 40);
+            let all = s.join("\n");
+            find(&s, "static record 0m20s of 10m00s · 2000 samples at 100 Hz");
+            find(&s, "overlapping ADEV, octave τ, of the latest 2000 samples");
+            find(&s, "gyro ADEV (°/s)");
+            find(&s, "accel ADEV (g)");
+            // Side by side: one τ axis title under each chart.
+            assert_eq!(find(&s, "τ s").matches("τ s").count(), 2, "{all}");
+            // The legends name every channel, inside the panel.
+            for name in CHANNELS {
+                let line = find(&s, &format!("│{name}"));
+                assert!(zoom || imu_columns(line).contains(name), "{name}: {line}");
+            }
+            // τ labels by decade, 0.01 s to 10 s, and deviation decades.
+            // The τ axis under both charts: 0.01 … 10 s twice over.
+            let x_axis = squash(find(&s, " 0.01 "));
+            assert!(x_axis.contains("0.01 0.1 1 10 0.01 0.1 1 10"), "{x_axis}\n{all}");
+            // Deviation decades beside each chart, gyro from 0.01 °/s, accel from 0.001 g down.
+            let top = squash(find(&s, "┌──┐"));
+            assert!(top.contains("0.01") && top.contains("0.001"), "{top}");
+            find(&s, "1e-4");
+        }
+        // Motion clears the record, and the view says so.
+        a.zoom = false;
+        let mut st = idle();
+        st[1] = axis(Mode::Rate, Interlock::Close, 0.0, 2.0);
+        a.on_table(TableEvent::State(st));
+        let s = screen(&a, 120, 40);
+        find(&s, "cleared: the table moved (ADEV needs static data)");
+        find(&s, "waiting for 64 samples at rest: 0 so far");
+        // v again: the live chart.
+        a.on_key(ch('v'));
+        find(&screen(&a, 120, 40), "chart: last 10 s of gx gy gz");
     }
 }
