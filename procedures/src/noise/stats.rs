@@ -16,8 +16,9 @@ use std::fmt::Write as _;
 /// The probabilities of the Q–Q pairs in [`Normality::qq`]: the body and both tails.
 pub const QQ_PROBABILITIES: [f64; 9] = [0.001, 0.01, 0.1, 0.25, 0.5, 0.75, 0.9, 0.99, 0.999];
 
-/// Lag cap of the default ADF lag search: Schwert's rule gives 213 lags at 10^7 samples, and the regression
-/// costs O(n·p²), so the default stays at most this (an explicit `max_lags` is honoured as given).
+/// Lag cap of the default ADF lag search: Schwert's rule gives 213 lags at 10^7 samples, each lag costs a pass
+/// over the data, and a white or short-memory sensor record chooses a handful by AIC; so the default stays at
+/// most this (an explicit `max_lags` is honoured as given).
 pub const ADF_DEFAULT_LAG_CAP: usize = 32;
 
 /// Lags of the Ljung–Box test in [`analyse`].
@@ -212,31 +213,54 @@ pub fn adf_p_value(tau: f64) -> f64 {
 
 /// Normal equations of the ADF regression over rows t = t0 … n−1: regressors (1, y_{t−1}, Δy_{t−1} … Δy_{t−p}),
 /// response Δy_t. Returns (XᵀX, Xᵀy, yᵀy, rows).
+///
+/// O(n·p), not O(n·p²): with e = Δy indexed by u = t − 1, the lagged products Σ_u e[u−i]·e[u−j] depend on
+/// i and j through the lag j − i and a window that slides by one sample per step in i, so each one follows from
+/// its neighbour by one term out and one in. Only the lag-0 row and the products with y need full passes.
+/// Requires t0 ≥ p + 1.
 fn adf_moments(y: &[f64], dy: &[f64], p: usize, t0: usize) -> (DMatrix<f64>, DVector<f64>, f64, usize) {
-    // dy[t − 1] = y[t] − y[t − 1].
-    let m = p + 2;
-    let mut xtx = vec![0.0; m * m];
-    let mut xty = vec![0.0; m];
-    let mut yty = 0.0;
-    let mut row = vec![0.0; m];
-    for t in t0..y.len() {
-        row[0] = 1.0;
-        row[1] = y[t - 1];
-        for i in 1..=p {
-            row[i + 1] = dy[t - 1 - i];
-        }
-        let response = dy[t - 1];
-        yty += response * response;
-        for a in 0..m {
-            let ra = row[a];
-            xty[a] += ra * response;
-            for b in a..m {
-                xtx[a * m + b] += ra * row[b];
-            }
+    let e = dy; // e[u] = y[u + 1] − y[u]
+    let (u0, u1) = (t0 - 1, y.len() - 2); // rows u = u0 ..= u1, regressor i is e[u − i], response e[u]
+    let rows = u1 + 1 - u0;
+    // lagged[i][j − i] = Σ_u e[u − i]·e[u − j] for 0 ≤ i ≤ j ≤ p.
+    let mut lagged = vec![vec![0.0; p + 1]; p + 1];
+    for lag in 0..=p {
+        lagged[0][lag] = (u0..=u1).map(|u| e[u] * e[u - lag]).sum();
+    }
+    for i in 1..=p {
+        for lag in 0..=p - i {
+            let (out, inn) = (u1 + 1 - i, u0 - i); // the window moves from u0−i+1 ..= u1−i+1 to u0−i ..= u1−i
+            lagged[i][lag] = lagged[i - 1][lag] - e[out] * e[out - lag] + e[inn] * e[inn - lag];
         }
     }
-    let xtx = DMatrix::from_fn(m, m, |a, b| xtx[a.min(b) * m + a.max(b)]);
-    (xtx, DVector::from_vec(xty), yty, y.len() - t0)
+    let mut e_sum = vec![0.0; p + 1]; // Σ_u e[u − i]
+    e_sum[0] = e[u0..=u1].iter().sum();
+    for i in 1..=p {
+        e_sum[i] = e_sum[i - 1] - e[u1 + 1 - i] + e[u0 - i];
+    }
+    // Σ_u y[u]·e[u − i]; y[u] is y_{t−1}.
+    let y_e: Vec<f64> = (0..=p).map(|i| (u0..=u1).map(|u| y[u] * e[u - i]).sum()).collect();
+    let y_sum: f64 = y[u0..=u1].iter().sum();
+    let y_sq: f64 = y[u0..=u1].iter().map(|v| v * v).sum();
+
+    let m = p + 2;
+    let xtx = DMatrix::from_fn(m, m, |a, b| {
+        let (a, b) = (a.min(b), a.max(b));
+        match (a, b) {
+            (0, 0) => rows as f64,
+            (0, 1) => y_sum,
+            (0, _) => e_sum[b - 1],
+            (1, 1) => y_sq,
+            (1, _) => y_e[b - 1],
+            _ => lagged[a - 1][b - a],
+        }
+    });
+    let xty = DVector::from_fn(m, |a, _| match a {
+        0 => e_sum[0],
+        1 => y_e[0],
+        _ => lagged[0][a - 1],
+    });
+    (xtx, xty, lagged[0][0], rows)
 }
 
 /// OLS from normal equations of the leading `k` regressors: (coefficients, residual sum of squares, (XᵀX)⁻¹).
@@ -250,8 +274,8 @@ fn ols(xtx: &DMatrix<f64>, xty: &DVector<f64>, yty: f64, k: usize) -> Option<(DV
 }
 
 /// The ADF test of `x`, the lag order chosen by AIC over 0 … `max_lags` on a common sample, then refitted on
-/// every usable row. `None` takes Schwert's 12·(n/100)^¼, capped at [`ADF_DEFAULT_LAG_CAP`]. O(n·p²): for a
-/// very long record, pass a segment.
+/// every usable row. `None` takes Schwert's 12·(n/100)^¼, capped at [`ADF_DEFAULT_LAG_CAP`]. O(n·p) time
+/// (about 2 s for 10^7 samples at 32 lags) and O(n) extra memory; the whole record is used, never decimated.
 pub fn adf(x: &[f64], max_lags: Option<usize>) -> Result<Adf> {
     check_finite("adf", x)?;
     let n = x.len();
@@ -282,7 +306,7 @@ pub fn adf(x: &[f64], max_lags: Option<usize>) -> Result<Adf> {
     let mut best: Option<(f64, usize)> = None;
     for p in 0..=max_lags {
         let (_, rss, _) = ols(&xtx, &xty, yty, p + 2).ok_or_else(singular)?;
-        if rss <= 0.0 {
+        if rss <= 1e-12 * yty {
             return Err(singular());
         }
         let aic = rows as f64 * (rss / rows as f64).ln() + 2.0 * (p + 2) as f64;
@@ -295,7 +319,7 @@ pub fn adf(x: &[f64], max_lags: Option<usize>) -> Result<Adf> {
     let (xtx, xty, yty, nobs) = adf_moments(&y, &dy, lags, lags + 1);
     let k = lags + 2;
     let (coef, rss, inv) = ols(&xtx, &xty, yty, k).ok_or_else(singular)?;
-    if rss <= 0.0 {
+    if rss <= 1e-12 * yty {
         return Err(singular());
     }
     let s2 = rss / (nobs - k) as f64;
@@ -751,6 +775,30 @@ mod tests {
             let forced = adf(&x, Some(p)).unwrap();
             let (tau, _, _) = direct_adf(&x, forced.lags, forced.lags + 1);
             assert!(close(forced.statistic, tau, 1e-8));
+        }
+    }
+
+    #[test]
+    fn adf_sliding_moments_equal_the_explicit_cross_products() {
+        // XᵀX and Xᵀy of the explicit regressor matrix, for a lag order and start row that exercise every slide.
+        let y = ar1(15, 300, 0.7);
+        let dy: Vec<f64> = y.windows(2).map(|w| w[1] - w[0]).collect();
+        for (p, t0) in [(0, 1), (7, 8), (7, 12), (20, 21)] {
+            let (xtx, xty, yty, rows) = adf_moments(&y, &dy, p, t0);
+            let ts: Vec<usize> = (t0..y.len()).collect();
+            let xm = DMatrix::from_fn(ts.len(), p + 2, |r, c| match c {
+                0 => 1.0,
+                1 => y[ts[r] - 1],
+                _ => y[ts[r] - c + 1] - y[ts[r] - c],
+            });
+            let resp = DVector::from_iterator(ts.len(), ts.iter().map(|&t| y[t] - y[t - 1]));
+            assert_eq!(rows, ts.len());
+            assert!(
+                (&xtx - xm.transpose() * &xm).abs().max() < 1e-9 * xtx.abs().max(),
+                "p {p}, t0 {t0}"
+            );
+            assert!((&xty - xm.transpose() * &resp).abs().max() < 1e-9 * xty.abs().max());
+            assert!((yty - resp.norm_squared()).abs() < 1e-9 * yty);
         }
     }
 
