@@ -3,7 +3,8 @@
 //!
 //! The IMU stands still on the table. The navigation frame is the IMU frame at the start of the segment, the true
 //! inputs are the reference specific force f_ref and angular rate ω_ref in the IMU frame (from the procedure
-//! step), so the true attitude, velocity and position errors stay zero and anything else is sensor error.
+//! step). The true attitude change, velocity and position stay zero, so whatever the integration produces is
+//! sensor error.
 //!
 //! Sign convention: δθ(t) = ∫(ω − ω_ref) dt is the rotation the integrated attitude has made and the body has
 //! not: the computed body-to-navigation matrix is (I + [δθ×]) to first order. The computed specific force in the
@@ -11,8 +12,9 @@
 //! δf = (f − f_ref)·g0 + δθ × (f_ref·g0).
 //! For a gyro x error on a level IMU (f_ref = +z) this is δf_y = −g0·δθ_x: a positive roll error tips the
 //! computed +z towards −y. (Writing δf with − δθ × f instead is the same physics with φ = −δθ, the misalignment
-//! of the computed navigation frame.) Earth rate and transport rate are left out: on a table over minutes they
-//! enter through ω_ref, and the errors of interest are short-term.
+//! of the computed navigation frame.) The Earth rate the gyros see is part of ω_ref and cancels; its coupling
+//! into the errors (Ω × δθ, Coriolis on δv) and the Schuler feedback are left out, which holds while Ω·t ≪ 1
+//! and t is well under the 84-minute Schuler period: minutes, not hours.
 //!
 //! Every integral is a trapezoid over the samples; time 0 is the first sample.
 
