@@ -936,7 +936,7 @@ mod tests {
         let a = ljung_box(&ar1(12, 2000, 0.5), 20, 0).unwrap();
         assert!(!a.white_at_5pct && a.p_value < 1e-10, "{a:?}");
         assert!((a.acf[0] - 0.5).abs() < 0.1);
-        assert!(ljung_box(&w_short(), 20, 0)
+        assert!(ljung_box(&gauss(13, 15), 20, 0)
             .unwrap_err()
             .to_string()
             .contains("too few"));
@@ -944,10 +944,6 @@ mod tests {
             .unwrap_err()
             .to_string()
             .contains("no degrees of freedom"));
-    }
-
-    fn w_short() -> Vec<f64> {
-        gauss(13, 15)
     }
 
     #[test]
