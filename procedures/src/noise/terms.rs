@@ -307,7 +307,7 @@ fn kernel_overlap_sq(a: f64, b: f64) -> f64 {
 /// (the double sum over start times counts each lag about min(n_a, n_b) times). For white noise the
 /// estimates one octave apart are correlated by about 0.6, so treating them as independent would overstate
 /// what the curve knows.
-pub fn point_correlation(curve: &AllanCurve) -> DMatrix<f64> {
+fn point_correlation(curve: &AllanCurve) -> DMatrix<f64> {
     let p = &curve.points;
     let self_sq: Vec<f64> = p.iter().map(|q| kernel_overlap_sq(q.tau_s, q.tau_s)).collect();
     DMatrix::from_fn(p.len(), p.len(), |i, j| {
@@ -386,6 +386,9 @@ fn model_covariance(curve: &AllanCurve, coefs: &[(TermKind, f64)], t_gm: f64) ->
             while lag <= lag_hi {
                 let s = lag * dt;
                 let near = knots.iter().map(|k| (k - s).abs()).fold(f64::INFINITY, f64::min);
+                // The Gauss–Markov exponential varies on the scale T, but only within a few T of a kink;
+                // further out its G is a line, which the kernels annihilate.
+                let cap = if near < 12.0 * t_gm { cap } else { f64::INFINITY };
                 let step = (near / (8.0 * dt)).floor().clamp(1.0, cap).min(lag_hi - lag + 1.0);
                 let mid = lag + (step - 1.0) / 2.0;
                 let pairs = (na.min(nb - mid) - (-mid).max(0.0)).max(0.0);
@@ -914,15 +917,19 @@ fn fill_terms(p: &mut NoiseParameters, tau: &[f64]) {
     }
 }
 
-/// τ of the fitted curve's minimum, when it lies inside the curve's τ range (not at an end).
+/// τ of the fitted curve's lowest interior local minimum, the "flat region" a bias instability is read from.
+/// A Gauss–Markov curve falls again after its bump and may end lower than this minimum; that end is not one.
 fn model_minimum(p: &NoiseParameters, tau: &[f64]) -> Option<f64> {
     let (lo, hi) = (tau[0].ln(), tau[tau.len() - 1].ln());
     let steps = 400;
     let grid: Vec<f64> = (0..=steps)
         .map(|i| (lo + (hi - lo) * i as f64 / steps as f64).exp())
         .collect();
-    let i = (0..grid.len()).min_by(|&i, &j| p.model_avar(grid[i]).total_cmp(&p.model_avar(grid[j])))?;
-    (i > 0 && i < steps).then_some(grid[i])
+    let v: Vec<f64> = grid.iter().map(|&t| p.model_avar(t)).collect();
+    (1..steps)
+        .filter(|&i| v[i] < v[i - 1] && v[i] <= v[i + 1])
+        .min_by(|&i, &j| v[i].total_cmp(&v[j]))
+        .map(|i| grid[i])
 }
 
 #[cfg(test)]
@@ -1174,7 +1181,10 @@ mod tests {
     #[test]
     fn exact_white_and_gauss_markov_curve_gives_sigma_and_tau_back() {
         let (n2, s2, t) = (2.25e-6, 2.5e-5, 15.0);
-        let curve = exact_curve(100.0, 150_000, |tau| n2 / tau + s2 * gauss_markov_avar(tau, t));
+        // Long enough that the curve ends below its minimum at ~1.4 s: that end is not the flat region.
+        let curve = exact_curve(100.0, 1_000_000, |tau| n2 / tau + s2 * gauss_markov_avar(tau, t));
+        let last = curve.points.last().unwrap();
+        assert!(last.dev < (n2 / 1.4 + s2 * gauss_markov_avar(1.4, t)).sqrt());
         let p = fit(&curve, Channel::Gz).unwrap();
         assert_eq!(p.fit.terms_kept, vec![TermKind::RandomWalk, TermKind::GaussMarkov]);
         let gm = p.gauss_markov.as_ref().unwrap();
@@ -1300,6 +1310,14 @@ mod tests {
             let y = white_plus_gm(seed, RATE_HZ, SAMPLES, DENSITY, SIGMA_GM, T_S);
             let curve = allan::deviation(&y, RATE_HZ, &TauSpec::Octave, Deviation::Oadev).unwrap();
             let p = fit(&curve, Channel::Gx).unwrap();
+            assert!(p
+                .bias_instability
+                .as_ref()
+                .unwrap()
+                .method
+                .as_deref()
+                .unwrap()
+                .starts_with("minimum"));
             // The requirement: the white noise density within 5 %.
             assert!(
                 rel(p.random_walk.as_ref().unwrap().estimate.value, DENSITY) < 0.05,
