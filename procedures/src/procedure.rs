@@ -413,7 +413,7 @@ impl Procedure {
     /// Sets every step's dwell to `dwell_s` seconds (whole samples, at least one).
     pub fn set_dwell_s(&mut self, dwell_s: f64) -> Result<()> {
         let samples = (dwell_s * self.sample_rate_hz).round();
-        if !(dwell_s.is_finite() && samples >= 1.0 && samples <= 1e12) {
+        if !(dwell_s.is_finite() && (1.0..=1e12).contains(&samples)) {
             return Err(Error::Procedure {
                 path: self.name.clone(),
                 message: format!(

@@ -25,7 +25,7 @@ def main(path):
             first = first or last
             frame_ids.add(msg.header.frame_id)
             imu_count += 1
-        for schema, channel, message in reader.iter_messages(topics=["/table/state", "/procedure/events"]):
+        for schema, channel, message in reader.iter_messages(topics=["/table/state", "/procedure/events", "/kalman/bias"]):
             json.loads(message.data)
             topics[channel.topic] = topics.get(channel.topic, 0) + 1
         attachments = sorted(a.name for a in reader.iter_attachments())
