@@ -5,8 +5,13 @@
 //! Conventions follow allantools (frequency data integrated to phase with a leading zero; averaging factors
 //! from `octave`, `decade` or explicit τ), so results can be compared one to one.
 //!
-//! Each τ costs one pass over the phase array (the modified deviation keeps a running sum of its inner
-//! sum instead of re-adding m terms), and a call holds one phase array of N + 1 values.
+//! Each τ costs O(N): the overlapping sums of all τ come from one blocked sweep over the phase, the modified
+//! deviation keeps a running sum of its inner sum instead of re-adding m terms. A call holds one phase
+//! array of N + 1 values; [`oadev_channels`] one per thread.
+//!
+//! The confidence interval assumes the power-law noise type read off the curve's local slope (see
+//! `noise_alpha`) and takes the EDF from NIST SP 1065 Table 5 for the overlapping ADEV and from Greenhall's
+//! algorithm for the others; both are approximations (tested against the exact EDF of white FM).
 
 use crate::{Error, Result};
 use serde::{Deserialize, Serialize};
