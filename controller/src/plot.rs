@@ -189,7 +189,10 @@ impl<'a> Panel<'a> {
                 s.x.iter()
                     .zip(&s.y)
                     .map(|(&x, &y)| (ok_x(x) && ok_y(y)).then_some((x, y)));
-            let line_runs = runs(points);
+            let mut line_runs = runs(points);
+            if s.style != Style::Points {
+                line_runs.iter_mut().for_each(|r| *r = decimate_line(r));
+            }
             let band_runs = match &s.band {
                 None => Vec::new(),
                 Some((lo, hi)) => {
@@ -206,7 +209,7 @@ impl<'a> Panel<'a> {
                         s.x.iter()
                             .zip(lo.iter().zip(hi))
                             .map(|(&x, (&l, &h))| (ok_x(x) && ok_y(l) && ok_y(h)).then_some((x, l.min(h), l.max(h))));
-                    runs(pts)
+                    runs(pts).iter().map(|r| decimate_band(r)).collect()
                 }
             };
             xs.extend(line_runs.iter().flatten().map(|p| p.0));
@@ -284,6 +287,53 @@ fn runs<T>(points: impl Iterator<Item = Option<T>>) -> Vec<Vec<T>> {
     }
     out.retain(|r| !r.is_empty());
     out
+}
+
+/// Runs longer than this are reduced to the extremes of [`BUCKETS`] buckets before drawing.
+const MAX_RUN: usize = 8000;
+const BUCKETS: usize = 2000;
+
+/// A long line (a Kalman series of 10^5–10^6 samples) as the minimum and maximum of each bucket of
+/// consecutive points, in their order: the same picture at a panel's resolution, and a small SVG.
+fn decimate_line(run: &[(f64, f64)]) -> Vec<(f64, f64)> {
+    if run.len() <= MAX_RUN {
+        return run.to_vec();
+    }
+    let mut out = Vec::with_capacity(2 * BUCKETS);
+    for chunk in run.chunks(run.len().div_ceil(BUCKETS)) {
+        let by_y = |a: &&(f64, f64), b: &&(f64, f64)| a.1.total_cmp(&b.1);
+        let lo = chunk
+            .iter()
+            .enumerate()
+            .min_by(|a, b| by_y(&a.1, &b.1))
+            .map(|(i, _)| i)
+            .unwrap_or(0);
+        let hi = chunk
+            .iter()
+            .enumerate()
+            .max_by(|a, b| by_y(&a.1, &b.1))
+            .map(|(i, _)| i)
+            .unwrap_or(0);
+        out.push(chunk[lo.min(hi)]);
+        if lo != hi {
+            out.push(chunk[lo.max(hi)]);
+        }
+    }
+    out
+}
+
+/// A long band as the lowest lo and highest hi of each bucket: it never gets narrower than the data.
+fn decimate_band(run: &[(f64, f64, f64)]) -> Vec<(f64, f64, f64)> {
+    if run.len() <= MAX_RUN {
+        return run.to_vec();
+    }
+    run.chunks(run.len().div_ceil(BUCKETS))
+        .map(|c| {
+            let lo = c.iter().map(|p| p.1).fold(f64::INFINITY, f64::min);
+            let hi = c.iter().map(|p| p.2).fold(f64::NEG_INFINITY, f64::max);
+            (c[c.len() / 2].0, lo, hi)
+        })
+        .collect()
 }
 
 /// A linear axis padded by 5 %; a log axis widened to whole decades, so its ticks are the decades.
@@ -675,6 +725,45 @@ mod tests {
     }
 
     #[test]
+    fn long_series_are_reduced_to_their_envelope() {
+        let n = 1_000_000;
+        let x: Vec<f64> = (0..n).map(|i| i as f64 * 1e-3).collect();
+        let y: Vec<f64> = x
+            .iter()
+            .map(|t| (t * 7.0).sin() + if *t == 123.456 { 5.0 } else { 0.0 })
+            .collect();
+        let fig = Figure {
+            title: "long".into(),
+            x_label: "t (s)".into(),
+            y_label: "y".into(),
+            log_x: false,
+            log_y: false,
+            series: vec![Series {
+                label: "estimate".into(),
+                band: Some((y.iter().map(|v| v - 0.1).collect(), y.iter().map(|v| v + 0.1).collect())),
+                x,
+                y,
+                style: Style::Line,
+            }],
+        };
+        let p = Panel::new(&fig).unwrap();
+        let line = &p.lines[0][0];
+        assert!(line.len() <= 2 * BUCKETS, "{}", line.len());
+        // The extremes survive, the single spike included, and x stays in order.
+        let max = line.iter().map(|p| p.1).fold(f64::NEG_INFINITY, f64::max);
+        let min = line.iter().map(|p| p.1).fold(f64::INFINITY, f64::min);
+        assert_eq!(max, 5.0 + (123.456f64 * 7.0).sin());
+        assert!(min < -0.9999);
+        assert!(line.windows(2).all(|w| w[0].0 < w[1].0));
+        assert!(p.bands[0][0].iter().any(|b| (b.2 - (max + 0.1)).abs() < 1e-12));
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("long.svg");
+        draw(&fig, &path).unwrap();
+        let size = std::fs::metadata(&path).unwrap().len();
+        assert!(size < 1_000_000, "{size} bytes");
+    }
+
+    #[test]
     fn missing_font_names_the_paths_and_the_package() {
         let e = find_font(&[PathBuf::from("/nonexistent/a.ttf"), PathBuf::from("/nonexistent/b.ttf")])
             .unwrap_err()
@@ -713,7 +802,7 @@ mod tests {
         draw(&adev_figure(), Path::new("/tmp/plot-sample.svg")).unwrap();
         let figs: Vec<Figure> = ["x", "y", "z"].iter().map(|a| residual_figure(a)).collect();
         draw_panels(&figs, 2, Path::new("/tmp/plot-sample-panels.png")).unwrap();
-        let t: Vec<f64> = (0..3000).map(|i| i as f64 * 0.1).collect();
+        let t: Vec<f64> = (0..300_000).map(|i| i as f64 * 1e-3).collect();
         let truth: Vec<f64> = t.iter().map(|t| 0.004 * (t / 20.0).sin()).collect();
         let est: Vec<f64> = truth
             .iter()
