@@ -445,8 +445,8 @@ mod tests {
         let n = 20_000;
         let z = vec![[0.004, -0.003, 0.002, 4e-4, -3e-4, 2e-4]; n];
         let out = estimate(&z, 1000.0, &t).unwrap();
-        for i in 0..6 {
-            let (p0, r) = (t.channels[i].sigma_bias.powi(2), t.channels[i].sigma_white.powi(2));
+        for (i, ch) in t.channels.iter().enumerate() {
+            let (p0, r) = (ch.sigma_bias.powi(2), ch.sigma_white.powi(2));
             let nf = n as f64;
             let want = z[0][i] * nf * p0 / (nf * p0 + r);
             let got = out.estimate[n - 1][i];
@@ -515,7 +515,8 @@ mod tests {
         assert!(msg(estimate(&[], 1000.0, &t)).contains("no samples"));
         let ok = vec![[0.0; 6]; 10];
         assert!(msg(estimate(&ok, 0.0, &t)).contains("rate_hz"));
-        let cases: [(fn(&mut KalmanTuning), &str); 6] = [
+        type Spoil = fn(&mut KalmanTuning);
+        let cases: [(Spoil, &str); 6] = [
             (|t| t.channels[2].tau_s = 0.0, "channel gz: tau_s is 0"),
             (|t| t.channels[1].sigma_bias = -1.0, "channel gy: sigma_bias is -1"),
             (|t| t.channels[5].sigma_white = 0.0, "channel az: sigma_white is 0"),
