@@ -6,6 +6,7 @@
 //! `modulation`, with `bench` for their speed.
 
 mod analysis;
+mod bench;
 mod config;
 mod dataset;
 mod links;
@@ -76,6 +77,11 @@ enum Command {
     Kalman(analysis::KalmanArgs),
     /// The rotation-modulation comparison: ADEV of x and y static against turning about z.
     Modulation(analysis::ModulationArgs),
+    /// Speed benchmarks (see scripts/bench-allan.sh).
+    Bench {
+        #[command(subcommand)]
+        command: bench::BenchCommand,
+    },
     /// Procedure definitions.
     Procedure {
         #[command(subcommand)]
@@ -191,6 +197,7 @@ fn dispatch(cli: Cli) -> Result<ExitCode> {
         Command::Stats(args) => analysis::stats(args).map(|_| ExitCode::SUCCESS),
         Command::Kalman(args) => analysis::kalman_cmd(args).map(|_| ExitCode::SUCCESS),
         Command::Modulation(args) => analysis::modulation(args).map(|_| ExitCode::SUCCESS),
+        Command::Bench { command } => bench::run(command).map(|_| ExitCode::SUCCESS),
         Command::Procedure {
             command: ProcedureCommand::Show { name, json, dwell_s },
         } => {
