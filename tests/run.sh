@@ -14,6 +14,11 @@ if ! command -v tmux >/dev/null; then
     apt-get install -y tmux || { apt-get update && apt-get install -y tmux; }
 fi
 
+# A TrueType font, which the plots' text is drawn with (ratectl looks for DejaVu Sans or $RATECTL_FONT).
+if [ ! -e /usr/share/fonts/truetype/dejavu/DejaVuSans.ttf ] && [ -z "${RATECTL_FONT:-}" ]; then
+    apt-get install -y fonts-dejavu-core || { apt-get update && apt-get install -y fonts-dejavu-core; }
+fi
+
 # The end-to-end tests run the real binaries, so build them first.
 cargo build --release --workspace --bins
 cargo test --release --workspace
