@@ -17,15 +17,20 @@
 //! profile χ²(T). The weights are var(σ̂²) ≈ 2σ⁴/edf, re-weighted with the model's σ² (the data's own σ̂²
 //! would bias the fit low), and the octave points of an overlapping ADEV are correlated, so the fit is a
 //! generalised least squares with the correlation the estimator has for white frequency noise
-//! ([`point_correlation`]). A term is kept only if it lowers the Bayesian information criterion
-//! BIC = χ² + p ln n over all subsets of terms.
+//! (`point_correlation`). A term is kept only if it lowers the Bayesian information criterion
+//! BIC = χ² + p ln n over all subsets of terms, and is then also significant by the honest covariance
+//! below (Wald z² = c²/var(c) above ln n per parameter; weaker terms are dropped one at a time), because
+//! the fit's approximate weights alone let BIC admit spurious terms in about a third of pure white-noise runs.
 //!
 //! Flicker (B) and a Gauss–Markov bump can be near-degenerate over a short τ range. When the two fit about
 //! equally well (ΔBIC < 2) and the curve visibly rises and then falls again, the Gauss–Markov model is
 //! preferred, because a flicker floor cannot turn down.
 //!
-//! Uncertainties come from the GLS covariance of the kept coefficients and of ln T (linearised, jointly, so
-//! σ of the GM σ includes its correlation with T), scaled by max(1, χ²/dof) when the model misfits.
+//! Uncertainties are for the kept coefficients and ln T jointly (so σ of the GM σ includes its correlation
+//! with T), linearised: the sandwich H⁻¹JᵀWΣWJH⁻¹ of the weighted fit, with Σ the exact covariance the kept
+//! model gives the overlapping estimates (`model_covariance`: all pairs of overlapping second differences,
+//! for Gaussian noise), scaled by max(1, χ²/dof) of the residuals under Σ when the model misfits. The
+//! same linearisation gives T's σ, in place of a Δχ² = 1 profile; the seeded coverage tests check both.
 
 use super::allan::{AllanCurve, Deviation};
 use super::Channel;
@@ -185,8 +190,7 @@ pub struct FitSummary {
     /// max(1, χ²/dof) with `chi2_model_covariance`: the factor the covariance was scaled by.
     pub uncertainty_scale: f64,
     /// Why the kept model was chosen, when it was not simply the lowest BIC.
-    #[serde(skip_serializing_if = "Option::is_none")]
-    pub note: Option<String>,
+    pub notes: Vec<String>,
     /// The best candidates by BIC, best first.
     pub candidates: Vec<Candidate>,
 }
@@ -683,19 +687,99 @@ pub fn fit(curve: &AllanCurve, channel: Channel) -> Result<NoiseParameters> {
             "noise fit ({name}): no set of terms fits the curve"
         )));
     };
-    let mut note = None;
+    let mut notes = Vec::new();
     let has = |f: &SubsetFit, k: TermKind| f.terms.contains(&k);
     if has(&best, TermKind::BiasInstability) && !has(&best, TermKind::GaussMarkov) && turns_down(curve) {
         if let Some((g, b)) = judged.iter().find(|(f, b)| {
             has(f, TermKind::GaussMarkov) && !has(f, TermKind::BiasInstability) && *b < best_bic + BIC_TIE
         }) {
-            note = Some(format!(
+            notes.push(format!(
                 "Gauss–Markov preferred to a flicker floor (ΔBIC {:.2} < {BIC_TIE}): the curve turns down after its bump",
                 b - best_bic
             ));
             (best, best_bic) = (g.clone(), *b);
         }
     }
+    // BIC's χ² uses approximate weights and so over-selects on correlated points; a kept term must also be
+    // significant by the honest covariance: Wald z² = c²/var(c) above the same ln n per parameter.
+    let mut dropped = Vec::new();
+    let (cov, chi2_model, uncertainty_scale) = loop {
+        let (cov, chi2_model, scale) = covariance(&problem, curve, &best);
+        let weakest = best
+            .terms
+            .iter()
+            .enumerate()
+            .map(|(i, k)| {
+                let params = if *k == TermKind::GaussMarkov { 2.0 } else { 1.0 };
+                (*k, best.coef[i] * best.coef[i] / cov[(i, i)] / (params * ln_n))
+            })
+            .min_by(|a, b| a.1.total_cmp(&b.1));
+        match weakest {
+            Some((k, ratio)) if ratio < 1.0 && best.terms.len() > 1 => {
+                let smaller: Vec<TermKind> = best.terms.iter().copied().filter(|t| *t != k).collect();
+                let Some((f, b)) = judged.iter().find(|(f, _)| f.terms == smaller) else {
+                    break (cov, chi2_model, scale);
+                };
+                dropped.push(format!(
+                    "{k:?} dropped: Wald z² = {:.2} < {} ln n with the model covariance",
+                    ratio * ln_n * if k == TermKind::GaussMarkov { 2.0 } else { 1.0 },
+                    if k == TermKind::GaussMarkov { 2 } else { 1 }
+                ));
+                (best, best_bic) = (f.clone(), *b);
+            }
+            _ => break (cov, chi2_model, scale),
+        }
+    };
+    notes.extend(dropped);
+    let dof = n - best.terms.len() - usize::from(best.gm_tau_s.is_some());
+
+    let summary = FitSummary {
+        terms_kept: best.terms.clone(),
+        coefficients: best.terms.iter().copied().zip(best.coef.iter().copied()).collect(),
+        gm_tau_s: best.gm_tau_s,
+        chi2: best.chi2,
+        chi2_model_covariance: chi2_model,
+        dof,
+        criterion: "BIC = χ² + p ln n over all subsets of terms".into(),
+        bic: best_bic,
+        uncertainty_scale,
+        notes,
+        candidates: judged
+            .iter()
+            .take(8)
+            .map(|(f, bic)| Candidate {
+                terms: f.terms.clone(),
+                chi2: f.chi2,
+                dof: n - f.terms.len() - usize::from(f.gm_tau_s.is_some()),
+                bic: *bic,
+            })
+            .collect(),
+    };
+    let mut out = NoiseParameters {
+        channel,
+        rate_hz: curve.rate_hz,
+        quantization: None,
+        random_walk: None,
+        bias_instability: None,
+        rate_random_walk: None,
+        rate_ramp: None,
+        gauss_markov: None,
+        kalibr: Kalibr {
+            noise_density: None,
+            random_walk: None,
+            random_walk_from: "none".into(),
+        },
+        fit: summary,
+        cov,
+    };
+    fill_terms(&mut out, &problem.tau);
+    Ok(out)
+}
+
+/// Covariance of θ = (c_k, ln T) of a fit, the χ² of its residuals under the model covariance of the
+/// estimates, and the factor max(1, χ²/dof) the covariance has been scaled by.
+fn covariance(problem: &Problem, curve: &AllanCurve, best: &SubsetFit) -> (DMatrix<f64>, Option<f64>, f64) {
+    let n = problem.tau.len();
     let params = best.terms.len() + usize::from(best.gm_tau_s.is_some());
     let dof = n - params;
     let t = best.gm_tau_s.unwrap_or(1.0);
@@ -733,47 +817,7 @@ pub fn fit(curve: &AllanCurve, channel: Channel) -> Result<NoiseParameters> {
     let uncertainty_scale = (chi2_model.unwrap_or(best.chi2) / dof as f64).max(1.0);
     let cov = &h_inv * jw.transpose() * m * &jw * &h_inv * uncertainty_scale;
 
-    let summary = FitSummary {
-        terms_kept: best.terms.clone(),
-        coefficients: best.terms.iter().copied().zip(best.coef.iter().copied()).collect(),
-        gm_tau_s: best.gm_tau_s,
-        chi2: best.chi2,
-        chi2_model_covariance: chi2_model,
-        dof,
-        criterion: "BIC = χ² + p ln n over all subsets of terms".into(),
-        bic: best_bic,
-        uncertainty_scale,
-        note,
-        candidates: judged
-            .iter()
-            .take(8)
-            .map(|(f, bic)| Candidate {
-                terms: f.terms.clone(),
-                chi2: f.chi2,
-                dof: n - f.terms.len() - usize::from(f.gm_tau_s.is_some()),
-                bic: *bic,
-            })
-            .collect(),
-    };
-    let mut out = NoiseParameters {
-        channel,
-        rate_hz: curve.rate_hz,
-        quantization: None,
-        random_walk: None,
-        bias_instability: None,
-        rate_random_walk: None,
-        rate_ramp: None,
-        gauss_markov: None,
-        kalibr: Kalibr {
-            noise_density: None,
-            random_walk: None,
-            random_walk_from: "none".into(),
-        },
-        fit: summary,
-        cov,
-    };
-    fill_terms(&mut out, &problem.tau);
-    Ok(out)
+    (cov, chi2_model, uncertainty_scale)
 }
 
 /// Seconds per hour, and its square root for the 1/√h forms.
@@ -1331,11 +1375,33 @@ mod tests {
     }
 
     #[test]
-    #[ignore = "40 seeded runs; run with --ignored"]
+    #[ignore = "60 seeded runs (~5 s); run with --ignored"]
+    fn white_noise_alone_is_mostly_fitted_by_one_term_with_an_honest_sigma() {
+        // Term selection should rarely invent terms in pure white noise, and N's σ should be honest.
+        let mut z = Vec::new();
+        let mut extra = 0;
+        for seed in 300..360 {
+            let y = white_plus_gm(seed, RATE_HZ, SAMPLES, DENSITY, 0.0, T_S);
+            let curve = allan::deviation(&y, RATE_HZ, &TauSpec::Octave, Deviation::Oadev).unwrap();
+            let p = fit(&curve, Channel::Gx).unwrap();
+            let rw = p.random_walk.as_ref().unwrap().estimate.clone();
+            z.push((rw.value - DENSITY) / rw.sigma);
+            extra += usize::from(p.fit.terms_kept.len() > 1);
+        }
+        let rms = (z.iter().map(|z| z * z).sum::<f64>() / z.len() as f64).sqrt();
+        eprintln!("white only: RMS of N's normalised errors {rms:.3}, extra terms in {extra} of 60");
+        assert!((0.6..=1.6).contains(&rms), "RMS {rms}");
+        // A BIC-level selection admits a spurious term now and then (each test at ln n ≈ 2.8 on χ²₁ is
+        // ~5–10 %, over five candidate terms); a fifth of the runs would mean a miscalibrated criterion.
+        assert!(extra <= 12, "{extra} of 60 runs kept a spurious term");
+    }
+
+    #[test]
+    #[ignore = "60 seeded runs (~8 s); run with --ignored"]
     fn stated_uncertainties_are_honest_over_seeds() {
-        // If the σ are honest, each normalised error is ~N(0, 1): over 40 seeds the RMS has a sampling
-        // spread of about 1/√80 ≈ 0.11, so [0.6, 1.6] fails only for a real mis-statement.
-        let z: Vec<[f64; 3]> = (100..140).map(normalised_errors).collect();
+        // If the σ are honest, each normalised error is ~N(0, 1): over 60 seeds the RMS has a sampling
+        // spread of about 1/√120 ≈ 0.09, so [0.6, 1.6] fails only for a real mis-statement.
+        let z: Vec<[f64; 3]> = (100..160).map(normalised_errors).collect();
         for (k, name) in ["N", "σ_GM", "T"].iter().enumerate() {
             let rms = (z.iter().map(|z| z[k] * z[k]).sum::<f64>() / z.len() as f64).sqrt();
             let mean = z.iter().map(|z| z[k]).sum::<f64>() / z.len() as f64;
