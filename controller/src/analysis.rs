@@ -6,9 +6,9 @@ use crate::dataset;
 use crate::plot::{self, Figure, Series, Style};
 use anyhow::{bail, Context as _, Result};
 use clap::Args;
+use ratectl_procedures::fit::StepData;
 use ratectl_procedures::noise::allan::{self, AllanCurve, Deviation, TauSpec};
 use ratectl_procedures::noise::{kalman, psd, stats, strapdown, terms, Channel};
-use ratectl_procedures::fit::StepData;
 use ratectl_procedures::procedure::StepKind;
 use ratectl_recordings::Recording;
 use serde_json::{json, Value};
@@ -106,7 +106,10 @@ impl Input {
                 None,
             ));
         }
-        let path = self.recording.as_ref().context("give a recording or --csv FILE --rate-hz R")?;
+        let path = self
+            .recording
+            .as_ref()
+            .context("give a recording or --csv FILE --rate-hz R")?;
         let name = path.display().to_string();
         let rec = ratectl_recordings::read(path)?;
         let dwells = dataset::dwells(&rec, &name)?;
@@ -116,7 +119,11 @@ impl Input {
                     let have: Vec<String> = dwells.iter().map(|d| d.step.to_string()).collect();
                     bail!(
                         "{name}: step {n} has no complete dwell (complete dwells: {})",
-                        if have.is_empty() { "none".into() } else { have.join(", ") }
+                        if have.is_empty() {
+                            "none".into()
+                        } else {
+                            have.join(", ")
+                        }
                     );
                 };
                 Data::from_dwell(&rec, d, &name)
@@ -283,7 +290,11 @@ pub fn allan_text(data: &Data, result: &[ChannelNoise]) -> String {
     for r in result {
         let u = r.channel.unit();
         let _ = writeln!(s, "\n{} ({u}): overlapping Allan deviation", r.channel.name());
-        let _ = writeln!(s, "{:>12} {:>14} {:>14} {:>14} {:>8}", "tau (s)", "adev", "lo (1σ)", "hi (1σ)", "edf");
+        let _ = writeln!(
+            s,
+            "{:>12} {:>14} {:>14} {:>14} {:>8}",
+            "tau (s)", "adev", "lo (1σ)", "hi (1σ)", "edf"
+        );
         for p in &r.curve.points {
             let _ = writeln!(
                 s,
@@ -341,7 +352,12 @@ fn parameters_text(p: &terms::NoiseParameters) -> String {
     let _ = writeln!(
         s,
         "  fit: terms {}, {}",
-        p.fit.terms_kept.iter().map(|t| term_name(*t)).collect::<Vec<_>>().join(", "),
+        p.fit
+            .terms_kept
+            .iter()
+            .map(|t| term_name(*t))
+            .collect::<Vec<_>>()
+            .join(", "),
         p.fit.criterion
     );
     s
@@ -374,7 +390,10 @@ fn allan_figures(result: &[ChannelNoise]) -> Vec<Figure> {
                 for term in &p.fit.terms_kept {
                     series.push(Series {
                         label: term_name(*term),
-                        y: dense.iter().map(|t| p.term_adev(*term, *t).unwrap_or(f64::NAN)).collect(),
+                        y: dense
+                            .iter()
+                            .map(|t| p.term_adev(*term, *t).unwrap_or(f64::NAN))
+                            .collect(),
                         x: dense.clone(),
                         band: None,
                         style: Style::Dashed,
@@ -393,9 +412,19 @@ fn allan_figures(result: &[ChannelNoise]) -> Vec<Figure> {
         .collect()
 }
 
+/// One figure alone, several in a grid of `columns`.
+pub fn save_figures(figs: &[Figure], columns: usize, path: &Path) -> Result<()> {
+    match figs {
+        [one] => plot::draw(one, path),
+        many => plot::draw_panels(many, columns, path),
+    }
+}
+
 fn log_grid(a: f64, b: f64, n: usize) -> Vec<f64> {
     let (la, lb) = (a.ln(), b.ln());
-    (0..n).map(|i| (la + (lb - la) * i as f64 / (n - 1) as f64).exp()).collect()
+    (0..n)
+        .map(|i| (la + (lb - la) * i as f64 / (n - 1) as f64).exp())
+        .collect()
 }
 
 /// kalibr's imu.yaml: one noise density and random walk per sensor type, the largest over the axes (kalibr
@@ -448,7 +477,7 @@ pub fn allan(args: AllanArgs) -> Result<()> {
     let (data, _) = args.input.load()?;
     let result = allan_channels(&data, &channels, &taus, args.all_deviations)?;
     if let Some(path) = &args.plot {
-        plot::draw_panels(&allan_figures(&result), 3, path)?;
+        save_figures(&allan_figures(&result), 3, path)?;
     }
     if let Some(path) = &args.kalibr {
         let yaml = kalibr_yaml(&data, &result, &args.rostopic)?;
@@ -489,7 +518,8 @@ pub fn stats(args: StatsArgs) -> Result<()> {
     let mut figures = Vec::new();
     for c in &channels {
         let x = data.channel(*c);
-        let r = stats::analyse(&x, data.rate_hz, args.segments).with_context(|| format!("{}: {}", data.source, c.name()))?;
+        let r = stats::analyse(&x, data.rate_hz, args.segments)
+            .with_context(|| format!("{}: {}", data.source, c.name()))?;
         text.push_str(&format!("\n{} ({}):\n{}", c.name(), c.unit(), r.text()));
         let spectrum = psd::welch(&x, data.rate_hz, psd_segment(x.len()))?;
         figures.push(Figure {
@@ -532,7 +562,7 @@ pub fn stats(args: StatsArgs) -> Result<()> {
         args.segments,
     )?;
     if let Some(path) = &args.plot {
-        plot::draw_panels(&figures, 3, path)?;
+        save_figures(&figures, 3, path)?;
     }
     let doc = json!({
         "source": data.source,
@@ -738,7 +768,10 @@ pub fn kalman_cmd(args: KalmanArgs) -> Result<()> {
     };
     let cal = crate::load_calibration(&args.calibration)?;
     let model = cal.model();
-    let (f_ref, w_ref) = (nalgebra::Vector3::from(reference.0), nalgebra::Vector3::from(reference.1));
+    let (f_ref, w_ref) = (
+        nalgebra::Vector3::from(reference.0),
+        nalgebra::Vector3::from(reference.1),
+    );
     let residuals: Vec<[f64; 6]> = data
         .gyro_dps
         .iter()
@@ -797,7 +830,7 @@ pub fn kalman_cmd(args: KalmanArgs) -> Result<()> {
         write_estimate_recording(src, path, &data, &est)?;
     }
     if let Some(path) = &args.plot {
-        plot::draw_panels(&kalman_figures(&data, &est, &aligned), 3, path)?;
+        save_figures(&kalman_figures(&data, &est, &aligned), 3, path)?;
     }
     let last = est.estimate.len() - 1;
     let doc = json!({
@@ -859,8 +892,12 @@ fn kalman_figures(data: &Data, est: &kalman::KalmanEstimate, truth: &[(usize, [f
                 x: idx.iter().map(|i| t(*i)).collect(),
                 y: idx.iter().map(|i| est.estimate[*i][k]).collect(),
                 band: Some((
-                    idx.iter().map(|i| est.estimate[*i][k] - 3.0 * est.sigma[*i][k]).collect(),
-                    idx.iter().map(|i| est.estimate[*i][k] + 3.0 * est.sigma[*i][k]).collect(),
+                    idx.iter()
+                        .map(|i| est.estimate[*i][k] - 3.0 * est.sigma[*i][k])
+                        .collect(),
+                    idx.iter()
+                        .map(|i| est.estimate[*i][k] + 3.0 * est.sigma[*i][k])
+                        .collect(),
                 )),
                 style: Style::Line,
             }];
@@ -889,7 +926,10 @@ fn kalman_figures(data: &Data, est: &kalman::KalmanEstimate, truth: &[(usize, [f
 /// Copies `src` to `dst` and adds the estimate on `/kalman/bias`, decimated to at most 100 Hz.
 fn write_estimate_recording(src: &Path, dst: &Path, data: &Data, est: &kalman::KalmanEstimate) -> Result<()> {
     if src.canonicalize().ok() == dst.canonicalize().ok() {
-        bail!("--output {} is the input recording: write the copy to another file", dst.display());
+        bail!(
+            "--output {} is the input recording: write the copy to another file",
+            dst.display()
+        );
     }
     let every = ((data.rate_hz / 100.0).round() as usize).max(1);
     let rows = (0..est.estimate.len()).step_by(every).map(|i| {
@@ -949,7 +989,12 @@ fn base_frame_xy(d: &Data, rate_dps: f64, gyro: bool) -> [Vec<f64>; 2] {
 }
 
 /// Picks the static and the turning dwell of a recording (the first of each, or the steps asked for).
-fn modulation_dwells(rec: &Recording, name: &str, static_step: Option<u32>, rate_step: Option<u32>) -> Result<(Data, Data)> {
+fn modulation_dwells(
+    rec: &Recording,
+    name: &str,
+    static_step: Option<u32>,
+    rate_step: Option<u32>,
+) -> Result<(Data, Data)> {
     let dwells = dataset::dwells(rec, name)?;
     let pick = |want: Option<u32>, kind: StepKind| -> Result<Data> {
         let d = match want {
@@ -1069,7 +1114,11 @@ pub fn modulation(args: ModulationArgs) -> Result<()> {
             .flatten()
             .map(|(n, c)| {
                 let col = |k: &str| -> Vec<f64> {
-                    c[k].as_array().into_iter().flatten().filter_map(Value::as_f64).collect()
+                    c[k].as_array()
+                        .into_iter()
+                        .flatten()
+                        .filter_map(Value::as_f64)
+                        .collect()
                 };
                 Figure {
                     title: format!("{n}, seen from the table base"),
@@ -1096,7 +1145,7 @@ pub fn modulation(args: ModulationArgs) -> Result<()> {
                 }
             })
             .collect();
-        plot::draw_panels(&figs, 2, path)?;
+        save_figures(&figs, 2, path)?;
     }
     if args.json {
         println!("{}", serde_json::to_string_pretty(&doc)?);

@@ -65,6 +65,9 @@ enum Command {
         calibration: PathBuf,
         #[arg(long)]
         json: bool,
+        /// Plot each step's residual against its reference input, per axis, before and after (.svg or .png).
+        #[arg(long, value_name = "FILE")]
+        plot: Option<PathBuf>,
     },
     /// The terminal UI: live table and IMU state, manual control with an E-stop.
     Tui(tui::TuiArgs),
@@ -181,11 +184,15 @@ fn dispatch(cli: Cli) -> Result<ExitCode> {
             recording,
             calibration,
             json,
+            plot,
         } => {
             let rec = ratectl_recordings::read(&recording)?;
             let steps = dataset::steps_from_recording(&rec, &recording.display().to_string())?;
             let cal = load_calibration(&calibration)?;
             let ver = verify(&steps, &cal.model());
+            if let Some(path) = &plot {
+                analysis::save_figures(&report::residual_figures(&steps, &cal.model()), 3, path)?;
+            }
             if json {
                 println!("{}", serde_json::to_string_pretty(&ver)?);
             } else {

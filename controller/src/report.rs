@@ -86,3 +86,61 @@ pub fn print_result(
     }
     Ok(())
 }
+
+/// The fit residuals of every step against its reference input, per axis (thesis Figures 48–53): the step
+/// means before and after compensation, less the reference, over the reference input on that axis.
+pub fn residual_figures(
+    steps: &[ratectl_procedures::fit::StepData],
+    model: &ratectl_procedures::model::ErrorModel,
+) -> Vec<crate::plot::Figure> {
+    use crate::plot::{Figure, Series, Style};
+    let mut figs = Vec::new();
+    for gyro in [true, false] {
+        for axis in 0..3 {
+            let (mut x, mut before, mut after) = (Vec::new(), Vec::new(), Vec::new());
+            for s in steps {
+                let (raw_w, raw_f) = (s.mean_gyro_dps(), s.mean_accel_g());
+                let f = model.compensate_accel_g(&raw_f);
+                let w = model.compensate_gyro_dps(&raw_w, &f);
+                if gyro {
+                    x.push(s.angular_rate_dps[axis]);
+                    before.push(raw_w[axis] - s.angular_rate_dps[axis]);
+                    after.push(w[axis] - s.angular_rate_dps[axis]);
+                } else {
+                    // In mg, the unit of the thesis's accelerometer tables.
+                    x.push(s.specific_force_g[axis]);
+                    before.push(1e3 * (raw_f[axis] - s.specific_force_g[axis]));
+                    after.push(1e3 * (f[axis] - s.specific_force_g[axis]));
+                }
+            }
+            let name = ["x", "y", "z"][axis];
+            let points = |label: &str, y: Vec<f64>| Series {
+                label: label.into(),
+                x: x.clone(),
+                y,
+                band: None,
+                style: Style::Points,
+            };
+            figs.push(Figure {
+                title: format!("{} {name}: residual per step", if gyro { "gyro" } else { "accel" }),
+                x_label: if gyro {
+                    format!("reference rate ω{name} (deg/s)")
+                } else {
+                    format!("reference specific force f{name} (g)")
+                },
+                y_label: if gyro {
+                    "residual (deg/s)".into()
+                } else {
+                    "residual (mg)".into()
+                },
+                log_x: false,
+                log_y: false,
+                series: vec![
+                    points("raw − reference", before),
+                    points("compensated − reference", after),
+                ],
+            });
+        }
+    }
+    figs
+}
