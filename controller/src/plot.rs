@@ -4,8 +4,6 @@
 //!
 //! Text needs a TrueType font, loaded at run time (plotters' ab_glyph backend has no system font lookup):
 //! `$RATECTL_FONT`, or the first of [`FONT_PATHS`] that exists.
-// The commands that draw figures are wired in separately; until then the binary does not call everything.
-#![allow(dead_code)]
 
 use anyhow::{anyhow, bail, Context as _, Result};
 use plotters::coord::ranged1d::ValueFormatter;
@@ -69,8 +67,12 @@ pub fn draw(fig: &Figure, path: &Path) -> Result<()> {
     draw_sized(std::slice::from_ref(fig), 1, FIGURE_SIZE, path)
 }
 
-/// Draws figures in a grid of `columns` columns, row by row, each panel [`PANEL_SIZE`].
+/// Draws figures in a grid of `columns` columns, row by row, each panel [`PANEL_SIZE`]; a single figure is
+/// drawn as by [`draw`].
 pub fn draw_panels(figs: &[Figure], columns: usize, path: &Path) -> Result<()> {
+    if let [fig] = figs {
+        return draw(fig, path);
+    }
     let columns = columns.clamp(1, figs.len().max(1));
     let rows = figs.len().div_ceil(columns);
     let size = (PANEL_SIZE.0 * columns as u32, PANEL_SIZE.1 * rows.max(1) as u32);
