@@ -115,7 +115,9 @@ pub async fn run(args: RunArgs, cfg: Config) -> Result<ExitCode> {
     imu_task.abort();
     let stats = imu_task.await.ok();
     // Taken together, while the pipeline lag is all that separates them.
-    let sim_sync = sim.as_ref().map(|h| (h.samples(), last_counter.load(Ordering::Relaxed)));
+    let sim_sync = sim
+        .as_ref()
+        .map(|h| (h.samples(), last_counter.load(Ordering::Relaxed)));
     if let Some(s) = &stats {
         tracing::info!(
             "IMU link: {} frames, {} CRC errors, {} bytes dropped, {} gaps ({} samples missing)",
