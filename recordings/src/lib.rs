@@ -582,49 +582,6 @@ fn imu_sample(sequence: u32, m: &ros2::Imu, sample_rate_hz: f64) -> ImuSample {
     }
 }
 
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn counter_to_ns_exact_for_integer_rates() {
-        assert_eq!(counter_to_ns(0, 1000.0), 0);
-        assert_eq!(counter_to_ns(1, 1000.0), 1_000_000);
-        assert_eq!(counter_to_ns(3, 3.0), 1_000_000_000);
-        assert_eq!(counter_to_ns(1, 3.0), 333_333_333);
-        assert_eq!(counter_to_ns(2, 2.5), 800_000_000);
-    }
-
-    #[test]
-    fn counter_recovered_beyond_32_bits() {
-        let rate = 2000.0;
-        for counter in [0u64, 1, (1 << 32) - 1, 1 << 32, (5 << 32) + 12345] {
-            let ns = counter_to_ns(counter, rate);
-            let m = ros2::Imu {
-                header: ros2::Header {
-                    stamp: ros2::Time {
-                        sec: (ns / 1_000_000_000) as i32,
-                        nanosec: (ns % 1_000_000_000) as u32,
-                    },
-                    frame_id: "imu".into(),
-                },
-                orientation: ros2::Quaternion {
-                    x: 0.0,
-                    y: 0.0,
-                    z: 0.0,
-                    w: 0.0,
-                },
-                orientation_covariance: [0.0; 9],
-                angular_velocity: [0.0; 3].into(),
-                angular_velocity_covariance: [0.0; 9],
-                linear_acceleration: [0.0; 3].into(),
-                linear_acceleration_covariance: [0.0; 9],
-            };
-            assert_eq!(imu_sample(counter as u32, &m, rate).counter, counter);
-        }
-    }
-}
-
 /// Copies the recording `src` to `dst` (every message, metadata record and attachment) and adds `rows` as
 /// JSON messages on a new channel `topic`, each logged at its IMU sample counter's time: derived data (a
 /// Kalman estimate, say) kept with the data it came from, without touching the original.
@@ -699,4 +656,47 @@ pub fn copy_with_json_channel(
     writer.finish().map_err(wr)?;
     writer.into_inner().flush().map_err(|e| wr(e.into()))?;
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn counter_to_ns_exact_for_integer_rates() {
+        assert_eq!(counter_to_ns(0, 1000.0), 0);
+        assert_eq!(counter_to_ns(1, 1000.0), 1_000_000);
+        assert_eq!(counter_to_ns(3, 3.0), 1_000_000_000);
+        assert_eq!(counter_to_ns(1, 3.0), 333_333_333);
+        assert_eq!(counter_to_ns(2, 2.5), 800_000_000);
+    }
+
+    #[test]
+    fn counter_recovered_beyond_32_bits() {
+        let rate = 2000.0;
+        for counter in [0u64, 1, (1 << 32) - 1, 1 << 32, (5 << 32) + 12345] {
+            let ns = counter_to_ns(counter, rate);
+            let m = ros2::Imu {
+                header: ros2::Header {
+                    stamp: ros2::Time {
+                        sec: (ns / 1_000_000_000) as i32,
+                        nanosec: (ns % 1_000_000_000) as u32,
+                    },
+                    frame_id: "imu".into(),
+                },
+                orientation: ros2::Quaternion {
+                    x: 0.0,
+                    y: 0.0,
+                    z: 0.0,
+                    w: 0.0,
+                },
+                orientation_covariance: [0.0; 9],
+                angular_velocity: [0.0; 3].into(),
+                angular_velocity_covariance: [0.0; 9],
+                linear_acceleration: [0.0; 3].into(),
+                linear_acceleration_covariance: [0.0; 9],
+            };
+            assert_eq!(imu_sample(counter as u32, &m, rate).counter, counter);
+        }
+    }
 }

@@ -357,7 +357,7 @@ fn physics(shared: Arc<Shared>, rate_hz: f64, time_scale: f64) {
                 // The sample shows the state at its instant; then physics advances to the next one.
                 let (angles, rates) = st.table.kinematics();
                 let s = st.imu.sample(&angles, &rates);
-                if s.index % BIAS_TRUTH_EVERY == 0 && st.bias_truth.len() < BIAS_TRUTH_MAX_ROWS {
+                if s.index.is_multiple_of(BIAS_TRUTH_EVERY) && st.bias_truth.len() < BIAS_TRUTH_MAX_ROWS {
                     let (g, a) = st.imu.bias_state();
                     st.bias_truth.push((s.index, [g[0], g[1], g[2], a[0], a[1], a[2]]));
                 }
