@@ -381,7 +381,8 @@ fn model_covariance(curve: &AllanCurve, coefs: &[(TermKind, f64)], t_gm: f64) ->
             let lag_lo = ((-2.0 * b - reach) / dt).floor().max(1.0 - na);
             let lag_hi = ((2.0 * a + reach) / dt).ceil().min(nb - 1.0);
             let cap = if has_gm {
-                (t_gm / (8.0 * dt)).max(1.0)
+                // Whole samples: the lags must stay on the integer grid the kinks sit on.
+                (t_gm / (8.0 * dt)).floor().max(1.0)
             } else {
                 f64::INFINITY
             };
@@ -1104,7 +1105,7 @@ mod tests {
         }
         // The model covariance of a white-noise curve (unit density at 1 Hz) is the same double sum.
         let cov_model = model_covariance(&curve, &[(TermKind::RandomWalk, 1.0)], 1.0);
-        for (i, j) in [(4, 4), (4, 5), (5, 7), (7, 7)] {
+        for (i, j) in [(0, 0), (1, 1), (1, 2), (2, 2), (4, 4), (4, 5), (5, 7), (7, 7)] {
             let (a, b) = (ms[i] as f64, ms[j] as f64);
             let exact = cov(ms[i], ms[j]) / (4.0 * a * a * b * b);
             assert!(
@@ -1371,6 +1372,53 @@ mod tests {
             // And each parameter within 3 of its stated σ.
             let z = normalised_errors(seed);
             assert!(z.iter().all(|z| z.abs() < 3.0), "seed {seed}: {z:?}, {:?}", p.fit);
+        }
+    }
+
+    #[test]
+    fn model_covariance_matches_monte_carlo_for_white_plus_gauss_markov() {
+        // 400 seeded records: the sample covariance of σ̂² across them against the model's. The relative
+        // standard error of a sample variance of 400 near-χ² values is ≈ √(2/400)·√(1 + κ/2) < 0.12 here,
+        // and of a correlation ≈ (1 − ρ²)/√400 < 0.05; the tolerances are about three of those.
+        let (rate, samples, density, sigma, t) = (10.0, 20_000, 0.01, 0.02, 5.0);
+        let reps = 400;
+        let curves: Vec<AllanCurve> = (0..reps)
+            .map(|seed| {
+                let y = white_plus_gm(1000 + seed, rate, samples, density, sigma, t);
+                allan::deviation(&y, rate, &TauSpec::Octave, Deviation::Oadev).unwrap()
+            })
+            .collect();
+        let k = curves[0].points.len();
+        let coefs = [
+            (TermKind::RandomWalk, density * density),
+            (TermKind::GaussMarkov, sigma * sigma),
+        ];
+        let model = model_covariance(&curves[0], &coefs, t);
+        let v: Vec<Vec<f64>> = curves
+            .iter()
+            .map(|c| c.points.iter().map(|p| p.dev * p.dev).collect())
+            .collect();
+        let mean: Vec<f64> = (0..k)
+            .map(|i| v.iter().map(|r| r[i]).sum::<f64>() / reps as f64)
+            .collect();
+        let cov = |i: usize, j: usize| {
+            v.iter().map(|r| (r[i] - mean[i]) * (r[j] - mean[j])).sum::<f64>() / (reps as f64 - 1.0)
+        };
+        for i in 0..k - 3 {
+            let mc = cov(i, i);
+            assert!(
+                rel(model[(i, i)], mc) < 0.35,
+                "τ = {}: var {} vs MC {mc}",
+                curves[0].points[i].tau_s,
+                model[(i, i)]
+            );
+            let rho_model = model[(i, i + 1)] / (model[(i, i)] * model[(i + 1, i + 1)]).sqrt();
+            let rho_mc = cov(i, i + 1) / (mc * cov(i + 1, i + 1)).sqrt();
+            assert!(
+                (rho_model - rho_mc).abs() < 0.15,
+                "τ = {}: ρ {rho_model} vs MC {rho_mc}",
+                curves[0].points[i].tau_s
+            );
         }
     }
 
