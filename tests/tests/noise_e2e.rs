@@ -367,6 +367,66 @@ fn allan_reads_csv_and_equals_the_textbook_definition() {
         }
     }
     assert!(a["channels"].get("gy").is_none());
+
+    // The plot: one panel per channel, with its band and the fitted model.
+    let svg = dir.path().join("adev.svg");
+    json_stdout(&ratectl(&[
+        "allan",
+        "--csv",
+        csv.to_str().unwrap(),
+        "--rate-hz",
+        "100",
+        "--json",
+        "--plot",
+        svg.to_str().unwrap(),
+    ]));
+    let svg = std::fs::read_to_string(svg).unwrap();
+    for label in [
+        "gx Allan deviation",
+        "az Allan deviation",
+        "overlapping ADEV (1σ band)",
+        "fitted model",
+    ] {
+        assert!(svg.contains(label), "the ADEV plot lacks '{label}'");
+    }
+
+    // The statistical tests on the same data: uniform white noise is white and stationary but not normal.
+    let png = dir.path().join("psd.png");
+    let st = json_stdout(&ratectl(&[
+        "stats",
+        "--csv",
+        csv.to_str().unwrap(),
+        "--rate-hz",
+        "100",
+        "--json",
+        "--plot",
+        png.to_str().unwrap(),
+    ]));
+    for ch in CHANNELS {
+        let c = &st["channels"][ch];
+        assert_eq!(
+            c["normality"]["normal_at_5pct"], false,
+            "{ch}: uniform data passed as normal"
+        );
+        assert_eq!(c["adf"]["stationary_at_5pct"], true, "{ch}");
+        assert_eq!(c["ljung_box"]["white_at_5pct"], true, "{ch}");
+        assert_eq!(c["psd_slope"]["noise_type"], "white", "{ch}");
+    }
+    // Velocity error of white accelerometer noise spreads as N√t over the segments (within sampling error
+    // of a 10-segment standard deviation, about 25 %).
+    let g = &st["strapdown"];
+    for k in 0..3 {
+        let (m, e) = (
+            num(&g["velocity_std_mps"][k], "v"),
+            num(&g["expected_velocity_std_mps"][k], "expected v"),
+        );
+        assert!((m / e - 1.0).abs() < 0.6, "axis {k}: velocity spread {m} vs {e}");
+    }
+    let bytes = std::fs::read(&png).unwrap();
+    assert!(
+        bytes.starts_with(b"\x89PNG\r\n\x1a\n") && bytes.len() > 10_000,
+        "psd.png is not a drawn PNG"
+    );
 }
 
 #[test]

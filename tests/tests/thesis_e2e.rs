@@ -86,8 +86,19 @@ fn thesis_over_ptys_recovers_the_truth_within_the_thesis_errors_and_records_it()
         "--calibration",
         cal_path.to_str().unwrap(),
         "--json",
+        "--plot",
+        dir.path().join("residuals.svg").to_str().unwrap(),
     ]));
     assert_close(&ver, &doc["verification"]);
+    // The residual plot (thesis Figures 48–53): a panel per sensor axis, raw and compensated.
+    let svg = std::fs::read_to_string(dir.path().join("residuals.svg")).unwrap();
+    for label in [
+        "gyro x: residual per step",
+        "accel z: residual per step",
+        "compensated − reference",
+    ] {
+        assert!(svg.contains(label), "the residual plot lacks '{label}'");
+    }
 
     // The same data as CSV, the format for data recorded by other systems, give the same calibration.
     let mut dwell_of = std::collections::HashMap::new();
