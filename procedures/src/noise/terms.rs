@@ -73,6 +73,18 @@ impl TermKind {
         TermKind::GaussMarkov,
     ];
 
+    /// `quantization` … `gauss_markov`, as in JSON.
+    pub fn name(self) -> &'static str {
+        match self {
+            TermKind::Quantization => "quantization",
+            TermKind::RandomWalk => "random_walk",
+            TermKind::BiasInstability => "bias_instability",
+            TermKind::RateRandomWalk => "rate_random_walk",
+            TermKind::RateRamp => "rate_ramp",
+            TermKind::GaussMarkov => "gauss_markov",
+        }
+    }
+
     /// f_k(τ): the term's Allan variance per unit coefficient; `gm_tau_s` is used by the Gauss–Markov term.
     pub fn unit_avar(self, tau_s: f64, gm_tau_s: f64) -> f64 {
         match self {
@@ -607,8 +619,8 @@ pub fn fit(curve: &AllanCurve, channel: Channel) -> Result<NoiseParameters> {
     let name = channel.name();
     if curve.kind != Deviation::Oadev {
         return Err(Error::Analysis(format!(
-            "noise fit ({name}): the curve is {:?}; the terms are fitted to the overlapping Allan deviation (oadev)",
-            curve.kind
+            "noise fit ({name}): the curve is {}; the terms are fitted to the overlapping Allan deviation (oadev)",
+            curve.kind.name()
         )));
     }
     let n = curve.points.len();
@@ -722,7 +734,8 @@ pub fn fit(curve: &AllanCurve, channel: Channel) -> Result<NoiseParameters> {
                     break (cov, chi2_model, scale);
                 };
                 dropped.push(format!(
-                    "{k:?} dropped: Wald z² = {:.2} < {} ln n with the model covariance",
+                    "{} dropped: Wald z² = {:.2} < {} ln n with the model covariance",
+                    k.name(),
                     ratio * ln_n * if k == TermKind::GaussMarkov { 2.0 } else { 1.0 },
                     if k == TermKind::GaussMarkov { 2 } else { 1 }
                 ));
