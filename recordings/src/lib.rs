@@ -172,20 +172,11 @@ impl Recorder {
                 )));
             }
         }
-        let file = File::create(path).map_err(|source| Error::Create {
-            path: path.to_path_buf(),
-            source,
-        })?;
         let wr = |source| Error::Write {
             path: path.to_path_buf(),
             source,
         };
-        let mut writer = mcap::WriteOptions::new()
-            .compression(Some(mcap::Compression::Zstd))
-            .profile("ros2")
-            .library(concat!("ratectl-recordings ", env!("CARGO_PKG_VERSION")))
-            .create(BufWriter::new(file))
-            .map_err(wr)?;
+        let mut writer = create_writer(path)?;
 
         let mut run = meta.extra.clone();
         run.insert("procedure".into(), meta.procedure.clone());
@@ -582,6 +573,23 @@ fn imu_sample(sequence: u32, m: &ros2::Imu, sample_rate_hz: f64) -> ImuSample {
     }
 }
 
+/// A new MCAP file at `path`: zstd chunks, the ros2 profile.
+fn create_writer(path: &Path) -> Result<mcap::Writer<BufWriter<File>>> {
+    let file = File::create(path).map_err(|source| Error::Create {
+        path: path.to_path_buf(),
+        source,
+    })?;
+    mcap::WriteOptions::new()
+        .compression(Some(mcap::Compression::Zstd))
+        .profile("ros2")
+        .library(concat!("ratectl-recordings ", env!("CARGO_PKG_VERSION")))
+        .create(BufWriter::new(file))
+        .map_err(|source| Error::Write {
+            path: path.to_path_buf(),
+            source,
+        })
+}
+
 /// Copies the recording `src` to `dst` (every message, metadata record and attachment) and adds `rows` as
 /// JSON messages on a new channel `topic`, each logged at its IMU sample counter's time: derived data (a
 /// Kalman estimate, say) kept with the data it came from, without touching the original.
@@ -601,20 +609,11 @@ pub fn copy_with_json_channel(
         path: src.to_path_buf(),
         source,
     })?;
-    let file = File::create(dst).map_err(|source| Error::Create {
-        path: dst.to_path_buf(),
-        source,
-    })?;
     let wr = |source| Error::Write {
         path: dst.to_path_buf(),
         source,
     };
-    let mut writer = mcap::WriteOptions::new()
-        .compression(Some(mcap::Compression::Zstd))
-        .profile("ros2")
-        .library(concat!("ratectl-recordings ", env!("CARGO_PKG_VERSION")))
-        .create(BufWriter::new(file))
-        .map_err(wr)?;
+    let mut writer = create_writer(dst)?;
     for record in mcap::read::ChunkFlattener::new(&bytes).map_err(|e| format(e.to_string()))? {
         match record.map_err(|e| format(format!("corrupt or truncated ({e})")))? {
             Record::Metadata(m) => writer.write_metadata(&m).map_err(wr)?,

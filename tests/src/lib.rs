@@ -96,6 +96,16 @@ pub fn ratectl(args: &[&str]) -> Output {
     out
 }
 
+/// Runs `ratectl`, which must fail with a message containing every one of `needles`.
+pub fn fails_with(args: &[&str], needles: &[&str]) {
+    let out = ratectl(args);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success(), "{args:?} succeeded");
+    for n in needles {
+        assert!(stderr.contains(n), "{args:?}: stderr lacks {n:?}:\n{stderr}");
+    }
+}
+
 /// A calibration flattened to (name, value) pairs.
 pub type Flat = Vec<(String, f64)>;
 

@@ -1,15 +1,6 @@
 //! Bad input gets a clear message naming what is wrong and a non-zero exit, never a panic.
 
-use ratectl_tests::ratectl;
-
-fn fails_with(args: &[&str], needles: &[&str]) {
-    let out = ratectl(args);
-    let stderr = String::from_utf8_lossy(&out.stderr);
-    assert!(!out.status.success(), "{args:?} succeeded");
-    for n in needles {
-        assert!(stderr.contains(n), "{args:?}: stderr lacks {n:?}:\n{stderr}");
-    }
-}
+use ratectl_tests::{fails_with, ratectl};
 
 #[test]
 fn unknown_procedure() {

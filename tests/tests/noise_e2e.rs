@@ -3,7 +3,7 @@
 //! rotation-modulation experiment shows time-correlated errors averaging out and white noise not, and the
 //! analyses read CSV and refuse bad input with messages that say where.
 
-use ratectl_tests::{json_stdout, ratectl, rms};
+use ratectl_tests::{fails_with, json_stdout, ratectl, rms};
 use serde_json::Value;
 use std::path::Path;
 use std::process::Command;
@@ -39,15 +39,6 @@ fn assert_close_arrays(a: &Value, b: &Value, what: &str) {
     for (x, y) in a.iter().zip(b) {
         let (x, y) = (num(x, what), num(y, what));
         assert!(((x - y) / y).abs() < 1e-9, "{what}: {x} vs {y}");
-    }
-}
-
-fn fail_with(args: &[&str], needles: &[&str]) {
-    let out = ratectl(args);
-    let err = String::from_utf8_lossy(&out.stderr);
-    assert!(!out.status.success(), "ratectl {args:?} should fail");
-    for n in needles {
-        assert!(err.contains(n), "ratectl {args:?}: stderr should name '{n}':\n{err}");
     }
 }
 
@@ -444,44 +435,44 @@ fn noise_analyses_refuse_bad_input_naming_it() {
         "t_s,step,gx_dps,gy_dps,gz_dps,ax_g,ay_g,az_g\n0,0,1,2,3,4,5,6\n0.01,0,1,inf,3,4,5,6\n",
     )
     .unwrap();
-    fail_with(
+    fails_with(
         &["allan", "--csv", &nan, "--rate-hz", "100"],
         &["nan.csv:3", "gy_dps", "inf"],
     );
 
     let back = p("back.csv");
     write_csv(Path::new(&back), ok_rows(5).chain([(0.02, [0.0; 6])]));
-    fail_with(
+    fails_with(
         &["allan", "--csv", &back, "--rate-hz", "100"],
         &["back.csv:7", "not increasing"],
     );
 
     let short = p("short.csv");
     write_csv(Path::new(&short), ok_rows(1000));
-    fail_with(
+    fails_with(
         &["allan", "--csv", &short, "--rate-hz", "100", "--taus", "100"],
         &["tau 100"],
     );
-    fail_with(
+    fails_with(
         &["allan", "--csv", &short, "--rate-hz", "100", "--channels", "gx,mz"],
         &["'mz'"],
     );
-    fail_with(
+    fails_with(
         &["allan", "--csv", &short, "--rate-hz", "100", "--taus", "1,fast"],
         &["fast"],
     );
-    fail_with(
+    fails_with(
         &["allan", "--csv", &short, "--rate-hz", "100", "--taus", "0.001"],
         &["shorter than one sample"],
     );
-    fail_with(&["allan", "--csv", &short], &["--rate-hz"]);
-    fail_with(
+    fails_with(&["allan", "--csv", &short], &["--rate-hz"]);
+    fails_with(
         &["stats", "--csv", &short, "--rate-hz", "100", "--segments", "1"],
         &["segment"],
     );
-    fail_with(
+    fails_with(
         &["kalman", "--csv", &short, "--rate-hz", "100", "--calibration", &short],
         &["needs a procedure's dwell"],
     );
-    fail_with(&["allan", &p("missing.mcap")], &["missing.mcap"]);
+    fails_with(&["allan", &p("missing.mcap")], &["missing.mcap"]);
 }
