@@ -1,6 +1,6 @@
 //! Bad input gets a clear message naming what is wrong and a non-zero exit, never a panic.
 
-use ratectl_tests::{fails_with, ratectl};
+use ratectl_tests::fails_with;
 
 #[test]
 fn unknown_procedure() {
