@@ -7,6 +7,7 @@ import argparse
 import json
 import os
 import resource
+import shutil
 import subprocess
 import tempfile
 import time
@@ -57,9 +58,13 @@ def main():
         ref = [allantools.oadev(data[c], rate=a.rate, data_type="freq", taus="octave") for c in range(a.channels)]
         t_allantools = time.perf_counter() - t0
         py_peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
-        out = subprocess.run([a.ratectl, "bench", "allan", "--input", path, "--channels", str(a.channels),
-                              "--rate-hz", str(a.rate)], check=True, capture_output=True, text=True)
-    r = json.loads(out.stdout)
+        cmd = [a.ratectl, "bench", "allan", "--input", path, "--channels", str(a.channels), "--rate-hz", str(a.rate)]
+        r = json.loads(subprocess.run(cmd, check=True, capture_output=True, text=True).stdout)
+        # The same on one core (allantools uses one): taskset pins it, available_parallelism follows.
+        one = None
+        if shutil.which("taskset"):
+            one = json.loads(subprocess.run(["taskset", "-c", "0"] + cmd, check=True, capture_output=True,
+                                            text=True).stdout)
     max_rel = 0.0
     for c in range(a.channels):
         taus, devs = ref[c][0], ref[c][1]
@@ -76,6 +81,8 @@ def main():
         "ratectl_s": r["best_s"],
         "speedup": t_allantools / r["best_s"],
         "ratectl_threads": r["threads"],
+        "ratectl_one_core_s": one["best_s"] if one else None,
+        "speedup_one_core": t_allantools / one["best_s"] if one else None,
         "ratectl_peak_rss_over_input": r["peak_over_input"],
         "python_peak_rss_over_input": py_peak / input_bytes,
         "max_relative_difference": max_rel,
@@ -85,6 +92,8 @@ def main():
     print(f"  allantools oadev      {t_allantools:8.2f} s")
     print(f"  ratectl bench allan   {r['best_s']:8.2f} s   ({r['threads']} threads, best of {r['repeat']})")
     print(f"  speed-up              {summary['speedup']:8.1f} ×")
+    if one:
+        print(f"  ratectl on one core   {one['best_s']:8.2f} s   (speed-up {summary['speedup_one_core']:.1f} ×)")
     print(f"  ratectl peak memory   {r['peak_over_input']:8.2f} × the input ({input_bytes / 1e6:.0f} MB)")
     print(f"  largest relative difference of the results: {max_rel:.2e}")
     print(json.dumps(summary))
