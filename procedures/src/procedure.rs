@@ -503,7 +503,10 @@ mod tests {
         let six = include_str!("../examples/noise-six-orientations.toml");
         let six = Procedure::from_toml(six, "noise-six-orientations.toml", &ctx()).unwrap();
         assert_eq!((six.analysis, six.steps.len()), (Analysis::Noise, 6));
-        assert!(six.steps.iter().all(|s| s.kind == StepKind::Static && s.dwell_samples == 600_000));
+        assert!(six
+            .steps
+            .iter()
+            .all(|s| s.kind == StepKind::Static && s.dwell_samples == 600_000));
         let mut n = n;
         n.set_dwell_s(12.5).unwrap();
         assert_eq!(n.steps[0].dwell_samples, 12_500);
