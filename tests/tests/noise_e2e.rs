@@ -246,8 +246,10 @@ fn turning_about_z_averages_out_the_correlated_errors_of_x_and_y_but_not_their_w
         "--sim",
         "--seed",
         "5",
+        // Half the noise run's scale: this run moves after a long dwell, and runs beside the noise run, so
+        // its pipeline lag must stay well inside the sequencer's allowance on a loaded machine.
         "--time-scale",
-        "100",
+        "50",
         "--dwell-s",
         "600",
         "--record",
