@@ -65,6 +65,23 @@ def main():
         if shutil.which("taskset"):
             one = json.loads(subprocess.run(["taskset", "-c", "0"] + cmd, check=True, capture_output=True,
                                             text=True).stdout)
+        # The other deviations against allantools on a shorter prefix (correctness, not timed).
+        prefix = os.path.join(d, "prefix.f64")
+        short = data[:, :100_000].copy()
+        short.astype("<f8").tofile(prefix)
+        other_rel = {}
+        for kind in ["adev", "mdev", "hdev", "ohdev"]:
+            o = json.loads(subprocess.run([a.ratectl, "bench", "allan", "--input", prefix, "--channels",
+                                           str(a.channels), "--rate-hz", str(a.rate), "--kind", kind, "--repeat", "1"],
+                                          check=True, capture_output=True, text=True).stdout)
+            worst = 0.0
+            for c in range(a.channels):
+                t, dev = getattr(allantools, kind)(short[c], rate=a.rate, data_type="freq", taus="octave")[:2]
+                ours = np.array(o["adev"][c])
+                if len(ours) != len(dev) or not np.allclose(o["tau_s"], t, rtol=0, atol=1e-12):
+                    raise SystemExit(f"{kind} channel {c}: τ lists differ: {o['tau_s']} vs {list(t)}")
+                worst = max(worst, float(np.max(np.abs(ours - dev) / dev)))
+            other_rel[kind] = worst
     max_rel = 0.0
     for c in range(a.channels):
         taus, devs = ref[c][0], ref[c][1]
@@ -86,6 +103,7 @@ def main():
         "ratectl_peak_rss_over_input": r["peak_over_input"],
         "python_peak_rss_over_input": py_peak / input_bytes,
         "max_relative_difference": max_rel,
+        "other_kinds_max_relative_difference": other_rel,
         "allantools_version": allantools.__version__ if hasattr(allantools, "__version__") else "?",
     }
     print(f"overlapping ADEV, octave τ ({summary['taus']} points), {a.channels} channels × {a.samples} samples")
@@ -96,6 +114,8 @@ def main():
         print(f"  ratectl on one core   {one['best_s']:8.2f} s   (speed-up {summary['speedup_one_core']:.1f} ×)")
     print(f"  ratectl peak memory   {r['peak_over_input']:8.2f} × the input ({input_bytes / 1e6:.0f} MB)")
     print(f"  largest relative difference of the results: {max_rel:.2e}")
+    print("  adev, mdev, hdev, ohdev on 10^5 samples, largest relative difference: "
+          + ", ".join(f"{k} {v:.1e}" for k, v in other_rel.items()))
     print(json.dumps(summary))
 
 

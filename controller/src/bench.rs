@@ -3,7 +3,7 @@
 
 use anyhow::{bail, Context as _, Result};
 use clap::{Args, Subcommand};
-use ratectl_procedures::noise::allan::{self, TauSpec};
+use ratectl_procedures::noise::allan::{self, Deviation, TauSpec};
 use serde_json::json;
 use std::path::PathBuf;
 use std::time::Instant;
@@ -28,6 +28,9 @@ pub struct AllanBench {
     /// Timed repetitions; the best is reported.
     #[arg(long, default_value_t = 3)]
     pub repeat: usize,
+    /// The deviation: oadev (all channels in parallel), or adev, mdev, hdev, ohdev (one channel after another).
+    #[arg(long, default_value = "oadev")]
+    pub kind: String,
 }
 
 pub fn run(cmd: BenchCommand) -> Result<()> {
@@ -38,6 +41,10 @@ pub fn run(cmd: BenchCommand) -> Result<()> {
 
 fn allan_bench(a: AllanBench) -> Result<()> {
     let taus = allan::parse_taus(&a.taus)?;
+    let kind = Deviation::ALL
+        .into_iter()
+        .find(|k| k.name() == a.kind)
+        .with_context(|| format!("--kind '{}': expected oadev, adev, mdev, hdev or ohdev", a.kind))?;
     let values = read_f64s(&a.input)?;
     if a.channels == 0 || values.is_empty() || values.len() % a.channels != 0 {
         bail!(
@@ -54,13 +61,20 @@ fn allan_bench(a: AllanBench) -> Result<()> {
     let mut curves = Vec::new();
     for _ in 0..a.repeat.max(1) {
         let t0 = Instant::now();
-        curves = allan::oadev_channels(&channels, a.rate_hz, &taus)?;
+        curves = match kind {
+            Deviation::Oadev => allan::oadev_channels(&channels, a.rate_hz, &taus)?,
+            k => channels
+                .iter()
+                .map(|y| allan::deviation(y, a.rate_hz, &taus, k))
+                .collect::<std::result::Result<_, _>>()?,
+        };
         best = best.min(t0.elapsed().as_secs_f64());
     }
     let peak = peak_rss_bytes();
     let doc = json!({
         "samples_per_channel": n,
         "channels": a.channels,
+        "kind": kind.name(),
         "taus": match taus { TauSpec::Octave => "octave".to_string(), TauSpec::Decade => "decade".into(), TauSpec::List(_) => a.taus.clone() },
         "threads": std::thread::available_parallelism().map(|p| p.get()).unwrap_or(1),
         "best_s": best,
