@@ -8,7 +8,7 @@ use anyhow::{bail, Context as _, Result};
 use clap::Args;
 use ratectl_procedures::fit::StepData;
 use ratectl_procedures::noise::allan::{self, AllanCurve, Deviation, TauSpec};
-use ratectl_procedures::noise::{kalman, psd, stats, strapdown, terms, Channel};
+use ratectl_procedures::noise::{kalman, stats, strapdown, terms, Channel};
 use ratectl_procedures::procedure::StepKind;
 use ratectl_recordings::Recording;
 use serde_json::{json, Value};
@@ -57,35 +57,25 @@ impl Data {
     fn from_dwell(rec: &Recording, d: &dataset::Dwell, name: &str) -> Data {
         Data {
             source: format!("{name}, step {}", d.step),
-            rate_hz: sample_rate(rec),
+            rate_hz: rec.sample_rate_hz,
             first_sample: d.first_sample,
             gyro_dps: d.samples.iter().map(|s| s.gyro_dps).collect(),
             accel_g: d.samples.iter().map(|s| s.accel_g).collect(),
             reference: Some((d.specific_force_g, d.angular_rate_dps)),
         }
     }
-}
 
-impl Data {
     /// A step's dwell as the sequencer hands it over at the end of a run.
-    pub fn from_step(step: &StepData, rate_hz: f64, name: &str) -> Data {
+    pub fn from_step(step: StepData, rate_hz: f64, name: &str) -> Data {
         Data {
             source: format!("{name}, step {}", step.index),
             rate_hz,
             first_sample: 0,
-            gyro_dps: step.gyro_dps.clone(),
-            accel_g: step.accel_g.clone(),
+            gyro_dps: step.gyro_dps,
+            accel_g: step.accel_g,
             reference: Some((step.specific_force_g.into(), step.angular_rate_dps.into())),
         }
     }
-}
-
-fn sample_rate(rec: &Recording) -> f64 {
-    rec.meta
-        .get(ratectl_recordings::RUN_METADATA_NAME)
-        .and_then(|m| m.get("sample_rate_hz"))
-        .and_then(|r| r.parse().ok())
-        .unwrap_or(f64::NAN)
 }
 
 impl Input {
@@ -153,7 +143,7 @@ fn whole_stream(rec: &Recording, name: &str) -> Result<Data> {
     }
     Ok(Data {
         source: format!("{name}, whole /imu stream"),
-        rate_hz: sample_rate(rec),
+        rate_hz: rec.sample_rate_hz,
         first_sample: rec.imu.first().map(|s| s.counter).unwrap_or(0),
         gyro_dps: rec.imu.iter().map(|s| s.gyro_dps).collect(),
         accel_g: rec.imu.iter().map(|s| s.accel_g).collect(),
@@ -206,10 +196,11 @@ pub fn allan_channels(
     all_deviations: bool,
 ) -> Result<Vec<ChannelNoise>> {
     let series: Vec<Vec<f64>> = channels.iter().map(|c| data.channel(*c)).collect();
-    for (c, s) in channels.iter().zip(&series) {
-        ratectl_procedures::noise::check_finite(c.name(), s)?;
-    }
-    let refs: Vec<&[f64]> = series.iter().map(Vec::as_slice).collect();
+    let refs: Vec<(&str, &[f64])> = channels
+        .iter()
+        .map(|c| c.name())
+        .zip(series.iter().map(Vec::as_slice))
+        .collect();
     let curves = allan::oadev_channels(&refs, data.rate_hz, taus).with_context(|| data.source.clone())?;
     let mut out = Vec::new();
     for ((c, curve), s) in channels.iter().zip(curves).zip(&series) {
@@ -313,17 +304,14 @@ pub fn allan_text(data: &Data, result: &[ChannelNoise]) -> String {
 }
 
 fn term_name(t: terms::TermKind) -> String {
-    serde_json::to_value(t)
-        .ok()
-        .and_then(|v| v.as_str().map(|s| s.replace('_', " ")))
-        .unwrap_or_default()
+    t.name().replace('_', " ")
 }
 
 /// The fitted parameters, each with its σ and the other forms of it.
 fn parameters_text(p: &terms::NoiseParameters) -> String {
     use std::fmt::Write as _;
     let mut s = String::from("noise parameters (1σ):\n");
-    let mut term = |name: &str, t: &Option<terms::Term>| {
+    let mut term = |name: &str, t: Option<&terms::Term>| {
         if let Some(t) = t {
             let e = &t.estimate;
             let _ = write!(s, "  {name:<18} {:.4e} ± {:.1e} {}", e.value, e.sigma, e.unit);
@@ -336,13 +324,13 @@ fn parameters_text(p: &terms::NoiseParameters) -> String {
             s.push('\n');
         }
     };
-    term("quantization", &p.quantization);
-    term("random walk", &p.random_walk);
-    term("bias instability", &p.bias_instability);
-    term("rate random walk", &p.rate_random_walk);
-    term("rate ramp", &p.rate_ramp);
+    term("quantization", p.quantization.as_ref());
+    term("random walk", p.random_walk.as_ref());
+    term("bias instability", p.bias_instability.as_ref());
+    term("rate random walk", p.rate_random_walk.as_ref());
+    term("rate ramp", p.rate_ramp.as_ref());
     if let Some(gm) = &p.gauss_markov {
-        term("Gauss-Markov σ", &Some(gm.sigma.clone()));
+        term("Gauss-Markov σ", Some(&gm.sigma));
         let _ = writeln!(
             s,
             "  {:<18} {:.4e} ± {:.1e} {}",
@@ -412,14 +400,6 @@ fn allan_figures(result: &[ChannelNoise]) -> Vec<Figure> {
         .collect()
 }
 
-/// One figure alone, several in a grid of `columns`.
-pub fn save_figures(figs: &[Figure], columns: usize, path: &Path) -> Result<()> {
-    match figs {
-        [one] => plot::draw(one, path),
-        many => plot::draw_panels(many, columns, path),
-    }
-}
-
 fn log_grid(a: f64, b: f64, n: usize) -> Vec<f64> {
     let (la, lb) = (a.ln(), b.ln());
     (0..n)
@@ -477,7 +457,7 @@ pub fn allan(args: AllanArgs) -> Result<()> {
     let (data, _) = args.input.load()?;
     let result = allan_channels(&data, &channels, &taus, args.all_deviations)?;
     if let Some(path) = &args.plot {
-        save_figures(&allan_figures(&result), 3, path)?;
+        plot::draw_panels(&allan_figures(&result), 3, path)?;
     }
     if let Some(path) = &args.kalibr {
         let yaml = kalibr_yaml(&data, &result, &args.rostopic)?;
@@ -521,7 +501,6 @@ pub fn stats(args: StatsArgs) -> Result<()> {
         let r = stats::analyse(&x, data.rate_hz, args.segments)
             .with_context(|| format!("{}: {}", data.source, c.name()))?;
         text.push_str(&format!("\n{} ({}):\n{}", c.name(), c.unit(), r.text()));
-        let spectrum = psd::welch(&x, data.rate_hz, psd_segment(x.len()))?;
         figures.push(Figure {
             title: format!("{} power spectral density", c.name()),
             x_label: "f (Hz)".into(),
@@ -530,8 +509,8 @@ pub fn stats(args: StatsArgs) -> Result<()> {
             log_y: true,
             series: vec![Series {
                 label: format!("Welch PSD, slope {:.2}", r.psd_slope.kappa),
-                x: spectrum.freq_hz,
-                y: spectrum.psd,
+                x: r.psd.freq_hz.clone(),
+                y: r.psd.psd.clone(),
                 band: None,
                 style: Style::Line,
             }],
@@ -562,7 +541,7 @@ pub fn stats(args: StatsArgs) -> Result<()> {
         args.segments,
     )?;
     if let Some(path) = &args.plot {
-        save_figures(&figures, 3, path)?;
+        plot::draw_panels(&figures, 3, path)?;
     }
     let doc = json!({
         "source": data.source,
@@ -585,12 +564,6 @@ pub fn stats(args: StatsArgs) -> Result<()> {
         println!("\n{}", growth_text(&growth));
     }
     Ok(())
-}
-
-/// Welch segments: a power of two near an eighth of the data, at most 2^16 samples.
-fn psd_segment(n: usize) -> usize {
-    let target = (n / 8).max(16);
-    (1usize << (usize::BITS - 1 - target.leading_zeros())).min(1 << 16)
 }
 
 fn growth_text(g: &strapdown::SegmentsGrowth) -> String {
@@ -830,7 +803,7 @@ pub fn kalman_cmd(args: KalmanArgs) -> Result<()> {
         write_estimate_recording(src, path, &data, &est)?;
     }
     if let Some(path) = &args.plot {
-        save_figures(&kalman_figures(&data, &est, &aligned), 3, path)?;
+        plot::draw_panels(&kalman_figures(&data, &est, &aligned), 3, path)?;
     }
     let last = est.estimate.len() - 1;
     let doc = json!({
@@ -1145,7 +1118,7 @@ pub fn modulation(args: ModulationArgs) -> Result<()> {
                 }
             })
             .collect();
-        save_figures(&figs, 2, path)?;
+        plot::draw_panels(&figs, 2, path)?;
     }
     if args.json {
         println!("{}", serde_json::to_string_pretty(&doc)?);
@@ -1159,14 +1132,15 @@ pub fn modulation(args: ModulationArgs) -> Result<()> {
 // After `run`
 
 /// The noise report of a noise procedure's run: every static dwell's Allan analysis.
-pub fn noise_report(steps: &[StepData], rate_hz: f64, name: &str) -> Result<Value> {
+pub fn noise_report(steps: Vec<StepData>, rate_hz: f64, name: &str) -> Result<Value> {
     let mut out = Vec::new();
     let mut text = String::new();
-    for st in steps.iter().filter(|s| s.kind == StepKind::Static) {
+    for st in steps.into_iter().filter(|s| s.kind == StepKind::Static) {
+        let index = st.index;
         let data = Data::from_step(st, rate_hz, name);
         let result = allan_channels(&data, &Channel::ALL, &TauSpec::Octave, false)?;
         let mut v = allan_json(&data, &result);
-        v["step"] = json!(st.index);
+        v["step"] = json!(index);
         out.push(v);
         text.push_str(&allan_text(&data, &result));
     }
@@ -1177,13 +1151,21 @@ pub fn noise_report(steps: &[StepData], rate_hz: f64, name: &str) -> Result<Valu
 }
 
 /// The modulation report of a rotation-modulation run: its first static and first turning dwell.
-pub fn modulation_report(steps: &[StepData], rate_hz: f64, name: &str) -> Result<Value> {
-    let find = |k: StepKind| {
-        steps
-            .iter()
-            .find(|s| s.kind == k)
-            .map(|s| Data::from_step(s, rate_hz, name))
-            .with_context(|| format!("{name}: no complete {k:?} dwell"))
-    };
-    modulation_analysis(&find(StepKind::Static)?, &find(StepKind::Rate)?)
+pub fn modulation_report(steps: Vec<StepData>, rate_hz: f64, name: &str) -> Result<Value> {
+    let (mut still, mut turning) = (None, None);
+    for s in steps {
+        let slot = if s.kind == StepKind::Static {
+            &mut still
+        } else {
+            &mut turning
+        };
+        if slot.is_none() {
+            *slot = Some(Data::from_step(s, rate_hz, name));
+        }
+    }
+    let missing = |k: &str| format!("{name}: no complete {k} dwell");
+    modulation_analysis(
+        &still.with_context(|| missing("static"))?,
+        &turning.with_context(|| missing("rate"))?,
+    )
 }

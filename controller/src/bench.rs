@@ -56,7 +56,8 @@ fn allan_bench(a: AllanBench) -> Result<()> {
     }
     let n = values.len() / a.channels;
     let input_bytes = values.len() * 8;
-    let channels: Vec<&[f64]> = values.chunks_exact(n).collect();
+    let names: Vec<String> = (0..a.channels).map(|i| format!("channel {i}")).collect();
+    let channels: Vec<(&str, &[f64])> = names.iter().map(String::as_str).zip(values.chunks_exact(n)).collect();
     let mut best = f64::INFINITY;
     let mut curves = Vec::new();
     for _ in 0..a.repeat.max(1) {
@@ -65,7 +66,7 @@ fn allan_bench(a: AllanBench) -> Result<()> {
             Deviation::Oadev => allan::oadev_channels(&channels, a.rate_hz, &taus)?,
             k => channels
                 .iter()
-                .map(|y| allan::deviation(y, a.rate_hz, &taus, k))
+                .map(|(_, y)| allan::deviation(y, a.rate_hz, &taus, k))
                 .collect::<std::result::Result<_, _>>()?,
         };
         best = best.min(t0.elapsed().as_secs_f64());

@@ -191,7 +191,7 @@ fn dispatch(cli: Cli) -> Result<ExitCode> {
             let cal = load_calibration(&calibration)?;
             let ver = verify(&steps, &cal.model());
             if let Some(path) = &plot {
-                analysis::save_figures(&report::residual_figures(&steps, &cal.model()), 3, path)?;
+                plot::draw_panels(&report::residual_figures(&steps, &cal.model()), 3, path)?;
             }
             if json {
                 println!("{}", serde_json::to_string_pretty(&ver)?);

@@ -164,8 +164,8 @@ pub async fn run(args: RunArgs, cfg: Config) -> Result<ExitCode> {
 
     if procedure.analysis != Analysis::Calibration {
         let report = match procedure.analysis {
-            Analysis::Noise => analysis::noise_report(&steps, procedure.sample_rate_hz, &procedure.name),
-            _ => analysis::modulation_report(&steps, procedure.sample_rate_hz, &procedure.name),
+            Analysis::Noise => analysis::noise_report(steps, procedure.sample_rate_hz, &procedure.name),
+            _ => analysis::modulation_report(steps, procedure.sample_rate_hz, &procedure.name),
         };
         let name = match procedure.analysis {
             Analysis::Noise => "noise.json",

@@ -441,6 +441,8 @@ fn counter_to_ns(counter: u64, sample_rate_hz: f64) -> u64 {
 /// Everything in a recording, decoded.
 #[derive(Debug, Clone, Default, PartialEq)]
 pub struct Recording {
+    /// The IMU sample rate, from the `ratectl.run` metadata.
+    pub sample_rate_hz: f64,
     /// Metadata records by name, `ratectl.run` among them.
     pub meta: BTreeMap<String, BTreeMap<String, String>>,
     /// `/imu` samples in file order, back in deg/s and g.
@@ -534,6 +536,7 @@ pub fn read(path: &Path) -> Result<Recording> {
         .ok()
         .filter(|r: &f64| r.is_finite() && *r > 0.0)
         .ok_or_else(|| format(format!("ratectl.run sample_rate_hz `{rate}` is not a positive number")))?;
+    out.sample_rate_hz = rate;
     out.imu = imu_raw.into_iter().map(|(seq, m)| imu_sample(seq, &m, rate)).collect();
     apply_statuses(&mut out.imu, statuses);
     Ok(out)

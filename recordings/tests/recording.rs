@@ -105,6 +105,7 @@ fn round_trip() {
 
     assert_eq!(rec.meta["ratectl.run"]["procedure"], "six-position + rate");
     assert_eq!(rec.meta["ratectl.run"]["sample_rate_hz"], "2000");
+    assert_eq!(rec.sample_rate_hz, RATE_HZ);
     assert_eq!(rec.meta["ratectl.run"]["imu"], "ADIS16465-2");
     assert_eq!(rec.meta["ratectl.site"]["latitude_deg"], "48.1");
 

@@ -15,6 +15,7 @@ use ratectl_drivers::bridge::{BridgeStats, ImuSample};
 use ratectl_drivers::table::{AxisState, Interlock, Mode};
 use ratectl_procedures::model::{Calibration, ErrorModel};
 use ratectl_procedures::noise::allan::{self, AllanCurve, TauSpec};
+use ratectl_procedures::noise::Channel;
 use std::collections::VecDeque;
 use std::sync::Arc;
 
@@ -338,7 +339,11 @@ impl AdevJob {
                 c.push(*x);
             }
         }
-        let refs: Vec<&[f64]> = channels.iter().map(Vec::as_slice).collect();
+        let refs: Vec<(&str, &[f64])> = Channel::ALL
+            .iter()
+            .map(|c| c.name())
+            .zip(channels.iter().map(Vec::as_slice))
+            .collect();
         AdevResult {
             generation: self.generation,
             samples: n,

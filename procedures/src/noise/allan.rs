@@ -150,9 +150,9 @@ pub fn deviation(y: &[f64], rate_hz: f64, taus: &TauSpec, kind: Deviation) -> Re
     deviation_into("rate data", y, rate_hz, taus, kind, &mut phase)
 }
 
-/// The overlapping Allan deviation of several channels, computed in parallel (one phase array per thread).
-/// An error names the channel by its position in `channels`.
-pub fn oadev_channels(channels: &[&[f64]], rate_hz: f64, taus: &TauSpec) -> Result<Vec<AllanCurve>> {
+/// The overlapping Allan deviation of several named channels, computed in parallel (one phase array per
+/// thread). An error names the channel.
+pub fn oadev_channels(channels: &[(&str, &[f64])], rate_hz: f64, taus: &TauSpec) -> Result<Vec<AllanCurve>> {
     let threads = std::thread::available_parallelism()
         .map_or(1, |n| n.get())
         .min(channels.len())
@@ -165,8 +165,8 @@ pub fn oadev_channels(channels: &[&[f64]], rate_hz: f64, taus: &TauSpec) -> Resu
                 let mut phase = Vec::new();
                 loop {
                     let i = next.fetch_add(1, Ordering::Relaxed);
-                    let Some(y) = channels.get(i) else { break };
-                    let r = deviation_into(&format!("channel {i}"), y, rate_hz, taus, Deviation::Oadev, &mut phase);
+                    let Some((name, y)) = channels.get(i) else { break };
+                    let r = deviation_into(name, y, rate_hz, taus, Deviation::Oadev, &mut phase);
                     if let Ok(mut all) = results.lock() {
                         all[i] = Some(r);
                     }
@@ -179,7 +179,7 @@ pub fn oadev_channels(channels: &[&[f64]], rate_hz: f64, taus: &TauSpec) -> Resu
         .map_err(|_| Error::Analysis("oadev: a worker thread failed".into()))?;
     all.into_iter()
         .enumerate()
-        .map(|(i, r)| r.unwrap_or_else(|| Err(Error::Analysis(format!("channel {i}: not computed")))))
+        .map(|(i, r)| r.unwrap_or_else(|| Err(Error::Analysis(format!("{}: not computed", channels[i].0)))))
         .collect()
 }
 
@@ -1079,14 +1079,23 @@ mod tests {
     #[test]
     fn channels_in_parallel_equal_one_by_one() {
         let chans: Vec<Vec<f64>> = (0..5).map(|s| white(2000 + 100 * s as usize, 0.1, 20 + s)).collect();
-        let refs: Vec<&[f64]> = chans.iter().map(Vec::as_slice).collect();
+        let names: Vec<String> = (0..chans.len()).map(|i| format!("channel {i}")).collect();
+        let refs: Vec<(&str, &[f64])> = names
+            .iter()
+            .map(String::as_str)
+            .zip(chans.iter().map(Vec::as_slice))
+            .collect();
         let all = oadev_channels(&refs, 50.0, &TauSpec::Decade).unwrap();
         for (c, y) in all.iter().zip(&chans) {
             assert_eq!(c, &deviation(y, 50.0, &TauSpec::Decade, Deviation::Oadev).unwrap());
         }
         let mut bad = chans.clone();
         bad[2][3] = f64::NAN;
-        let refs: Vec<&[f64]> = bad.iter().map(Vec::as_slice).collect();
+        let refs: Vec<(&str, &[f64])> = names
+            .iter()
+            .map(String::as_str)
+            .zip(bad.iter().map(Vec::as_slice))
+            .collect();
         let e = oadev_channels(&refs, 50.0, &TauSpec::Decade).unwrap_err().to_string();
         assert!(e.contains("channel 2") && e.contains("sample 3"), "{e}");
     }

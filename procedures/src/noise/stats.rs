@@ -501,6 +501,9 @@ pub struct SegmentReport {
     /// Welch PSD slope from the fourth frequency bin up to Nyquist (segments of a power of two near n/8, at most
     /// 2^16 samples).
     pub psd_slope: PsdSlope,
+    /// The Welch PSD the slope was fitted to (for plots; left out of the JSON, which has the slope).
+    #[serde(skip)]
+    pub psd: psd::Psd,
 }
 
 /// Runs every test on `x` sampled at `rate_hz`, Bartlett over `segments` equal pieces, Ljung–Box over
@@ -535,6 +538,7 @@ pub fn analyse(x: &[f64], rate_hz: f64, segments: usize) -> Result<SegmentReport
         bartlett,
         ljung_box,
         psd_slope,
+        psd: spectrum,
     })
 }
 
