@@ -851,35 +851,31 @@ pub fn kalman_cmd(args: KalmanArgs) -> Result<()> {
     Ok(())
 }
 
+/// The estimate with its ±3σ band, over the truth where known; the plot module reduces long series.
 fn kalman_figures(data: &Data, est: &kalman::KalmanEstimate, truth: &[(usize, [f64; 6])]) -> Vec<Figure> {
-    // At most ~2000 points a series: enough for the eye, small files.
-    let step = (est.estimate.len() / 2000).max(1);
-    let idx: Vec<usize> = (0..est.estimate.len()).step_by(step).collect();
     let t = |i: usize| i as f64 / data.rate_hz;
+    let n = est.estimate.len();
     Channel::ALL
         .iter()
         .map(|c| {
             let k = c.index();
+            let bound = |sign: f64| {
+                (0..n)
+                    .map(|i| est.estimate[i][k] + sign * 3.0 * est.sigma[i][k])
+                    .collect()
+            };
             let mut series = vec![Series {
                 label: "estimate (±3σ)".into(),
-                x: idx.iter().map(|i| t(*i)).collect(),
-                y: idx.iter().map(|i| est.estimate[*i][k]).collect(),
-                band: Some((
-                    idx.iter()
-                        .map(|i| est.estimate[*i][k] - 3.0 * est.sigma[*i][k])
-                        .collect(),
-                    idx.iter()
-                        .map(|i| est.estimate[*i][k] + 3.0 * est.sigma[*i][k])
-                        .collect(),
-                )),
+                x: (0..n).map(t).collect(),
+                y: est.estimate.iter().map(|e| e[k]).collect(),
+                band: Some((bound(-1.0), bound(1.0))),
                 style: Style::Line,
             }];
             if !truth.is_empty() {
-                let ts = (truth.len() / 2000).max(1);
                 series.push(Series {
                     label: "truth".into(),
-                    x: truth.iter().step_by(ts).map(|(i, _)| t(*i)).collect(),
-                    y: truth.iter().step_by(ts).map(|(_, b)| b[k]).collect(),
+                    x: truth.iter().map(|(i, _)| t(*i)).collect(),
+                    y: truth.iter().map(|(_, b)| b[k]).collect(),
                     band: None,
                     style: Style::Dashed,
                 });
@@ -1131,8 +1127,8 @@ pub fn modulation(args: ModulationArgs) -> Result<()> {
 // ---------------------------------------------------------------------------------------------------------
 // After `run`
 
-/// The noise report of a noise procedure's run: every static dwell's Allan analysis.
-pub fn noise_report(steps: Vec<StepData>, rate_hz: f64, name: &str) -> Result<Value> {
+/// The noise report of a noise procedure's run, as JSON and as text: every static dwell's Allan analysis.
+pub fn noise_report(steps: Vec<StepData>, rate_hz: f64, name: &str) -> Result<(Value, String)> {
     let mut out = Vec::new();
     let mut text = String::new();
     for st in steps.into_iter().filter(|s| s.kind == StepKind::Static) {
@@ -1147,11 +1143,11 @@ pub fn noise_report(steps: Vec<StepData>, rate_hz: f64, name: &str) -> Result<Va
     if out.is_empty() {
         bail!("{name}: no complete static dwell to analyse");
     }
-    Ok(json!({ "steps": out, "text": text }))
+    Ok((json!({ "steps": out }), text))
 }
 
 /// The modulation report of a rotation-modulation run: its first static and first turning dwell.
-pub fn modulation_report(steps: Vec<StepData>, rate_hz: f64, name: &str) -> Result<Value> {
+pub fn modulation_report(steps: Vec<StepData>, rate_hz: f64, name: &str) -> Result<(Value, String)> {
     let (mut still, mut turning) = (None, None);
     for s in steps {
         let slot = if s.kind == StepKind::Static {
@@ -1164,8 +1160,10 @@ pub fn modulation_report(steps: Vec<StepData>, rate_hz: f64, name: &str) -> Resu
         }
     }
     let missing = |k: &str| format!("{name}: no complete {k} dwell");
-    modulation_analysis(
+    let doc = modulation_analysis(
         &still.with_context(|| missing("static"))?,
         &turning.with_context(|| missing("rate"))?,
-    )
+    )?;
+    let text = modulation_text(&doc);
+    Ok((doc, text))
 }

@@ -163,16 +163,18 @@ pub async fn run(args: RunArgs, cfg: Config) -> Result<ExitCode> {
     };
 
     if procedure.analysis != Analysis::Calibration {
-        let report = match procedure.analysis {
-            Analysis::Noise => analysis::noise_report(steps, procedure.sample_rate_hz, &procedure.name),
-            _ => analysis::modulation_report(steps, procedure.sample_rate_hz, &procedure.name),
+        let (name, report) = match procedure.analysis {
+            Analysis::Noise => (
+                "noise",
+                analysis::noise_report(steps, procedure.sample_rate_hz, &procedure.name),
+            ),
+            _ => (
+                "modulation",
+                analysis::modulation_report(steps, procedure.sample_rate_hz, &procedure.name),
+            ),
         };
-        let name = match procedure.analysis {
-            Analysis::Noise => "noise.json",
-            _ => "modulation.json",
-        };
-        if let Ok(r) = &report {
-            rec.attach_json(name, r.clone());
+        if let Ok((r, _)) = &report {
+            rec.attach_json(&format!("{name}.json"), r.clone());
         }
         if let (Some(h), Some(p)) = (&sim, &sim_profile) {
             rec.attach_truth(truth.as_ref());
@@ -185,24 +187,18 @@ pub async fn run(args: RunArgs, cfg: Config) -> Result<ExitCode> {
         if let Some(h) = sim {
             h.shutdown();
         }
-        let report = report.context("the analysis failed (the recording is kept)")?;
+        let (report, text) = report.context("the analysis failed (the recording is kept)")?;
         if args.json {
-            let mut doc = serde_json::json!({ name.trim_end_matches(".json"): report, "recording": path });
+            let mut doc = serde_json::json!({ name: report, "recording": path });
             if let Some(t) = &truth {
                 doc["truth"] = serde_json::to_value(t)?;
             }
             if let Some(p) = &sim_profile {
                 doc["sim_profile"] = serde_json::to_value(p)?;
             }
-            if let Some(r) = doc.get_mut("noise") {
-                r.as_object_mut().map(|o| o.remove("text"));
-            }
             println!("{}", serde_json::to_string_pretty(&doc)?);
         } else {
-            match procedure.analysis {
-                Analysis::Noise => print!("{}", report["text"].as_str().unwrap_or_default()),
-                _ => print!("{}", analysis::modulation_text(&report)),
-            }
+            print!("{text}");
             println!("recording: {}", path.display());
         }
         return Ok(ExitCode::SUCCESS);
