@@ -664,10 +664,12 @@ fn kalman_tuning(args: &KalmanArgs, data: &Data, rec: Option<&Recording>) -> Res
                         r.channel.name()
                     )
                 })?;
-                let white = p
-                    .random_walk
-                    .as_ref()
-                    .with_context(|| format!("{}: no white noise term in the fit", r.channel.name()))?;
+                let white = p.random_walk.as_ref().with_context(|| {
+                    format!(
+                        "{}: no white noise term in the fit (too short a run?); use --noise profile|FILE",
+                        r.channel.name()
+                    )
+                })?;
                 ch.push(kalman::GmChannel::from_density(
                     gm.tau_s.value,
                     gm.sigma.estimate.value,

@@ -159,3 +159,22 @@ fn tui_refuses_a_missing_calibration_before_it_takes_the_screen() {
         &["bad.json: not a calibration JSON"],
     );
 }
+
+#[test]
+fn a_missing_file_is_named_once_with_its_reason_once() {
+    for args in [
+        &["fit", "/nonexistent.mcap"][..],
+        &["allan", "--csv", "/nonexistent.csv", "--rate-hz", "100"],
+        &["run", "thesis", "--sim", "--sim-profile", "/nonexistent.toml"],
+    ] {
+        let out = ratectl_tests::ratectl(args);
+        let stderr = String::from_utf8_lossy(&out.stderr);
+        assert!(!out.status.success(), "{args:?} succeeded");
+        assert!(stderr.contains("/nonexistent."), "{args:?}: {stderr}");
+        assert_eq!(
+            stderr.matches("No such file or directory").count(),
+            1,
+            "{args:?}: {stderr}"
+        );
+    }
+}
