@@ -189,6 +189,7 @@ pub fn fit(steps: &[StepData]) -> Result<FitResult> {
             gyro_k,
             gyro_bias_dps: gyro_b,
             gyro_g_sens_dps_per_g: gyro_g,
+            ..ErrorModel::identity()
         },
         accel_residual_rms_g: accel_rms,
         gyro_residual_rms_dps: gyro_rms,

@@ -7,6 +7,17 @@
 //!
 //! `M[x][y]` = `"xy"` is the part of true y that sensor x sees. The JSON carries S in ppm, M in mrad,
 //! b_a in mg, b_g in deg/s and G in deg/s/g; [`ErrorModel`] holds the same in plain ratios.
+//!
+//! Optional terms, absent from the JSON unless a fit adopted them (or a simulator profile sets them):
+//!
+//! ```text
+//! w~_k += ½·A_k·|w_k| + N_k·w_k²        gyroscope scale-factor asymmetry A (S+ − S−) and nonlinearity N
+//! f    += ω × (ω × r) / g0              the accelerometers' offset r from the rotation centre (lever arm)
+//! ```
+//!
+//! A is carried in ppm (`scale_factor_asymmetry_ppm`), N in ppm per deg/s (`nonlinearity_ppm_per_dps`:
+//! the scale factor grows by N ppm for each deg/s of rate), r in mm in the IMU frame (`lever_arm_mm`).
+//! `"sigma"`, when present, holds the 1σ uncertainty of every parameter in the same shape and units.
 
 use nalgebra::{Matrix3, Vector3};
 use serde::{Deserialize, Serialize};
@@ -53,6 +64,9 @@ pub struct AccelParams {
     pub bias_mg: [f64; 3],
     pub scale_factor_ppm: [f64; 3],
     pub misalignment_mrad: Misalignment,
+    /// The accelerometers' offset from the rotation centre, IMU frame, mm.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub lever_arm_mm: Option<[f64; 3]>,
 }
 
 /// Gyroscope parameters as the calibration JSON carries them.
@@ -63,14 +77,42 @@ pub struct GyroParams {
     pub scale_factor_ppm: [f64; 3],
     pub misalignment_mrad: Misalignment,
     pub g_sensitivity_dps_per_g: [f64; 3],
+    /// S+ − S−: the scale factor for positive rates less that for negative ones, ppm.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub scale_factor_asymmetry_ppm: Option<[f64; 3]>,
+    /// The quadratic term: ppm of scale factor per deg/s of rate.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub nonlinearity_ppm_per_dps: Option<[f64; 3]>,
 }
 
-/// The calibration JSON: `{"accelerometer": {...}, "gyroscope": {...}}`, exactly.
+/// The 1σ uncertainties of a calibration, in its own shape and units.
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Sigma {
+    pub accelerometer: AccelParams,
+    pub gyroscope: GyroParams,
+}
+
+/// The calibration JSON: `{"accelerometer": {...}, "gyroscope": {...}}`, and `"sigma"` in the same shape
+/// when the uncertainties are known.
 #[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct Calibration {
     pub accelerometer: AccelParams,
     pub gyroscope: GyroParams,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub sigma: Option<Sigma>,
+}
+
+impl Sigma {
+    /// The uncertainties as a calibration, to flatten or print them like one.
+    pub fn as_calibration(&self) -> Calibration {
+        Calibration {
+            accelerometer: self.accelerometer,
+            gyroscope: self.gyroscope,
+            sigma: None,
+        }
+    }
 }
 
 impl Calibration {
@@ -88,6 +130,7 @@ impl Calibration {
                     zx: 2.5776,
                     zy: 2.7814,
                 },
+                lever_arm_mm: None,
             },
             gyroscope: GyroParams {
                 bias_dps: [1.1464, 1.1241, 1.6820],
@@ -101,7 +144,10 @@ impl Calibration {
                     zy: 3.8084,
                 },
                 g_sensitivity_dps_per_g: [0.05, 0.05, 0.05],
+                scale_factor_asymmetry_ppm: None,
+                nonlinearity_ppm_per_dps: None,
             },
+            sigma: None,
         }
     }
 
@@ -117,6 +163,9 @@ impl Calibration {
             gyro_k: k(&g.scale_factor_ppm, &g.misalignment_mrad),
             gyro_bias_dps: Vector3::from(g.bias_dps),
             gyro_g_sens_dps_per_g: Vector3::from(g.g_sensitivity_dps_per_g),
+            gyro_sf_asymmetry: Vector3::from(g.scale_factor_asymmetry_ppm.unwrap_or_default()) * 1e-6,
+            gyro_nonlinearity_per_dps: Vector3::from(g.nonlinearity_ppm_per_dps.unwrap_or_default()) * 1e-6,
+            lever_arm_m: Vector3::from(a.lever_arm_mm.unwrap_or_default()) * 1e-3,
         }
     }
 
@@ -151,6 +200,18 @@ impl Calibration {
                 g.g_sensitivity_dps_per_g[i],
             ));
         }
+        let optional = [
+            ("gyroscope.scale_factor_asymmetry_ppm", g.scale_factor_asymmetry_ppm),
+            ("gyroscope.nonlinearity_ppm_per_dps", g.nonlinearity_ppm_per_dps),
+            ("accelerometer.lever_arm_mm", a.lever_arm_mm),
+        ];
+        for (group, v) in optional {
+            if let Some(v) = v {
+                for (i, n) in xyz.iter().enumerate() {
+                    out.push((format!("{group}.{n}"), v[i]));
+                }
+            }
+        }
         out
     }
 }
@@ -165,6 +226,12 @@ pub struct ErrorModel {
     pub gyro_k: Matrix3<f64>,
     pub gyro_bias_dps: Vector3<f64>,
     pub gyro_g_sens_dps_per_g: Vector3<f64>,
+    /// S+ − S− of the gyroscopes, a ratio.
+    pub gyro_sf_asymmetry: Vector3<f64>,
+    /// The quadratic gyro term, per deg/s.
+    pub gyro_nonlinearity_per_dps: Vector3<f64>,
+    /// The accelerometers' offset from the rotation centre, IMU frame, m.
+    pub lever_arm_m: Vector3<f64>,
 }
 
 impl ErrorModel {
@@ -181,19 +248,40 @@ impl ErrorModel {
         };
         let (sa, ma) = split(&self.accel_k);
         let (sg, mg) = split(&self.gyro_k);
+        let nonzero = |v: Vector3<f64>, k: f64| (v != Vector3::zeros()).then(|| (v * k).into());
         Calibration {
             accelerometer: AccelParams {
                 bias_mg: (self.accel_bias_g * 1e3).into(),
                 scale_factor_ppm: sa,
                 misalignment_mrad: ma,
+                lever_arm_mm: nonzero(self.lever_arm_m, 1e3),
             },
             gyroscope: GyroParams {
                 bias_dps: self.gyro_bias_dps.into(),
                 scale_factor_ppm: sg,
                 misalignment_mrad: mg,
                 g_sensitivity_dps_per_g: self.gyro_g_sens_dps_per_g.into(),
+                scale_factor_asymmetry_ppm: nonzero(self.gyro_sf_asymmetry, 1e6),
+                nonlinearity_ppm_per_dps: nonzero(self.gyro_nonlinearity_per_dps, 1e6),
             },
+            sigma: None,
         }
+    }
+
+    /// The centripetal specific force at the accelerometers for a rate in the IMU frame, g. Zero at rest and
+    /// without a lever arm.
+    pub fn centripetal_g(&self, w_dps: &Vector3<f64>) -> Vector3<f64> {
+        let w = w_dps * (std::f64::consts::PI / 180.0);
+        w.cross(&w.cross(&self.lever_arm_m)) / crate::G0_MPS2
+    }
+
+    /// The optional gyro terms: asymmetry and nonlinearity, for a true rate.
+    fn gyro_rate_terms_dps(&self, w_dps: &Vector3<f64>) -> Vector3<f64> {
+        let abs = w_dps.abs();
+        self.gyro_sf_asymmetry.component_mul(&abs) * 0.5
+            + self
+                .gyro_nonlinearity_per_dps
+                .component_mul(&w_dps.component_mul(w_dps))
     }
 
     /// What the accelerometers output for a true specific force (g), before noise.
@@ -203,7 +291,10 @@ impl ErrorModel {
 
     /// What the gyroscopes output for a true rate (deg/s) under a true specific force (g), before noise.
     pub fn gyro_output_dps(&self, w_dps: &Vector3<f64>, f_g: &Vector3<f64>) -> Vector3<f64> {
-        self.gyro_k * w_dps + self.gyro_bias_dps + self.gyro_g_sens_dps_per_g.component_mul(f_g)
+        self.gyro_k * w_dps
+            + self.gyro_bias_dps
+            + self.gyro_g_sens_dps_per_g.component_mul(f_g)
+            + self.gyro_rate_terms_dps(w_dps)
     }
 
     /// Thesis eq. 5.17: the compensated specific force from an accelerometer output.
@@ -212,9 +303,18 @@ impl ErrorModel {
     }
 
     /// Thesis eq. 5.18, the exact inverse of eq. 4.7: g-sensitivity is removed with the compensated accel.
+    /// The optional rate terms are removed by fixed-point iteration: they are below 1e-3 of the rate, so each
+    /// pass gains three digits and four reach double precision.
     pub fn compensate_gyro_dps(&self, raw_dps: &Vector3<f64>, accel_comp_g: &Vector3<f64>) -> Vector3<f64> {
         let g_term = self.gyro_g_sens_dps_per_g.component_mul(accel_comp_g);
-        solve(&self.gyro_k, &(raw_dps - self.gyro_bias_dps - g_term))
+        let linear = raw_dps - self.gyro_bias_dps - g_term;
+        let mut w = solve(&self.gyro_k, &linear);
+        if self.gyro_sf_asymmetry != Vector3::zeros() || self.gyro_nonlinearity_per_dps != Vector3::zeros() {
+            for _ in 0..6 {
+                w = solve(&self.gyro_k, &(linear - self.gyro_rate_terms_dps(&w)));
+            }
+        }
+        w
     }
 }
 
@@ -273,5 +373,56 @@ mod tests {
         let fa = m.compensate_accel_g(&m.accel_output_g(&f));
         let wg = m.compensate_gyro_dps(&m.gyro_output_dps(&w, &f), &fa);
         assert!((fa - f).norm() < 1e-14 && (wg - w).norm() < 1e-12);
+    }
+
+    #[test]
+    fn optional_terms_round_trip_and_invert() {
+        let mut c = Calibration::thesis_table6();
+        c.gyroscope.scale_factor_asymmetry_ppm = Some([200.0, -150.0, 80.0]);
+        c.gyroscope.nonlinearity_ppm_per_dps = Some([1.5, -0.7, 2.0]);
+        c.accelerometer.lever_arm_mm = Some([30.0, -20.0, 10.0]);
+        let m = c.model();
+        assert_eq!(m.calibration().named_values().len(), 27 + 9);
+        for ((na, a), (nb, b)) in c.named_values().iter().zip(m.calibration().named_values()) {
+            assert_eq!(na, &nb);
+            assert!((a - b).abs() < 1e-9 * a.abs().max(1.0), "{na}: {a} vs {b}");
+        }
+        // +r and −r differ in scale factor by exactly the asymmetry; the quadratic term is even.
+        let (f, r) = (Vector3::zeros(), 100.0);
+        let up = m.gyro_output_dps(&Vector3::new(r, 0.0, 0.0), &f) - m.gyro_bias_dps;
+        let down = m.gyro_output_dps(&Vector3::new(-r, 0.0, 0.0), &f) - m.gyro_bias_dps;
+        let s_up = up.x / r - 1.0;
+        let s_down = down.x / -r - 1.0;
+        assert!((s_up - s_down - 200e-6).abs() < 1e-12, "{s_up} {s_down}");
+        assert!(((up.x + down.x) - 2.0 * 1.5e-6 * r * r - 200e-6 * r).abs() < 1e-12);
+        for w in [Vector3::new(200.0, -150.0, 3.0), Vector3::new(-1.0, 0.5, -200.0)] {
+            let back = m.compensate_gyro_dps(&m.gyro_output_dps(&w, &f), &f);
+            assert!((back - w).norm() < 1e-11, "{back} vs {w}");
+        }
+        // 90 deg/s about z with the IMU 30 mm along x: 0.03·(π/2)² m/s² towards the centre.
+        let c_g = m.centripetal_g(&Vector3::new(0.0, 0.0, 90.0));
+        let expect = -0.03 * std::f64::consts::FRAC_PI_2.powi(2) / crate::G0_MPS2;
+        assert!(
+            (c_g.x - expect).abs() < 1e-15
+                && (c_g.y - 0.02 * std::f64::consts::FRAC_PI_2.powi(2) / crate::G0_MPS2).abs() < 1e-15
+                && c_g.z == 0.0
+        );
+    }
+
+    #[test]
+    fn sigma_has_the_parameters_shape_and_is_absent_unless_known() {
+        let mut c = Calibration::thesis_table6();
+        assert!(serde_json::to_value(c).unwrap().get("sigma").is_none());
+        let mut s = Calibration::default();
+        s.gyroscope.bias_dps = [0.001; 3];
+        c.sigma = Some(Sigma {
+            accelerometer: s.accelerometer,
+            gyroscope: s.gyroscope,
+        });
+        let v = serde_json::to_value(c).unwrap();
+        assert_eq!(v["sigma"]["gyroscope"]["bias_dps"][2], 0.001);
+        assert_eq!(v["sigma"]["accelerometer"]["misalignment_mrad"]["zy"], 0.0);
+        let back: Calibration = serde_json::from_value(v).unwrap();
+        assert_eq!(back, c);
     }
 }
