@@ -387,13 +387,16 @@ mod tests {
             assert_eq!(na, &nb);
             assert!((a - b).abs() < 1e-9 * a.abs().max(1.0), "{na}: {a} vs {b}");
         }
-        // +r and −r differ in scale factor by exactly the asymmetry; the quadratic term is even.
+        // The apparent scale factors at +r and −r differ by the asymmetry plus 2·N·r: both terms are even.
         let (f, r) = (Vector3::zeros(), 100.0);
         let up = m.gyro_output_dps(&Vector3::new(r, 0.0, 0.0), &f) - m.gyro_bias_dps;
         let down = m.gyro_output_dps(&Vector3::new(-r, 0.0, 0.0), &f) - m.gyro_bias_dps;
         let s_up = up.x / r - 1.0;
         let s_down = down.x / -r - 1.0;
-        assert!((s_up - s_down - 200e-6).abs() < 1e-12, "{s_up} {s_down}");
+        assert!(
+            (s_up - s_down - (200e-6 + 2.0 * 1.5e-6 * r)).abs() < 1e-12,
+            "{s_up} {s_down}"
+        );
         assert!(((up.x + down.x) - 2.0 * 1.5e-6 * r * r - 200e-6 * r).abs() < 1e-12);
         for w in [Vector3::new(200.0, -150.0, 3.0), Vector3::new(-1.0, 0.5, -200.0)] {
             let back = m.compensate_gyro_dps(&m.gyro_output_dps(&w, &f), &f);
