@@ -6,9 +6,11 @@
 //! `modulation`, with `bench` for their speed.
 
 mod analysis;
+mod apply;
 mod bench;
 mod config;
 mod dataset;
+mod export;
 mod links;
 mod plot;
 mod recorder;
@@ -85,6 +87,10 @@ enum Command {
         #[command(subcommand)]
         command: bench::BenchCommand,
     },
+    /// Write a calibration in another tool's format: json, toml, kalibr (imu.yaml) or c-header.
+    Export(export::ExportArgs),
+    /// Write a compensated copy of a recording or CSV with a calibration applied.
+    Apply(apply::ApplyArgs),
     /// Procedure definitions.
     Procedure {
         #[command(subcommand)]
@@ -219,6 +225,8 @@ fn dispatch(cli: Cli) -> Result<ExitCode> {
         Command::Kalman(args) => analysis::kalman_cmd(args).map(|_| ExitCode::SUCCESS),
         Command::Modulation(args) => analysis::modulation(args).map(|_| ExitCode::SUCCESS),
         Command::Bench { command } => bench::run(command).map(|_| ExitCode::SUCCESS),
+        Command::Export(args) => export::export(args).map(|_| ExitCode::SUCCESS),
+        Command::Apply(args) => apply::apply(args, &cfg).map(|_| ExitCode::SUCCESS),
         Command::Procedure {
             command: ProcedureCommand::Show { name, json, dwell_s },
         } => {
