@@ -3,7 +3,8 @@
 //! Per sample (thesis eq. 4.5 and 4.7 plus the stochastic terms of section 4):
 //!
 //! ```text
-//! f, ω  = frames::imu_inputs(site, mount, angles, rates)          true inputs
+//! f, ω  = frames::imu_inputs(site, mount, angles, rates)          true inputs (at the rotation centre)
+//! f    += ErrorModel::centripetal_g(ω)                             the lever arm, if the profile has one
 //! out   = ErrorModel::{accel_output_g, gyro_output_dps}(f, ω)     deterministic errors
 //!       + x_k    first-order Gauss-Markov bias, x_k = e^{−dt/T} x_{k−1} + w_k, σ_w = σ·sqrt(1 − e^{−2dt/T})
 //!       + n_k    white noise, σ_n = noise density · sqrt(sample rate)
@@ -97,23 +98,35 @@ impl Default for ImuProfile {
 }
 
 /// Deep-merges the TOML given for `[deterministic]` over thesis Table 6, so partial tables work and an
-/// unknown key anywhere is an error naming it (the `Calibration` type itself ignores unknown top keys).
+/// unknown key anywhere is an error naming it. The optional terms (scale-factor asymmetry, nonlinearity,
+/// lever arm) are absent from Table 6 but may be given; `sigma` may not (a simulated IMU has no uncertainty).
 fn deserialize_calibration<'de, D: Deserializer<'de>>(d: D) -> Result<Calibration, D::Error> {
     use serde::de::Error as _;
     let given = toml::Value::deserialize(d)?;
     let mut base = toml::Value::try_from(Calibration::thesis_table6()).map_err(D::Error::custom)?;
-    merge(&mut base, given, "deterministic").map_err(D::Error::custom)?;
+    let mut full = Calibration::thesis_table6();
+    full.accelerometer.lever_arm_mm = Some([0.0; 3]);
+    full.gyroscope.scale_factor_asymmetry_ppm = Some([0.0; 3]);
+    full.gyroscope.nonlinearity_ppm_per_dps = Some([0.0; 3]);
+    let known = toml::Value::try_from(full).map_err(D::Error::custom)?;
+    merge(&mut base, given, &known, "deterministic").map_err(D::Error::custom)?;
     Calibration::deserialize(base).map_err(D::Error::custom)
 }
 
-fn merge(base: &mut toml::Value, given: toml::Value, path: &str) -> Result<(), String> {
+/// Merges `given` into `base`; `known` has every key that may be given.
+fn merge(base: &mut toml::Value, given: toml::Value, known: &toml::Value, path: &str) -> Result<(), String> {
     match (base, given) {
         (toml::Value::Table(b), toml::Value::Table(g)) => {
             for (k, v) in g {
                 let here = format!("{path}.{k}");
+                let Some(known) = known.get(&k) else {
+                    return Err(format!("unknown key `{here}`"));
+                };
                 match b.get_mut(&k) {
-                    Some(slot) => merge(slot, v, &here)?,
-                    None => return Err(format!("unknown key `{here}`")),
+                    Some(slot) => merge(slot, v, known, &here)?,
+                    None => {
+                        b.insert(k, v);
+                    }
                 }
             }
             Ok(())
@@ -307,7 +320,9 @@ impl Imu {
     /// The next sample for the table at `angles_deg` turning at `rates_dps`, in engineering units.
     pub fn sample(&mut self, angles_deg: &AxisTriple, rates_dps: &AxisTriple) -> RawSample {
         let inputs = imu_inputs(&self.site, &self.mount, angles_deg, rates_dps);
-        let f = inputs.specific_force_g;
+        // Off the rotation centre the accelerometers also feel the centripetal acceleration (the gyroscopes'
+        // g-sensitivity sees the same specific force).
+        let f = inputs.specific_force_g + self.model.centripetal_g(&inputs.angular_rate_dps);
         let mut gyro = self.model.gyro_output_dps(&inputs.angular_rate_dps, &f) + self.gyro_gm.step(&mut self.rng);
         let mut accel = self.model.accel_output_g(&f) + self.accel_gm.step(&mut self.rng);
         for i in 0..3 {
@@ -379,6 +394,71 @@ mod tests {
         assert_eq!(b.counter, 0);
         assert_eq!(b.temp, 250);
         assert_eq!(imu.sample(&angles, &rates).index, 1);
+    }
+
+    #[test]
+    fn an_imu_off_centre_feels_the_centripetal_acceleration() {
+        // An ideal IMU (identity error model, no noise) 50 mm along its x axis from the rotation centre.
+        let mut p = ImuProfile::noise_free();
+        p.deterministic = Calibration::default();
+        p.deterministic.accelerometer.lever_arm_mm = Some([50.0, 0.0, 0.0]);
+        let site = Site::default();
+        let mut imu = Imu::new(site, Mount::default(), &p, 1);
+        let rates = [0.0, 0.0, 200.0];
+        let centred = imu_inputs(&site, &Mount::default(), &[0.0; 3], &rates);
+        assert!(
+            (centred.angular_rate_dps.z - 200.0).abs() < 0.01,
+            "the inner axis is IMU z"
+        );
+        let s = imu.sample(&[0.0; 3], &rates);
+        // a = ω² r towards the centre: (200 · π/180 rad/s)² · 0.05 m = 0.609 m/s² = 0.0621 g along −x. Earth
+        // rate adds 2 ω Ω r ≈ 3e-6 g at most.
+        let w_rad_s = 200.0 * std::f64::consts::PI / 180.0;
+        let expect_g = -w_rad_s * w_rad_s * 0.05 / 9.80665;
+        let d = s.accel_g - centred.specific_force_g;
+        assert!((d.x - expect_g).abs() < 1e-5, "{} g vs {expect_g} g", d.x);
+        assert!(d.y.abs() < 1e-5 && d.z.abs() < 1e-5, "{d}");
+        // At rest the lever arm changes nothing (Earth rate's own centripetal term is ~3e-11 g).
+        let still = imu.sample(&[0.0; 3], &[0.0; 3]);
+        let rest = imu_inputs(&site, &Mount::default(), &[0.0; 3], &[0.0; 3]);
+        assert!((still.accel_g - rest.specific_force_g).norm() < 1e-9);
+    }
+
+    #[test]
+    fn profile_lever_arm_and_optional_terms_reach_the_truth() {
+        let p = ImuProfile::from_toml(
+            "[deterministic.accelerometer]\nlever_arm_mm = [50, 0, -10]\n[deterministic.gyroscope]\nnonlinearity_ppm_per_dps = [1, 2, 3]\n",
+        )
+        .unwrap();
+        assert_eq!(p.deterministic.accelerometer.lever_arm_mm, Some([50.0, 0.0, -10.0]));
+        assert_eq!(
+            p.deterministic.gyroscope.nonlinearity_ppm_per_dps,
+            Some([1.0, 2.0, 3.0])
+        );
+        assert_eq!(p.deterministic.gyroscope.scale_factor_asymmetry_ppm, None);
+        assert_eq!(
+            p.deterministic.accelerometer.bias_mg,
+            Calibration::thesis_table6().accelerometer.bias_mg
+        );
+        // The simulator's truth is the profile's deterministic block, serialised as truth.json is.
+        let truth = serde_json::to_value(p.deterministic).unwrap();
+        assert_eq!(
+            truth["accelerometer"]["lever_arm_mm"],
+            serde_json::json!([50.0, 0.0, -10.0])
+        );
+        for (text, key) in [
+            (
+                "[deterministic.accelerometer]\nlever_arm = [1,2,3]",
+                "deterministic.accelerometer.lever_arm",
+            ),
+            (
+                "[deterministic.sigma.gyroscope]\nbias_dps = [1,2,3]",
+                "deterministic.sigma",
+            ),
+        ] {
+            let e = ImuProfile::from_toml(text).unwrap_err().to_string();
+            assert!(e.contains(key), "{text:?}: {e}");
+        }
     }
 
     #[test]
