@@ -50,30 +50,9 @@ impl Default for TableConfig {
 }
 
 /// Per-axis motion limits (index 0 = axis 1 = inner). The controller refuses anything beyond them before it
-/// reaches the table, and sets them on the table at the start of a run.
-#[derive(Debug, Clone, Deserialize)]
-#[serde(default, deny_unknown_fields)]
-pub struct Limits {
-    /// Rate limit while moving to a position, deg/s.
-    pub position_rate_dps: [f64; 3],
-    /// Acceleration limit while moving to a position, deg/s².
-    pub position_accel_dps2: [f64; 3],
-    /// Largest rate a rate demand may ask for, deg/s.
-    pub rate_dps: [f64; 3],
-    /// Acceleration limit in rate mode, deg/s².
-    pub rate_accel_dps2: [f64; 3],
-}
-
-impl Default for Limits {
-    fn default() -> Self {
-        Limits {
-            position_rate_dps: [100.0; 3],
-            position_accel_dps2: [100.0; 3],
-            rate_dps: [300.0; 3],
-            rate_accel_dps2: [100.0; 3],
-        }
-    }
-}
+/// reaches the table, and sets them on the table at the start of a run. The same type the procedure timing
+/// model (`ratectl_procedures::timing`) plans with.
+pub type Limits = ratectl_procedures::timing::MotionLimits;
 
 impl Config {
     pub fn load(path: Option<&Path>) -> Result<Config> {

@@ -16,6 +16,7 @@ pub mod model;
 pub mod noise;
 pub mod procedure;
 pub mod site;
+pub mod timing;
 pub mod verify;
 
 pub use nalgebra::{Matrix3, Rotation3, Vector3};
