@@ -3,6 +3,11 @@
 //!
 //! A `dwell_start` event names the first sample of a dwell and a `dwell_end` its last; a dwell that was
 //! measured again after a gap has several `dwell_start`s, and the last one before its `dwell_end` counts.
+//!
+//! A step that the run re-measured after its fit flagged it (a `step_remeasure` event, then the step's
+//! events again) has several complete dwells. The last one is the step's data, in the place of the step's
+//! first dwell (procedure order); the earlier ones stay in the recording and are skipped here, so an offline
+//! fit uses the same data as the run's own final fit did.
 
 use anyhow::{bail, Result};
 use ratectl_drivers::bridge::ImuSample;
@@ -24,11 +29,14 @@ pub struct Dwell<'a> {
     pub samples: &'a [ImuSample],
 }
 
-/// Every complete dwell, in recording order.
+/// The complete dwell of every step, in the order of the steps' first dwells; a step with several complete
+/// dwells (re-measured) has its last.
 pub fn dwells<'a>(rec: &'a Recording, name: &str) -> Result<Vec<Dwell<'a>>> {
     let index: HashMap<u64, usize> = rec.imu.iter().enumerate().map(|(i, s)| (s.counter, i)).collect();
     let mut starts: HashMap<u32, u64> = HashMap::new();
-    let mut out = Vec::new();
+    // Where each step's dwell is in `out`.
+    let mut slot: HashMap<u32, usize> = HashMap::new();
+    let mut out: Vec<Dwell<'a>> = Vec::new();
     for (_, e) in &rec.events {
         match e.event.as_str() {
             "dwell_start" => {
@@ -68,14 +76,21 @@ pub fn dwells<'a>(rec: &'a Recording, name: &str) -> Result<Vec<Dwell<'a>>> {
                         e.sample - first + 1
                     );
                 }
-                out.push(Dwell {
+                let d = Dwell {
                     step: e.step,
                     kind,
                     specific_force_g: f,
                     angular_rate_dps: w,
                     first_sample: first,
                     samples: seg,
-                });
+                };
+                match slot.get(&e.step) {
+                    Some(&i) => out[i] = d,
+                    None => {
+                        slot.insert(e.step, out.len());
+                        out.push(d);
+                    }
+                }
             }
             _ => {}
         }
@@ -91,6 +106,7 @@ pub fn steps_from_recording(rec: &Recording, name: &str) -> Result<Vec<StepData>
             kind: d.kind,
             specific_force_g: d.specific_force_g.into(),
             angular_rate_dps: d.angular_rate_dps.into(),
+            first_sample: d.first_sample,
             gyro_dps: d.samples.iter().map(|s| s.gyro_dps).collect(),
             accel_g: d.samples.iter().map(|s| s.accel_g).collect(),
         })
@@ -99,4 +115,64 @@ pub fn steps_from_recording(rec: &Recording, name: &str) -> Result<Vec<StepData>
         bail!("{name}: the recording has no complete dwell (no dwell_start/dwell_end events on /procedure/events)");
     }
     Ok(out)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn event(event: &str, step: u32, sample: u64) -> (u64, ratectl_recordings::ProcedureEvent) {
+        let e = ratectl_recordings::ProcedureEvent {
+            event: event.into(),
+            step,
+            kind: Some("static".into()),
+            specific_force_g: Some([0.0, 0.0, 1.0]),
+            angular_rate_dps: Some([0.0; 3]),
+            sample,
+            message: None,
+        };
+        (sample, e)
+    }
+
+    #[test]
+    fn a_re_measured_step_keeps_its_place_and_takes_its_last_dwell() {
+        // Sample k reads k on gyro x, so a dwell's samples say which they are.
+        let imu = (0..100u64)
+            .map(|k| ImuSample {
+                counter: k,
+                gyro_dps: [k as f64, 0.0, 0.0],
+                accel_g: [0.0, 0.0, 1.0],
+                temp_c: 25.0,
+                diag: 0,
+            })
+            .collect();
+        let events = vec![
+            event("dwell_start", 1, 10),
+            event("dwell_end", 1, 19),
+            event("dwell_start", 2, 30),
+            event("dwell_end", 2, 39),
+            // Step 1 re-measured after the fit; an interrupted dwell first, then a complete one.
+            event("step_remeasure", 1, 50),
+            event("dwell_start", 1, 60),
+            event("dwell_start", 1, 70),
+            event("dwell_end", 1, 74),
+        ];
+        let rec = Recording {
+            sample_rate_hz: 1000.0,
+            meta: Default::default(),
+            imu,
+            table_states: Vec::new(),
+            events,
+            attachments: Default::default(),
+        };
+        let d = dwells(&rec, "test").unwrap();
+        assert_eq!(d.iter().map(|d| d.step).collect::<Vec<_>>(), [1, 2]);
+        assert_eq!((d[0].first_sample, d[0].samples.len()), (70, 5));
+        assert_eq!((d[1].first_sample, d[1].samples.len()), (30, 10));
+        let steps = steps_from_recording(&rec, "test").unwrap();
+        assert_eq!(
+            steps[0].gyro_dps.iter().map(|g| g[0]).collect::<Vec<_>>(),
+            [70.0, 71.0, 72.0, 73.0, 74.0]
+        );
+    }
 }

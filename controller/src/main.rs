@@ -11,6 +11,7 @@ mod bench;
 mod config;
 mod dataset;
 mod export;
+mod fitting;
 mod links;
 mod plot;
 mod recorder;
@@ -59,6 +60,8 @@ enum Command {
         output: Option<PathBuf>,
         #[arg(long)]
         json: bool,
+        #[command(flatten)]
+        fit: fitting::FitArgs,
     },
     /// Apply a calibration to a recording and report the residuals before and after.
     Verify {
@@ -172,8 +175,9 @@ fn dispatch(cli: Cli) -> Result<ExitCode> {
             csv,
             output,
             json,
+            fit: fit_args,
         } => {
-            let (steps, truth) = match (recording, csv) {
+            let (steps, truth, noise) = match (recording, csv) {
                 (Some(path), None) => {
                     let rec = ratectl_recordings::read(&path)?;
                     let truth = rec
@@ -181,23 +185,29 @@ fn dispatch(cli: Cli) -> Result<ExitCode> {
                         .get("truth.json")
                         .map(|v| serde_json::from_value::<Calibration>(v.clone()))
                         .transpose()?;
-                    (dataset::steps_from_recording(&rec, &path.display().to_string())?, truth)
+                    let noise = fitting::noise_model(&fit_args, Some(&rec), rec.sample_rate_hz)?;
+                    (
+                        dataset::steps_from_recording(&rec, &path.display().to_string())?,
+                        truth,
+                        noise,
+                    )
                 }
                 (None, Some(csv)) => {
                     let name = procedure.unwrap_or_default();
                     let p = Procedure::load(&name, &cfg.context())?;
-                    (ratectl_procedures::csv::read(&csv, &p)?, None)
+                    let noise = fitting::noise_model(&fit_args, None, p.sample_rate_hz)?;
+                    (ratectl_procedures::csv::read(&csv, &p)?, None, noise)
                 }
                 _ => bail!("give a recording, or --procedure P --csv FILE"),
             };
-            let result = fit(&steps)?;
-            let cal = result.model.calibration();
+            let opts = fitting::options(&fit_args, noise, cfg.site)?;
+            let result = fit(&steps, &opts)?;
             let ver = verify(&steps, &result.model);
             if let Some(out) = output {
-                std::fs::write(&out, serde_json::to_string_pretty(&cal)? + "\n")
+                std::fs::write(&out, serde_json::to_string_pretty(&result.calibration())? + "\n")
                     .with_context(|| format!("cannot write {}", out.display()))?;
             }
-            report::print_result(&cal, &ver, truth.as_ref(), None, json)?;
+            report::print_result(&result, &ver, truth.as_ref(), None, json)?;
             Ok(ExitCode::SUCCESS)
         }
         Command::Verify {
@@ -244,13 +254,28 @@ fn dispatch(cli: Cli) -> Result<ExitCode> {
     }
 }
 
-/// Reads a calibration file: the calibration JSON itself, or a `fit --json`/`run --json` document. Used by
-/// `verify` and `tui --calibration`.
-fn load_calibration(path: &std::path::Path) -> Result<Calibration> {
-    let text = std::fs::read_to_string(path).with_context(|| format!("cannot read {}", path.display()))?;
-    let v: serde_json::Value = serde_json::from_str(&text).with_context(|| format!("{}: not JSON", path.display()))?;
+/// Reads a calibration file: the calibration JSON itself, or a `fit --json`/`run --json` document, or the same
+/// as TOML (`.toml`, as `export --format toml` writes it). Used by `verify`, `export`, `apply` and `tui
+/// --calibration`. A value of the wrong shape is named by its path, e.g. `gyroscope.bias_dps`.
+pub(crate) fn load_calibration(path: &std::path::Path) -> Result<Calibration> {
+    let name = path.display();
+    let text = std::fs::read_to_string(path).with_context(|| format!("cannot read {name}"))?;
+    let v: serde_json::Value = if path.extension().is_some_and(|e| e == "toml") {
+        let t: toml::Table = toml::from_str(&text).with_context(|| format!("{name}: not TOML"))?;
+        serde_json::to_value(t)?
+    } else {
+        serde_json::from_str(&text).with_context(|| format!("{name}: not JSON"))?
+    };
     let inner = v.get("calibration").cloned().unwrap_or(v);
-    serde_json::from_value(inner).with_context(|| format!("{}: not a calibration JSON", path.display()))
+    serde_path_to_error::deserialize(inner).map_err(|e| {
+        let at = e.path().to_string();
+        let at = if at == "." {
+            String::new()
+        } else {
+            format!(" at `{at}`")
+        };
+        anyhow::anyhow!("{name}: not a calibration JSON{at}: {}", e.inner())
+    })
 }
 
 fn print_plan(p: &Procedure) {

@@ -6,7 +6,7 @@
 use anyhow::{anyhow, Context as _, Result};
 use ratectl_drivers::bridge::ImuSample;
 use ratectl_drivers::table::AxisState;
-use ratectl_procedures::fit::{fit, StepData};
+use ratectl_procedures::fit::{fit, FitOptions, FitResult, StepData};
 use ratectl_procedures::model::Calibration;
 use ratectl_procedures::verify::{verify, Verification};
 use ratectl_recordings::{ProcedureEvent, Recorder, RunMeta};
@@ -112,13 +112,19 @@ impl RecorderHandle {
         }
     }
 
-    /// Fits the steps, verifies the fit on them, and attaches `calibration.json` and `verification.json`:
-    /// the results of a run, kept with its data.
-    pub fn fit_and_attach(&self, steps: &[StepData]) -> ratectl_procedures::Result<(Calibration, Verification)> {
-        let r = fit(steps)?;
-        let (cal, ver) = (r.model.calibration(), verify(steps, &r.model));
-        self.attach_value("calibration.json", serde_json::to_value(cal));
-        self.attach_value("verification.json", serde_json::to_value(ver));
-        Ok((cal, ver))
+    /// Fits the steps, verifies the fit on them, and attaches `calibration.json` (σ included),
+    /// `verification.json` and `fit.json` (estimator, terms, diagnostics): the results of a run, kept with
+    /// its data.
+    pub fn fit_and_attach(
+        &self,
+        steps: &[StepData],
+        opts: &FitOptions,
+    ) -> ratectl_procedures::Result<(FitResult, Verification)> {
+        let r = fit(steps, opts)?;
+        let ver = verify(steps, &r.model);
+        self.attach_value("calibration.json", serde_json::to_value(r.calibration()));
+        self.attach_value("verification.json", serde_json::to_value(&ver));
+        self.attach_json("fit.json", crate::report::fit_json(&r));
+        Ok((r, ver))
     }
 }

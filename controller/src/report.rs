@@ -1,35 +1,120 @@
 //! Human-readable tables of a calibration (against the truth, on the simulator) and of a verification.
 
+use ratectl_procedures::fit::{Estimator, FitResult, StepDiagnostic};
 use ratectl_procedures::model::Calibration;
 use ratectl_procedures::verify::Verification;
 use std::fmt::Write as _;
 use std::path::Path;
 
+/// The parameters, `± σ` when known, and with the truth the error, also in σ.
 pub fn calibration_table(cal: &Calibration, truth: Option<&Calibration>) -> String {
     let mut s = String::new();
-    match truth {
-        Some(_) => {
-            let _ = writeln!(
-                s,
-                "{:<42} {:>14} {:>14} {:>12}",
-                "parameter", "estimated", "truth", "error"
-            );
-        }
-        None => {
-            let _ = writeln!(s, "{:<42} {:>14}", "parameter", "estimated");
-        }
+    let sigma: Option<Vec<(String, f64)>> = cal.sigma.map(|x| x.as_calibration().named_values());
+    let truth_vals: Option<Vec<(String, f64)>> = truth.map(|t| t.named_values());
+    let _ = write!(s, "{:<44} {:>14} {:>12}", "parameter", "estimated", "± 1σ");
+    if truth.is_some() {
+        let _ = write!(s, " {:>14} {:>12} {:>8}", "truth", "error", "error/σ");
     }
-    let truth_vals = truth.map(|t| t.named_values());
-    for (i, (name, v)) in cal.named_values().into_iter().enumerate() {
-        match &truth_vals {
-            Some(t) => {
-                let tv = t[i].1;
-                let _ = writeln!(s, "{name:<42} {v:>14.6} {tv:>14.6} {:>12.6}", v - tv);
-            }
-            None => {
-                let _ = writeln!(s, "{name:<42} {v:>14.6}");
-            }
+    let _ = writeln!(s);
+    for (name, v) in cal.named_values() {
+        let sd = sigma
+            .as_ref()
+            .and_then(|x| x.iter().find(|(n, _)| *n == name))
+            .map(|(_, v)| *v);
+        let sd_text = sd.map_or("".to_string(), |v| format!("{v:.6}"));
+        let _ = write!(s, "{name:<44} {v:>14.6} {sd_text:>12}");
+        if let Some(t) = &truth_vals {
+            // A parameter the truth lacks (an optional term the simulator does not have) is zero there.
+            let tv = t.iter().find(|(n, _)| *n == name).map_or(0.0, |(_, v)| *v);
+            let in_sigma = sd
+                .filter(|v| *v > 0.0)
+                .map_or("".to_string(), |sd| format!("{:+.2}", (v - tv) / sd));
+            let _ = write!(s, " {tv:>14.6} {:>12.6} {in_sigma:>8}", v - tv);
         }
+        let _ = writeln!(s);
+    }
+    s
+}
+
+/// What the fit says about itself, for `fit --json` and `run --json`: the estimator, where σ came from,
+/// the χ² check, the optional terms' tests and the per-step diagnostics.
+pub fn fit_json(r: &FitResult) -> serde_json::Value {
+    serde_json::json!({
+        "estimator": r.estimator,
+        "sigma_source": r.sigma_source,
+        "chi2_per_dof": {
+            "accelerometer": &r.chi2_per_dof[..3],
+            "gyroscope": &r.chi2_per_dof[3..],
+        },
+        "terms": r.terms,
+        "diagnostics": r.diagnostics,
+    })
+}
+
+/// The same, as text.
+pub fn fit_text(r: &FitResult) -> String {
+    let mut s = String::new();
+    let _ = writeln!(
+        s,
+        "estimator: {}; σ from the {} ({})",
+        match r.estimator {
+            Estimator::Ols => "OLS (thesis method)",
+            Estimator::Gls => "GLS",
+        },
+        if r.sigma_source.kind == "residuals" {
+            "residuals"
+        } else {
+            "noise model"
+        },
+        r.sigma_source.detail
+    );
+    if r.sigma_source.kind != "residuals" {
+        let c = &r.chi2_per_dof;
+        let _ = writeln!(
+            s,
+            "χ²/dof of the step means under the noise model (≈1 when it is honest): accel {:.2} {:.2} {:.2}, gyro {:.2} {:.2} {:.2}",
+            c[0], c[1], c[2], c[3], c[4], c[5]
+        );
+    }
+    for t in &r.terms {
+        let state = if t.adopted {
+            "adopted"
+        } else if t.offered {
+            "OFFERED: the data support it (adopt with --terms)"
+        } else {
+            "not supported by the data"
+        };
+        let _ = writeln!(
+            s,
+            "term {:<13} {state}; F = {:.2} (p = {:.2e}), ΔBIC = {:+.1}; estimate {:.4} {:.4} {:.4} ± {:.4} {:.4} {:.4} ({})",
+            t.term.name(),
+            t.f,
+            t.p_value,
+            t.delta_bic,
+            t.value[0],
+            t.value[1],
+            t.value[2],
+            t.sigma[0],
+            t.sigma[1],
+            t.sigma[2],
+            t.field
+        );
+    }
+    let flagged: Vec<&StepDiagnostic> = r.diagnostics.steps.iter().filter(|d| !d.flags.is_empty()).collect();
+    if flagged.is_empty() {
+        let _ = writeln!(
+            s,
+            "steps: none flagged (standardised residuals within {}σ{})",
+            ratectl_procedures::fit::RESIDUAL_FLAG_SIGMA,
+            if r.diagnostics.in_dwell_tests {
+                ", in-dwell tests passed"
+            } else {
+                "; no noise model, so no in-dwell tests"
+            }
+        );
+    }
+    for d in flagged {
+        let _ = writeln!(s, "step {} FLAGGED: {}", d.index, d.flags.join("; "));
     }
     s
 }
@@ -59,16 +144,17 @@ pub fn verification_table(v: &Verification) -> String {
 }
 
 /// Prints a fit's result: the calibration (beside the truth when known) and the verification, as tables,
-/// or as the JSON document `{"calibration", "truth"?, "verification", "recording"?}`.
+/// or as the JSON document `{"calibration", "truth"?, "verification", "fit", "recording"?}`.
 pub fn print_result(
-    cal: &Calibration,
+    fit: &FitResult,
     ver: &Verification,
     truth: Option<&Calibration>,
     recording: Option<&Path>,
     json: bool,
 ) -> anyhow::Result<()> {
+    let cal = fit.calibration();
     if json {
-        let mut doc = serde_json::json!({"calibration": cal, "verification": ver});
+        let mut doc = serde_json::json!({"calibration": cal, "verification": ver, "fit": fit_json(fit)});
         if let Some(t) = truth {
             doc["truth"] = serde_json::to_value(t)?;
         }
@@ -77,7 +163,9 @@ pub fn print_result(
         }
         println!("{}", serde_json::to_string_pretty(&doc)?);
     } else {
-        print!("{}", calibration_table(cal, truth));
+        print!("{}", calibration_table(&cal, truth));
+        println!();
+        print!("{}", fit_text(fit));
         println!();
         print!("{}", verification_table(ver));
         if let Some(p) = recording {

@@ -30,9 +30,11 @@ pub struct RunArgs {
     /// The MCAP recording; default ratectl-<procedure>-<unix time>.mcap in the current directory.
     #[arg(long, value_name = "FILE.mcap")]
     pub record: Option<PathBuf>,
-    /// Print the result as JSON: {"calibration", "truth" (with --sim), "verification"}.
+    /// Print the result as JSON: {"calibration", "truth" (with --sim), "verification", "fit"}.
     #[arg(long)]
     pub json: bool,
+    #[command(flatten)]
+    pub fit: crate::fitting::FitArgs,
 }
 
 pub async fn run(args: RunArgs, cfg: Config) -> Result<ExitCode> {
@@ -204,15 +206,29 @@ pub async fn run(args: RunArgs, cfg: Config) -> Result<ExitCode> {
         return Ok(ExitCode::SUCCESS);
     }
 
-    let result = rec.fit_and_attach(&steps);
+    // On the simulator its IMU profile is the noise model, unless one is given; it is kept in the recording
+    // so that an offline fit has it too.
+    let noise = match (
+        crate::fitting::noise_model(&args.fit, None, procedure.sample_rate_hz)?,
+        &sim_profile,
+    ) {
+        (Some(n), _) => Some(n),
+        (None, Some(p)) => Some(crate::fitting::noise_from_profile(p, "the simulator's IMU profile")),
+        (None, None) => None,
+    };
+    if let Some(p) = &sim_profile {
+        rec.attach_json("sim_profile.json", serde_json::to_value(p)?);
+    }
+    let opts = crate::fitting::options(&args.fit, noise, ctx.site)?;
+    let result = rec.fit_and_attach(&steps, &opts);
     rec.attach_truth(truth.as_ref());
     drop(rec);
     let path = recorder.finish()?;
     if let Some(h) = sim {
         h.shutdown();
     }
-    let (cal, ver) = result.context("the fit failed")?;
-    report::print_result(&cal, &ver, truth.as_ref(), Some(&path), args.json)?;
+    let (fit, ver) = result.context("the fit failed")?;
+    report::print_result(&fit, &ver, truth.as_ref(), Some(&path), args.json)?;
     Ok(ExitCode::SUCCESS)
 }
 

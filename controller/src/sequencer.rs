@@ -96,7 +96,15 @@ pub struct Sequencer<'a> {
     pause: Option<watch::Receiver<bool>>,
     /// Position of the step being run.
     current: usize,
+    /// Optional judge of the run's data: the steps to measure again, each with why (see
+    /// [`Sequencer::with_remeasure`]).
+    judge: Option<Box<Judge<'a>>>,
+    /// The steps measured again after the judge flagged them, each with why.
+    pub remeasured: Vec<(u32, String)>,
 }
+
+/// Judges a run's step data: the indices of the steps to measure again, each with why.
+pub type Judge<'a> = dyn FnMut(&[StepData]) -> Vec<(u32, String)> + Send + 'a;
 
 /// Samples of the table at rest taken before the first step, as its baseline.
 const BASELINE_SAMPLES: usize = 200;
@@ -151,6 +159,8 @@ impl<'a> Sequencer<'a> {
             progress: None,
             pause: None,
             current: 0,
+            judge: None,
+            remeasured: Vec::new(),
         }
     }
 
@@ -277,6 +287,7 @@ impl<'a> Sequencer<'a> {
             }
             out.push(data);
         }
+        self.remeasure_flagged(&mut out).await?;
         self.event("run_end", None, None);
         Ok(out)
     }
@@ -377,6 +388,7 @@ impl<'a> Sequencer<'a> {
             kind: step.kind,
             specific_force_g: step.specific_force_g,
             angular_rate_dps: step.angular_rate_dps,
+            first_sample: 0,
             gyro_dps: Vec::with_capacity(step.dwell_samples as usize),
             accel_g: Vec::with_capacity(step.dwell_samples as usize),
         };
@@ -489,6 +501,7 @@ impl<'a> Sequencer<'a> {
                     data.gyro_dps.push(s.gyro_dps);
                     data.accel_g.push(s.accel_g);
                     if data.gyro_dps.len() as u64 == step.dwell_samples {
+                        data.first_sample = *first;
                         self.event("dwell_end", Some(step), None);
                         let xs = data
                             .gyro_dps
@@ -508,6 +521,57 @@ impl<'a> Sequencer<'a> {
         self.event("step_flagged", Some(step), Some(why.clone()));
         self.report(SeqEvent::Flagged(self.current, why.clone()));
         self.flagged_steps.push((step.index, why));
+    }
+}
+
+/// Re-measuring the steps that the run's fit flags (`ratectl run` without `--no-remeasure`).
+impl<'a> Sequencer<'a> {
+    /// After the last step, judges the data with `judge` and measures each step it names once more, in
+    /// procedure order, before the run ends: a `step_remeasure` event with the reason, then the step as ever
+    /// (move, settle, dwell, the same events). The new dwell replaces the step's data. A step is measured
+    /// again once at most: the caller's final fit reports one that is still flagged.
+    pub fn with_remeasure(mut self, judge: Box<Judge<'a>>) -> Self {
+        self.judge = Some(judge);
+        self
+    }
+
+    async fn remeasure_flagged(&mut self, data: &mut [StepData]) -> Result<(), Stop> {
+        let Some(mut judge) = self.judge.take() else {
+            return Ok(());
+        };
+        let mut flagged = judge(data);
+        let procedure = self.procedure;
+        flagged.sort_by_key(|(i, _)| procedure.steps.iter().position(|s| s.index == *i));
+        for (index, why) in flagged {
+            let (Some(pos), Some(slot)) = (
+                procedure.steps.iter().position(|s| s.index == index),
+                data.iter().position(|d| d.index == index),
+            ) else {
+                tracing::warn!("the fit flagged step {index}, which the procedure does not have: not re-measured");
+                continue;
+            };
+            if self.remeasured.iter().any(|(i, _)| *i == index) {
+                continue;
+            }
+            let step = &procedure.steps[pos];
+            self.hold(pos).await?;
+            self.current = pos;
+            tracing::warn!("step {index} ({}): {why}; re-measuring it", step.label);
+            self.event(
+                "step_remeasure",
+                Some(step),
+                Some(format!("re-measure after the fit: {why}")),
+            );
+            self.report(SeqEvent::Flagged(pos, why.clone()));
+            self.report(SeqEvent::StepStarted(pos));
+            let new = self.run_step(step).await?;
+            if self.progress.is_some() {
+                self.report(SeqEvent::StepDone(pos, new.clone()));
+            }
+            data[slot] = new;
+            self.remeasured.push((index, why));
+        }
+        Ok(())
     }
 }
 

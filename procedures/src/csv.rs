@@ -40,6 +40,7 @@ pub fn parse(input: impl std::io::Read, name: &str, procedure: &Procedure) -> Re
             kind: s.kind,
             specific_force_g: s.specific_force_g,
             angular_rate_dps: s.angular_rate_dps,
+            first_sample: (row.t_s * procedure.sample_rate_hz).round().max(0.0) as u64,
             gyro_dps: Vec::new(),
             accel_g: Vec::new(),
         });

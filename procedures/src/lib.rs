@@ -17,6 +17,7 @@ pub mod noise;
 pub mod procedure;
 pub mod site;
 pub mod timing;
+pub mod uncertainty;
 pub mod verify;
 
 pub use nalgebra::{Matrix3, Rotation3, Vector3};

@@ -118,6 +118,7 @@ mod tests {
             kind: StepKind::Static,
             specific_force_g: Vector3::zeros(),
             angular_rate_dps: Vector3::zeros(),
+            first_sample: 0,
             gyro_dps: xs.iter().map(|&x| [x, 0.0, 0.0]).collect(),
             accel_g: xs.iter().map(|&x| [0.0, x, 0.0]).collect(),
         };
@@ -143,6 +144,7 @@ mod tests {
             kind: StepKind::Rate,
             specific_force_g: f,
             angular_rate_dps: w,
+            first_sample: 0,
             gyro_dps: vec![m.gyro_output_dps(&w, &f).into(); 10],
             accel_g: vec![m.accel_output_g(&f).into(); 10],
         };

@@ -1440,6 +1440,7 @@ pub(crate) mod tests {
             kind: s.kind,
             specific_force_g: s.specific_force_g,
             angular_rate_dps: s.angular_rate_dps,
+            first_sample: 1000 * i as u64,
             gyro_dps: vec![w.into(); 10],
             accel_g: vec![f.into(); 10],
         }

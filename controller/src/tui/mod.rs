@@ -152,7 +152,7 @@ async fn run_procedure(
     };
     if let Ok(steps) = &outcome {
         // A fit failure is the results panel's to show; the recording keeps the data either way.
-        let _ = rec.fit_and_attach(steps);
+        let _ = rec.fit_and_attach(steps, &ratectl_procedures::fit::FitOptions::default());
     }
     rec.attach_truth(setup.truth.as_ref());
     drop(rec);

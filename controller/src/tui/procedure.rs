@@ -4,7 +4,7 @@
 //! (the run's outcome) and the transitions that [`super::app::App`] makes on keys. No I/O.
 
 use crate::sequencer::{SeqEvent, StepPhase};
-use ratectl_procedures::fit::{fit, StepData};
+use ratectl_procedures::fit::{fit, FitOptions, StepData};
 use ratectl_procedures::model::Calibration;
 use ratectl_procedures::procedure::{Procedure, StepKind};
 use ratectl_procedures::verify::{verify, Verification};
@@ -245,7 +245,7 @@ impl ProcView {
                 rates: need.1,
             }
         } else {
-            match fit(&self.data) {
+            match fit(&self.data, &FitOptions::default()) {
                 Ok(r) => FitView::Fitted(Box::new(r.model.calibration())),
                 Err(e) => FitView::Failed(e.to_string()),
             }
@@ -267,7 +267,7 @@ impl ProcView {
         }
         self.run = match outcome {
             Ok(()) => {
-                if let Ok(r) = fit(&self.data) {
+                if let Ok(r) = fit(&self.data, &FitOptions::default()) {
                     self.verification = Some(verify(&self.data, &r.model));
                 }
                 RunState::Finished
