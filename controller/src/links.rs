@@ -30,6 +30,16 @@ pub struct LinkArgs {
     /// Also serve the simulator's ACL on TCP at ADDR, so another client (a test) can read its state.
     #[arg(long, value_name = "ADDR", requires = "sim")]
     pub sim_acl_tcp: Option<SocketAddr>,
+    /// Disturb the simulated IMU like a knock on the fixture: from sample START (the simulator's sample index,
+    /// which is the recording's sample counter) for SAMPLES samples, every accelerometer reads ACCEL_MG more
+    /// and every gyroscope GYRO_DPS more. Repeatable. For testing the step diagnostics.
+    #[arg(
+        long,
+        value_name = "START,SAMPLES,ACCEL_MG,GYRO_DPS",
+        requires = "sim",
+        allow_hyphen_values = true
+    )]
+    pub sim_bump: Vec<sim_table::Bump>,
 }
 
 /// The URIs to open, and the simulator behind them (kept alive as long as this lives).
@@ -73,6 +83,7 @@ impl LinkArgs {
             profile: profile.clone(),
             seed: self.seed,
             time_scale: self.time_scale,
+            bumps: self.sim_bump.clone(),
             ..Default::default()
         };
         let serve = sim_table::ServeOptions {

@@ -260,6 +260,50 @@ fn normal(rng: &mut ChaCha8Rng) -> f64 {
     StandardNormal.sample(rng)
 }
 
+/// A transient disturbance of the IMU output, like a knock on the fixture: for `samples` samples from sample
+/// index `start_sample` on, every accelerometer reads `accel_mg` more and every gyroscope `gyro_dps` more.
+/// Written `START,SAMPLES,ACCEL_MG,GYRO_DPS` on the command line (`--bump 20000,1000,50,0.5`).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Bump {
+    pub start_sample: u64,
+    pub samples: u64,
+    pub accel_mg: f64,
+    pub gyro_dps: f64,
+}
+
+impl Bump {
+    fn covers(&self, index: u64) -> bool {
+        index >= self.start_sample && index - self.start_sample < self.samples
+    }
+}
+
+impl std::str::FromStr for Bump {
+    type Err = Error;
+
+    fn from_str(s: &str) -> Result<Self, Error> {
+        let bad = |why: &str| Error::Config(format!("bump `{s}`: {why}; expected START,SAMPLES,ACCEL_MG,GYRO_DPS"));
+        let parts: Vec<&str> = s.split(',').map(str::trim).collect();
+        let [start, samples, accel, gyro] = parts[..] else {
+            return Err(bad(&format!("{} fields", parts.len())));
+        };
+        let int = |v: &str, name: &str| {
+            v.parse::<u64>()
+                .map_err(|_| bad(&format!("{name} `{v}` is not a sample count")))
+        };
+        let num = |v: &str, name: &str| match v.parse::<f64>() {
+            Ok(x) if x.is_finite() => Ok(x),
+            _ => Err(bad(&format!("{name} `{v}` is not a finite number"))),
+        };
+        Ok(Bump {
+            start_sample: int(start, "START")?,
+            samples: int(samples, "SAMPLES")?,
+            accel_mg: num(accel, "ACCEL_MG")?,
+            gyro_dps: num(gyro, "GYRO_DPS")?,
+        })
+    }
+}
+
 /// The IMU: turns table kinematics into SPI-bridge frames, one per sample.
 #[derive(Debug, Clone)]
 pub struct Imu {
@@ -273,6 +317,8 @@ pub struct Imu {
     gyro_white_dps: [f64; 3],
     accel_white_g: [f64; 3],
     index: u64,
+    /// Injected disturbances, see [`Bump`].
+    bumps: Vec<Bump>,
 }
 
 /// One sample in engineering units before quantisation.
@@ -303,7 +349,13 @@ impl Imu {
             gyro_white_dps: g.noise_density_dps_per_rthz.map(|d| d * rt),
             accel_white_g: a.noise_density_g_per_rthz.map(|d| d * rt),
             index: 0,
+            bumps: Vec::new(),
         }
+    }
+
+    /// Adds a disturbance to the output (one already over is harmless).
+    pub fn add_bump(&mut self, bump: Bump) {
+        self.bumps.push(bump);
     }
 
     /// Index of the next sample.
@@ -332,6 +384,10 @@ impl Imu {
             if self.accel_white_g[i] > 0.0 {
                 accel[i] += self.accel_white_g[i] * normal(&mut self.rng);
             }
+        }
+        for b in self.bumps.iter().filter(|b| b.covers(self.index)) {
+            gyro.add_scalar_mut(b.gyro_dps);
+            accel.add_scalar_mut(b.accel_mg * 1e-3);
         }
         let s = RawSample {
             index: self.index,
@@ -458,6 +514,38 @@ mod tests {
         ] {
             let e = ImuProfile::from_toml(text).unwrap_err().to_string();
             assert!(e.contains(key), "{text:?}: {e}");
+        }
+    }
+
+    #[test]
+    fn a_bump_offsets_every_output_for_its_samples_only() {
+        let p = ImuProfile::noise_free();
+        let mut plain = Imu::new(Site::default(), Mount::default(), &p, 1);
+        let mut bumped = plain.clone();
+        bumped.add_bump("3, 2, 50, -0.5".parse().unwrap());
+        for k in 0..8u64 {
+            let (a, b) = (plain.sample(&[0.0; 3], &[0.0; 3]), bumped.sample(&[0.0; 3], &[0.0; 3]));
+            let (dg, da) = (b.gyro_dps - a.gyro_dps, b.accel_g - a.accel_g);
+            let (want_g, want_a) = if (3..5).contains(&k) { (-0.5, 0.050) } else { (0.0, 0.0) };
+            for i in 0..3 {
+                assert!(
+                    (dg[i] - want_g).abs() < 1e-12 && (da[i] - want_a).abs() < 1e-12,
+                    "sample {k}: {dg} {da}"
+                );
+            }
+        }
+        for (text, needle) in [
+            ("1,2,3", "3 fields"),
+            ("x,2,3,4", "START `x`"),
+            ("1,-2,3,4", "SAMPLES `-2`"),
+            ("1,2,nan,4", "ACCEL_MG `nan`"),
+            ("1,2,3,inf", "GYRO_DPS `inf`"),
+        ] {
+            let e = text.parse::<Bump>().unwrap_err().to_string();
+            assert!(
+                e.contains(needle) && e.contains("START,SAMPLES,ACCEL_MG,GYRO_DPS"),
+                "{text}: {e}"
+            );
         }
     }
 

@@ -14,7 +14,7 @@ pub mod pty;
 pub mod serve;
 pub mod table;
 
-pub use imu::ImuProfile;
+pub use imu::{Bump, ImuProfile};
 pub use serve::{start, BiasTruthRow, ServeOptions, SimConfig, SimHandle, BIAS_TRUTH_EVERY};
 pub use table::{AxisSnapshot, Interlock, Mode, TableConfig};
 

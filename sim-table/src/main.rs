@@ -47,6 +47,10 @@ struct Args {
     /// IMU mounting on the inner platform, roll,pitch,yaw in degrees.
     #[arg(long, value_name = "R,P,Y", allow_hyphen_values = true)]
     mount_rpy_deg: Option<String>,
+    /// Disturb the IMU output like a knock on the fixture: from sample START for SAMPLES samples, every
+    /// accelerometer reads ACCEL_MG more and every gyroscope GYRO_DPS more. Repeatable.
+    #[arg(long, value_name = "START,SAMPLES,ACCEL_MG,GYRO_DPS", allow_hyphen_values = true)]
+    bump: Vec<sim_table::Bump>,
 }
 
 fn parse_mount(s: &str) -> anyhow::Result<Mount> {
@@ -89,6 +93,7 @@ fn config(args: &Args) -> anyhow::Result<SimConfig> {
         profile,
         seed: args.seed,
         time_scale: args.time_scale,
+        bumps: args.bump.clone(),
         ..SimConfig::default()
     };
     c.validate()?;

@@ -8,7 +8,7 @@
 //! full the batch is dropped for that output only (the frame counter shows the gap to the reader).
 
 use crate::acl::{AclServer, MAX_LINE_LEN};
-use crate::imu::{Imu, ImuProfile};
+use crate::imu::{Bump, Imu, ImuProfile};
 use crate::pty::Pty;
 use crate::table::{AxisSnapshot, Table, TableConfig};
 use crate::{Error, Result};
@@ -34,6 +34,8 @@ pub struct SimConfig {
     /// Physics and the sample stream run this many times faster than wall time.
     pub time_scale: f64,
     pub table: TableConfig,
+    /// Disturbances of the IMU output, by sample index (a knock on the fixture, to test step diagnostics).
+    pub bumps: Vec<Bump>,
 }
 
 impl Default for SimConfig {
@@ -45,6 +47,7 @@ impl Default for SimConfig {
             seed: 0,
             time_scale: 1.0,
             table: TableConfig::default(),
+            bumps: Vec::new(),
         }
     }
 }
@@ -57,6 +60,16 @@ impl SimConfig {
         }
         self.profile.validate()?;
         self.table.validate().map_err(Error::Config)?;
+        if let Some(b) = self
+            .bumps
+            .iter()
+            .find(|b| !(b.accel_mg.is_finite() && b.gyro_dps.is_finite()))
+        {
+            return Err(Error::Config(format!(
+                "bump at sample {}: offsets must be finite",
+                b.start_sample
+            )));
+        }
         if !(self.time_scale.is_finite() && self.time_scale > 0.0 && self.time_scale <= 10_000.0) {
             return Err(Error::Config(format!(
                 "time scale {} must be in (0, 10000]",
@@ -219,6 +232,10 @@ impl SimHandle {
             tracing::warn!(axis, error = %e, "inject_fault ignored");
         }
     }
+    /// Disturbs the IMU output from sample `bump.start_sample` on (see [`Bump`]); samples already made stay.
+    pub fn inject_bump(&self, bump: Bump) {
+        self.shared.lock().imu.add_bump(bump);
+    }
     /// Stops and joins every thread; the ptys close.
     pub fn shutdown(mut self) {
         self.stop_and_join();
@@ -257,7 +274,10 @@ fn spawn(name: &str, f: impl FnOnce() + Send + 'static) -> Result<JoinHandle<()>
 /// Starts the simulator: the physics thread and the requested transports.
 pub fn start(config: SimConfig, serve: ServeOptions) -> Result<SimHandle> {
     config.validate()?;
-    let imu = Imu::new(config.site, config.mount, &config.profile, config.seed);
+    let mut imu = Imu::new(config.site, config.mount, &config.profile, config.seed);
+    for b in &config.bumps {
+        imu.add_bump(*b);
+    }
     let shared = Arc::new(Shared {
         state: Mutex::new(State {
             table: Table::new(&config.table),
