@@ -1,5 +1,5 @@
-//! `ratectl bench`: speed measurements that `scripts/bench-*.sh` compare with peer tools in the same run.
-//! Benchmarks, not tests: they time real work and report; nothing here asserts a speed.
+//! `ratectl bench`: speed measurements that `scripts/bench-*.sh` compare with peer tools in the same run,
+//! and the accuracy Monte Carlo. Benchmarks, not tests: they measure and report; nothing here asserts.
 
 use anyhow::{bail, Context as _, Result};
 use clap::{Args, Subcommand};
@@ -12,6 +12,8 @@ use std::time::Instant;
 pub enum BenchCommand {
     /// Overlapping ADEV of every channel of a raw file, timed.
     Allan(AllanBench),
+    /// Monte Carlo of the calibration's accuracy: OLS and GLS errors against the predicted σ.
+    Accuracy(crate::accuracy::AccuracyBench),
 }
 
 #[derive(Args)]
@@ -33,9 +35,10 @@ pub struct AllanBench {
     pub kind: String,
 }
 
-pub fn run(cmd: BenchCommand) -> Result<()> {
+pub fn run(cmd: BenchCommand, cfg: &crate::config::Config) -> Result<()> {
     match cmd {
         BenchCommand::Allan(a) => allan_bench(a),
+        BenchCommand::Accuracy(a) => crate::accuracy::accuracy_bench(a, cfg),
     }
 }
 

@@ -5,6 +5,7 @@
 //! `tui` (the terminal UI for manual control), and the noise analyses `allan`, `stats`, `kalman`,
 //! `modulation`, with `bench` for their speed.
 
+mod accuracy;
 mod analysis;
 mod apply;
 mod bench;
@@ -13,6 +14,7 @@ mod dataset;
 mod export;
 mod fitting;
 mod links;
+mod planning;
 mod plot;
 mod recorder;
 mod report;
@@ -103,6 +105,9 @@ enum Command {
 
 #[derive(Subcommand)]
 enum ProcedureCommand {
+    /// Predict the σ of every parameter and the duration, before anything moves; reorder the steps for a
+    /// lower σ or find the dwell for a target σ.
+    Plan(planning::PlanArgs),
     /// Print a procedure's steps, table demands and reference inputs.
     Show {
         /// A built-in name (thesis, six-position, noise, rotation-modulation) or a TOML file.
@@ -234,9 +239,12 @@ fn dispatch(cli: Cli) -> Result<ExitCode> {
         Command::Stats(args) => analysis::stats(args).map(|_| ExitCode::SUCCESS),
         Command::Kalman(args) => analysis::kalman_cmd(args).map(|_| ExitCode::SUCCESS),
         Command::Modulation(args) => analysis::modulation(args).map(|_| ExitCode::SUCCESS),
-        Command::Bench { command } => bench::run(command).map(|_| ExitCode::SUCCESS),
+        Command::Bench { command } => bench::run(command, &cfg).map(|_| ExitCode::SUCCESS),
         Command::Export(args) => export::export(args).map(|_| ExitCode::SUCCESS),
         Command::Apply(args) => apply::apply(args, &cfg).map(|_| ExitCode::SUCCESS),
+        Command::Procedure {
+            command: ProcedureCommand::Plan(args),
+        } => planning::plan_cmd(args, &cfg).map(|_| ExitCode::SUCCESS),
         Command::Procedure {
             command: ProcedureCommand::Show { name, json, dwell_s },
         } => {

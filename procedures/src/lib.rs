@@ -14,6 +14,7 @@ pub mod fit;
 pub mod frames;
 pub mod model;
 pub mod noise;
+pub mod plan;
 pub mod procedure;
 pub mod site;
 pub mod timing;
