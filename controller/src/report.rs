@@ -143,6 +143,24 @@ pub fn verification_table(v: &Verification) -> String {
     s
 }
 
+/// The JSON document of a fit's result, `{"calibration", "truth"?, "verification", "fit", "recording"?}`, to
+/// which `run` adds what it did besides.
+pub fn result_json(
+    fit: &FitResult,
+    ver: &Verification,
+    truth: Option<&Calibration>,
+    recording: Option<&Path>,
+) -> anyhow::Result<serde_json::Value> {
+    let mut doc = serde_json::json!({"calibration": fit.calibration(), "verification": ver, "fit": fit_json(fit)});
+    if let Some(t) = truth {
+        doc["truth"] = serde_json::to_value(t)?;
+    }
+    if let Some(p) = recording {
+        doc["recording"] = serde_json::to_value(p)?;
+    }
+    Ok(doc)
+}
+
 /// Prints a fit's result: the calibration (beside the truth when known) and the verification, as tables,
 /// or as the JSON document `{"calibration", "truth"?, "verification", "fit", "recording"?}`.
 pub fn print_result(
@@ -154,13 +172,7 @@ pub fn print_result(
 ) -> anyhow::Result<()> {
     let cal = fit.calibration();
     if json {
-        let mut doc = serde_json::json!({"calibration": cal, "verification": ver, "fit": fit_json(fit)});
-        if let Some(t) = truth {
-            doc["truth"] = serde_json::to_value(t)?;
-        }
-        if let Some(p) = recording {
-            doc["recording"] = serde_json::to_value(p)?;
-        }
+        let doc = result_json(fit, ver, truth, recording)?;
         println!("{}", serde_json::to_string_pretty(&doc)?);
     } else {
         print!("{}", calibration_table(&cal, truth));

@@ -1,4 +1,5 @@
-//! `ratectl run`: connect (or start the simulator), record, sequence, fit, verify, report.
+//! `ratectl run`: connect (or start the simulator), record, sequence, fit, verify, report. A calibration run
+//! measures the steps its fit flags once more before it ends, and fits again with their new dwells.
 
 use crate::config::Config;
 use crate::recorder::RecorderThread;
@@ -6,6 +7,7 @@ use crate::sequencer::{run_safely, ImuMsg, Sequencer, Stop};
 use crate::{analysis, report, safety};
 use anyhow::{Context as _, Result};
 use clap::Args;
+use ratectl_procedures::fit::{fit, FitOptions, StepData};
 use ratectl_procedures::model::Calibration;
 use ratectl_procedures::procedure::{Analysis, Procedure};
 use ratectl_recordings::RunMeta;
@@ -30,9 +32,13 @@ pub struct RunArgs {
     /// The MCAP recording; default ratectl-<procedure>-<unix time>.mcap in the current directory.
     #[arg(long, value_name = "FILE.mcap")]
     pub record: Option<PathBuf>,
-    /// Print the result as JSON: {"calibration", "truth" (with --sim), "verification", "fit"}.
+    /// Print the result as JSON: {"calibration", "truth" (with --sim), "verification", "fit", "remeasured"}.
     #[arg(long)]
     pub json: bool,
+    /// Do not re-measure the steps that the fit flags (by default each is measured once more at the end of the
+    /// run and the fit redone with its new dwell).
+    #[arg(long)]
+    pub no_remeasure: bool,
     #[command(flatten)]
     pub fit: crate::fitting::FitArgs,
 }
@@ -77,6 +83,22 @@ pub async fn run(args: RunArgs, cfg: Config) -> Result<ExitCode> {
         sample_rate_hz: procedure.sample_rate_hz,
         extra,
     };
+    // The fit's options are settled before anything moves: the re-measure at the end of the run needs them,
+    // and a bad noise model should stop the run before it starts. On the simulator its IMU profile is the
+    // noise model, unless one is given; it is kept in the recording so that an offline fit has it too.
+    let fit_opts = if procedure.analysis == Analysis::Calibration {
+        let noise = match (
+            crate::fitting::noise_model(&args.fit, None, procedure.sample_rate_hz)?,
+            &sim_profile,
+        ) {
+            (Some(n), _) => Some(n),
+            (None, Some(p)) => Some(crate::fitting::noise_from_profile(p, "the simulator's IMU profile")),
+            (None, None) => None,
+        };
+        Some(crate::fitting::options(&args.fit, noise, ctx.site)?)
+    } else {
+        None
+    };
     let recorder = RecorderThread::start(&record_path, meta)?;
     let rec = recorder.handle();
 
@@ -112,7 +134,12 @@ pub async fn run(args: RunArgs, cfg: Config) -> Result<ExitCode> {
     });
 
     let mut seq = Sequencer::new(&mut table, rx, rec.clone(), &procedure, &cfg, cancel.clone());
+    if let (Some(opts), false) = (&fit_opts, args.no_remeasure) {
+        let opts = opts.clone();
+        seq = seq.with_remeasure(Box::new(move |steps| flagged_by_fit(&steps, &opts)));
+    }
     let (outcome, rest) = run_safely(&mut seq).await;
+    let remeasured = std::mem::take(&mut seq.remeasured);
     drop(seq);
     imu_task.abort();
     let stats = imu_task.await.ok();
@@ -206,20 +233,10 @@ pub async fn run(args: RunArgs, cfg: Config) -> Result<ExitCode> {
         return Ok(ExitCode::SUCCESS);
     }
 
-    // On the simulator its IMU profile is the noise model, unless one is given; it is kept in the recording
-    // so that an offline fit has it too.
-    let noise = match (
-        crate::fitting::noise_model(&args.fit, None, procedure.sample_rate_hz)?,
-        &sim_profile,
-    ) {
-        (Some(n), _) => Some(n),
-        (None, Some(p)) => Some(crate::fitting::noise_from_profile(p, "the simulator's IMU profile")),
-        (None, None) => None,
-    };
     if let Some(p) = &sim_profile {
         rec.attach_json("sim_profile.json", serde_json::to_value(p)?);
     }
-    let opts = crate::fitting::options(&args.fit, noise, ctx.site)?;
+    let opts = fit_opts.context("internal: a calibration run without fit options")?;
     let result = rec.fit_and_attach(&steps, &opts);
     rec.attach_truth(truth.as_ref());
     drop(rec);
@@ -228,8 +245,85 @@ pub async fn run(args: RunArgs, cfg: Config) -> Result<ExitCode> {
         h.shutdown();
     }
     let (fit, ver) = result.context("the fit failed")?;
-    report::print_result(&fit, &ver, truth.as_ref(), Some(&path), args.json)?;
+    let remeasured: Vec<Remeasured> = remeasured
+        .into_iter()
+        .map(|(step, reason)| Remeasured {
+            flagged_again: fit.diagnostics.flagged.contains(&step),
+            step,
+            reason,
+        })
+        .collect();
+    if args.json {
+        let mut doc = report::result_json(&fit, &ver, truth.as_ref(), Some(&path))?;
+        doc["remeasured"] = serde_json::to_value(&remeasured)?;
+        println!("{}", serde_json::to_string_pretty(&doc)?);
+    } else {
+        report::print_result(&fit, &ver, truth.as_ref(), Some(&path), false)?;
+        print!(
+            "{}",
+            remeasure_text(&remeasured, &fit.diagnostics.flagged, args.no_remeasure)
+        );
+    }
     Ok(ExitCode::SUCCESS)
+}
+
+/// A step measured again at the end of the run because the fit flagged it.
+#[derive(Debug, serde::Serialize)]
+struct Remeasured {
+    step: u32,
+    /// Why the fit flagged it.
+    reason: String,
+    /// The final fit, with the new dwell, flags it again; it is not measured a third time.
+    flagged_again: bool,
+}
+
+/// The steps to measure again, each with the fit's reasons: the steps the fit flags, found one at a time. A
+/// bad step pulls the fit towards itself, so good steps beside it can show residuals beyond 4σ too; so the
+/// worst flagged step (largest standardised residual) is set aside and the rest fitted again, until none is
+/// flagged, or a tenth of the steps are set aside (more than that is a model that does not fit, which
+/// re-measuring does not mend; the final fit reports them). A fit that fails here fails again, with its
+/// message, after the run; nothing more is re-measured.
+fn flagged_by_fit(steps: &[StepData], opts: &FitOptions) -> Vec<(u32, String)> {
+    let cap = (steps.len() / 10).max(1);
+    let mut kept = steps.to_vec();
+    let mut out = Vec::new();
+    while out.len() < cap {
+        let r = match fit(&kept, opts) {
+            Ok(r) => r,
+            Err(e) => {
+                tracing::warn!("the fit before re-measuring failed ({e}): no more steps are re-measured");
+                break;
+            }
+        };
+        let worst = r
+            .diagnostics
+            .steps
+            .into_iter()
+            .filter(|d| r.diagnostics.flagged.contains(&d.index))
+            .max_by(|a, b| a.max_abs_z.total_cmp(&b.max_abs_z));
+        let Some(w) = worst else { break };
+        kept.retain(|s| s.index != w.index);
+        out.push((w.index, w.flags.join("; ")));
+    }
+    out
+}
+
+/// What the re-measure did, for the human output (the fit's own text has already listed the flagged steps).
+fn remeasure_text(remeasured: &[Remeasured], flagged: &[u32], disabled: bool) -> String {
+    let mut s = String::new();
+    for r in remeasured {
+        let now = if r.flagged_again {
+            "flagged again, not re-measured a second time"
+        } else {
+            "in family now; its new dwell is in the fit"
+        };
+        s += &format!("step {} re-measured ({}): {now}\n", r.step, r.reason);
+    }
+    if disabled && !flagged.is_empty() {
+        let list: Vec<String> = flagged.iter().map(u32::to_string).collect();
+        s += &format!("flagged steps not re-measured (--no-remeasure): {}\n", list.join(", "));
+    }
+    s
 }
 
 /// The simulator's bias truth in the recording's sample counters. The IMU frame counter is 16 bits: the

@@ -98,13 +98,14 @@ pub struct Sequencer<'a> {
     current: usize,
     /// Optional judge of the run's data: the steps to measure again, each with why (see
     /// [`Sequencer::with_remeasure`]).
-    judge: Option<Box<Judge<'a>>>,
+    judge: Option<Box<Judge>>,
     /// The steps measured again after the judge flagged them, each with why.
     pub remeasured: Vec<(u32, String)>,
 }
 
-/// Judges a run's step data: the indices of the steps to measure again, each with why.
-pub type Judge<'a> = dyn FnMut(&[StepData]) -> Vec<(u32, String)> + Send + 'a;
+/// Judges a run's step data (the fit's step diagnostics): the indices of the steps to measure again, each
+/// with why. It runs on a blocking thread while the sequencer keeps the stream drained and the table polled.
+pub type Judge = dyn FnOnce(Vec<StepData>) -> Vec<(u32, String)> + Send;
 
 /// Samples of the table at rest taken before the first step, as its baseline.
 const BASELINE_SAMPLES: usize = 200;
@@ -530,16 +531,16 @@ impl<'a> Sequencer<'a> {
     /// procedure order, before the run ends: a `step_remeasure` event with the reason, then the step as ever
     /// (move, settle, dwell, the same events). The new dwell replaces the step's data. A step is measured
     /// again once at most: the caller's final fit reports one that is still flagged.
-    pub fn with_remeasure(mut self, judge: Box<Judge<'a>>) -> Self {
+    pub fn with_remeasure(mut self, judge: Box<Judge>) -> Self {
         self.judge = Some(judge);
         self
     }
 
     async fn remeasure_flagged(&mut self, data: &mut [StepData]) -> Result<(), Stop> {
-        let Some(mut judge) = self.judge.take() else {
+        let Some(judge) = self.judge.take() else {
             return Ok(());
         };
-        let mut flagged = judge(data);
+        let mut flagged = self.judging(judge, data.to_vec()).await?;
         let procedure = self.procedure;
         flagged.sort_by_key(|(i, _)| procedure.steps.iter().position(|s| s.index == *i));
         for (index, why) in flagged {
@@ -572,6 +573,27 @@ impl<'a> Sequencer<'a> {
             self.remeasured.push((index, why));
         }
         Ok(())
+    }
+
+    /// Runs the judge on a blocking thread (a fit takes a while) and meanwhile keeps the table polled, which
+    /// feeds its host watchdog and records its state, and the stream drained; cancellation still stops.
+    async fn judging(&mut self, judge: Box<Judge>, data: Vec<StepData>) -> Result<Vec<(u32, String)>, Stop> {
+        let mut task = tokio::task::spawn_blocking(move || judge(data));
+        let mut next_poll = tokio::time::Instant::now();
+        loop {
+            if tokio::time::Instant::now() >= next_poll {
+                let st = self.table.read_state().await?;
+                self.recorder.table_state(self.time_ns(), st);
+                next_poll = tokio::time::Instant::now() + POLL_HOLDING;
+            }
+            tokio::select! {
+                r = &mut task => {
+                    return r.map_err(|e| Stop::Failed(anyhow!("the fit that decides what to re-measure failed: {e}")));
+                }
+                s = self.next_sample() => { s?; }
+                _ = tokio::time::sleep_until(next_poll), if self.pending.is_empty() => {}
+            }
+        }
     }
 }
 
