@@ -8,9 +8,13 @@
 //! 1. the stream has shown the move (a departure from the previous step's mean), if the table had to move,
 //! 2. and then `window` consecutive samples agree with the prediction for the new step: the previous step's
 //!    measured mean plus the change of the reference inputs, within tolerances that cover the scale-factor,
-//!    misalignment and g-sensitivity errors of an uncalibrated MEMS IMU and the measured noise.
+//!    misalignment and g-sensitivity errors of an uncalibrated MEMS IMU and the measured noise,
+//! 3. and those samples are stationary: no channel's least-squares slope over the window is beyond what the
+//!    noise explains. The tolerances of (2) must be wide (3 % of a 200 deg/s change is 6 deg/s, 60 ms of a
+//!    100 deg/s² ramp), so (2) alone can agree while a ramp is still ending; the slope of a ramp (0.1 deg/s
+//!    per sample at 100 deg/s² and 1 kHz) is hundreds of times its noise bound, so (3) waits for its end.
 //!
-//! The settle count of the step starts after that.
+//! With (3) the data that follow are the new step's, and the step's settle count (0 by default) starts.
 
 use ratectl_drivers::bridge::ImuSample;
 
@@ -27,6 +31,11 @@ const ACCEL_FLOOR_G: f64 = 0.005;
 const NOISE_K: f64 = 6.0;
 /// Consecutive agreeing samples that make the stream settled.
 pub const WINDOW: u64 = 50;
+/// A window is stationary when every channel's slope is within this many of its noise σ.
+const SLOPE_K: f64 = 5.0;
+/// The per-sample noise assumed at least, for the slope test of a noise-free (simulated) stream: about a
+/// quantisation step (gyro deg/s, accel g).
+const SLOPE_NOISE_FLOOR: [f64; 2] = [0.005, 0.0005];
 
 /// Six channels: gyro x, y, z (deg/s), then accel x, y, z (g).
 pub type Channels = [f64; 6];
@@ -76,6 +85,11 @@ pub struct SettleDetector {
     departed: bool,
     table_at_target: bool,
     agreeing: u64,
+    /// The largest slope per sample each channel's window may have and be stationary.
+    slope_tol: Channels,
+    /// The last `WINDOW` samples, oldest first from `next`.
+    recent: Vec<Channels>,
+    next: usize,
 }
 
 fn max_abs(v: &[f64]) -> f64 {
@@ -98,6 +112,11 @@ impl SettleDetector {
         });
         let departure_tol =
             std::array::from_fn(|k| NOISE_K * prev.sigma[k] + if k < 3 { GYRO_FLOOR_DPS } else { ACCEL_FLOOR_G });
+        // σ of the least-squares slope of n white samples of σ: σ·√(12 / (n (n² − 1))).
+        let n = WINDOW as f64;
+        let slope_sigma = (12.0 / (n * (n * n - 1.0))).sqrt();
+        let slope_tol =
+            std::array::from_fn(|k| SLOPE_K * slope_sigma * prev.sigma[k].max(SLOPE_NOISE_FLOOR[usize::from(k >= 3)]));
         SettleDetector {
             baseline_mean: prev.mean,
             prediction: std::array::from_fn(|k| prev.mean[k] + delta[k]),
@@ -106,7 +125,24 @@ impl SettleDetector {
             departed: !needs_departure,
             table_at_target: false,
             agreeing: 0,
+            slope_tol,
+            recent: Vec::with_capacity(WINDOW as usize),
+            next: 0,
         }
+    }
+
+    /// The window holds no trend: every channel's least-squares slope is within the noise.
+    fn stationary(&self) -> bool {
+        let n = self.recent.len();
+        let xm = (n as f64 - 1.0) / 2.0;
+        let sxx = (n * (n * n - 1)) as f64 / 12.0;
+        (0..6).all(|k| {
+            let ym = self.recent.iter().map(|x| x[k]).sum::<f64>() / n as f64;
+            let sxy: f64 = (0..n)
+                .map(|i| (i as f64 - xm) * (self.recent[(self.next + i) % n][k] - ym))
+                .sum();
+            (sxy / sxx).abs() <= self.slope_tol[k]
+        })
     }
 
     /// The latest table poll: at the step's target, or not (again).
@@ -138,7 +174,13 @@ impl SettleDetector {
         } else {
             self.agreeing = 0;
         }
-        self.agreeing >= WINDOW
+        if self.recent.len() < WINDOW as usize {
+            self.recent.push(*x);
+        } else {
+            self.recent[self.next] = *x;
+            self.next = (self.next + 1) % self.recent.len();
+        }
+        self.agreeing >= WINDOW && self.stationary()
     }
 }
 
@@ -193,6 +235,69 @@ mod tests {
             "settled at sample {settled_at}"
         );
         assert!(settled_at < 1015 + WINDOW as usize + 1);
+    }
+
+    /// Deterministic Gaussian noise (xorshift and Box-Muller), so the tests need no RNG crate.
+    struct Noise(u64);
+    impl Noise {
+        fn uniform(&mut self) -> f64 {
+            self.0 ^= self.0 << 13;
+            self.0 ^= self.0 >> 7;
+            self.0 ^= self.0 << 17;
+            ((self.0 >> 11) as f64 + 0.5) / (1u64 << 53) as f64
+        }
+        fn gauss(&mut self) -> f64 {
+            let (u, v) = (self.uniform(), self.uniform());
+            (-2.0 * u.ln()).sqrt() * (std::f64::consts::TAU * v).cos()
+        }
+    }
+
+    #[test]
+    fn a_spin_up_is_not_settled_until_its_ramp_has_ended() {
+        // 0 → 200 deg/s at 100 deg/s²: the agreement tolerance on z is 3 % + 2 % of 200 plus noise, over
+        // 10 deg/s, i.e. the last 100 samples of the ramp agree: more than a window. The noisy ramp must
+        // still not settle before it ends, and must settle soon after.
+        let b = base([1.1, 1.1, 1.7, 0.35, 0.35, 1.25], [0.0, 0.0, 0.0, 0.0, 0.0, 1.0]);
+        let sigma = b.sigma;
+        let mut d = SettleDetector::new(&b, [0.0, 0.0, 200.0, 0.0, 0.0, 1.0], true);
+        d.table_at_target(true);
+        let mut noise = Noise(0x9e37_79b9_7f4a_7c15);
+        let ramp_end = 2000;
+        let settled_at = (0..10_000)
+            .find(|&i| {
+                let rate = (0.1 * i as f64).min(200.0);
+                let x: Channels =
+                    std::array::from_fn(|k| b.mean[k] + if k == 2 { rate } else { 0.0 } + sigma[k] * noise.gauss());
+                d.push(&x)
+            })
+            .unwrap();
+        assert!(
+            settled_at >= ramp_end,
+            "settled at sample {settled_at}, before the ramp ends at {ramp_end}"
+        );
+        assert!(
+            settled_at <= ramp_end + WINDOW as usize + 10,
+            "settled only at sample {settled_at}"
+        );
+    }
+
+    #[test]
+    fn white_noise_at_rest_settles_after_one_window() {
+        // The slope test must not hold up a stationary stream: over many windows of pure noise (σ as the
+        // baseline measured it), each settles within a few samples of the window.
+        let b = base([1.1, 1.1, 1.7, 0.35, 0.35, 1.25], [0.0, 0.0, 0.0, 0.0, 0.0, 1.0]);
+        let mut noise = Noise(12345);
+        for _ in 0..200 {
+            let mut d = SettleDetector::new(&b, b.reference, false);
+            d.table_at_target(true);
+            let n = (0..1000)
+                .position(|_| {
+                    let x: Channels = std::array::from_fn(|k| b.mean[k] + b.sigma[k] * noise.gauss());
+                    d.push(&x)
+                })
+                .unwrap() as u64;
+            assert!(n + 1 <= WINDOW + 5, "settled after {} samples", n + 1);
+        }
     }
 
     #[test]

@@ -96,9 +96,11 @@ pub const NOISE_DWELL_S: f64 = 3600.0;
 pub const MODULATION_DWELL_S: f64 = 1800.0;
 pub const MODULATION_RATE_DPS: f64 = 30.0;
 
-/// Default sample counts: thesis chapter 5, 3 s at 1 kHz per step; half a second of settling.
+/// Default sample counts: thesis chapter 5, 3 s at 1 kHz per step. No fixed settle wait: the sequencer's
+/// settle detector already waits until the data agree with the new step and hold no trend (a ramp or the end
+/// of a move); a table that rings after it reports its target needs a `settle_samples` of its own.
 pub const DEFAULT_DWELL_SAMPLES: u64 = 3000;
-pub const DEFAULT_SETTLE_SAMPLES: u64 = 500;
+pub const DEFAULT_SETTLE_SAMPLES: u64 = 0;
 pub const DEFAULT_SAMPLE_RATE_HZ: f64 = 1000.0;
 
 /// Thesis chapter 5.1.4: the rates of the multi-rate dynamic test, each used with both signs.

@@ -73,29 +73,51 @@ impl MotionLimits {
 
 /// What a run spends around the moves, in IMU samples, beyond the step's own `settle_samples`.
 ///
-/// The defaults were measured on the simulator (`ratectl run thesis --sim --time-scale 50`, release build;
-/// see README, "Procedure timing"). On hardware they depend on the link: measure them with
-/// `scripts/bench-procedure-time.sh` and pass your own.
+/// Two parts. The settle detector's window is counted in samples. The controller's reaction is wall time: the
+/// IMU samples reach the sequencer through a pipeline, and its commands go out as link round trips, so from a
+/// dwell's last sample to the table moving a fixed wall time passes, which is `time_scale` times as many
+/// samples on a simulator running `time_scale` times faster than real time. [`SettleModel::simulator`]
+/// scales the wall-time parts measured on the simulator over pseudo-terminals; the default is its
+/// `time_scale = 1` (real time). See README, "Procedure timing", for the measurements.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct SettleModel {
-    /// From the run's first IMU sample to the first step's command taking effect: limits, interlocks, the
+    /// From the run's first IMU sample to the first step's demands taking effect: limits, interlocks, the
     /// wait for rest and the 200-sample baseline.
     pub start_samples: u64,
     /// From a dwell's last sample to the next step's demands taking effect on the table.
     pub command_latency_samples: u64,
-    /// From the table reaching the target to the settle detector confirming the step (its window of
-    /// agreeing samples; fewer when the end of the move already agrees within the tolerances).
+    /// From the table reaching the target to the settle detector confirming the step: its 50-sample window,
+    /// less the few samples at the end of the move that already agree.
     pub detect_samples: u64,
+}
+
+/// Measured on the simulator (release build, pseudo-terminal links, 2 cores under load; time scales 10 and
+/// 50): the wall time from a dwell's last sample to the next move starting.
+pub const SIM_COMMAND_LATENCY_S: f64 = 0.0084;
+/// The wall time from the first IMU sample to the first move starting (the baseline's 200 samples are
+/// taken from the backlog of the stream meanwhile, so they add no time of their own at high time scales).
+pub const SIM_START_LATENCY_S: f64 = 0.044;
+/// Samples the sequencer's baseline takes before the first step, at least.
+const BASELINE_SAMPLES: u64 = 200;
+/// Measured: the detector confirms a median 45 samples after the modelled end of the move.
+pub const SIM_DETECT_SAMPLES: u64 = 45;
+
+impl SettleModel {
+    /// The simulator at `time_scale` (1 = real time) with the IMU at `sample_rate_hz`.
+    pub fn simulator(time_scale: f64, sample_rate_hz: f64) -> SettleModel {
+        let samples = |wall_s: f64| (wall_s * time_scale * sample_rate_hz).round().max(0.0) as u64;
+        SettleModel {
+            start_samples: samples(SIM_START_LATENCY_S).max(BASELINE_SAMPLES) + 20,
+            command_latency_samples: samples(SIM_COMMAND_LATENCY_S),
+            detect_samples: SIM_DETECT_SAMPLES,
+        }
+    }
 }
 
 impl Default for SettleModel {
     fn default() -> Self {
-        SettleModel {
-            start_samples: 230,
-            command_latency_samples: 20,
-            detect_samples: 50,
-        }
+        SettleModel::simulator(1.0, crate::procedure::DEFAULT_SAMPLE_RATE_HZ)
     }
 }
 
