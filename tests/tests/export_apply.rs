@@ -555,6 +555,10 @@ fn a_noise_free_run_compensated_with_its_truth_fits_to_the_identity_and_reads_in
     // At the pole every reference input is exact, so the fit itself adds nothing (see noise_free.rs).
     let config = dir.path().join("site.toml");
     std::fs::write(&config, "[site]\nlatitude_deg = 90\n").unwrap();
+    // The fit weighs the step means under a noise model: noise-free data have none, so it is given thesis
+    // Table 7's (an empty profile). Any weights fit data that the model explains exactly to the same values.
+    let weights = dir.path().join("table7.toml");
+    std::fs::write(&weights, "").unwrap();
     let rec = dir.path().join("raw.mcap");
     let doc = json_stdout(&ratectl(&[
         "--config",
@@ -566,6 +570,8 @@ fn a_noise_free_run_compensated_with_its_truth_fits_to_the_identity_and_reads_in
         "50",
         "--sim-profile",
         s(&profile),
+        "--imu-profile",
+        s(&weights),
         "--record",
         s(&rec),
         "--json",
@@ -576,25 +582,40 @@ fn a_noise_free_run_compensated_with_its_truth_fits_to_the_identity_and_reads_in
     ok(&["apply", s(&rec), "--calibration", s(&truth_path), "-o", s(&comp)]);
 
     // The compensated recording fits to the identity, to what the output words resolve.
-    let fit = json_stdout(&ratectl(&["--config", s(&config), "fit", s(&comp), "--json"]));
+    let fit = json_stdout(&ratectl(&[
+        "--config",
+        s(&config),
+        "fit",
+        s(&comp),
+        "--imu-profile",
+        s(&weights),
+        "--json",
+    ]));
     assert!(
         fit.get("truth").is_none(),
         "the raw truth must not be compared with compensated data"
     );
-    let raw_fit = flatten(&doc["calibration"]);
-    for ((n, v), (_, raw)) in flatten(&fit["calibration"])
-        .iter()
-        .zip(&raw_fit)
-        .filter(|((n, _), _)| !n.starts_with("sigma"))
-    {
-        // What a noise-free fit resolves: one output word in the biases (a step mean of identical words is
-        // exact to half an LSB) and the g-sensitivity, 1e-6 of the raw parameter's size elsewhere.
+    let truth_flat = flatten(&doc["truth"]);
+    let mut scale: BTreeMap<&str, f64> = BTreeMap::new();
+    for (n, v) in &truth_flat {
+        let e = scale.entry(group(n)).or_default();
+        *e = e.max(v.abs());
+    }
+    let est = flatten(&fit["calibration"]);
+    for (n, _) in &truth_flat {
+        let v = est
+            .iter()
+            .find(|(m, _)| m == n)
+            .map(|(_, v)| *v)
+            .unwrap_or_else(|| panic!("the fit has no {n}"));
+        // As for the raw fit at the pole (noise_free.rs): 1e-6 of the parameter group's size, or one output
+        // word in the biases and g-sensitivity, since a step mean of identical words is exact to half an LSB.
         let tol = match group(n) {
             "gyroscope.bias_dps" | "gyroscope.g_sensitivity_dps_per_g" => ratectl_drivers::bridge::GYRO_LSB_DPS,
             "accelerometer.bias_mg" => ratectl_drivers::bridge::ACCEL_LSB_G * 1e3,
-            _ => 1e-6 * raw.abs().max(1.0),
+            g => 1e-6 * scale[g],
         };
-        eprintln!("{n}: compensated fit {v:.3e} (raw {raw}), tolerance {tol:.1e}");
+        eprintln!("{n}: compensated fit {v:.3e}, tolerance {tol:.1e}");
         assert!(v.abs() <= tol, "{n}: {v} after compensation, tolerance {tol}");
     }
     let residual =
