@@ -128,6 +128,42 @@ fn quoted_bound(g: &str) -> Option<(f64, f64)> {
 }
 
 pub fn accuracy_bench(a: AccuracyBench, cfg: &Config) -> Result<()> {
+    let (doc, threads) = measure(&a, cfg)?;
+    if a.json {
+        println!("{}", serde_json::to_string_pretty(&doc)?);
+        return Ok(());
+    }
+    println!(
+        "{} runs of '{}'{} ({:.0} s simulated each; {:.1} s wall on {threads} threads)",
+        doc["runs"],
+        a.procedure,
+        if a.optimize_order { ", optimised order" } else { "" },
+        doc["duration_s"].as_f64().unwrap_or(f64::NAN),
+        doc["elapsed_s"].as_f64().unwrap_or(f64::NAN),
+    );
+    println!(
+        "{:<36} {:>11} {:>11} {:>11} {:>11} {:>9} {:>9} {:>9} {:>9}",
+        "group", "OLS rms", "GLS rms", "OLS pred", "GLS pred", "GLS r/p", "OLS z", "GLS z", "quoted"
+    );
+    for (g, v) in doc["groups"].as_object().into_iter().flatten() {
+        let f = |k: &str| v[k].as_f64().unwrap_or(f64::NAN);
+        println!(
+            "{g:<36} {:>11.5} {:>11.5} {:>11.5} {:>11.5} {:>9.3} {:>9.3} {:>9.3} {:>9}",
+            f("ols_rms_error"),
+            f("gls_rms_error"),
+            f("ols_predicted_sigma"),
+            f("gls_predicted_sigma"),
+            f("gls_rms_over_predicted"),
+            f("ols_normalised_rms"),
+            f("gls_normalised_rms"),
+            v["quoted_gls_bound"].as_f64().map_or("".into(), |b| format!("{b}"))
+        );
+    }
+    Ok(())
+}
+
+/// Runs the Monte Carlo; returns the report document and the threads used.
+fn measure(a: &AccuracyBench, cfg: &Config) -> Result<(serde_json::Value, usize)> {
     let ctx = cfg.context();
     let mut p = Procedure::load(&a.procedure, &ctx)?;
     let profile = match &a.imu_profile {
@@ -245,35 +281,84 @@ pub fn accuracy_bench(a: AccuracyBench, cfg: &Config) -> Result<()> {
         "elapsed_s": elapsed,
         "groups": doc_groups,
     });
-    if a.json {
-        println!("{}", serde_json::to_string_pretty(&doc)?);
-        return Ok(());
+    Ok((doc, threads))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn run_once(profile: &ImuProfile, terms: &[Term], seed: u64) -> ratectl_procedures::fit::FitResult {
+        let cfg = Config::default();
+        let p = Procedure::load("thesis", &cfg.context()).unwrap();
+        let opts = FitOptions {
+            estimator: Estimator::Gls,
+            noise: Some(noise_from_profile(profile, "test")),
+            terms: terms.to_vec(),
+            site: cfg.site,
+        };
+        let sched = plan::plan(&p, &planning::table(&cfg), &opts).unwrap().schedule;
+        fit(&simulate(&p, &sched, profile, &cfg, seed), &opts).unwrap()
     }
-    println!(
-        "{} runs of '{}'{} ({:.0} s simulated each; {:.1} s wall on {threads} threads)",
-        runs.len(),
-        p.name,
-        if a.optimize_order { ", optimised order" } else { "" },
-        planned.schedule.duration_s,
-        elapsed
-    );
-    println!(
-        "{:<36} {:>11} {:>11} {:>11} {:>11} {:>9} {:>9} {:>9} {:>9}",
-        "group", "OLS rms", "GLS rms", "OLS pred", "GLS pred", "GLS r/p", "OLS z", "GLS z", "quoted"
-    );
-    for (g, v) in doc["groups"].as_object().into_iter().flatten() {
-        let f = |k: &str| v[k].as_f64().unwrap_or(f64::NAN);
-        println!(
-            "{g:<36} {:>11.5} {:>11.5} {:>11.5} {:>11.5} {:>9.3} {:>9.3} {:>9.3} {:>9}",
-            f("ols_rms_error"),
-            f("gls_rms_error"),
-            f("ols_predicted_sigma"),
-            f("gls_predicted_sigma"),
-            f("gls_rms_over_predicted"),
-            f("ols_normalised_rms"),
-            f("gls_normalised_rms"),
-            v["quoted_gls_bound"].as_f64().map_or("".into(), |b| format!("{b}"))
-        );
+
+    #[test]
+    fn optional_terms_are_offered_when_the_imu_has_them_and_then_recovered() {
+        let mut profile = ImuProfile::default();
+        let g = &mut profile.deterministic.gyroscope;
+        g.scale_factor_asymmetry_ppm = Some([400.0, -300.0, 350.0]);
+        g.nonlinearity_ppm_per_dps = Some([1.0, -0.8, 0.7]);
+        profile.deterministic.accelerometer.lever_arm_mm = Some([40.0, -30.0, 25.0]);
+        let plain = run_once(&profile, &[], 11);
+        for t in &plain.terms {
+            assert!(t.offered, "{:?} not offered: {t:?}", t.term);
+        }
+        let all = [Term::Asymmetry, Term::Nonlinearity, Term::LeverArm];
+        let r = run_once(&profile, &all, 11);
+        let sigma = r.sigma.as_calibration().named_values();
+        let est = r.model.calibration().named_values();
+        let truth = profile.deterministic.named_values();
+        assert_eq!(est.len(), truth.len());
+        for ((name, t), ((_, e), (_, s))) in truth.iter().zip(est.iter().zip(&sigma)) {
+            assert!((e - t).abs() < 4.5 * s, "{name}: {e} vs truth {t} (σ {s})");
+        }
+        assert!(r.terms.iter().all(|t| t.adopted && !t.offered));
     }
-    Ok(())
+
+    #[test]
+    fn no_term_is_offered_for_an_imu_without_them() {
+        for seed in [1, 2] {
+            let r = run_once(&ImuProfile::default(), &[], seed);
+            for t in &r.terms {
+                assert!(!t.offered, "seed {seed}: {:?} offered without cause: {t:?}", t.term);
+            }
+        }
+    }
+
+    /// A short Monte Carlo: GLS errors match the predicted σ and each fit's own σ (the bench does 200 runs).
+    #[test]
+    fn sigma_is_honest_over_a_short_monte_carlo() {
+        let a = AccuracyBench {
+            runs: 30,
+            procedure: "thesis".into(),
+            optimize_order: false,
+            max_time_ratio: 1.5,
+            imu_profile: None,
+            terms: String::new(),
+            seed: 7,
+            threads: None,
+            json: true,
+        };
+        let (doc, _) = measure(&a, &Config::default()).unwrap();
+        let groups = doc["groups"].as_object().unwrap();
+        assert_eq!(groups.len(), 7);
+        for (g, v) in groups {
+            for key in ["gls_rms_over_predicted", "gls_normalised_rms", "ols_normalised_rms"] {
+                let x = v[key].as_f64().unwrap();
+                assert!((0.7..1.35).contains(&x), "{g} {key} = {x}");
+            }
+        }
+        // GLS beats the thesis method where the correlated gyro bias matters.
+        let sf = &groups["gyroscope.scale_factor_ppm"];
+        assert!(sf["gls_predicted_sigma"].as_f64().unwrap() < 0.8 * sf["ols_predicted_sigma"].as_f64().unwrap());
+    }
 }

@@ -1205,4 +1205,60 @@ mod tests {
         let e = fit(&data, &FitOptions::default()).unwrap_err().to_string();
         assert!(e.contains("no step turns about IMU x"), "{e}");
     }
+
+    #[test]
+    fn earth_rate_in_the_references_keeps_gyro_bias_and_g_sensitivity_right() {
+        let truth = Calibration::thesis_table6().model();
+        let exact = synthetic(&truth, 2);
+        let p = thesis(&Context::default());
+        // The thesis's references: commanded rates only, no Earth rate.
+        let mut without = exact.clone();
+        for (s, step) in without.iter_mut().zip(&p.steps) {
+            s.angular_rate_dps = match step.demand.iter().find_map(|d| match d {
+                crate::procedure::AxisDemand::RateDps(r) => Some(*r),
+                _ => None,
+            }) {
+                Some(r) => {
+                    s.angular_rate_dps.normalize()
+                        * r.abs()
+                        * s.angular_rate_dps.normalize().dot(&s.angular_rate_dps).signum()
+                }
+                None => Vector3::zeros(),
+            };
+        }
+        let earth_dps = EARTH_RATE_RADPS / DEG;
+        let opts = FitOptions::default();
+        let good = fit(&exact, &opts).unwrap();
+        let bad = fit(&without, &opts).unwrap();
+        let err = |r: &FitResult| r.model.gyro_bias_dps - truth.gyro_bias_dps;
+        assert!(err(&good).norm() < 1e-9, "{}", err(&good));
+        // Left out, Earth rate lands in the bias: of its size, and above the bias's σ (~0.0014 deg/s).
+        // Left out, Earth rate's vertical part Ω·sin φ rides on gravity: it lands in the g-sensitivity, at
+        // well above its σ (~0.0015 deg/s/g), and what is left of it in the bias.
+        let vertical = earth_dps * Site::default().latitude_deg.to_radians().sin();
+        let g_err = bad.model.gyro_g_sens_dps_per_g - truth.gyro_g_sens_dps_per_g;
+        for k in 0..3 {
+            assert!(
+                (g_err[k] - vertical).abs() < 0.25 * vertical,
+                "G error {g_err} vs Ω sin φ {vertical}"
+            );
+        }
+        assert!(err(&bad).norm() > 3e-4, "bias error {}", err(&bad));
+    }
+
+    #[test]
+    fn a_rank_deficient_design_names_the_parameters_it_cannot_see() {
+        let mut data = synthetic(&Calibration::thesis_table6().model(), 1);
+        // Every static step the same way up: scale factor and bias of the accelerometers are inseparable.
+        for s in data.iter_mut().filter(|s| s.kind == StepKind::Static) {
+            s.specific_force_g = Vector3::new(0.0, 0.0, 1.0);
+        }
+        let e = fit(&data, &FitOptions::default()).unwrap_err().to_string();
+        assert!(
+            e.contains("rank deficient")
+                && e.contains("accelerometer.scale_factor_ppm.x")
+                && e.contains("accelerometer.bias_mg.x"),
+            "{e}"
+        );
+    }
 }

@@ -240,3 +240,98 @@ pub fn dwell_for_target(
     }
     Ok((hi, best))
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::procedure::{six_position, thesis, Context};
+    use crate::uncertainty::{ChannelNoise, NoiseModel};
+
+    /// Thesis Table 7.
+    fn opts() -> FitOptions {
+        let gm = |white, sigma, tau| ChannelNoise {
+            white_density: white,
+            gm_sigma: sigma,
+            gm_tau_s: tau,
+        };
+        FitOptions {
+            noise: Some(NoiseModel {
+                sample_rate_hz: 1000.0,
+                gyro_dps: [gm(0.0015, 0.005, 15.0); 3],
+                accel_g: [gm(0.00027, 0.0005, 1.0); 3],
+                source: "test".into(),
+            }),
+            ..FitOptions::default()
+        }
+    }
+
+    fn sigma_of(pl: &Plan, name: &str) -> f64 {
+        pl.sigma
+            .as_calibration()
+            .named_values()
+            .into_iter()
+            .find(|(n, _)| n == name)
+            .unwrap()
+            .1
+    }
+
+    #[test]
+    fn pairing_the_rates_lowers_the_gyro_scale_factor_sigma() {
+        let p = thesis(&Context::default());
+        let t = Table::default();
+        let given = plan(&p, &t, &opts()).unwrap();
+        let best = optimize_order(&p, &t, &opts(), 1.5).unwrap();
+        let name = "gyroscope.scale_factor_ppm.x";
+        assert!(
+            sigma_of(&best, name) < 0.6 * sigma_of(&given, name),
+            "{} vs {}",
+            sigma_of(&best, name),
+            sigma_of(&given, name)
+        );
+        assert!(best.schedule.duration_s <= 1.5 * given.schedule.duration_s);
+        let mut order = best.order.clone();
+        order.sort_unstable();
+        assert_eq!(order, (1..=87).collect::<Vec<u32>>(), "every step once");
+        // A tight time budget keeps the given order or one as quick.
+        let tight = optimize_order(&p, &t, &opts(), 1.0).unwrap();
+        assert!(tight.schedule.duration_s <= given.schedule.duration_s + 1e-9);
+    }
+
+    #[test]
+    fn the_target_dwell_reaches_the_target_and_a_shorter_one_does_not() {
+        let p = six_position(&Context::default());
+        let t = Table::default();
+        let (dwell, pl) = dwell_for_target(&p, &t, &opts(), "gyroscope.bias_dps", 0.002).unwrap();
+        for k in ["x", "y", "z"] {
+            assert!(sigma_of(&pl, &format!("gyroscope.bias_dps.{k}")) <= 0.002);
+        }
+        let mut q = p.clone();
+        q.set_dwell_s(dwell * 0.9).unwrap();
+        let shorter = plan(&q, &t, &opts()).unwrap();
+        assert!(["x", "y", "z"]
+            .iter()
+            .any(|k| sigma_of(&shorter, &format!("gyroscope.bias_dps.{k}")) > 0.002));
+    }
+
+    #[test]
+    fn an_unreachable_target_and_an_unknown_name_are_refused() {
+        let p = six_position(&Context::default());
+        let t = Table::default();
+        let e = dwell_for_target(&p, &t, &opts(), "gyroscope.scale_factor_ppm", 1e-6)
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("cannot be met") && e.contains("3600"), "{e}");
+        let e = dwell_for_target(&p, &t, &opts(), "gyroscope.nonsense", 1.0)
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("no parameter or group"), "{e}");
+    }
+
+    #[test]
+    fn reorder_checks_the_order() {
+        let p = six_position(&Context::default());
+        assert!(reordered(&p, &[1, 2]).unwrap_err().to_string().contains("2 of the 12"));
+        assert!(reordered(&p, &[1; 12]).unwrap_err().to_string().contains("twice"));
+        assert!(reordered(&p, &[99]).unwrap_err().to_string().contains("step 99"));
+    }
+}
