@@ -136,7 +136,16 @@ fn the_c_header_compensates_as_the_error_model_and_inverts_the_forward_model() {
         for ((a, g, truth), c) in input.iter().zip(&lines) {
             let f = m.compensate_accel_g(&(*a).into());
             let w = m.compensate_gyro_dps(&(*g).into(), &f);
-            eprintln!("{label}: C {c:?} vs Rust {f:?} {w:?}");
+            let rust = [f.x, f.y, f.z, w.x, w.y, w.z];
+            // In the measure `close` uses: of the triad's size, or of one unit.
+            let worst = [(0..3), (3..6)]
+                .into_iter()
+                .map(|r| {
+                    let scale = rust[r.clone()].iter().fold(1.0f64, |m, v| m.max(v.abs()));
+                    r.map(|i| (c[i] - rust[i]).abs() / scale).fold(0.0, f64::max)
+                })
+                .fold(0.0, f64::max);
+            eprintln!("{label}: C {c:?} vs Rust {rust:?}: largest relative difference {worst:.1e}");
             assert!(
                 close(&c[..3], &[f.x, f.y, f.z], 1e-9),
                 "{label}: accel C {c:?} vs {f:?}"
