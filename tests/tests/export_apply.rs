@@ -1,9 +1,10 @@
 //! `ratectl export` and `ratectl apply` against independent truths: the C header, compiled with the system C
 //! compiler, compensates as `ErrorModel` does and inverts the forward model; the TOML reads back as the same
 //! calibration (also through Python's own TOML reader); the kalibr numbers are the ones a profile implies
-//! by kalibr's conventions, computed here from the profile's numbers; the kalibr intrinsics multiply back to
-//! the calibration's matrices; a noise-free run, compensated with its truth, fits to the identity and reads
-//! in the official Python MCAP reader.
+//! by kalibr's conventions, computed here from the profile's numbers, and those of a real Allan analysis
+//! agree with `allan --kalibr`; the kalibr intrinsics multiply back to the calibration's matrices; a
+//! noise-free run, compensated with its truth, fits to the identity and reads in the official Python MCAP
+//! reader.
 
 use ratectl_procedures::model::{Calibration, ErrorModel};
 use ratectl_procedures::Vector3;
@@ -719,5 +720,64 @@ fn a_noise_free_run_compensated_with_its_truth_fits_to_the_identity_and_reads_in
     } else {
         let stderr = String::from_utf8_lossy(&from_rec.stderr);
         assert!(!from_rec.status.success() && stderr.contains("has neither a sim_profile.json nor a noise.json"));
+    }
+}
+
+#[test]
+fn kalibr_from_a_real_allan_analysis_agrees_with_allan_kalibr() {
+    // White noise plus a random walk on every channel, from a fixed-seed generator; the shape of the
+    // `allan --json` document is what is under test here, the numbers are allan's own.
+    let dir = tempfile::tempdir().unwrap();
+    let mut state: u64 = 0x2545_f491_4f6c_dd1d;
+    let mut uniform = move || {
+        state ^= state << 13;
+        state ^= state >> 7;
+        state ^= state << 17;
+        (state >> 11) as f64 / (1u64 << 53) as f64
+    };
+    let mut gauss = move || {
+        let (u, v) = (uniform().max(1e-300), uniform());
+        (-2.0 * u.ln()).sqrt() * (2.0 * PI * v).cos()
+    };
+    let mut walk = [0.0f64; 6];
+    let mut text = String::from("t_s,step,gx_dps,gy_dps,gz_dps,ax_g,ay_g,az_g\n");
+    for k in 0..100_000 {
+        let mut row = format!("{:.2},0", k as f64 / 100.0);
+        for (c, w) in walk.iter_mut().enumerate() {
+            *w += 1e-4 * (1.0 + c as f64 / 6.0) * gauss();
+            row += &format!(",{:.9}", *w + 0.01 * gauss());
+        }
+        text += &row;
+        text.push('\n');
+    }
+    let csv = dir.path().join("still.csv");
+    std::fs::write(&csv, text).unwrap();
+    let theirs = dir.path().join("allan-imu.yaml");
+    let json = dir.path().join("allan.json");
+    let out = ok(&[
+        "allan",
+        "--csv",
+        s(&csv),
+        "--rate-hz",
+        "100",
+        "--json",
+        "--kalibr",
+        s(&theirs),
+    ]);
+    std::fs::write(&json, out).unwrap();
+    let cal = dir.path().join("cal.json");
+    write_json(&cal, &to_json(&Calibration::thesis_table6()));
+    let ours = read_yaml(&ok(&["export", s(&cal), "--format", "kalibr", "--noise", s(&json)]));
+    let theirs = read_yaml(&std::fs::read_to_string(&theirs).unwrap());
+    for key in [
+        "accelerometer_noise_density",
+        "accelerometer_random_walk",
+        "gyroscope_noise_density",
+        "gyroscope_random_walk",
+        "update_rate",
+    ] {
+        let (a, b) = (ours[key].as_f64().unwrap(), theirs[key].as_f64().unwrap());
+        // allan --kalibr prints 7 significant digits.
+        assert!(a > 0.0 && (a - b).abs() <= 1e-6 * b, "{key}: export {a}, allan {b}");
     }
 }
