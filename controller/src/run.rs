@@ -92,7 +92,7 @@ pub async fn run(args: RunArgs, cfg: Config) -> Result<ExitCode> {
             &sim_profile,
         ) {
             (Some(n), _) => Some(n),
-            (None, Some(p)) => Some(crate::fitting::noise_from_profile(p, "the simulator's IMU profile")),
+            (None, Some(p)) => crate::fitting::noise_from_profile(p, "the simulator's IMU profile"),
             (None, None) => None,
         };
         Some(crate::fitting::options(&args.fit, noise, ctx.site)?)
@@ -375,4 +375,34 @@ fn spawn_signal_handler(cancel: CancellationToken) {
         tracing::warn!("stop requested: bringing the table to rest");
         cancel.cancel();
     });
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_text_says_what_each_re_measure_did_and_what_was_left() {
+        let r = |step, flagged_again| Remeasured {
+            step,
+            reason: "residual +9.0σ on ax".into(),
+            flagged_again,
+        };
+        let text = remeasure_text(&[r(2, false), r(7, true)], &[7], false);
+        assert_eq!(
+            text,
+            "step 2 re-measured (residual +9.0σ on ax): in family now; its new dwell is in the fit\n\
+             step 7 re-measured (residual +9.0σ on ax): flagged again, not re-measured a second time\n"
+        );
+        assert_eq!(
+            remeasure_text(&[], &[3, 5], true),
+            "flagged steps not re-measured (--no-remeasure): 3, 5\n"
+        );
+        assert_eq!(remeasure_text(&[], &[], true), "");
+        let json = serde_json::to_value([r(2, false)]).unwrap();
+        assert_eq!(
+            json,
+            serde_json::json!([{"step": 2, "reason": "residual +9.0σ on ax", "flagged_again": false}])
+        );
+    }
 }
