@@ -290,13 +290,14 @@ mod tests {
         for _ in 0..200 {
             let mut d = SettleDetector::new(&b, b.reference, false);
             d.table_at_target(true);
-            let n = (0..1000)
-                .position(|_| {
-                    let x: Channels = std::array::from_fn(|k| b.mean[k] + b.sigma[k] * noise.gauss());
-                    d.push(&x)
-                })
-                .unwrap() as u64;
-            assert!(n + 1 <= WINDOW + 5, "settled after {} samples", n + 1);
+            let n = 1
+                + (0..1000)
+                    .position(|_| {
+                        let x: Channels = std::array::from_fn(|k| b.mean[k] + b.sigma[k] * noise.gauss());
+                        d.push(&x)
+                    })
+                    .unwrap() as u64;
+            assert!(n <= WINDOW + 5, "settled after {n} samples");
         }
     }
 
