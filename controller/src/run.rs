@@ -64,7 +64,7 @@ pub async fn run(args: RunArgs, cfg: Config) -> Result<ExitCode> {
     let reply_timeout = Duration::from_millis(cfg.table.reply_timeout_ms);
     let table = ratectl_drivers::open_table(&table_uri, reply_timeout).await?;
     let mut imu = ratectl_drivers::open_imu(&imu_uri).await?;
-    let mut table = safety::Supervised::new(table, cfg.limits.clone());
+    let mut table = safety::Supervised::new(table, cfg.limits);
 
     let record_path = args
         .record
