@@ -171,7 +171,8 @@ fn measure(a: &AccuracyBench, cfg: &Config) -> Result<(serde_json::Value, usize)
         None => ImuProfile::default(),
     };
     let terms = Term::parse_list(&a.terms).map_err(anyhow::Error::msg)?;
-    let noise = noise_from_profile(&profile, "the simulated IMU's profile");
+    let noise = noise_from_profile(&profile, "the simulated IMU's profile")
+        .context("the IMU profile has a channel without noise: there is nothing to Monte Carlo")?;
     let gls = FitOptions {
         estimator: Estimator::Gls,
         noise: Some(noise),
@@ -293,7 +294,7 @@ mod tests {
         let p = Procedure::load("thesis", &cfg.context()).unwrap();
         let opts = FitOptions {
             estimator: Estimator::Gls,
-            noise: Some(noise_from_profile(profile, "test")),
+            noise: noise_from_profile(profile, "test"),
             terms: terms.to_vec(),
             site: cfg.site,
         };

@@ -41,11 +41,12 @@ fn parse_terms(s: &str) -> std::result::Result<Terms, String> {
     Term::parse_list(s).map(Terms)
 }
 
-/// The noise model of an IMU profile: its white noise and Gauss-Markov bias per channel.
-pub fn noise_from_profile(p: &ImuProfile, source: &str) -> NoiseModel {
+/// The noise model of an IMU profile: its white noise and Gauss-Markov bias per channel. `None` for a
+/// profile without noise on some channel (a noise-free simulation): σ then comes from the residuals.
+pub fn noise_from_profile(p: &ImuProfile, source: &str) -> Option<NoiseModel> {
     let g = &p.stochastic.gyro;
     let a = &p.stochastic.accel;
-    NoiseModel {
+    let m = NoiseModel {
         sample_rate_hz: p.sample_rate_hz,
         gyro_dps: [0, 1, 2].map(|k| ChannelNoise {
             white_density: g.noise_density_dps_per_rthz[k],
@@ -58,7 +59,8 @@ pub fn noise_from_profile(p: &ImuProfile, source: &str) -> NoiseModel {
             gm_tau_s: a.time_constant_s[k],
         }),
         source: source.to_string(),
-    }
+    };
+    m.validate().is_ok().then_some(m)
 }
 
 /// The noise model of a noise analysis (`allan --json`): each channel's white noise (`random_walk`, in
@@ -108,10 +110,10 @@ fn read_json(path: &Path) -> Result<Value> {
 pub fn noise_model(args: &FitArgs, rec: Option<&Recording>, rate_hz: f64) -> Result<Option<NoiseModel>> {
     if let Some(p) = &args.imu_profile {
         let profile = ImuProfile::from_file(p)?;
-        return Ok(Some(noise_from_profile(
-            &profile,
-            &format!("IMU profile {}", p.display()),
-        )));
+        let source = format!("IMU profile {}", p.display());
+        return noise_from_profile(&profile, &source)
+            .map(Some)
+            .with_context(|| format!("{source} has a channel without noise: it gives no noise model"));
     }
     if let Some(p) = &args.noise {
         let doc = read_json(p)?;
@@ -120,10 +122,10 @@ pub fn noise_model(args: &FitArgs, rec: Option<&Recording>, rate_hz: f64) -> Res
     if let Some(v) = rec.and_then(|r| r.attachments.get("sim_profile.json")) {
         let profile: ImuProfile =
             serde_json::from_value(v.clone()).context("the recording's sim_profile.json is not an IMU profile")?;
-        return Ok(Some(noise_from_profile(
+        return Ok(noise_from_profile(
             &profile,
             "the simulator's IMU profile (sim_profile.json)",
-        )));
+        ));
     }
     Ok(None)
 }
@@ -131,7 +133,7 @@ pub fn noise_model(args: &FitArgs, rec: Option<&Recording>, rate_hz: f64) -> Res
 pub fn options(args: &FitArgs, noise: Option<NoiseModel>, site: Site) -> Result<FitOptions> {
     if args.estimator == Estimator::Gls && noise.is_none() {
         tracing::warn!(
-            "no noise model (--imu-profile or --noise): GLS weighs the steps equally and σ comes from the residuals"
+            "no noise model (--imu-profile or --noise): GLS cannot weigh the steps, so the fit is the thesis method (OLS) and σ comes from the residuals"
         );
     }
     let mut terms = args.terms.0.clone();

@@ -40,7 +40,8 @@ pub fn plan_noise(args: &FitArgs, rate_hz: f64) -> Result<NoiseModel> {
         None => fitting::noise_from_profile(
             &ImuProfile::default(),
             "the default IMU profile (thesis Table 7); give --imu-profile or --noise for yours",
-        ),
+        )
+        .expect("the default profile has noise"),
     })
 }
 

@@ -123,7 +123,7 @@ impl RecorderHandle {
         let r = fit(steps, opts)?;
         let ver = verify(steps, &r.model);
         self.attach_value("calibration.json", serde_json::to_value(r.calibration()));
-        self.attach_value("verification.json", serde_json::to_value(&ver));
+        self.attach_value("verification.json", serde_json::to_value(ver));
         self.attach_json("fit.json", crate::report::fit_json(&r));
         Ok((r, ver))
     }

@@ -555,7 +555,7 @@ fn plan(refs: &[StepRef], opts: &FitOptions, terms: &[Term], centripetal: &[Vect
     }
     let mut gyro = Vec::new();
     for k in 0..3 {
-        let (row, m, c) = if opts.estimator == Estimator::Ols {
+        let (row, m, c) = if effective(opts) == Estimator::Ols {
             let (row, m) = thesis_gyro_map(refs, &turn, k, terms)?;
             let c = row.covariance(refs, channel_noise(opts, 3 + k));
             (row, m, c)
@@ -571,6 +571,16 @@ fn plan(refs: &[StepRef], opts: &FitOptions, terms: &[Term], centripetal: &[Vect
 }
 
 /// The adopted gyro terms in the order of their design columns.
+/// GLS needs the noise model to weigh the steps; without one the thesis method is the better estimate (its
+/// bias and g-sensitivity stage uses only steps whose references are exact), so it is used.
+pub fn effective(opts: &FitOptions) -> Estimator {
+    if opts.noise.is_none() {
+        Estimator::Ols
+    } else {
+        opts.estimator
+    }
+}
+
 fn gyro_terms(terms: &[Term]) -> Vec<Term> {
     [Term::Asymmetry, Term::Nonlinearity]
         .into_iter()
@@ -597,15 +607,13 @@ fn assemble(accel: &[Solution], gyro: &[Solution], terms: &[Term], lever: Option
         s.gyro_bias_dps[k] = sd(g, 3);
         m.gyro_g_sens_dps_per_g[k] = g.x[4];
         s.gyro_g_sens_dps_per_g[k] = sd(g, 4);
-        let mut j = 5;
-        for t in gyro_terms(terms) {
+        for (j, t) in (5..).zip(gyro_terms(terms)) {
             let (target, sigma) = match t {
                 Term::Asymmetry => (&mut m.gyro_sf_asymmetry, &mut s.gyro_sf_asymmetry),
                 _ => (&mut m.gyro_nonlinearity_per_dps, &mut s.gyro_nonlinearity_per_dps),
             };
             target[k] = g.x[j];
             sigma[k] = sd(g, j);
-            j += 1;
         }
     }
     if let Some(l) = lever {
@@ -762,7 +770,7 @@ pub fn fit(steps: &[StepData], opts: &FitOptions) -> Result<FitResult> {
     Ok(FitResult {
         model,
         sigma,
-        estimator: opts.estimator,
+        estimator: effective(opts),
         sigma_source: match &opts.noise {
             Some(n) => SigmaSource {
                 kind: "noise-model",
@@ -770,7 +778,9 @@ pub fn fit(steps: &[StepData], opts: &FitOptions) -> Result<FitResult> {
             },
             None => SigmaSource {
                 kind: "residuals",
-                detail: "no noise model: white, uncorrelated step means of the residuals' variance".into(),
+                detail: "no noise model: the thesis method, its step means taken as white with the residuals' \
+                         variance"
+                    .into(),
             },
         },
         chi2_per_dof,
@@ -1139,12 +1149,28 @@ mod tests {
             .collect()
     }
 
+    /// Thesis Table 7.
+    fn table7() -> Option<NoiseModel> {
+        let ch = |white, sigma, tau| ChannelNoise {
+            white_density: white,
+            gm_sigma: sigma,
+            gm_tau_s: tau,
+        };
+        Some(NoiseModel {
+            sample_rate_hz: 1000.0,
+            gyro_dps: [ch(0.0015, 0.005, 15.0); 3],
+            accel_g: [ch(0.00027, 0.0005, 1.0); 3],
+            source: "Table 7".into(),
+        })
+    }
+
     #[test]
     fn exact_data_gives_the_exact_model_with_either_estimator() {
         let truth = Calibration::thesis_table6();
         for estimator in [Estimator::Ols, Estimator::Gls] {
             let opts = FitOptions {
                 estimator,
+                noise: table7(),
                 ..FitOptions::default()
             };
             let r = fit(&synthetic(&truth.model(), 3), &opts).unwrap();
@@ -1155,7 +1181,13 @@ mod tests {
                 );
             }
             assert_eq!((r.static_steps, r.rate_steps), (27, 60));
+            assert_eq!(r.estimator, estimator);
         }
+        let no_noise = fit(&synthetic(&truth.model(), 3), &FitOptions::default()).unwrap();
+        assert_eq!(
+            (no_noise.estimator, no_noise.sigma_source.kind),
+            (Estimator::Ols, "residuals")
+        );
     }
 
     #[test]
@@ -1183,15 +1215,18 @@ mod tests {
         let mut truth = Calibration::thesis_table6();
         truth.gyroscope.scale_factor_asymmetry_ppm = Some([300.0, -200.0, 150.0]);
         truth.gyroscope.nonlinearity_ppm_per_dps = Some([0.8, -0.5, 1.2]);
-        let opts = FitOptions {
-            terms: vec![Term::Asymmetry, Term::Nonlinearity],
-            ..FitOptions::default()
-        };
-        let r = fit(&synthetic(&truth.model(), 2), &opts).unwrap();
-        let got = r.model.calibration();
-        for ((name, t), (n2, e)) in truth.named_values().iter().zip(got.named_values()) {
-            assert_eq!(name, &n2);
-            assert!((t - e).abs() <= 1e-7 * t.abs().max(1.0), "{name}: {t} vs {e}");
+        for noise in [None, table7()] {
+            let opts = FitOptions {
+                terms: vec![Term::Asymmetry, Term::Nonlinearity],
+                noise,
+                ..FitOptions::default()
+            };
+            let r = fit(&synthetic(&truth.model(), 2), &opts).unwrap();
+            let got = r.model.calibration();
+            for ((name, t), (n2, e)) in truth.named_values().iter().zip(got.named_values()) {
+                assert_eq!(name, &n2);
+                assert!((t - e).abs() <= 1e-7 * t.abs().max(1.0), "{name}: {t} vs {e}");
+            }
         }
     }
 
@@ -1227,7 +1262,10 @@ mod tests {
             };
         }
         let earth_dps = EARTH_RATE_RADPS / DEG;
-        let opts = FitOptions::default();
+        let opts = FitOptions {
+            noise: table7(),
+            ..FitOptions::default()
+        };
         let good = fit(&exact, &opts).unwrap();
         let bad = fit(&without, &opts).unwrap();
         let err = |r: &FitResult| r.model.gyro_bias_dps - truth.gyro_bias_dps;

@@ -326,7 +326,6 @@ mod tests {
     #[test]
     fn rank_deficiency_names_the_unknowns() {
         let a = DMatrix::from_row_slice(3, 3, &[1.0, 2.0, 0.0, 1.0, 2.0, 1.0, 1.0, 2.0, 3.0]);
-        let y = DVector::from_vec(vec![1.0, 2.0, 3.0]);
         let names: Vec<String> = ["bias", "scale", "other"].iter().map(|s| s.to_string()).collect();
         let e = estimator(&a, None, &names).unwrap_err().to_string();
         assert!(e.contains("bias") && e.contains("scale") && !e.contains("other"), "{e}");

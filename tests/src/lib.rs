@@ -127,6 +127,15 @@ pub fn flatten(v: &serde_json::Value) -> Flat {
     out
 }
 
+/// A calibration's parameters flattened, without its `sigma` block.
+pub fn flatten_params(v: &serde_json::Value) -> Flat {
+    let mut v = v.clone();
+    if let Some(o) = v.as_object_mut() {
+        o.remove("sigma");
+    }
+    flatten(&v)
+}
+
 /// The parameter group of a flattened name: "gyroscope.scale_factor_ppm[0]" → "gyroscope.scale_factor_ppm".
 pub fn group(name: &str) -> &str {
     let end = name.find('[').unwrap_or(name.len());

@@ -2,7 +2,7 @@
 //! reference input is exact; within the bound of the one approximation (the horizontal Earth rate left
 //! out of the rate steps' references) elsewhere.
 
-use ratectl_tests::{flatten, group, json_stdout, ratectl, Flat};
+use ratectl_tests::{flatten, flatten_params, group, json_stdout, ratectl, Flat};
 use std::collections::BTreeMap;
 
 const NOISE_FREE: &str =
@@ -35,7 +35,7 @@ fn run(latitude_deg: f64) -> (Flat, Flat) {
         "--json",
     ]);
     let doc = json_stdout(&out);
-    (flatten(&doc["calibration"]), flatten(&doc["truth"]))
+    (flatten_params(&doc["calibration"]), flatten(&doc["truth"]))
 }
 
 /// The scale of each parameter group: its largest magnitude in the truth.

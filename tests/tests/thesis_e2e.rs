@@ -2,7 +2,7 @@
 //! pseudo-terminals, the MCAP read back by our reader, by the official Python readers, and by
 //! `ratectl fit` / `ratectl verify` offline.
 
-use ratectl_tests::{flatten, group_rms_vs_thesis, json_stdout, ratectl, Sim, MAGNITUDE};
+use ratectl_tests::{flatten, flatten_params, group_rms_vs_thesis, json_stdout, ratectl, Sim, MAGNITUDE};
 use std::process::Command;
 
 fn assert_close(a: &serde_json::Value, b: &serde_json::Value) {
@@ -35,12 +35,25 @@ fn thesis_over_ptys_recovers_the_truth_within_the_thesis_errors_and_records_it()
     let doc = json_stdout(&out);
 
     // Against the simulator's truth, group by group.
-    let est = flatten(&doc["calibration"]);
+    let est = flatten_params(&doc["calibration"]);
     let truth = flatten(&sim.truth);
     assert_eq!(
         est.iter().map(|e| &e.0).collect::<Vec<_>>(),
         truth.iter().map(|e| &e.0).collect::<Vec<_>>()
     );
+    // Every parameter has its σ, in the same shape. This simulator runs as its own process, so the run has
+    // no noise model: it falls back to the thesis method (OLS) and says σ comes from the residuals; each
+    // error is still within a few σ.
+    let sigma = flatten(&doc["calibration"]["sigma"]);
+    assert_eq!(
+        sigma.iter().map(|e| &e.0).collect::<Vec<_>>(),
+        truth.iter().map(|e| &e.0).collect::<Vec<_>>()
+    );
+    assert_eq!(doc["fit"]["estimator"], "ols");
+    assert_eq!(doc["fit"]["sigma_source"]["kind"], "residuals");
+    for ((name, e), ((_, t), (_, s))) in est.iter().zip(truth.iter().zip(&sigma)) {
+        assert!(*s > 0.0 && (e - t).abs() < 5.0 * s, "{name}: {e} vs truth {t}, σ {s}");
+    }
     // One run, so a loose bound: a fit broken by stale or misaligned data is off by orders of magnitude.
     // The statistical comparison with the thesis is `noise_figures.rs`.
     for (g, ours, theirs) in group_rms_vs_thesis(&[(est.clone(), truth.clone())]) {
@@ -161,7 +174,7 @@ fn thesis_over_ptys_recovers_the_truth_within_the_thesis_errors_and_records_it()
     );
     assert_eq!(
         pyv["attachments"],
-        serde_json::json!(["calibration.json", "verification.json"])
+        serde_json::json!(["calibration.json", "fit.json", "verification.json"])
     );
     let last = r.imu.last().unwrap();
     let w = &pyv["last"]["angular_velocity"];

@@ -231,7 +231,7 @@ pub async fn run(args: TuiArgs, cfg: Config) -> Result<ExitCode> {
     let mut imu = ratectl_drivers::open_imu(&imu_uri)
         .await
         .with_context(|| format!("cannot open the IMU {imu_uri}"))?;
-    let mut table = safety::Supervised::new(table, cfg.limits.clone());
+    let mut table = safety::Supervised::new(table, cfg.limits);
     let id = ratectl_drivers::Table::identify(&mut table)
         .await
         .with_context(|| format!("the table at {table_uri} does not answer"))?;
@@ -318,7 +318,7 @@ pub async fn run(args: TuiArgs, cfg: Config) -> Result<ExitCode> {
     } else {
         table_uri.clone()
     };
-    let mut app = App::new(cfg.limits.clone(), name).with_sample_rate(rate);
+    let mut app = App::new(cfg.limits, name).with_sample_rate(rate);
     // Allan deviations are computed on a blocking thread, at most one at a time (the app hands out jobs).
     let (adev_tx, mut adev_rx) = mpsc::unbounded_channel();
     if let Some(s) = &setup {
