@@ -128,8 +128,8 @@ pub struct StepTiming {
     pub index: u32,
     /// The move into this step, time-optimal under the limits, s.
     pub move_s: f64,
-    /// Everything else between the previous dwell's end (or the run's preparation) and this dwell's start:
-    /// command latency, detection and the step's settle samples, s.
+    /// Everything else between the previous dwell's end (for the first step: the run's first sample) and
+    /// this dwell's start: command latency (the run's start), detection and the step's settle samples, s.
     pub settle_s: f64,
     /// First sample of the dwell.
     pub dwell_start_sample: u64,
