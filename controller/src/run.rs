@@ -39,6 +39,12 @@ pub struct RunArgs {
     /// run and the fit redone with its new dwell).
     #[arg(long)]
     pub no_remeasure: bool,
+    /// Run the steps in the order `procedure plan --optimize-order` finds (lower σ for the same steps).
+    #[arg(long)]
+    pub optimize_order: bool,
+    /// With --optimize-order: the reordered procedure may take at most this many times as long.
+    #[arg(long, value_name = "RATIO", default_value_t = 1.5, requires = "optimize_order")]
+    pub max_time_ratio: f64,
     #[command(flatten)]
     pub fit: crate::fitting::FitArgs,
 }
@@ -60,6 +66,26 @@ pub async fn run(args: RunArgs, cfg: Config) -> Result<ExitCode> {
         .links(&cfg, procedure.sample_rate_hz)
         .with_context(|| format!("procedure '{}'", procedure.name))?;
     let truth: Option<Calibration> = sim.as_ref().map(|h| h.truth());
+    if args.optimize_order {
+        let rate = procedure.sample_rate_hz;
+        let noise = match sim_profile
+            .as_ref()
+            .filter(|_| args.fit.imu_profile.is_none() && args.fit.noise.is_none())
+            .and_then(|p| crate::fitting::noise_from_profile(p, "the simulator's IMU profile"))
+        {
+            Some(n) => n,
+            None => crate::planning::plan_noise(&args.fit, rate)?,
+        };
+        let opts = crate::fitting::options(&args.fit, Some(noise), ctx.site)?;
+        let table = crate::planning::table(&cfg);
+        let best = ratectl_procedures::plan::optimize_order(&procedure, &table, &opts, args.max_time_ratio)?;
+        procedure = ratectl_procedures::plan::reordered(&procedure, &best.order)?;
+        tracing::info!(
+            "optimised step order ({:.0} s predicted): {:?}",
+            best.schedule.duration_s,
+            best.order
+        );
+    }
 
     let reply_timeout = Duration::from_millis(cfg.table.reply_timeout_ms);
     let table = ratectl_drivers::open_table(&table_uri, reply_timeout).await?;
@@ -74,6 +100,10 @@ pub async fn run(args: RunArgs, cfg: Config) -> Result<ExitCode> {
         ("table".to_string(), table_uri.clone()),
         ("imu".to_string(), imu_uri.clone()),
     ]);
+    if args.optimize_order {
+        let order: Vec<String> = procedure.steps.iter().map(|s| s.index.to_string()).collect();
+        extra.insert("step_order".into(), order.join(","));
+    }
     if args.links.sim {
         extra.insert("sim_seed".into(), args.links.seed.to_string());
         extra.insert("sim_time_scale".into(), args.links.time_scale.to_string());
