@@ -67,17 +67,7 @@ impl Config {
 
     pub fn validate(&self) -> Result<()> {
         self.site.validate().map_err(|e| anyhow::anyhow!("[site] {e}"))?;
-        let l = &self.limits;
-        for (name, v) in [
-            ("position_rate_dps", l.position_rate_dps),
-            ("position_accel_dps2", l.position_accel_dps2),
-            ("rate_dps", l.rate_dps),
-            ("rate_accel_dps2", l.rate_accel_dps2),
-        ] {
-            if v.iter().any(|x| !(x.is_finite() && *x > 0.0)) {
-                bail!("[limits] {name} must be three positive numbers, got {v:?}");
-            }
-        }
+        self.limits.validate().map_err(|e| anyhow::anyhow!("[limits] {e}"))?;
         if self.imu.mount_rpy_deg.iter().any(|x| !x.is_finite()) {
             bail!("[imu] mount_rpy_deg must be finite");
         }

@@ -830,16 +830,7 @@ fn gyro_term_test(
     };
     let (chi0, _, _, _) = chi(&without)?;
     let q = 3usize;
-    let dof2 = n.saturating_sub(p1).max(1);
-    let f = ((chi0 - chi1) / q as f64) / (chi1 / dof2 as f64);
-    let p_value = FisherSnedecor::new(q as f64, dof2 as f64)
-        .map(|d| 1.0 - d.cdf(f.max(0.0)))
-        .unwrap_or(f64::NAN);
-    let delta_bic = if opts.noise.is_some() {
-        chi1 - chi0 + q as f64 * (n as f64).ln()
-    } else {
-        n as f64 * (chi1 / chi0).ln() + q as f64 * (n as f64).ln()
-    };
+    let (f, dof2, p_value, delta_bic) = nested_test(chi0, chi1, n, p1, q, opts.noise.is_some());
     let j = 5 + with.iter().position(|x| *x == t).unwrap_or(0);
     let source = if adopted { adopted_sol } else { &sols };
     Ok(TermTest {
@@ -854,6 +845,24 @@ fn gyro_term_test(
         value: [0, 1, 2].map(|k| source[k].x[j] * 1e6),
         sigma: [0, 1, 2].map(|k| source[k].cov[(j, j)].max(0.0).sqrt() * 1e6),
     })
+}
+
+/// Adding `q` unknowns took the residuals' χ² from `chi0` to `chi1` with `n` observations and `p1` unknowns:
+/// the F statistic, its second degrees of freedom, its p-value, and the change in BIC (known variance with a
+/// noise model; otherwise the residual-variance form).
+fn nested_test(chi0: f64, chi1: f64, n: usize, p1: usize, q: usize, noise: bool) -> (f64, usize, f64, f64) {
+    let dof2 = n.saturating_sub(p1).max(1);
+    let f = ((chi0 - chi1) / q as f64) / (chi1 / dof2 as f64);
+    let p_value = FisherSnedecor::new(q as f64, dof2 as f64)
+        .map(|d| 1.0 - d.cdf(f.max(0.0)))
+        .unwrap_or(f64::NAN);
+    let penalty = q as f64 * (n as f64).ln();
+    let delta_bic = if noise {
+        chi1 - chi0 + penalty
+    } else {
+        n as f64 * (chi1 / chi0).ln() + penalty
+    };
+    (f, dof2, p_value, delta_bic)
 }
 
 fn untestable(t: Term, adopted: bool) -> TermTest {
@@ -921,16 +930,7 @@ fn lever_fit(
             .map_or(f64::NAN, |r| r.norm_squared())
     };
     let q = 3usize;
-    let dof2 = n.saturating_sub(q).max(1);
-    let f = ((chi0 - chi1) / q as f64) / (chi1 / dof2 as f64);
-    let p_value = FisherSnedecor::new(q as f64, dof2 as f64)
-        .map(|d| 1.0 - d.cdf(f.max(0.0)))
-        .unwrap_or(f64::NAN);
-    let delta_bic = if opts.noise.is_some() {
-        chi1 - chi0 + q as f64 * (n as f64).ln()
-    } else {
-        n as f64 * (chi1 / chi0).ln() + q as f64 * (n as f64).ln()
-    };
+    let (f, dof2, p_value, delta_bic) = nested_test(chi0, chi1, n, q, q, opts.noise.is_some());
     let adopted = opts.terms.contains(&Term::LeverArm);
     let test = TermTest {
         term: Term::LeverArm,
