@@ -27,6 +27,9 @@ const GSENS_TOL_DPS_PER_G: f64 = 0.1;
 /// Drift between two steps tolerated: gyro deg/s, accel g.
 const GYRO_FLOOR_DPS: f64 = 0.05;
 const ACCEL_FLOOR_G: f64 = 0.005;
+/// The largest offset of the accelerometers from the rotation centre the prediction tolerates, m: its
+/// centripetal acceleration is not in the reference inputs (the lever arm is what the fit may estimate).
+pub const MAX_LEVER_ARM_M: f64 = 0.15;
 /// Noise multiple: a sample further than this many σ is not noise.
 const NOISE_K: f64 = 6.0;
 /// Consecutive agreeing samples that make the stream settled.
@@ -102,12 +105,15 @@ impl SettleDetector {
     pub fn new(prev: &Baseline, reference: Channels, needs_departure: bool) -> Self {
         let delta: Channels = std::array::from_fn(|k| reference[k] - prev.reference[k]);
         let (dw, df) = (max_abs(&delta[..3]), max_abs(&delta[3..]));
+        let omega2 = |c: &Channels| (c[0] * c[0] + c[1] * c[1] + c[2] * c[2]) * (std::f64::consts::PI / 180.0).powi(2);
+        let centripetal_g =
+            MAX_LEVER_ARM_M * (omega2(&reference) - omega2(&prev.reference)).abs() / ratectl_procedures::G0_MPS2;
         let tol = std::array::from_fn(|k| {
             let noise = NOISE_K * prev.sigma[k];
             if k < 3 {
                 SCALE_TOL * delta[k].abs() + CROSS_TOL * dw + GSENS_TOL_DPS_PER_G * df + GYRO_FLOOR_DPS + noise
             } else {
-                SCALE_TOL * delta[k].abs() + CROSS_TOL * df + ACCEL_FLOOR_G + noise
+                SCALE_TOL * delta[k].abs() + CROSS_TOL * df + ACCEL_FLOOR_G + centripetal_g + noise
             }
         });
         let departure_tol =
@@ -235,6 +241,21 @@ mod tests {
             "settled at sample {settled_at}"
         );
         assert!(settled_at < 1015 + WINDOW as usize + 1);
+    }
+
+    #[test]
+    fn an_imu_off_centre_settles_on_a_fast_rate_step() {
+        // 100 mm off centre at 200 deg/s: 0.124 g towards the centre that no reference carries.
+        let b = base([1.1, 1.1, 1.7, 0.35, 0.35, 1.25], [0.0, 0.0, 0.0, 0.0, 0.0, 1.0]);
+        let new_ref = [0.0, 0.0, 200.0, 0.0, 0.0, 1.0];
+        let mut d = SettleDetector::new(&b, new_ref, true);
+        d.table_at_target(true);
+        let w = 200f64.to_radians();
+        let c = 0.1 * w * w / ratectl_procedures::G0_MPS2;
+        assert!(!d.push(&[100.0, 1.1, 1.7, 0.35, 0.35, 1.25]));
+        let at_rate = [1.1, 1.1, 201.7, 0.35 - c, 0.35, 1.25];
+        let n = (0..1000).position(|_| d.push(&at_rate)).expect("settles") as u64;
+        assert_eq!(n + 1, WINDOW);
     }
 
     /// Deterministic Gaussian noise (xorshift and Box-Muller), so the tests need no RNG crate.

@@ -905,17 +905,27 @@ fn lever_fit(
             Some((m, ch)) => m.covariance(ch, &blocks),
             None => DMatrix::identity(blocks.len(), blocks.len()),
         };
+        // The static fit's error is common to every rate step of one orientation: its covariance,
+        // a_iᵀ Cov a_j, correlates them and must be in C for σ to be honest.
+        let design: Vec<DVector<f64>> = row
+            .steps
+            .iter()
+            .map(|&i| {
+                let f = refs[i].specific_force_g;
+                DVector::from_vec(vec![f[0], f[1], f[2], 1.0])
+            })
+            .collect();
         for (r, &i) in row.steps.iter().enumerate() {
             let f = refs[i].specific_force_g;
             let pred = (accel_k.row(k) * f)[0] + accel_b[k];
             obs[3 * r + k] = y[i][k] - pred;
-            let a_i = DVector::from_vec(vec![f[0], f[1], f[2], 1.0]);
-            let pred_var = (a_i.transpose() * &accel[k].cov * &a_i)[(0, 0)];
-            for (r2, _) in row.steps.iter().enumerate() {
-                c[(3 * r + k, 3 * r2 + k)] = ck[(r, r2)];
-            }
-            if opts.noise.is_some() {
-                c[(3 * r + k, 3 * r + k)] += pred_var;
+            for r2 in 0..row.steps.len() {
+                let static_fit = if opts.noise.is_some() {
+                    (design[r].transpose() * &accel[k].cov * &design[r2])[(0, 0)]
+                } else {
+                    0.0
+                };
+                c[(3 * r + k, 3 * r2 + k)] = ck[(r, r2)] + static_fit;
             }
         }
     }
