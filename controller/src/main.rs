@@ -1,9 +1,10 @@
 //! `ratectl`: the rate-table hardware-in-the-loop IMU calibration controller.
 //!
 //! Subcommands: `run` (sequence a procedure on a table and fit the IMU on the spot), `fit` (offline, from a
-//! recording or a CSV), `verify` (apply a calibration to a recording), `procedure show` (print a plan),
-//! `tui` (the terminal UI for manual control), and the noise analyses `allan`, `stats`, `kalman`,
-//! `modulation`, with `bench` for their speed.
+//! recording or a CSV), `verify` (apply a calibration to a recording), `export` and `apply` (calibration
+//! files for other tools, compensated copies), `procedure show` and `procedure plan` (the steps; the
+//! predicted σ and duration), `tui` (the terminal UI for manual control), the noise analyses `allan`,
+//! `stats`, `kalman`, `modulation`, and `bench` (speed, procedure time, the accuracy Monte Carlo).
 
 mod accuracy;
 mod analysis;
@@ -122,6 +123,11 @@ enum ProcedureCommand {
 
 fn main() -> ExitCode {
     let cli = Cli::parse();
+    if !matches!(cli.command, Command::Run(_) | Command::Tui(_)) {
+        // Output piped into `head` ends quietly, as other Unix tools do, instead of a panic on the closed
+        // pipe. Not for `run` and `tui`: they own the table's link, and must see every write error.
+        sigpipe::reset();
+    }
     if let Command::Tui(args) = &cli.command {
         // The TUI owns the screen: logs go to a file and the log panel.
         if let Err(e) = tui::log::init(&args.log) {
