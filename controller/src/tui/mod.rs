@@ -83,6 +83,8 @@ struct ProcSetup {
     record: Option<PathBuf>,
     meta_extra: BTreeMap<String, String>,
     truth: Option<Calibration>,
+    /// How the run's data are fitted: on the simulator its IMU profile is the noise model.
+    fit: ratectl_procedures::fit::FitOptions,
 }
 
 /// One procedure run: borrows the table from the table task, records, runs the sequencer (the same one
@@ -152,7 +154,7 @@ async fn run_procedure(
     };
     if let Ok(steps) = &outcome {
         // A fit failure is the results panel's to show; the recording keeps the data either way.
-        let _ = rec.fit_and_attach(steps, &ratectl_procedures::fit::FitOptions::default());
+        let _ = rec.fit_and_attach(steps, &setup.fit);
     }
     rec.attach_truth(setup.truth.as_ref());
     drop(rec);
@@ -222,8 +224,15 @@ pub async fn run(args: TuiArgs, cfg: Config) -> Result<ExitCode> {
         table_uri,
         imu_uri,
         sim,
-        ..
+        sim_profile,
     } = args.links.links(&cfg, rate)?;
+    let fit = ratectl_procedures::fit::FitOptions {
+        noise: sim_profile
+            .as_ref()
+            .and_then(|p| crate::fitting::noise_from_profile(p, "the simulator's IMU profile")),
+        site: cfg.site,
+        ..Default::default()
+    };
     let reply_timeout = Duration::from_millis(cfg.table.reply_timeout_ms);
     let table = ratectl_drivers::open_table(&table_uri, reply_timeout)
         .await
@@ -297,6 +306,7 @@ pub async fn run(args: TuiArgs, cfg: Config) -> Result<ExitCode> {
             record: args.record.clone(),
             meta_extra: extra,
             truth,
+            fit: fit.clone(),
         })
     });
     let (proc_tx, mut proc_rx) = mpsc::unbounded_channel::<ProcUpdate>();
@@ -322,7 +332,7 @@ pub async fn run(args: TuiArgs, cfg: Config) -> Result<ExitCode> {
     // Allan deviations are computed on a blocking thread, at most one at a time (the app hands out jobs).
     let (adev_tx, mut adev_rx) = mpsc::unbounded_channel();
     if let Some(s) = &setup {
-        app = app.with_procedure(procedure::ProcView::new(&s.procedure, truth));
+        app = app.with_procedure(procedure::ProcView::new(&s.procedure, truth).with_fit_options(s.fit.clone()));
     }
     if let Some((cal, source)) = &calibration {
         app = app.with_calibration(cal, source.clone());

@@ -108,9 +108,16 @@ pub struct ProcView {
     pub recording: Option<String>,
     /// First row of the fit table shown (the results panel scrolls).
     pub scroll: usize,
+    /// How the steps are fitted as they come in.
+    pub fit_options: FitOptions,
 }
 
 impl ProcView {
+    pub fn with_fit_options(mut self, opts: FitOptions) -> ProcView {
+        self.fit_options = opts;
+        self
+    }
+
     pub fn new(p: &Procedure, truth: Option<Calibration>) -> ProcView {
         ProcView {
             name: p.name.clone(),
@@ -137,6 +144,7 @@ impl ProcView {
             verification: None,
             recording: None,
             scroll: 0,
+            fit_options: FitOptions::default(),
         }
     }
 
@@ -245,8 +253,8 @@ impl ProcView {
                 rates: need.1,
             }
         } else {
-            match fit(&self.data, &FitOptions::default()) {
-                Ok(r) => FitView::Fitted(Box::new(r.model.calibration())),
+            match fit(&self.data, &self.fit_options) {
+                Ok(r) => FitView::Fitted(Box::new(r.calibration())),
                 Err(e) => FitView::Failed(e.to_string()),
             }
         };
@@ -267,7 +275,7 @@ impl ProcView {
         }
         self.run = match outcome {
             Ok(()) => {
-                if let Ok(r) = fit(&self.data, &FitOptions::default()) {
+                if let Ok(r) = fit(&self.data, &self.fit_options) {
                     self.verification = Some(verify(&self.data, &r.model));
                 }
                 RunState::Finished

@@ -275,9 +275,10 @@ fn render_results(app: &App, area: Rect, buf: &mut Buffer) {
         }
         FitView::Fitted(cal) => {
             let truth = p.truth.as_ref().map(|t| t.named_values());
+            let sigma = cal.sigma.map(|s| s.as_calibration().named_values());
             let header = match truth {
-                Some(_) => Row::new(["parameter", "estimated", "truth", "error"]),
-                None => Row::new(["parameter", "estimated"]),
+                Some(_) => Row::new(["parameter", "estimated", "± 1σ", "truth", "error"]),
+                None => Row::new(["parameter", "estimated", "± 1σ"]),
             }
             .style(Style::new().bold().fg(Color::Cyan));
             let rows: Vec<Row> = cal
@@ -286,7 +287,15 @@ fn render_results(app: &App, area: Rect, buf: &mut Buffer) {
                 .enumerate()
                 .skip(p.scroll)
                 .map(|(i, (name, v))| {
-                    let mut cells = vec![Cell::from(short_name(&name)), Cell::from(format!("{v:>12.6}"))];
+                    let sd = sigma
+                        .as_ref()
+                        .and_then(|s| s.get(i))
+                        .map_or(String::new(), |s| format!("{:>10.6}", s.1));
+                    let mut cells = vec![
+                        Cell::from(short_name(&name)),
+                        Cell::from(format!("{v:>12.6}")),
+                        Cell::from(sd),
+                    ];
                     if let Some(t) = truth.as_ref().and_then(|t| t.get(i)) {
                         cells.push(Cell::from(format!("{:>12.6}", t.1)));
                         cells.push(Cell::from(format!("{:>11.6}", v - t.1)));
@@ -297,6 +306,7 @@ fn render_results(app: &App, area: Rect, buf: &mut Buffer) {
             let widths = [
                 Constraint::Min(22),
                 Constraint::Length(12),
+                Constraint::Length(10),
                 Constraint::Length(12),
                 Constraint::Length(11),
             ];
@@ -1100,26 +1110,27 @@ mod tests {
         let s = screen(&a, 160, 48);
         find(&s, "Results ◀");
         find(&s, "fit over 12 steps (6 static, 6 rate)");
-        assert!(squash(find(&s, "parameter")).contains("parameter estimated truth error"));
+        assert!(squash(find(&s, "parameter")).contains("parameter estimated ± 1σ truth error"));
         let bias = seg(&s, "acc bias_mg.x");
-        let want = format!(
-            "acc bias_mg.x {:.6} {:.6} 0.500000",
-            est.accelerometer.bias_mg[0], truth.accelerometer.bias_mg[0]
-        );
-        assert!(
-            bias.starts_with(&format!("{want} ")) || bias == want,
-            "{bias} vs {want}"
+        let cols: Vec<&str> = bias.split(' ').skip(2).take(4).collect();
+        assert_eq!(cols[0], format!("{:.6}", est.accelerometer.bias_mg[0]), "{bias}");
+        let sd: f64 = cols[1].parse().unwrap_or_else(|_| panic!("no σ in {bias}"));
+        assert!(sd.is_finite() && sd >= 0.0, "{bias}");
+        assert_eq!(
+            cols[2..],
+            [format!("{:.6}", truth.accelerometer.bias_mg[0]), "0.500000".to_string()],
+            "{bias}"
         );
         let names = truth.named_values();
         assert_eq!(names.len(), 27, "every parameter fits on the zoomed screen");
         for (n, v) in &names[1..] {
             let row = seg(&s, &format!("{} ", short_name(n)));
-            // The name's words, then estimated, truth and error (the verification may follow on the right).
+            // The name's words, then estimated, σ, truth and error (the verification may follow on the right).
             let words = short_name(n).split_whitespace().count();
-            let cols: Vec<&str> = row.split(' ').skip(words).take(3).collect();
-            let want = [format!("{v:.6}"), format!("{v:.6}")];
-            assert_eq!(cols[..2], want, "{n}: {row}");
-            assert!(cols[2] == "0.000000" || cols[2] == "-0.000000", "{n}: {row}");
+            let cols: Vec<&str> = row.split(' ').skip(words).take(4).collect();
+            assert_eq!([cols[0], cols[2]], [format!("{v:.6}"), format!("{v:.6}")], "{n}: {row}");
+            assert!(cols[1].parse::<f64>().is_ok(), "{n}: {row}");
+            assert!(cols[3] == "0.000000" || cols[3] == "-0.000000", "{n}: {row}");
         }
         assert!(squash(find(&s, "verification")).contains("verification x y z"));
         let ver = a.proc.as_ref().unwrap().verification.unwrap();
