@@ -26,9 +26,19 @@ pub struct ApplyArgs {
     /// The calibration to apply (JSON, a `fit --json` document, or TOML).
     #[arg(long, value_name = "FILE")]
     pub calibration: PathBuf,
-    /// The compensated copy.
+    /// The compensated copy; default `<input>-compensated.<ext>` beside the input.
     #[arg(long, short, value_name = "FILE")]
-    pub output: PathBuf,
+    pub output: Option<PathBuf>,
+}
+
+impl ApplyArgs {
+    fn output(&self) -> PathBuf {
+        self.output.clone().unwrap_or_else(|| {
+            let stem = self.input.file_stem().map_or("data".into(), |s| s.to_string_lossy());
+            let ext = self.input.extension().map_or("mcap".into(), |e| e.to_string_lossy());
+            self.input.with_file_name(format!("{stem}-compensated.{ext}"))
+        })
+    }
 }
 
 /// The recording's attachments that describe the raw `/imu` data, and their names in the copy.
@@ -40,23 +50,24 @@ const RAW_ATTACHMENTS: [(&str, &str); 3] = [
 
 pub fn apply(args: ApplyArgs, _cfg: &Config) -> Result<()> {
     let cal = crate::load_calibration(&args.calibration)?;
-    if same_file(&args.input, &args.output) {
+    let output = args.output();
+    if same_file(&args.input, &output) {
         bail!(
             "-o {} is the input itself: write the compensated copy to another file",
-            args.output.display()
+            output.display()
         );
     }
     let is_csv = args.input.extension().is_some_and(|e| e.eq_ignore_ascii_case("csv"));
     let n = if is_csv {
-        apply_csv(&args.input, &args.output, &cal.model())?
+        apply_csv(&args.input, &output, &cal.model())?
     } else {
-        apply_mcap(&args, &cal)?
+        apply_mcap(&args, &output, &cal)?
     };
     eprintln!(
         "{}: {n} samples compensated with {} into {}",
         args.input.display(),
         args.calibration.display(),
-        args.output.display()
+        output.display()
     );
     Ok(())
 }
@@ -130,8 +141,8 @@ fn apply_csv(input: &Path, output: &Path, m: &ErrorModel) -> Result<usize> {
     Ok(n)
 }
 
-fn apply_mcap(args: &ApplyArgs, cal: &Calibration) -> Result<usize> {
-    let (input, output) = (&args.input, &args.output);
+fn apply_mcap(args: &ApplyArgs, output: &std::path::Path, cal: &Calibration) -> Result<usize> {
+    let input = &args.input;
     let name = input.display().to_string();
     let bad = |reason: String| anyhow::anyhow!("{name} is not a valid ratectl recording: {reason}");
     let bytes = std::fs::read(input).with_context(|| format!("cannot read recording {name}"))?;

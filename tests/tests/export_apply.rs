@@ -551,6 +551,12 @@ fn apply_to_a_csv_recovers_the_true_inputs_and_keeps_time_and_steps() {
             );
         }
     }
+    // Without -o the copy goes beside the input, and is the same.
+    ok(&["apply", s(&csv), "--calibration", s(&cal_path)]);
+    assert_eq!(
+        std::fs::read_to_string(dir.path().join("raw-compensated.csv")).unwrap(),
+        got
+    );
 }
 
 const NOISE_FREE: &str =
