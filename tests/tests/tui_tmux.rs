@@ -297,7 +297,8 @@ fn tui_procedure_runs_to_the_fit_table_and_quits() {
     let all = s.join("\n");
     assert_eq!(steps_done(&s), Some(12), "{all}");
     assert!(
-        s.iter().any(|l| squash(l).contains("parameter estimated ± 1σ truth error")),
+        s.iter()
+            .any(|l| squash(l).contains("parameter estimated ± 1σ truth error")),
         "no fit table:\n{all}"
     );
     assert!(s.iter().any(|l| l.contains("acc bias_mg.x")), "{all}");
