@@ -87,7 +87,8 @@ pub struct RunMeta {
 /// One sequencer event on `/procedure/events`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct ProcedureEvent {
-    /// run_start, step_start, settled, dwell_start, dwell_end, step_flagged, paused, resumed, run_end or aborted.
+    /// run_start, step_start, settled, dwell_start, dwell_end, step_flagged, step_remeasure, paused, resumed,
+    /// run_end or aborted.
     pub event: String,
     pub step: u32,
     /// `static` or `rate`.
