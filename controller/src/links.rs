@@ -10,10 +10,10 @@ use std::path::PathBuf;
 #[derive(Args)]
 pub struct LinkArgs {
     /// Table link: acl+serial:///dev/ttyUSB0?baud=115200 or acl+tcp://HOST:PORT.
-    #[arg(long, value_name = "URI", required_unless_present = "sim")]
+    #[arg(long, value_name = "URI")]
     pub table: Option<String>,
     /// IMU link: spibridge+serial:///dev/ttyACM0?baud=921600 or spibridge+tcp://HOST:PORT.
-    #[arg(long, value_name = "URI", required_unless_present = "sim")]
+    #[arg(long, value_name = "URI")]
     pub imu: Option<String>,
     /// Start the simulated table and IMU in-process and connect to them over pseudo-terminals.
     #[arg(long, conflicts_with_all = ["table", "imu"])]
@@ -55,9 +55,12 @@ impl LinkArgs {
     /// Starts the simulator if asked (checking its IMU samples at `sample_rate_hz`), and names the links.
     pub fn links(&self, cfg: &Config, sample_rate_hz: f64) -> Result<Links> {
         if !self.sim {
+            let (Some(table_uri), Some(imu_uri)) = (self.table.clone(), self.imu.clone()) else {
+                bail!("give the links, --table URI and --imu URI, or --sim for the simulator");
+            };
             return Ok(Links {
-                table_uri: self.table.clone().unwrap_or_default(),
-                imu_uri: self.imu.clone().unwrap_or_default(),
+                table_uri,
+                imu_uri,
                 sim: None,
                 sim_profile: None,
             });

@@ -292,7 +292,7 @@ pub(crate) fn load_calibration(path: &std::path::Path) -> Result<Calibration> {
     })
 }
 
-fn print_plan(p: &Procedure) {
+pub(crate) fn print_plan(p: &Procedure) {
     println!(
         "procedure '{}': {} steps at {} Hz",
         p.name,

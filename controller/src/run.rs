@@ -39,6 +39,10 @@ pub struct RunArgs {
     /// run and the fit redone with its new dwell).
     #[arg(long)]
     pub no_remeasure: bool,
+    /// Validate the procedure against the limits, print the plan and the estimated duration, and stop:
+    /// nothing is opened and nothing moves.
+    #[arg(long)]
+    pub dry_run: bool,
     /// Run the steps in the order `procedure plan --optimize-order` finds (lower σ for the same steps).
     #[arg(long)]
     pub optimize_order: bool,
@@ -56,6 +60,9 @@ pub async fn run(args: RunArgs, cfg: Config) -> Result<ExitCode> {
         procedure.set_dwell_s(d)?;
     }
     safety::check_procedure(&procedure, &cfg.limits)?;
+    if args.dry_run {
+        return dry_run(&args, &cfg, procedure);
+    }
     let crate::links::Links {
         table_uri,
         imu_uri,
@@ -354,6 +361,34 @@ fn remeasure_text(remeasured: &[Remeasured], flagged: &[u32], disabled: bool) ->
         s += &format!("flagged steps not re-measured (--no-remeasure): {}\n", list.join(", "));
     }
     s
+}
+
+/// `run --dry-run`: the validated plan, in the order it would run, with its predicted timing.
+fn dry_run(args: &RunArgs, cfg: &Config, mut procedure: Procedure) -> Result<ExitCode> {
+    let table = crate::planning::table(cfg);
+    if args.optimize_order {
+        let noise = crate::planning::plan_noise(&args.fit, procedure.sample_rate_hz)?;
+        let opts = crate::fitting::options(&args.fit, Some(noise), cfg.site)?;
+        let best = ratectl_procedures::plan::optimize_order(&procedure, &table, &opts, args.max_time_ratio)?;
+        procedure = ratectl_procedures::plan::reordered(&procedure, &best.order)?;
+    }
+    let schedule = ratectl_procedures::timing::schedule(&procedure, &table.limits, table.start_deg, &table.settle)
+        .with_context(|| format!("procedure '{}'", procedure.name))?;
+    if args.json {
+        let mut doc = procedure.to_json();
+        doc["duration_s"] = serde_json::json!(schedule.duration_s);
+        doc["minimum_s"] = serde_json::json!(schedule.minimum_s);
+        doc["valid"] = serde_json::json!(true);
+        println!("{}", serde_json::to_string_pretty(&doc)?);
+    } else {
+        crate::print_plan(&procedure);
+        println!(
+            "valid: every step within the limits; estimated duration {:.1} s (physical minimum {:.1} s); \
+             dry run, nothing moved",
+            schedule.duration_s, schedule.minimum_s
+        );
+    }
+    Ok(ExitCode::SUCCESS)
 }
 
 /// The simulator's bias truth in the recording's sample counters. The IMU frame counter is 16 bits: the
