@@ -164,6 +164,12 @@ pub fn accuracy_bench(a: AccuracyBench, cfg: &Config) -> Result<()> {
 
 /// Runs the Monte Carlo; returns the report document and the threads used.
 fn measure(a: &AccuracyBench, cfg: &Config) -> Result<(serde_json::Value, usize)> {
+    if a.runs < 2 {
+        anyhow::bail!(
+            "--runs {}: a Monte Carlo needs at least 2 runs (200 for the figures)",
+            a.runs
+        );
+    }
     let ctx = cfg.context();
     let mut p = Procedure::load(&a.procedure, &ctx)?;
     let profile = match &a.imu_profile {

@@ -131,6 +131,11 @@ fn paired(p: &Procedure) -> Vec<u32> {
 /// Time matters because reversing a rate costs a slew through zero: on the default table (100 deg/s²) the
 /// ±r pairing of the thesis rates alone adds about a third to the thesis's duration.
 pub fn optimize_order(p: &Procedure, table: &Table, opts: &FitOptions, max_time_ratio: f64) -> Result<Plan> {
+    if !(max_time_ratio.is_finite() && max_time_ratio >= 1.0) {
+        return Err(Error::Fit(format!(
+            "the time ratio for a reordered procedure must be a number ≥ 1 (its duration over the given order's), got {max_time_ratio}"
+        )));
+    }
     let base = plan(p, table, opts)?;
     let max_duration = base.schedule.duration_s * max_time_ratio;
     let evaluate = |order: &[u32]| -> Option<(f64, Plan)> {
@@ -292,9 +297,15 @@ mod tests {
         let mut order = best.order.clone();
         order.sort_unstable();
         assert_eq!(order, (1..=87).collect::<Vec<u32>>(), "every step once");
-        // A tight time budget keeps the given order or one as quick.
+        // A tight time budget keeps the given order or one as quick; a ratio below 1 is refused.
         let tight = optimize_order(&p, &t, &opts(), 1.0).unwrap();
         assert!(tight.schedule.duration_s <= given.schedule.duration_s + 1e-9);
+        for bad in [0.5, f64::NAN] {
+            assert!(optimize_order(&p, &t, &opts(), bad)
+                .unwrap_err()
+                .to_string()
+                .contains("≥ 1"));
+        }
     }
 
     #[test]
