@@ -40,6 +40,7 @@ pub fn calibration_table(cal: &Calibration, truth: Option<&Calibration>) -> Stri
 /// the χ² check, the optional terms' tests and the per-step diagnostics.
 pub fn fit_json(r: &FitResult) -> serde_json::Value {
     serde_json::json!({
+        "warnings": fit_warnings(r),
         "estimator": r.estimator,
         "sigma_source": r.sigma_source,
         "chi2_per_dof": {
@@ -51,9 +52,36 @@ pub fn fit_json(r: &FitResult) -> serde_json::Value {
     })
 }
 
+/// Above this χ²/dof the noise model does not explain the scatter of the step means: for the 23 to 80
+/// degrees of freedom of a thesis fit's rows, an honest model exceeds it with a chance below 0.3 %.
+const CHI2_WARN: f64 = 2.0;
+
+/// What the reader of a fit must know: a noise model that under-predicts the scatter makes σ too small.
+pub fn fit_warnings(r: &FitResult) -> Vec<String> {
+    let names = ["ax", "ay", "az", "gx", "gy", "gz"];
+    let high: Vec<String> = names
+        .iter()
+        .zip(r.chi2_per_dof)
+        .filter(|(_, c)| *c > CHI2_WARN)
+        .map(|(n, c)| format!("{n} {c:.1}"))
+        .collect();
+    if r.sigma_source.kind == "residuals" || high.is_empty() {
+        return Vec::new();
+    }
+    vec![format!(
+        "the noise model ({}) does not explain the scatter of the step means (χ²/dof {}): the σ are too \
+         small. Take the noise model from a long static run (ratectl allan on a noise procedure) or the IMU profile",
+        r.sigma_source.detail,
+        high.join(", ")
+    )]
+}
+
 /// The same, as text.
 pub fn fit_text(r: &FitResult) -> String {
     let mut s = String::new();
+    for w in fit_warnings(r) {
+        let _ = writeln!(s, "WARNING: {w}");
+    }
     let _ = writeln!(
         s,
         "estimator: {}; σ from the {} ({})",

@@ -55,4 +55,25 @@ fn an_imu_50_mm_off_centre_is_run_offered_and_recovered() {
         assert_eq!(t["offered"], false, "{t}");
     }
     assert!(plain["calibration"]["accelerometer"].get("lever_arm_mm").is_none());
+    // The recording's own noise model explains the scatter; one without the correlated bias does not, and
+    // the fit says its σ are then too small.
+    assert_eq!(plain["fit"]["warnings"], serde_json::json!([]));
+    let white = dir.path().join("white.toml");
+    std::fs::write(
+        &white,
+        "[stochastic.gyro]\nbias_instability_dps = [0, 0, 0]\n[stochastic.accel]\nbias_instability_mg = [0, 0, 0]\n",
+    )
+    .unwrap();
+    let optimistic = json_stdout(&ratectl(&[
+        "fit",
+        rec_s,
+        "--imu-profile",
+        white.to_str().unwrap(),
+        "--json",
+    ]));
+    let w = optimistic["fit"]["warnings"].as_array().unwrap();
+    assert!(
+        w.len() == 1 && w[0].as_str().unwrap().contains("σ are too small"),
+        "{w:?}"
+    );
 }
