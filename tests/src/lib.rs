@@ -106,6 +106,20 @@ pub fn fails_with(args: &[&str], needles: &[&str]) {
     }
 }
 
+/// What the official Python `mcap` readers make of a recording (`tests/read_mcap.py`: counts, gaps,
+/// attachments, the last sample). Fails the test when they cannot read it.
+pub fn read_mcap_py(path: &Path) -> serde_json::Value {
+    let script = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/read_mcap.py");
+    let py = Command::new("python3").arg(script).arg(path).output().expect("python3");
+    assert!(
+        py.status.success(),
+        "python mcap readers failed on {} (run ./tests/run.sh, which installs them):\n{}",
+        path.display(),
+        String::from_utf8_lossy(&py.stderr)
+    );
+    serde_json::from_slice(&py.stdout).expect("read_mcap.py prints JSON")
+}
+
 /// A calibration flattened to (name, value) pairs.
 pub type Flat = Vec<(String, f64)>;
 

@@ -8,7 +8,7 @@
 
 use ratectl_procedures::model::{Calibration, ErrorModel};
 use ratectl_procedures::Vector3;
-use ratectl_tests::{fails_with, flatten, group, json_stdout, ratectl};
+use ratectl_tests::{fails_with, flatten, group, json_stdout, ratectl, read_mcap_py};
 use serde_json::Value;
 use std::collections::BTreeMap;
 use std::f64::consts::PI;
@@ -662,18 +662,7 @@ fn a_noise_free_run_compensated_with_its_truth_fits_to_the_identity_and_reads_in
     }
 
     // The official Python reader opens the copy: every sample, in order, and the compensated values.
-    let script = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/read_mcap.py");
-    let py = Command::new("python3")
-        .arg(script)
-        .arg(&comp)
-        .output()
-        .expect("python3");
-    assert!(
-        py.status.success(),
-        "python mcap readers failed (run ./tests/run.sh, which installs them):\n{}",
-        String::from_utf8_lossy(&py.stderr)
-    );
-    let pyv: Value = serde_json::from_slice(&py.stdout).unwrap();
+    let pyv = read_mcap_py(&comp);
     let raw_rec = ratectl_recordings::read(&rec).unwrap();
     assert_eq!(pyv["imu_count"].as_u64(), Some(raw_rec.imu.len() as u64));
     assert_eq!(pyv["gaps"], 0);

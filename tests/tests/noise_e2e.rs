@@ -3,10 +3,9 @@
 //! rotation-modulation experiment shows time-correlated errors averaging out and white noise not, and the
 //! analyses read CSV and refuse bad input with messages that say where.
 
-use ratectl_tests::{fails_with, json_stdout, ratectl, rms};
+use ratectl_tests::{fails_with, json_stdout, ratectl, read_mcap_py, rms};
 use serde_json::Value;
 use std::path::Path;
-use std::process::Command;
 
 const CHANNELS: [&str; 6] = ["gx", "gy", "gz", "ax", "ay", "az"];
 
@@ -192,14 +191,7 @@ fn a_noise_run_recovers_the_simulated_noise_and_the_kalman_filter_tracks_the_tru
     );
     assert_eq!(lines.count(), 1_200_000);
     // The copy holds the original data and the estimate, readable by the official Python reader.
-    let script = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/read_mcap.py");
-    let py = Command::new("python3")
-        .arg(script)
-        .arg(&out_rec)
-        .output()
-        .expect("python3");
-    assert!(py.status.success(), "{}", String::from_utf8_lossy(&py.stderr));
-    let pyv: Value = serde_json::from_slice(&py.stdout).unwrap();
+    let pyv = read_mcap_py(&out_rec);
     assert_eq!(
         pyv["imu_count"].as_u64().unwrap(),
         ratectl_recordings::read(&rec).unwrap().imu.len() as u64

@@ -2,8 +2,7 @@
 //! pseudo-terminals, the MCAP read back by our reader, by the official Python readers, and by
 //! `ratectl fit` / `ratectl verify` offline.
 
-use ratectl_tests::{flatten, flatten_params, group_rms_vs_thesis, json_stdout, ratectl, Sim, MAGNITUDE};
-use std::process::Command;
+use ratectl_tests::{flatten, flatten_params, group_rms_vs_thesis, json_stdout, ratectl, read_mcap_py, Sim, MAGNITUDE};
 
 fn assert_close(a: &serde_json::Value, b: &serde_json::Value) {
     let (a, b) = (flatten(a), flatten(b));
@@ -153,14 +152,7 @@ fn thesis_over_ptys_recovers_the_truth_within_the_thesis_errors_and_records_it()
     assert_close(&from_csv["calibration"], &doc["calibration"]);
 
     // The official Python readers decode every /imu message as sensor_msgs/msg/Imu.
-    let script = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/read_mcap.py");
-    let py = Command::new("python3").arg(script).arg(&rec).output().expect("python3");
-    assert!(
-        py.status.success(),
-        "python mcap readers failed (run ./tests/run.sh, which installs them):\n{}",
-        String::from_utf8_lossy(&py.stderr)
-    );
-    let pyv: serde_json::Value = serde_json::from_slice(&py.stdout).unwrap();
+    let pyv = read_mcap_py(&rec);
     assert_eq!(pyv["imu_count"].as_u64().unwrap() as usize, r.imu.len());
     assert_eq!(pyv["gaps"], 0);
     assert_eq!(pyv["frame_ids"], serde_json::json!(["imu"]));
