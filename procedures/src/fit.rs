@@ -541,11 +541,21 @@ fn map_for(opts: &FitOptions, row: &Row, c: &DMatrix<f64>) -> Result<DMatrix<f64
     estimator(&row.a, weighted.then_some(c), &row.names)
 }
 
+/// What turns with the table in each step (see [`turning`]).
+fn turnings(refs: &[StepRef], opts: &FitOptions) -> Vec<Turning> {
+    let rate_hz = opts.noise.as_ref().map_or(1000.0, |m| m.sample_rate_hz);
+    refs.iter().map(|s| turning(s, &opts.site, rate_hz)).collect()
+}
+
 /// Builds every row's design, map and covariance. `centripetal[i]` is the lever arm's specific force in
 /// step i (zero without the term).
-fn plan(refs: &[StepRef], opts: &FitOptions, terms: &[Term], centripetal: &[Vector3<f64>]) -> Result<Plan> {
-    let rate_hz = opts.noise.as_ref().map_or(1000.0, |m| m.sample_rate_hz);
-    let turn: Vec<Turning> = refs.iter().map(|s| turning(s, &opts.site, rate_hz)).collect();
+fn plan(
+    refs: &[StepRef],
+    turn: &[Turning],
+    opts: &FitOptions,
+    terms: &[Term],
+    centripetal: &[Vector3<f64>],
+) -> Result<Plan> {
     let mut accel = Vec::new();
     for k in 0..3 {
         let row = accel_row(refs, k);
@@ -556,11 +566,11 @@ fn plan(refs: &[StepRef], opts: &FitOptions, terms: &[Term], centripetal: &[Vect
     let mut gyro = Vec::new();
     for k in 0..3 {
         let (row, m, c) = if effective(opts) == Estimator::Ols {
-            let (row, m) = thesis_gyro_map(refs, &turn, k, terms)?;
+            let (row, m) = thesis_gyro_map(refs, turn, k, terms)?;
             let c = row.covariance(refs, channel_noise(opts, 3 + k));
             (row, m, c)
         } else {
-            let row = gyro_row(refs, &turn, centripetal, k, terms);
+            let row = gyro_row(refs, turn, centripetal, k, terms);
             let c = row.covariance(refs, channel_noise(opts, 3 + k));
             let m = map_for(opts, &row, &c)?;
             (row, m, c)
@@ -674,17 +684,30 @@ fn row_data(row: &Row, y: &[[f64; 6]], channel: usize) -> DVector<f64> {
     DVector::from_iterator(row.steps.len(), row.steps.iter().map(|&i| y[i][channel]))
 }
 
-/// Assesses a row; without a noise model, scales the covariance by the residual variance.
+/// Degrees of freedom of a row's residuals.
+fn dof(row: &Row) -> f64 {
+    (row.a.nrows() as f64 - row.a.ncols() as f64).max(1.0)
+}
+
+/// Assesses a row; without a noise model, scales the covariance by the residual variance. Also returns the
+/// residuals' χ² under the unscaled C, for the model tests.
 fn solve_row(row: &Row, m: &DMatrix<f64>, c: &DMatrix<f64>, y: &DVector<f64>, noise: bool) -> (Solution, f64) {
     let sol = assess(&row.a, m, c, y);
-    let dof = (row.a.nrows() as f64 - row.a.ncols() as f64).max(1.0);
+    let chi2 = sol.chi2;
     if noise {
-        let chi = sol.chi2 / dof;
-        (sol, chi)
+        (sol, chi2)
     } else {
-        let s2 = sol.residuals.norm_squared() / dof;
-        let scaled = assess(&row.a, m, &(c * s2), y);
-        (scaled, 1.0)
+        let s2 = sol.residuals.norm_squared() / dof(row);
+        (assess(&row.a, m, &(c * s2), y), chi2)
+    }
+}
+
+/// χ²/dof of a row under the noise model; 1 by construction when σ comes from the residuals.
+fn chi2_per_dof(row: &Row, chi2: f64, noise: bool) -> f64 {
+    if noise {
+        chi2 / dof(row)
+    } else {
+        1.0
     }
 }
 
@@ -708,20 +731,19 @@ pub fn fit(steps: &[StepData], opts: &FitOptions) -> Result<FitResult> {
     let lever_adopted = opts.terms.contains(&Term::LeverArm);
     let zero = vec![Vector3::zeros(); refs.len()];
 
-    let base = plan(&refs, opts, &gyro_terms(&opts.terms), &zero)?;
-    let mut chi2_per_dof = [0.0; 6];
+    let turn = turnings(&refs, opts);
+    let base = plan(&refs, &turn, opts, &gyro_terms(&opts.terms), &zero)?;
+    let mut chi2 = [0.0; 6];
     let mut accel = Vec::new();
     for (k, (row, m, c)) in base.accel.iter().enumerate() {
         let (sol, chi) = solve_row(row, m, c, &row_data(row, &y, k), has_noise);
-        chi2_per_dof[k] = chi;
+        chi2[k] = chi2_per_dof(row, chi, has_noise);
         accel.push(sol);
     }
     let accel_k = Matrix3::from_fn(|r, c| accel[r].x[c]);
     let accel_b = Vector3::new(accel[0].x[3], accel[1].x[3], accel[2].x[3]);
 
     // Lever arm: always estimated to be tested; used only when adopted.
-    let rate_hz = opts.noise.as_ref().map_or(1000.0, |m| m.sample_rate_hz);
-    let turn: Vec<Turning> = refs.iter().map(|s| turning(s, &opts.site, rate_hz)).collect();
     let lever = lever_fit(&refs, &turn, &y, &accel_k, &accel_b, &accel, opts);
     let centripetal: Vec<Vector3<f64>> = match (&lever, lever_adopted) {
         (Some((sol, _)), true) => {
@@ -736,14 +758,14 @@ pub fn fit(steps: &[StepData], opts: &FitOptions) -> Result<FitResult> {
         _ => zero.clone(),
     };
     let final_plan = if lever_adopted {
-        plan(&refs, opts, &gyro_terms(&opts.terms), &centripetal)?
+        plan(&refs, &turn, opts, &gyro_terms(&opts.terms), &centripetal)?
     } else {
         base
     };
     let mut gyro = Vec::new();
     for (k, (row, m, c)) in final_plan.gyro.iter().enumerate() {
         let (sol, chi) = solve_row(row, m, c, &row_data(row, &y, 3 + k), has_noise);
-        chi2_per_dof[3 + k] = chi;
+        chi2[3 + k] = chi2_per_dof(row, chi, has_noise);
         gyro.push(sol);
     }
     let lever_sol = lever.as_ref().filter(|_| lever_adopted).map(|(s, _)| s);
@@ -759,7 +781,7 @@ pub fn fit(steps: &[StepData], opts: &FitOptions) -> Result<FitResult> {
                 ..test.clone()
             })
         } else {
-            Some(gyro_term_test(&refs, opts, &y, &centripetal, t, &gyro)?)
+            Some(gyro_term_test(&refs, &turn, opts, &y, &centripetal, t, &gyro)?)
         };
         terms.extend(test);
     }
@@ -783,7 +805,7 @@ pub fn fit(steps: &[StepData], opts: &FitOptions) -> Result<FitResult> {
                     .into(),
             },
         },
-        chi2_per_dof,
+        chi2_per_dof: chi2,
         accel_residual_rms_g: Vector3::new(rms(&accel[0]), rms(&accel[1]), rms(&accel[2])),
         gyro_residual_rms_dps: Vector3::new(rms(&gyro[0]), rms(&gyro[1]), rms(&gyro[2])),
         static_steps: statics,
@@ -796,6 +818,7 @@ pub fn fit(steps: &[StepData], opts: &FitOptions) -> Result<FitResult> {
 /// F-test and BIC of adding the term `t` to the adopted gyro terms (or, when adopted, of removing it).
 fn gyro_term_test(
     refs: &[StepRef],
+    turn: &[Turning],
     opts: &FitOptions,
     y: &[[f64; 6]],
     centripetal: &[Vector3<f64>],
@@ -812,7 +835,7 @@ fn gyro_term_test(
         ..opts.clone()
     };
     let chi = |terms: &[Term]| -> Result<(f64, usize, usize, Vec<Solution>)> {
-        let p = plan(refs, &gls, terms, centripetal)?;
+        let p = plan(refs, turn, &gls, terms, centripetal)?;
         let (mut chi2, mut n, mut params, mut sols) = (0.0, 0, 0, Vec::new());
         for (k, (row, m, c)) in p.gyro.iter().enumerate() {
             let sol = assess(&row.a, m, c, &row_data(row, y, 3 + k));
@@ -898,41 +921,15 @@ fn lever_fit(
     let n = row.a.nrows();
     // Observations: the residual of each rate step's accel mean from the static fit.
     let mut obs = DVector::zeros(n);
-    let mut c = DMatrix::zeros(n, n);
     for k in 0..3 {
-        let blocks: Vec<(u64, u64)> = row.steps.iter().map(|&i| refs[i].block()).collect();
-        let ck = match channel_noise(opts, k) {
-            Some((m, ch)) => m.covariance(ch, &blocks),
-            None => DMatrix::identity(blocks.len(), blocks.len()),
-        };
-        // The static fit's error is common to every rate step of one orientation: its covariance,
-        // a_iᵀ Cov a_j, correlates them and must be in C for σ to be honest.
-        let design: Vec<DVector<f64>> = row
-            .steps
-            .iter()
-            .map(|&i| {
-                let f = refs[i].specific_force_g;
-                DVector::from_vec(vec![f[0], f[1], f[2], 1.0])
-            })
-            .collect();
         for (r, &i) in row.steps.iter().enumerate() {
-            let f = refs[i].specific_force_g;
-            let pred = (accel_k.row(k) * f)[0] + accel_b[k];
+            let pred = (accel_k.row(k) * refs[i].specific_force_g)[0] + accel_b[k];
             obs[3 * r + k] = y[i][k] - pred;
-            for r2 in 0..row.steps.len() {
-                let static_fit = if opts.noise.is_some() {
-                    (design[r].transpose() * &accel[k].cov * &design[r2])[(0, 0)]
-                } else {
-                    0.0
-                };
-                c[(3 * r + k, 3 * r2 + k)] = ck[(r, r2)] + static_fit;
-            }
         }
     }
-    let weighted = opts.estimator == Estimator::Gls && opts.noise.is_some();
-    let m = estimator(&row.a, weighted.then_some(&c), &row.names).ok()?;
-    let (sol, _) = solve_row(&row, &m, &c, &obs, opts.noise.is_some());
-    let chi1 = assess(&row.a, &m, &c, &obs).chi2;
+    let c = lever_covariance(refs, &row, opts, accel);
+    let m = map_for(opts, &row, &c).ok()?;
+    let (sol, chi1) = solve_row(&row, &m, &c, &obs, opts.noise.is_some());
     let chi0 = {
         c.clone()
             .cholesky()
@@ -955,6 +952,41 @@ fn lever_fit(
         sigma: [0.0; 3],
     };
     Some((sol, test))
+}
+
+/// The covariance of the lever-arm stage's observations, sensor after sensor: the rate steps' accel means
+/// under the noise model, plus the static fit's error `a_iᵀ Cov a_j` (`accel`, the static rows), which is
+/// common to every rate step of one orientation and must be in C for σ to be honest. Without a noise model,
+/// unit variance.
+fn lever_covariance(refs: &[StepRef], row: &Row, opts: &FitOptions, accel: &[Solution]) -> DMatrix<f64> {
+    let n = row.a.nrows();
+    let mut c = DMatrix::zeros(n, n);
+    let blocks: Vec<(u64, u64)> = row.steps.iter().map(|&i| refs[i].block()).collect();
+    let design: Vec<DVector<f64>> = row
+        .steps
+        .iter()
+        .map(|&i| {
+            let f = refs[i].specific_force_g;
+            DVector::from_vec(vec![f[0], f[1], f[2], 1.0])
+        })
+        .collect();
+    for k in 0..3 {
+        let ck = match channel_noise(opts, k) {
+            Some((m, ch)) => m.covariance(ch, &blocks),
+            None => DMatrix::identity(blocks.len(), blocks.len()),
+        };
+        for r in 0..blocks.len() {
+            for r2 in 0..blocks.len() {
+                let static_fit = if opts.noise.is_some() {
+                    (design[r].transpose() * &accel[k].cov * &design[r2])[(0, 0)]
+                } else {
+                    0.0
+                };
+                c[(3 * r + k, 3 * r2 + k)] = ck[(r, r2)] + static_fit;
+            }
+        }
+    }
+    c
 }
 
 /// Standardised residuals per step, and with a noise model the in-dwell tests: the means of six blocks of
@@ -1101,7 +1133,8 @@ pub fn predict(refs: &[StepRef], opts: &FitOptions) -> Result<Sigma> {
     noise.validate()?;
     check_steps(refs)?;
     let zero = vec![Vector3::zeros(); refs.len()];
-    let p = plan(refs, opts, &gyro_terms(&opts.terms), &zero)?;
+    let turn = turnings(refs, opts);
+    let p = plan(refs, &turn, opts, &gyro_terms(&opts.terms), &zero)?;
     let cov = |row: &Row, m: &DMatrix<f64>, c: &DMatrix<f64>| Solution {
         x: DVector::zeros(row.a.ncols()),
         cov: m * c * m.transpose(),
@@ -1112,21 +1145,9 @@ pub fn predict(refs: &[StepRef], opts: &FitOptions) -> Result<Sigma> {
     let accel: Vec<Solution> = p.accel.iter().map(|(r, m, c)| cov(r, m, c)).collect();
     let gyro: Vec<Solution> = p.gyro.iter().map(|(r, m, c)| cov(r, m, c)).collect();
     let lever = if opts.terms.contains(&Term::LeverArm) {
-        let rate_hz = noise.sample_rate_hz;
-        let turn: Vec<Turning> = refs.iter().map(|s| turning(s, &opts.site, rate_hz)).collect();
         let row = lever_row(refs, &turn, &Matrix3::identity());
-        let mut c = DMatrix::zeros(row.a.nrows(), row.a.nrows());
-        for k in 0..3 {
-            let blocks: Vec<(u64, u64)> = row.steps.iter().map(|&i| refs[i].block()).collect();
-            let ck = noise.covariance(&noise.accel_g[k], &blocks);
-            for r in 0..blocks.len() {
-                for r2 in 0..blocks.len() {
-                    c[(3 * r + k, 3 * r2 + k)] = ck[(r, r2)];
-                }
-            }
-        }
-        let weighted = opts.estimator == Estimator::Gls;
-        let m = estimator(&row.a, weighted.then_some(&c), &row.names)?;
+        let c = lever_covariance(refs, &row, opts, &accel);
+        let m = map_for(opts, &row, &c)?;
         Some(cov(&row, &m, &c))
     } else {
         None
