@@ -105,9 +105,7 @@ fn kalibr_noise(args: &ExportArgs) -> Result<KalibrNoise> {
         ));
     }
     if let Some(p) = &args.noise {
-        let text = std::fs::read_to_string(p).with_context(|| format!("cannot read {}", p.display()))?;
-        let v: Value = serde_json::from_str(&text).with_context(|| format!("{}: not JSON", p.display()))?;
-        return noise_from_json(&v, &p.display().to_string());
+        return noise_from_json(&crate::fitting::read_json(p)?, &p.display().to_string());
     }
     if let Some(p) = &args.recording {
         let rec = ratectl_recordings::read(p)?;
@@ -151,40 +149,16 @@ pub fn noise_from_profile(p: &sim_table::ImuProfile, source: &str) -> KalibrNois
 /// The kalibr numbers of an Allan analysis: each channel's `parameters.kalibr` block (already SI), the
 /// largest over the axes and, for a noise run with several static steps, over the steps.
 pub fn noise_from_json(v: &Value, source: &str) -> Result<KalibrNoise> {
-    // `run --json` of a noise run wraps the report in "noise"; the report has one analysis per static step.
-    let v = v.get("noise").unwrap_or(v);
-    let analyses: Vec<&Value> = match (v.get("channels"), v.get("steps")) {
-        (Some(_), _) => vec![v],
-        (None, Some(Value::Array(steps))) if !steps.is_empty() => steps.iter().collect(),
-        _ => bail!("{source}: not an Allan analysis: expected `channels` (allan --json) or `steps` (noise.json)"),
-    };
     let mut out = [0.0f64; 4];
     let mut rate_hz = None;
-    for (k, a) in analyses.iter().enumerate() {
+    let analyses = crate::fitting::analysis_parameters(v, source)?;
+    for (k, (rate, params)) in analyses.iter().enumerate() {
         let at = if analyses.len() > 1 {
             format!("steps[{k}].")
         } else {
             String::new()
         };
-        for (ch, gyro) in [
-            ("gx", true),
-            ("gy", true),
-            ("gz", true),
-            ("ax", false),
-            ("ay", false),
-            ("az", false),
-        ] {
-            let c = a
-                .get("channels")
-                .and_then(|c| c.get(ch))
-                .with_context(|| format!("{source}: no channel `{at}channels.{ch}`"))?;
-            let p = c.get("parameters").filter(|p| !p.is_null()).with_context(|| {
-                let why = c
-                    .get("parameters_error")
-                    .and_then(Value::as_str)
-                    .unwrap_or("no parameters");
-                format!("{source}: `{at}channels.{ch}` has no noise parameters ({why})")
-            })?;
+        for (p, ch) in params.iter().zip(crate::fitting::CHANNELS) {
             let num = |key: &str| {
                 p.pointer(&format!("/kalibr/{key}/value")).and_then(Value::as_f64).with_context(|| {
                     let from = p.pointer("/kalibr/random_walk_from").and_then(Value::as_str).unwrap_or("?");
@@ -194,13 +168,11 @@ pub fn noise_from_json(v: &Value, source: &str) -> Result<KalibrNoise> {
                 })
             };
             let (n, w) = (num("noise_density")?, num("random_walk")?);
-            let base = if gyro { 2 } else { 0 };
+            let base = if ch.starts_with('g') { 2 } else { 0 };
             out[base] = out[base].max(n);
             out[base + 1] = out[base + 1].max(w);
         }
-        if rate_hz.is_none() {
-            rate_hz = a.get("rate_hz").and_then(Value::as_f64);
-        }
+        rate_hz = rate_hz.or(*rate);
     }
     Ok(KalibrNoise {
         accelerometer_noise_density: out[0],

@@ -63,45 +63,78 @@ pub fn noise_from_profile(p: &ImuProfile, source: &str) -> Option<NoiseModel> {
     m.validate().is_ok().then_some(m)
 }
 
-/// The noise model of a noise analysis (`allan --json`): each channel's white noise (`random_walk`, in
-/// the channel's unit/√Hz) and, where the analysis kept one, its Gauss-Markov term.
-pub fn noise_from_analysis(doc: &Value, rate_hz: f64, source: &str) -> Result<NoiseModel> {
-    let channel = |name: &str| -> Result<ChannelNoise> {
-        let p = doc
-            .pointer(&format!("/channels/{name}/parameters"))
-            .with_context(|| format!("{source}: no channels.{name}.parameters (not an `allan --json` document?)"))?;
-        let white = p
-            .pointer("/random_walk/value")
-            .and_then(Value::as_f64)
-            .with_context(|| format!("{source}: channel {name} has no white noise (random_walk) term"))?;
-        let (sigma, tau) = match (
-            p.pointer("/gauss_markov/sigma/value").and_then(Value::as_f64),
-            p.pointer("/gauss_markov/tau_s/value").and_then(Value::as_f64),
-        ) {
-            (Some(s), Some(t)) => (s, t),
-            _ => (0.0, 0.0),
-        };
-        Ok(ChannelNoise {
-            white_density: white,
-            gm_sigma: sigma,
-            gm_tau_s: tau,
-        })
+/// The channels of a noise analysis, in the order [`analysis_parameters`] gives them.
+pub const CHANNELS: [&str; 6] = ["gx", "gy", "gz", "ax", "ay", "az"];
+
+/// Every analysis in a noise-analysis document: `allan --json` itself, a noise run's `noise.json` (one
+/// analysis per static step, under `steps`) or the `run --json` of a noise run (that, under `noise`). Each
+/// as its rate and every channel's noise parameters, in [`CHANNELS`] order; the errors name what is missing
+/// where.
+pub fn analysis_parameters<'a>(v: &'a Value, source: &str) -> Result<Vec<(Option<f64>, [&'a Value; 6])>> {
+    let v = v.get("noise").unwrap_or(v);
+    let analyses: Vec<&Value> = match (v.get("channels"), v.get("steps")) {
+        (Some(_), _) => vec![v],
+        (None, Some(Value::Array(steps))) if !steps.is_empty() => steps.iter().collect(),
+        _ => bail!("{source}: not an Allan analysis: expected `channels` (allan --json) or `steps` (noise.json)"),
     };
-    let rate = doc
-        .pointer("/channels/gx/parameters/rate_hz")
-        .and_then(Value::as_f64)
-        .unwrap_or(rate_hz);
+    let several = analyses.len() > 1;
+    analyses
+        .iter()
+        .enumerate()
+        .map(|(k, a)| {
+            let at = if several { format!("steps[{k}].") } else { String::new() };
+            let mut params = [&Value::Null; 6];
+            for (slot, ch) in params.iter_mut().zip(CHANNELS) {
+                let c = a
+                    .get("channels")
+                    .and_then(|c| c.get(ch))
+                    .with_context(|| format!("{source}: no channel `{at}channels.{ch}`"))?;
+                *slot = c.get("parameters").filter(|p| !p.is_null()).with_context(|| {
+                    let why = c
+                        .get("parameters_error")
+                        .and_then(Value::as_str)
+                        .unwrap_or("no parameters");
+                    format!("{source}: `{at}channels.{ch}` has no noise parameters ({why})")
+                })?;
+            }
+            Ok((a.get("rate_hz").and_then(Value::as_f64), params))
+        })
+        .collect()
+}
+
+/// The noise model of a noise analysis: each channel's white noise (`random_walk`, in the channel's
+/// unit/√Hz) and, where the analysis kept one, its Gauss-Markov term. Over several analyses (a noise run's
+/// static steps) the largest of each, so that σ is not too small.
+pub fn noise_from_analysis(doc: &Value, rate_hz: f64, source: &str) -> Result<NoiseModel> {
+    let analyses = analysis_parameters(doc, source)?;
+    let mut channels = [ChannelNoise::default(); 6];
+    for (_, params) in &analyses {
+        for ((out, p), name) in channels.iter_mut().zip(params).zip(CHANNELS) {
+            let white = p
+                .pointer("/random_walk/value")
+                .and_then(Value::as_f64)
+                .with_context(|| format!("{source}: channel {name} has no white noise (random_walk) term"))?;
+            out.white_density = out.white_density.max(white);
+            let sigma = p.pointer("/gauss_markov/sigma/value").and_then(Value::as_f64);
+            let tau = p.pointer("/gauss_markov/tau_s/value").and_then(Value::as_f64);
+            if let (Some(sigma), Some(tau)) = (sigma, tau) {
+                if sigma > out.gm_sigma {
+                    (out.gm_sigma, out.gm_tau_s) = (sigma, tau);
+                }
+            }
+        }
+    }
     let m = NoiseModel {
-        sample_rate_hz: rate,
-        gyro_dps: [channel("gx")?, channel("gy")?, channel("gz")?],
-        accel_g: [channel("ax")?, channel("ay")?, channel("az")?],
+        sample_rate_hz: analyses.iter().find_map(|a| a.0).unwrap_or(rate_hz),
+        gyro_dps: [channels[0], channels[1], channels[2]],
+        accel_g: [channels[3], channels[4], channels[5]],
         source: source.to_string(),
     };
     m.validate()?;
     Ok(m)
 }
 
-fn read_json(path: &Path) -> Result<Value> {
+pub fn read_json(path: &Path) -> Result<Value> {
     let text = std::fs::read_to_string(path).with_context(|| format!("cannot read {}", path.display()))?;
     serde_json::from_str(&text).with_context(|| format!("{}: not JSON", path.display()))
 }
@@ -147,4 +180,43 @@ pub fn options(args: &FitArgs, noise: Option<NoiseModel>, site: Site) -> Result<
         terms,
         site,
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// One analysis as `allan --json` writes it, with the same noise on every channel.
+    fn analysis(white: f64, gm: Option<(f64, f64)>) -> Value {
+        let mut p = serde_json::json!({"random_walk": {"value": white}});
+        if let Some((sigma, tau)) = gm {
+            p["gauss_markov"] = serde_json::json!({"sigma": {"value": sigma}, "tau_s": {"value": tau}});
+        }
+        let channels: serde_json::Map<String, Value> = CHANNELS
+            .iter()
+            .map(|c| (c.to_string(), serde_json::json!({"parameters": p})))
+            .collect();
+        serde_json::json!({"rate_hz": 500.0, "channels": channels})
+    }
+
+    #[test]
+    fn a_noise_run_gives_the_largest_noise_of_its_steps() {
+        let one = noise_from_analysis(&analysis(0.002, Some((0.004, 12.0))), 1000.0, "t").unwrap();
+        assert_eq!(one.sample_rate_hz, 500.0);
+        assert_eq!((one.gyro_dps[0].white_density, one.accel_g[2].gm_tau_s), (0.002, 12.0));
+        let run =
+            serde_json::json!({"noise": {"steps": [analysis(0.001, Some((0.006, 20.0))), analysis(0.003, None)]}});
+        let m = noise_from_analysis(&run, 1000.0, "t").unwrap();
+        for c in m.gyro_dps.iter().chain(&m.accel_g) {
+            assert_eq!((c.white_density, c.gm_sigma, c.gm_tau_s), (0.003, 0.006, 20.0));
+        }
+        let mut broken = analysis(0.001, None);
+        broken["channels"]["ay"]["parameters"] = Value::Null;
+        broken["channels"]["ay"]["parameters_error"] = "too short".into();
+        let e = noise_from_analysis(&broken, 1000.0, "n.json").unwrap_err().to_string();
+        assert!(
+            e.contains("n.json") && e.contains("channels.ay") && e.contains("too short"),
+            "{e}"
+        );
+    }
 }
