@@ -33,16 +33,18 @@ pub struct PlanArgs {
     pub fit: FitArgs,
 }
 
-/// The noise model for a plan: the one given, else the default simulated IMU (thesis Table 7).
+/// The noise model for a plan: the one given, else [`default_noise`].
 pub fn plan_noise(args: &FitArgs, rate_hz: f64) -> Result<NoiseModel> {
-    Ok(match fitting::noise_model(args, None, rate_hz)? {
-        Some(n) => n,
-        None => fitting::noise_from_profile(
-            &ImuProfile::default(),
-            "the default IMU profile (thesis Table 7); give --imu-profile or --noise for yours",
-        )
-        .expect("the default profile has noise"),
-    })
+    Ok(fitting::noise_model(args, None, rate_hz)?.unwrap_or_else(default_noise))
+}
+
+/// The default simulated IMU's noise (thesis Table 7), for plans made without one.
+pub fn default_noise() -> NoiseModel {
+    fitting::noise_from_profile(
+        &ImuProfile::default(),
+        "the default IMU profile (thesis Table 7); give --imu-profile or --noise for yours",
+    )
+    .expect("the default profile has noise")
 }
 
 pub fn table(cfg: &Config) -> Table {

@@ -73,16 +73,23 @@ pub async fn run(args: RunArgs, cfg: Config) -> Result<ExitCode> {
         .links(&cfg, procedure.sample_rate_hz)
         .with_context(|| format!("procedure '{}'", procedure.name))?;
     let truth: Option<Calibration> = sim.as_ref().map(|h| h.truth());
+    // The noise model: the one given, else on the simulator its IMU profile. The fit's options are settled
+    // before anything moves: the re-measure at the end of the run needs them, and a bad noise model should
+    // stop the run before it starts; the profile is kept in the recording so that an offline fit has it too.
+    let noise = if args.optimize_order || procedure.analysis == Analysis::Calibration {
+        match (
+            crate::fitting::noise_model(&args.fit, None, procedure.sample_rate_hz)?,
+            &sim_profile,
+        ) {
+            (Some(n), _) => Some(n),
+            (None, Some(p)) => crate::fitting::noise_from_profile(p, "the simulator's IMU profile"),
+            (None, None) => None,
+        }
+    } else {
+        None
+    };
     if args.optimize_order {
-        let rate = procedure.sample_rate_hz;
-        let noise = match sim_profile
-            .as_ref()
-            .filter(|_| args.fit.imu_profile.is_none() && args.fit.noise.is_none())
-            .and_then(|p| crate::fitting::noise_from_profile(p, "the simulator's IMU profile"))
-        {
-            Some(n) => n,
-            None => crate::planning::plan_noise(&args.fit, rate)?,
-        };
+        let noise = noise.clone().unwrap_or_else(crate::planning::default_noise);
         let opts = crate::fitting::options(&args.fit, Some(noise), ctx.site)?;
         let table = crate::planning::table(&cfg);
         let best = ratectl_procedures::plan::optimize_order(&procedure, &table, &opts, args.max_time_ratio)?;
@@ -120,18 +127,7 @@ pub async fn run(args: RunArgs, cfg: Config) -> Result<ExitCode> {
         sample_rate_hz: procedure.sample_rate_hz,
         extra,
     };
-    // The fit's options are settled before anything moves: the re-measure at the end of the run needs them,
-    // and a bad noise model should stop the run before it starts. On the simulator its IMU profile is the
-    // noise model, unless one is given; it is kept in the recording so that an offline fit has it too.
     let fit_opts = if procedure.analysis == Analysis::Calibration {
-        let noise = match (
-            crate::fitting::noise_model(&args.fit, None, procedure.sample_rate_hz)?,
-            &sim_profile,
-        ) {
-            (Some(n), _) => Some(n),
-            (None, Some(p)) => crate::fitting::noise_from_profile(p, "the simulator's IMU profile"),
-            (None, None) => None,
-        };
         Some(crate::fitting::options(&args.fit, noise, ctx.site)?)
     } else {
         None
