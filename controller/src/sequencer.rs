@@ -50,6 +50,8 @@ pub enum SeqEvent {
     /// Paused: holding before step `usize`.
     Holding(usize),
     Resumed,
+    /// The IMU health monitor raised an alarm during step `usize` (what, on which channel, at which sample).
+    Alarm(usize, String),
 }
 
 /// How often the table is polled while it moves, and while it holds (wall time: this is link traffic,

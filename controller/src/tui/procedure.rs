@@ -236,6 +236,8 @@ impl ProcView {
                     self.run = RunState::Running;
                 }
             }
+            // The alarm is in the recording and the log; the step's own data decide its state.
+            SeqEvent::Alarm(..) => {}
         }
     }
 
