@@ -11,7 +11,6 @@
 
 use anyhow::{bail, Result};
 use ratectl_drivers::bridge::ImuSample;
-use ratectl_procedures::fit::StepData;
 use ratectl_procedures::procedure::StepKind;
 use ratectl_recordings::Recording;
 use std::collections::HashMap;
@@ -98,25 +97,6 @@ pub fn dwells<'a>(rec: &'a Recording, name: &str) -> Result<Vec<Dwell<'a>>> {
     Ok(out)
 }
 
-pub fn steps_from_recording(rec: &Recording, name: &str) -> Result<Vec<StepData>> {
-    let out: Vec<StepData> = dwells(rec, name)?
-        .into_iter()
-        .map(|d| StepData {
-            index: d.step,
-            kind: d.kind,
-            specific_force_g: d.specific_force_g.into(),
-            angular_rate_dps: d.angular_rate_dps.into(),
-            first_sample: d.first_sample,
-            gyro_dps: d.samples.iter().map(|s| s.gyro_dps).collect(),
-            accel_g: d.samples.iter().map(|s| s.accel_g).collect(),
-        })
-        .collect();
-    if out.is_empty() {
-        bail!("{name}: the recording has no complete dwell (no dwell_start/dwell_end events on /procedure/events)");
-    }
-    Ok(out)
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -169,7 +149,7 @@ mod tests {
         assert_eq!(d.iter().map(|d| d.step).collect::<Vec<_>>(), [1, 2]);
         assert_eq!((d[0].first_sample, d[0].samples.len()), (70, 5));
         assert_eq!((d[1].first_sample, d[1].samples.len()), (30, 10));
-        let steps = steps_from_recording(&rec, "test").unwrap();
+        let steps = crate::resume::steps_from_parts(&[("test".into(), &rec)]).unwrap();
         assert_eq!(
             steps[0].gyro_dps.iter().map(|g| g[0]).collect::<Vec<_>>(),
             [70.0, 71.0, 72.0, 73.0, 74.0]

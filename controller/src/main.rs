@@ -17,8 +17,10 @@ mod fitting;
 mod links;
 mod planning;
 mod plot;
+mod progress;
 mod recorder;
 mod report;
+mod resume;
 mod run;
 mod safety;
 mod sequencer;
@@ -50,13 +52,13 @@ enum Command {
     Run(run::RunArgs),
     /// Fit a calibration offline, from a recording or from CSV data.
     Fit {
-        /// A recording made by `ratectl run`.
-        recording: Option<PathBuf>,
+        /// A recording made by `ratectl run`; several are the parts of one run (`run --resume`), oldest first.
+        recordings: Vec<PathBuf>,
         /// The procedure the CSV data follow (with --csv).
         #[arg(long, requires = "csv")]
         procedure: Option<String>,
         /// CSV with the header t_s,step,gx_dps,gy_dps,gz_dps,ax_g,ay_g,az_g.
-        #[arg(long, value_name = "FILE", requires = "procedure", conflicts_with = "recording")]
+        #[arg(long, value_name = "FILE", requires = "procedure", conflicts_with = "recordings")]
         csv: Option<PathBuf>,
         /// Also write the calibration JSON to this file.
         #[arg(long, short, value_name = "FILE")]
@@ -68,7 +70,9 @@ enum Command {
     },
     /// Apply a calibration to a recording and report the residuals before and after.
     Verify {
-        recording: PathBuf,
+        /// A recording; several are the parts of one run, oldest first.
+        #[arg(required = true)]
+        recordings: Vec<PathBuf>,
         #[arg(long, value_name = "FILE")]
         calibration: PathBuf,
         #[arg(long)]
@@ -77,6 +81,8 @@ enum Command {
         #[arg(long, value_name = "FILE")]
         plot: Option<PathBuf>,
     },
+    /// Copy everything readable out of a recording cut short (a killed run) into a well-formed MCAP file.
+    Recover(resume::RecoverArgs),
     /// The terminal UI: live table and IMU state, manual control with an E-stop.
     Tui(tui::TuiArgs),
     /// Allan deviation and noise parameters of static data.
@@ -162,7 +168,7 @@ fn error_chain(e: &anyhow::Error) -> String {
 
 fn init_stderr_logging() {
     tracing_subscriber::fmt()
-        .with_writer(std::io::stderr)
+        .with_writer(progress::log_writer)
         .with_env_filter(tracing_subscriber::EnvFilter::try_from_env("RATECTL_LOG").unwrap_or_else(|_| "info".into()))
         .with_target(false)
         .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
@@ -181,29 +187,35 @@ fn dispatch(cli: Cli) -> Result<ExitCode> {
             rt.block_on(tui::run(args, cfg))
         }
         Command::Fit {
-            recording,
+            recordings,
             procedure,
             csv,
             output,
             json,
             fit: fit_args,
         } => {
-            let (steps, truth, noise) = match (recording, csv) {
-                (Some(path), None) => {
-                    let rec = ratectl_recordings::read(&path)?;
-                    let truth = rec
-                        .attachments
-                        .get("truth.json")
+            let (steps, truth, noise) = match (recordings.is_empty(), csv) {
+                (false, None) => {
+                    let (recs, steps) = resume::read_parts(&recordings)?;
+                    // The run's results are attached to the part that finished it.
+                    let attached = |name: &str| recs.iter().rev().find(|r| r.attachments.contains_key(name));
+                    let truth = attached("truth.json")
+                        .and_then(|r| r.attachments.get("truth.json"))
                         .map(|v| serde_json::from_value::<Calibration>(v.clone()))
                         .transpose()?;
-                    let noise = fitting::noise_model(&fit_args, Some(&rec), rec.sample_rate_hz)?;
-                    (
-                        dataset::steps_from_recording(&rec, &path.display().to_string())?,
-                        truth,
-                        noise,
-                    )
+                    let rec = attached("sim_profile.json").or(recs.last());
+                    let rate_hz = recs.first().map_or(0.0, |r| r.sample_rate_hz);
+                    if let Some(r) = recs.iter().find(|r| r.sample_rate_hz != rate_hz) {
+                        bail!(
+                            "the parts differ in sample rate ({} Hz and {} Hz): not one run",
+                            rate_hz,
+                            r.sample_rate_hz
+                        );
+                    }
+                    let noise = fitting::noise_model(&fit_args, rec, rate_hz)?;
+                    (steps, truth, noise)
                 }
-                (None, Some(csv)) => {
+                (true, Some(csv)) => {
                     let name = procedure.unwrap_or_default();
                     let p = Procedure::load(&name, &cfg.context())?;
                     let noise = fitting::noise_model(&fit_args, None, p.sample_rate_hz)?;
@@ -222,13 +234,12 @@ fn dispatch(cli: Cli) -> Result<ExitCode> {
             Ok(ExitCode::SUCCESS)
         }
         Command::Verify {
-            recording,
+            recordings,
             calibration,
             json,
             plot,
         } => {
-            let rec = ratectl_recordings::read(&recording)?;
-            let steps = dataset::steps_from_recording(&rec, &recording.display().to_string())?;
+            let (_, steps) = resume::read_parts(&recordings)?;
             let cal = load_calibration(&calibration)?;
             let ver = verify(&steps, &cal.model());
             if let Some(path) = &plot {
@@ -241,6 +252,7 @@ fn dispatch(cli: Cli) -> Result<ExitCode> {
             }
             Ok(ExitCode::SUCCESS)
         }
+        Command::Recover(args) => resume::recover_cmd(args).map(|_| ExitCode::SUCCESS),
         Command::Allan(args) => analysis::allan(args).map(|_| ExitCode::SUCCESS),
         Command::Stats(args) => analysis::stats(args).map(|_| ExitCode::SUCCESS),
         Command::Kalman(args) => analysis::kalman_cmd(args).map(|_| ExitCode::SUCCESS),

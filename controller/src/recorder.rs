@@ -13,6 +13,11 @@ use ratectl_recordings::{ProcedureEvent, Recorder, RunMeta};
 use std::path::{Path, PathBuf};
 use std::sync::mpsc;
 use std::thread::JoinHandle;
+use std::time::{Duration, Instant};
+
+/// The longest a recorded message waits in memory: every interval the current chunk is closed and written
+/// out, so a controller killed outright loses at most this much of its recording (`ratectl recover`).
+pub const FLUSH_INTERVAL: Duration = Duration::from_secs(1);
 
 enum Msg {
     Imu(Vec<ImuSample>),
@@ -44,13 +49,26 @@ impl RecorderThread {
                 // Keep draining after a write error so that senders never see a closed channel mid-run;
                 // the first error is reported when the recording is finished.
                 let mut first_err: Option<anyhow::Error> = None;
-                for msg in rx {
-                    let r = match msg {
-                        Msg::Imu(v) => v.iter().try_for_each(|s| rec.write_imu(s)),
-                        Msg::Table(t, st) => rec.write_table_state(t, &st),
-                        Msg::Event(t, e) => rec.write_event(t, &e),
-                        Msg::Json(name, v) => rec.attach_json(&name, &v),
+                let mut next_flush = Instant::now() + FLUSH_INTERVAL;
+                loop {
+                    let wait = next_flush.saturating_duration_since(Instant::now());
+                    let r = match rx.recv_timeout(wait) {
+                        Ok(Msg::Imu(v)) => v.iter().try_for_each(|s| rec.write_imu(s)),
+                        Ok(Msg::Table(t, st)) => rec.write_table_state(t, &st),
+                        Ok(Msg::Event(t, e)) => rec.write_event(t, &e),
+                        Ok(Msg::Json(name, v)) => rec.attach_json(&name, &v),
+                        Err(mpsc::RecvTimeoutError::Timeout) => {
+                            next_flush = Instant::now() + FLUSH_INTERVAL;
+                            rec.flush()
+                        }
+                        Err(mpsc::RecvTimeoutError::Disconnected) => break,
                     };
+                    if Instant::now() >= next_flush {
+                        next_flush = Instant::now() + FLUSH_INTERVAL;
+                        if let (Err(e), None) = (rec.flush(), &first_err) {
+                            first_err = Some(anyhow!(e));
+                        }
+                    }
                     if let (Err(e), None) = (r, &first_err) {
                         first_err = Some(anyhow!(e));
                     }

@@ -103,6 +103,9 @@ pub struct Sequencer<'a> {
     judge: Option<Box<Judge>>,
     /// The steps measured again after the judge flagged them, each with why.
     pub remeasured: Vec<(u32, String)>,
+    /// The data of the procedure's first steps, measured by an earlier part of the run (see
+    /// [`Sequencer::with_done`]).
+    done: Vec<StepData>,
 }
 
 /// Judges a run's step data (the fit's step diagnostics): the indices of the steps to measure again, each
@@ -164,7 +167,16 @@ impl<'a> Sequencer<'a> {
             current: 0,
             judge: None,
             remeasured: Vec::new(),
+            done: Vec::new(),
         }
+    }
+
+    /// Continues a run (`run --resume`): `done` holds the data of the procedure's first `done.len()` steps,
+    /// which are not run again; the run starts at the step after them and returns their data with its own (the
+    /// re-measure judges them all).
+    pub fn with_done(mut self, done: Vec<StepData>) -> Self {
+        self.done = done;
+        self
     }
 
     /// Reports progress as [`SeqEvent`]s on `tx` (a closed channel is ignored).
@@ -280,7 +292,8 @@ impl<'a> Sequencer<'a> {
         self.event("run_start", None, Some(self.procedure.name.clone()));
         self.report(SeqEvent::Started);
         let mut out = Vec::with_capacity(self.procedure.steps.len());
-        for (i, step) in self.procedure.steps.iter().enumerate() {
+        out.append(&mut self.done);
+        for (i, step) in self.procedure.steps.iter().enumerate().skip(out.len()) {
             self.hold(i).await?;
             self.current = i;
             self.report(SeqEvent::StepStarted(i));

@@ -392,6 +392,13 @@ impl Recorder {
         result.map_err(self.wr())
     }
 
+    /// Closes the current chunk and hands everything to the operating system: what is written survives the
+    /// process being killed ([`recover`] reads it back).
+    pub fn flush(&mut self) -> Result<()> {
+        let result = self.writer()?.flush();
+        result.map_err(self.wr())
+    }
+
     /// Writes the summary and footer and flushes the file.
     pub fn finish(mut self) -> Result<()> {
         self.finish_inner()
@@ -471,7 +478,9 @@ pub fn read(path: &Path) -> Result<Recording> {
     }
     if !bytes.ends_with(mcap::MAGIC) || bytes.len() < 2 * mcap::MAGIC.len() {
         return Err(format(
-            "truncated: the file does not end with the MCAP footer magic".into(),
+            "truncated: the file does not end with the MCAP footer magic (a run cut short? \
+             `ratectl recover` copies out everything it had recorded)"
+                .into(),
         ));
     }
 
@@ -594,6 +603,122 @@ fn create_writer(path: &Path) -> Result<mcap::Writer<BufWriter<File>>> {
         })
 }
 
+/// Copies the records of the MCAP file `bytes` (named `src` in errors) into `writer`: every metadata record,
+/// attachment and message. Strict, it fails on the first damaged record; lenient, it stops there and says
+/// what it found, keeping everything before: the complete chunks of a file cut short.
+fn copy_records<W: Write + std::io::Seek>(
+    bytes: &[u8],
+    src: &Path,
+    writer: &mut mcap::Writer<W>,
+    dst: &Path,
+    lenient: bool,
+) -> Result<Recovered> {
+    let format = |reason: String| Error::Format {
+        path: src.to_path_buf(),
+        reason,
+    };
+    let wr = |source| Error::Write {
+        path: dst.to_path_buf(),
+        source,
+    };
+    let options = if lenient {
+        mcap::read::Options::IgnoreEndMagic | mcap::read::Options::ValidateChunkCrcs
+    } else {
+        mcap::read::Options::ValidateChunkCrcs.into()
+    };
+    let mut out = Recovered::default();
+    let damaged = |e: mcap::McapError, out: &mut Recovered| -> Result<()> {
+        if !lenient {
+            return Err(format(format!("corrupt or truncated ({e})")));
+        }
+        out.damage.get_or_insert_with(|| e.to_string());
+        Ok(())
+    };
+    for record in mcap::read::ChunkFlattener::new_with_options(bytes, options).map_err(|e| format(e.to_string()))? {
+        match record {
+            Ok(Record::Metadata(m)) => {
+                writer.write_metadata(&m).map_err(wr)?;
+                out.metadata += 1;
+            }
+            Ok(Record::Attachment { header, data, .. }) => {
+                writer
+                    .attach(&mcap::Attachment {
+                        log_time: header.log_time,
+                        create_time: header.create_time,
+                        name: header.name,
+                        media_type: header.media_type,
+                        data,
+                    })
+                    .map_err(wr)?;
+                out.attachments += 1;
+            }
+            Ok(_) => {}
+            Err(e) => {
+                damaged(e, &mut out)?;
+                break;
+            }
+        }
+    }
+    for m in mcap::MessageStream::new_with_options(bytes, options).map_err(|e| format(e.to_string()))? {
+        match m {
+            Ok(m) => {
+                writer.write(&m).map_err(wr)?;
+                out.messages += 1;
+            }
+            Err(e) => {
+                damaged(e, &mut out)?;
+                break;
+            }
+        }
+    }
+    Ok(out)
+}
+
+/// What [`recover`] kept of a recording.
+#[derive(Debug, Clone, Default, PartialEq, Serialize)]
+pub struct Recovered {
+    pub messages: u64,
+    pub metadata: u64,
+    pub attachments: u64,
+    /// Where the readable part ended and why; `None` when the file was whole.
+    pub damage: Option<String>,
+}
+
+/// Writes to `dst` a well-formed copy of the recording `src` with everything readable in it: a run killed
+/// mid-way (no summary, no footer, perhaps a half-written chunk at the end) keeps every chunk the recorder
+/// had flushed, which it does at a bounded interval. The copy opens in every MCAP reader.
+pub fn recover(src: &Path, dst: &Path) -> Result<Recovered> {
+    let bytes = std::fs::read(src).map_err(|source| Error::Read {
+        path: src.to_path_buf(),
+        source,
+    })?;
+    if !bytes.starts_with(mcap::MAGIC) {
+        return Err(Error::Format {
+            path: src.to_path_buf(),
+            reason: "not an MCAP file (no MCAP magic at the start): nothing to recover".into(),
+        });
+    }
+    if src.canonicalize().ok().is_some_and(|a| dst.canonicalize().ok() == Some(a)) {
+        return Err(Error::Invalid {
+            path: dst.to_path_buf(),
+            reason: "the recovered copy must not overwrite the damaged file".into(),
+        });
+    }
+    let mut writer = create_writer(dst)?;
+    let out = copy_records(&bytes, src, &mut writer, dst, true)?;
+    finish_writer(writer, dst)?;
+    Ok(out)
+}
+
+fn finish_writer(mut writer: mcap::Writer<BufWriter<File>>, dst: &Path) -> Result<()> {
+    let wr = |source| Error::Write {
+        path: dst.to_path_buf(),
+        source,
+    };
+    writer.finish().map_err(wr)?;
+    writer.into_inner().flush().map_err(|e| wr(e.into()))
+}
+
 /// Copies the recording `src` to `dst` (every message, metadata record and attachment) and adds `rows` as
 /// JSON messages on a new channel `topic`, each logged at its IMU sample counter's time: derived data (a
 /// Kalman estimate, say) kept with the data it came from, without touching the original.
@@ -605,10 +730,6 @@ pub fn copy_with_json_channel(
     sample_rate_hz: f64,
     rows: impl IntoIterator<Item = (u64, serde_json::Value)>,
 ) -> Result<()> {
-    let format = |reason: String| Error::Format {
-        path: src.to_path_buf(),
-        reason,
-    };
     let bytes = std::fs::read(src).map_err(|source| Error::Read {
         path: src.to_path_buf(),
         source,
@@ -618,24 +739,7 @@ pub fn copy_with_json_channel(
         source,
     };
     let mut writer = create_writer(dst)?;
-    for record in mcap::read::ChunkFlattener::new(&bytes).map_err(|e| format(e.to_string()))? {
-        match record.map_err(|e| format(format!("corrupt or truncated ({e})")))? {
-            Record::Metadata(m) => writer.write_metadata(&m).map_err(wr)?,
-            Record::Attachment { header, data, .. } => writer
-                .attach(&mcap::Attachment {
-                    log_time: header.log_time,
-                    create_time: header.create_time,
-                    name: header.name,
-                    media_type: header.media_type,
-                    data,
-                })
-                .map_err(wr)?,
-            _ => {}
-        }
-    }
-    for m in mcap::MessageStream::new(&bytes).map_err(|e| format(e.to_string()))? {
-        writer.write(&m.map_err(|e| format(e.to_string()))?).map_err(wr)?;
-    }
+    copy_records(&bytes, src, &mut writer, dst, false)?;
     let schema = writer
         .add_schema(schema_name, "jsonschema", br#"{"type":"object"}"#)
         .map_err(wr)?;
@@ -656,9 +760,7 @@ pub fn copy_with_json_channel(
         };
         writer.write_to_known_channel(&header, &data).map_err(wr)?;
     }
-    writer.finish().map_err(wr)?;
-    writer.into_inner().flush().map_err(|e| wr(e.into()))?;
-    Ok(())
+    finish_writer(writer, dst)
 }
 
 #[cfg(test)]
