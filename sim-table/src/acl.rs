@@ -173,8 +173,12 @@ impl AclServer {
     }
 
     fn execute(&mut self, table: &mut Table, line: &str, now: Instant) -> Result<Vec<String>, AclError> {
-        if line.len() > MAX_LINE_LEN || !line.is_ascii() {
-            return Err(err(codes::SYNTAX, "line too long or not ASCII"));
+        if line.len() > MAX_LINE_LEN {
+            return Err(err(codes::SYNTAX, "line too long"));
+        }
+        // Nothing of a line with a corrupted byte is run: it could have been any command.
+        if !line.is_ascii() {
+            return Err(err(codes::SYNTAX, "line not ASCII (a corrupted byte?)"));
         }
         let mut values = Vec::new();
         // Commands run in order; the first failure stops the rest (those before it stay done).

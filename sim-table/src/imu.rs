@@ -304,6 +304,15 @@ impl std::str::FromStr for Bump {
     }
 }
 
+/// A permanent step in the sensor biases (`--fault bias-step:...`): from sample index `start_sample` on,
+/// gyroscope x, y, z read `gyro_dps` more and accelerometer x, y, z read `accel_mg` more, for ever.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct BiasStep {
+    pub start_sample: u64,
+    pub gyro_dps: [f64; 3],
+    pub accel_mg: [f64; 3],
+}
+
 /// The IMU: turns table kinematics into SPI-bridge frames, one per sample.
 #[derive(Debug, Clone)]
 pub struct Imu {
@@ -319,6 +328,8 @@ pub struct Imu {
     index: u64,
     /// Injected disturbances, see [`Bump`].
     bumps: Vec<Bump>,
+    /// Injected bias steps, see [`BiasStep`].
+    bias_steps: Vec<BiasStep>,
 }
 
 /// One sample in engineering units before quantisation.
@@ -350,7 +361,13 @@ impl Imu {
             accel_white_g: a.noise_density_g_per_rthz.map(|d| d * rt),
             index: 0,
             bumps: Vec::new(),
+            bias_steps: Vec::new(),
         }
+    }
+
+    /// Adds a permanent bias step from its start sample on (samples already made stay).
+    pub fn add_bias_step(&mut self, step: BiasStep) {
+        self.bias_steps.push(step);
     }
 
     /// Adds a disturbance to the output (one already over is harmless).
@@ -388,6 +405,10 @@ impl Imu {
         for b in self.bumps.iter().filter(|b| b.covers(self.index)) {
             gyro.add_scalar_mut(b.gyro_dps);
             accel.add_scalar_mut(b.accel_mg * 1e-3);
+        }
+        for b in self.bias_steps.iter().filter(|b| self.index >= b.start_sample) {
+            gyro += Vector3::from(b.gyro_dps);
+            accel += Vector3::from(b.accel_mg) * 1e-3;
         }
         let s = RawSample {
             index: self.index,
@@ -514,6 +535,29 @@ mod tests {
         ] {
             let e = ImuProfile::from_toml(text).unwrap_err().to_string();
             assert!(e.contains(key), "{text:?}: {e}");
+        }
+    }
+
+    #[test]
+    fn a_bias_step_offsets_each_channel_from_its_sample_on() {
+        let p = ImuProfile::noise_free();
+        let mut plain = Imu::new(Site::default(), Mount::default(), &p, 1);
+        let mut stepped = plain.clone();
+        stepped.add_bias_step(BiasStep {
+            start_sample: 4,
+            gyro_dps: [0.0, 0.0, 0.05],
+            accel_mg: [-2.0, 0.0, 0.0],
+        });
+        for k in 0..10u64 {
+            let (a, b) = (plain.sample(&[0.0; 3], &[0.0; 3]), stepped.sample(&[0.0; 3], &[0.0; 3]));
+            let on = if k >= 4 { 1.0 } else { 0.0 };
+            let (dg, da) = (b.gyro_dps - a.gyro_dps, b.accel_g - a.accel_g);
+            let want = [0.0, 0.0, 0.05 * on, -0.002 * on, 0.0, 0.0];
+            let got = [dg[0], dg[1], dg[2], da[0], da[1], da[2]];
+            assert!(
+                got.iter().zip(want).all(|(g, w)| (g - w).abs() < 1e-12),
+                "sample {k}: {got:?}"
+            );
         }
     }
 

@@ -5,16 +5,20 @@
 //! - [`imu`]: the IMU model (exact kinematics, thesis error model, Gauss-Markov bias, white noise) and its
 //!   SPI-bridge frames.
 //! - [`acl`]: the ACL command parser and executor, on lines of text.
+//! - [`fault`]: injected faults (`--fault`): link drops, stalls and corruption, axis and interlock faults,
+//!   IMU frame loss and bad CRCs, bias steps.
 //! - [`pty`]: pseudo-terminals in raw mode.
 //! - [`serve`]: [`start`] runs the physics thread and serves ACL and the IMU stream on ptys and TCP.
 
 pub mod acl;
+pub mod fault;
 pub mod imu;
 pub mod pty;
 pub mod serve;
 pub mod table;
 
-pub use imu::{Bump, ImuProfile};
+pub use fault::Fault;
+pub use imu::{BiasStep, Bump, ImuProfile};
 pub use serve::{start, BiasTruthRow, ServeOptions, SimConfig, SimHandle, BIAS_TRUTH_EVERY};
 pub use table::{AxisSnapshot, Interlock, Mode, TableConfig};
 

@@ -51,6 +51,21 @@ struct Args {
     /// accelerometer reads ACCEL_MG more and every gyroscope GYRO_DPS more. Repeatable.
     #[arg(long, value_name = "START,SAMPLES,ACCEL_MG,GYRO_DPS", allow_hyphen_values = true)]
     bump: Vec<sim_table::Bump>,
+    /// Inject a fault (repeatable). SPEC is KIND[:KEY=VALUE,...]; times are IMU sample indices.
+    /// Keys: at=N (first sample, default 0), samples=M (duration, default for ever), prob=P (per frame or
+    /// per ACL line, default 1), dir=reply|command|both (ACL, default both), axis=1..3 (interlock: or all).
+    /// Kinds: acl-drop (close the ACL connection, refuse new ones), acl-stall (samples= required: stop
+    /// reading), acl-garbage / acl-flip (a byte with bit 7 set inserted / bit 7 of a byte flipped),
+    /// imu-drop (frames lost), imu-crc (bad CRC), imu-garbage (random bytes before frames), imu-flip
+    /// (a random bit flipped), axis-stuck (axis seizes, no fault reported), axis-trip (tracking-error trip:
+    /// fault latched, brakes), interlock (interlocks open by themselves, axes brake to rest),
+    /// bias-step:at=N,gx_dps=..,gy_dps=..,gz_dps=..,ax_mg=..,ay_mg=..,az_mg=.. (permanent per-channel
+    /// offsets from sample N). Example: --fault imu-crc:at=20000,samples=50 --fault bias-step:at=30000,gz_dps=0.05
+    #[arg(long, value_name = "SPEC", verbatim_doc_comment)]
+    fault: Vec<String>,
+    /// Faults from a TOML file: `faults = ["SPEC", ...]`, added to those of --fault.
+    #[arg(long, value_name = "FILE.toml")]
+    fault_script: Option<PathBuf>,
 }
 
 fn parse_mount(s: &str) -> anyhow::Result<Mount> {
@@ -66,6 +81,17 @@ fn parse_mount(s: &str) -> anyhow::Result<Mount> {
         anyhow::bail!("--mount-rpy-deg `{s}`: angles must be finite");
     }
     Ok(Mount { rpy_deg: rpy })
+}
+
+fn faults(args: &Args) -> anyhow::Result<Vec<sim_table::Fault>> {
+    let mut out = Vec::new();
+    for spec in &args.fault {
+        out.push(spec.parse::<sim_table::Fault>().context("--fault")?);
+    }
+    if let Some(p) = &args.fault_script {
+        out.extend(sim_table::fault::read_script(p).context("--fault-script")?);
+    }
+    Ok(out)
 }
 
 fn config(args: &Args) -> anyhow::Result<SimConfig> {
@@ -94,6 +120,7 @@ fn config(args: &Args) -> anyhow::Result<SimConfig> {
         seed: args.seed,
         time_scale: args.time_scale,
         bumps: args.bump.clone(),
+        faults: faults(args)?,
         ..SimConfig::default()
     };
     c.validate()?;

@@ -8,6 +8,7 @@
 //! full the batch is dropped for that output only (the frame counter shows the gap to the reader).
 
 use crate::acl::{AclServer, MAX_LINE_LEN};
+use crate::fault::{AclLink, Dir, Fault, Faults};
 use crate::imu::{Bump, Imu, ImuProfile};
 use crate::pty::Pty;
 use crate::table::{AxisSnapshot, Table, TableConfig};
@@ -36,6 +37,8 @@ pub struct SimConfig {
     pub table: TableConfig,
     /// Disturbances of the IMU output, by sample index (a knock on the fixture, to test step diagnostics).
     pub bumps: Vec<Bump>,
+    /// Injected faults (see [`crate::fault`]).
+    pub faults: Vec<Fault>,
 }
 
 impl Default for SimConfig {
@@ -48,6 +51,7 @@ impl Default for SimConfig {
             time_scale: 1.0,
             table: TableConfig::default(),
             bumps: Vec::new(),
+            faults: Vec::new(),
         }
     }
 }
@@ -102,6 +106,7 @@ struct State {
     acl: AclServer,
     imu: Imu,
     bias_truth: Vec<BiasTruthRow>,
+    faults: Faults,
 }
 
 /// The true Gauss-Markov bias states are kept every this many samples (10 Hz at 1 kHz: enough to compare a
@@ -278,12 +283,17 @@ pub fn start(config: SimConfig, serve: ServeOptions) -> Result<SimHandle> {
     for b in &config.bumps {
         imu.add_bump(*b);
     }
+    let faults = Faults::new(config.faults.clone(), config.seed);
+    for b in faults.bias_steps() {
+        imu.add_bias_step(b);
+    }
     let shared = Arc::new(Shared {
         state: Mutex::new(State {
             table: Table::new(&config.table),
             acl: AclServer::new(),
             imu,
             bias_truth: Vec::new(),
+            faults,
         }),
         stop: AtomicBool::new(false),
         outputs: Mutex::new(Vec::new()),
@@ -374,6 +384,11 @@ fn physics(shared: Arc<Shared>, rate_hz: f64, time_scale: f64) {
             buf.clear();
             buf.reserve(n as usize * ratectl_drivers::bridge::FRAME_LEN);
             for _ in 0..n {
+                // Table faults strike before the sample of their index is taken.
+                let index = st.imu.index();
+                for f in st.faults.table_events(index) {
+                    strike(&mut st.table, f, index);
+                }
                 // The sample shows the state at its instant; then physics advances to the next one.
                 let (angles, rates) = st.table.kinematics();
                 let s = st.imu.sample(&angles, &rates);
@@ -381,7 +396,12 @@ fn physics(shared: Arc<Shared>, rate_hz: f64, time_scale: f64) {
                     let (g, a) = st.imu.bias_state();
                     st.bias_truth.push((s.index, [g[0], g[1], g[2], a[0], a[1], a[2]]));
                 }
-                buf.extend_from_slice(&st.imu.frame(&s));
+                let frame = st.imu.frame(&s);
+                if st.faults.is_empty() {
+                    buf.extend_from_slice(&frame);
+                } else {
+                    st.faults.imu_frame(s.index, &frame, &mut buf);
+                }
                 st.table.step(dt);
             }
             shared.samples.store(st.imu.index(), Ordering::Relaxed);
@@ -391,6 +411,23 @@ fn physics(shared: Arc<Shared>, rate_hz: f64, time_scale: f64) {
             shared.publish(Arc::from(buf.as_slice()));
         }
         std::thread::sleep(TICK);
+    }
+}
+
+/// Applies a table fault of `crate::fault` to the table.
+fn strike(table: &mut Table, f: &Fault, index: u64) {
+    tracing::warn!(sample = index, fault = ?f, "injected table fault");
+    let r = match *f {
+        Fault::AxisStuck { axis, .. } => table.seize(axis),
+        Fault::AxisTrip { axis, .. } => table.inject_fault(axis),
+        Fault::Interlock { axis, .. } => match axis {
+            Some(a) => table.interlock_open(a),
+            None => (1..=3).try_for_each(|a| table.interlock_open(a)),
+        },
+        _ => Ok(()),
+    };
+    if let Err(e) = r {
+        tracing::warn!(error = %e, "table fault not applied");
     }
 }
 
@@ -419,14 +456,17 @@ impl LineBuf {
 /// Runs every complete line in `bytes` and collects the replies (each with CRLF).
 fn handle_bytes(shared: &Shared, lines: &mut LineBuf, bytes: &[u8]) -> Vec<u8> {
     let mut out = Vec::new();
+    let index = shared.samples.load(Ordering::Relaxed);
     lines.feed(bytes, |l| {
-        let reply = {
-            let mut st = shared.lock();
-            let st = &mut *st;
-            st.acl.handle_line(&mut st.table, l, Instant::now())
-        };
-        tracing::trace!(line = l, reply = %reply, "ACL");
-        out.extend_from_slice(reply.as_bytes());
+        let mut st = shared.lock();
+        let st = &mut *st;
+        let mut cmd = l.as_bytes().to_vec();
+        st.faults.corrupt_acl(index, Dir::Command, &mut cmd);
+        let l = String::from_utf8_lossy(&cmd);
+        let mut reply = st.acl.handle_line(&mut st.table, &l, Instant::now()).into_bytes();
+        st.faults.corrupt_acl(index, Dir::Reply, &mut reply);
+        tracing::trace!(line = %l, reply = %String::from_utf8_lossy(&reply), "ACL");
+        out.extend_from_slice(&reply);
         out.extend_from_slice(b"\r\n");
     });
     out
@@ -456,12 +496,25 @@ fn write_patiently(shared: &Shared, w: &mut impl Write, data: &[u8], patience: D
     Ok(off)
 }
 
+/// The ACL link's state now, as the faults say.
+fn acl_link(shared: &Shared) -> AclLink {
+    let index = shared.samples.load(Ordering::Relaxed);
+    shared.lock().faults.acl_link(index)
+}
+
 fn serve_acl_pty(shared: Arc<Shared>, mut master: std::fs::File) {
     let mut lines = LineBuf::default();
     let mut buf = [0u8; 1024];
     while !shared.stopped() {
+        let link = acl_link(&shared);
+        if link == AclLink::Stalled {
+            std::thread::sleep(POLL);
+            continue;
+        }
         match master.read(&mut buf) {
             Ok(0) => std::thread::sleep(POLL),
+            // A dropped link on a pty: what is sent is lost, nothing is answered.
+            Ok(_) if link == AclLink::Dropped => lines = LineBuf::default(),
             Ok(n) => {
                 let out = handle_bytes(&shared, &mut lines, &buf[..n]);
                 // With nobody reading the slave the reply sits in the pty buffer; a new client's driver
@@ -486,6 +539,10 @@ fn serve_acl_tcp(shared: Arc<Shared>, listener: TcpListener) {
     // One client at a time: the next is accepted after the previous one drops.
     while !shared.stopped() {
         match listener.accept() {
+            Ok((stream, peer)) if acl_link(&shared) == AclLink::Dropped => {
+                tracing::info!(%peer, "ACL link dropped (fault): connection closed");
+                let _ = stream.shutdown(std::net::Shutdown::Both);
+            }
             Ok((stream, peer)) => {
                 tracing::info!(%peer, "ACL client connected");
                 if let Err(e) = acl_client(&shared, stream) {
@@ -512,6 +569,17 @@ fn acl_client(shared: &Shared, mut stream: TcpStream) -> std::io::Result<()> {
     let mut lines = LineBuf::default();
     let mut buf = [0u8; 1024];
     while !shared.stopped() {
+        match acl_link(shared) {
+            AclLink::Up => {}
+            AclLink::Stalled => {
+                std::thread::sleep(POLL);
+                continue;
+            }
+            AclLink::Dropped => {
+                tracing::warn!("ACL link dropped (fault): closing the connection");
+                return stream.shutdown(std::net::Shutdown::Both);
+            }
+        }
         match stream.read(&mut buf) {
             Ok(0) => return Ok(()),
             Ok(n) => {

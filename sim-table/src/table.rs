@@ -146,6 +146,8 @@ struct Axis {
     fault: bool,
     /// Braking to rest, then mode Off (interlock open, fault, or `:Mode Off` while moving).
     stopping: bool,
+    /// Seized (an injected fault): holds its position whatever it is told, reports no fault.
+    stuck: bool,
     target_deg: f64,
     rate_demand_dps: f64,
     /// Index by [`LimitSet`]: 0 position mode, 1 rate mode.
@@ -220,6 +222,15 @@ impl Axis {
     }
 
     fn step(&mut self, dt: f64) {
+        if self.stuck {
+            self.rate_dps = 0.0;
+            self.accel_dps2 = 0.0;
+            if self.stopping {
+                self.stopping = false;
+                self.mode = Mode::Off;
+            }
+            return;
+        }
         if self.stopping {
             let a = self.active_limits().accel_dps2;
             self.slew_to(0.0, a, dt);
@@ -308,6 +319,7 @@ impl Table {
             servo: false,
             fault: false,
             stopping: false,
+            stuck: false,
             target_deg: wrap_exact(config.initial_position_deg[i]),
             rate_demand_dps: 0.0,
             limits: [config.position_mode[i], config.rate_mode[i]],
@@ -430,6 +442,14 @@ impl Table {
         if a.mode != Mode::Off {
             a.stopping = true;
         }
+        Ok(())
+    }
+
+    /// Seizes an axis (1..=3), for good: it stops where it is and no longer follows demands, while it
+    /// accepts them and reports no fault, like a jammed bearing the drive does not notice.
+    pub fn seize(&mut self, axis: u8) -> Result<(), TableError> {
+        let i = Self::index(axis)?;
+        self.axes[i].stuck = true;
         Ok(())
     }
 
