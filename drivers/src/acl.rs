@@ -147,8 +147,9 @@ impl<T: AsyncRead + AsyncWrite + Unpin + Send> AclClient<T> {
     }
 }
 
-/// Recognises `ERR <code>,"<text>"`; `Ok(None)` for any other reply.
-fn parse_err(command: &str, reply: &str) -> Result<Option<Error>> {
+/// Recognises `ERR <code>,"<text>"`; `Ok(None)` for any other reply. Public as the pure entry point the fuzz
+/// targets drive.
+pub fn parse_err(command: &str, reply: &str) -> Result<Option<Error>> {
     let Some(rest) = reply
         .get(..4)
         .filter(|p| p.eq_ignore_ascii_case("ERR "))
@@ -169,7 +170,7 @@ fn parse_err(command: &str, reply: &str) -> Result<Option<Error>> {
 }
 
 /// Parses `<code>,"<text>"` (the quotes are optional, to be lenient with the server).
-pub(crate) fn parse_code_text(s: &str) -> Option<(u16, String)> {
+pub fn parse_code_text(s: &str) -> Option<(u16, String)> {
     let (code, text) = s.split_once(',').unwrap_or((s, ""));
     let code = code.trim().parse().ok()?;
     let text = text.trim();

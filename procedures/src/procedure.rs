@@ -356,10 +356,12 @@ impl Procedure {
                 (Some(p), None) => p,
                 (None, Some(u)) => {
                     let u = Vector3::from(u);
-                    if u.iter().any(|v| !v.is_finite()) || u.norm() <= 1e-9 {
+                    if u.iter().any(|v| !v.is_finite()) || u.amax() <= 1e-9 {
                         return Err(at("imu_up must be a non-zero finite vector".into()));
                     }
-                    frames::angles_pointing_up_near(&ctx.mount, &u, &b.prev)
+                    // Only the direction counts. Scaled first, so that the norm of a huge vector cannot
+                    // overflow to infinity, whose normalisation is the zero vector (which pointed z up).
+                    frames::angles_pointing_up_near(&ctx.mount, &(u / u.amax()), &b.prev)
                 }
                 (Some(_), Some(_)) => return Err(at("give either position_deg or imu_up, not both".into())),
                 (None, None) => {
@@ -399,6 +401,19 @@ impl Procedure {
             }
             let label = s.label.clone().unwrap_or_else(|| format!("step {}", i + 1));
             b.push(label, demand, settle, dwell);
+            // A finite but huge rate overflows the reference angular rate; the fit could not use that step.
+            let pushed = b.steps.last().expect("just pushed");
+            if pushed
+                .angular_rate_dps
+                .iter()
+                .chain(pushed.specific_force_g.iter())
+                .any(|v| !v.is_finite())
+            {
+                return Err(at(format!(
+                    "rate_dps {} is too large: its reference inputs are not finite numbers",
+                    s.rate_dps.unwrap_or(0.0)
+                )));
+            }
         }
         let name = file.name.unwrap_or_else(|| {
             Path::new(origin)
@@ -618,6 +633,28 @@ mod tests {
             .unwrap_err()
             .to_string();
         assert!(e.contains("step 1") && e.contains("position_deg"), "{e}");
+    }
+
+    /// Found by the `procedure_toml` fuzz target's invariants: a huge `imu_up` silently pointed z up (its
+    /// norm overflowed), and a huge `rate_dps` gave infinite reference rates.
+    #[test]
+    fn extreme_finite_values_point_right_or_are_refused() {
+        let g = ctx().site.gravity_mps2() / crate::G0_MPS2;
+        let p = Procedure::from_toml("[[step]]\nimu_up = [1e308, 1e308, 0]\n", "big.toml", &ctx()).unwrap();
+        let want = Vector3::new(1.0, 1.0, 0.0) * (g / 2f64.sqrt());
+        let f = p.steps[0].specific_force_g;
+        assert!((f - want).norm() < 1e-9, "{f:?}");
+        let e = Procedure::from_toml("[[step]]\nimu_up = [0, 0, 1]\nrate_dps = 1e308\n", "fast.toml", &ctx())
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.starts_with("fast.toml: step 1: rate_dps") && e.contains("too large"),
+            "{e}"
+        );
+        let e = Procedure::from_toml("[[step]]\nimu_up = [0, 0, 1e-10]\n", "zero.toml", &ctx())
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("imu_up must be a non-zero finite vector"), "{e}");
     }
 
     #[test]
