@@ -272,3 +272,348 @@ pub fn residual_figures(
     }
     figs
 }
+
+/// The account of one `ratectl run`, written next to its recording as `<stem>.report.json` and
+/// `<stem>.report.txt` whatever the outcome, once the recording was opened (see `crate::progress`).
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct RunReport {
+    pub procedure: ReportProcedure,
+    pub links: ReportLinks,
+    /// UTC, RFC 3339, to the millisecond.
+    pub started: String,
+    pub ended: String,
+    /// Wall time from the start of `ratectl run` to the report, s.
+    pub duration_s: f64,
+    pub outcome: ReportOutcome,
+    /// Steps of the procedure whose dwell was completed, of `procedure.steps`.
+    pub steps_done: usize,
+    /// Dwells completed, re-measures included.
+    pub dwells: usize,
+    /// The run's result, the document `run --json` prints: for a calibration `{"calibration",
+    /// "verification", "fit", "truth"?, "recording", "remeasured"}`, for a noise or rotation-modulation run
+    /// `{"noise"|"modulation", "recording"}`; null when the run ended before it (or the fit failed: see
+    /// `outcome`).
+    pub result: Option<serde_json::Value>,
+    /// What the reader must know: the fit's warnings, IMU link errors, steps still flagged.
+    pub warnings: Vec<String>,
+    pub faults: ReportFaults,
+    /// The steps measured again at the end of the run because the fit flagged them.
+    pub remeasured: Vec<ReportRemeasured>,
+    /// The files this run wrote, with their sizes (the copy of this report inside the recording is taken
+    /// before the recording closes: the sizes there are null).
+    pub files: Vec<ReportFile>,
+}
+
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct ReportProcedure {
+    pub name: String,
+    /// As given to `ratectl run`: a built-in name or a file.
+    pub source: String,
+    pub analysis: ratectl_procedures::procedure::Analysis,
+    pub steps: usize,
+    pub sample_rate_hz: f64,
+}
+
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct ReportLinks {
+    pub table: String,
+    pub imu: String,
+    /// With `--sim`: the simulator's seed and time scale.
+    pub simulator: Option<ReportSim>,
+}
+
+#[derive(Debug, Clone, Copy, serde::Serialize)]
+pub struct ReportSim {
+    pub seed: u64,
+    pub time_scale: f64,
+}
+
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct ReportOutcome {
+    /// "ok", "interrupted" or "failed".
+    pub result: String,
+    /// The exit status of `ratectl run`: 0, 130 (SIGINT or SIGTERM) or 1.
+    pub exit_status: u8,
+    pub message: String,
+}
+
+#[derive(Debug, Clone, Default, serde::Serialize)]
+pub struct ReportFaults {
+    /// Steps flagged while they ran (a dwell broken by an IMU gap, the table leaving the target) or by the
+    /// fit, each time, with why: the step is measured again.
+    pub flagged: Vec<ReportStepNote>,
+    /// The IMU health monitor's alarms.
+    pub alarms: Vec<ReportStepNote>,
+    /// The IMU link's decoder counters over the run; null when the IMU task ended without them.
+    pub imu_link: Option<ratectl_drivers::bridge::BridgeStats>,
+}
+
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+pub struct ReportStepNote {
+    /// The procedure's step index (1-based, as in the recording's events).
+    pub step: u32,
+    pub message: String,
+}
+
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+pub struct ReportRemeasured {
+    pub step: u32,
+    pub reason: String,
+    /// The final fit flags it again.
+    pub flagged_again: bool,
+}
+
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+pub struct ReportFile {
+    /// "recording", "report_json" or "report_txt".
+    pub role: String,
+    pub path: std::path::PathBuf,
+    pub bytes: Option<u64>,
+}
+
+/// `<stem>.report.json` and `<stem>.report.txt` beside the recording `rec`.
+pub fn run_report_paths(rec: &Path) -> (std::path::PathBuf, std::path::PathBuf) {
+    let stem = rec
+        .file_stem()
+        .map_or_else(|| "run".into(), |s| s.to_string_lossy().into_owned());
+    let dir = rec.parent().unwrap_or(Path::new(""));
+    (
+        dir.join(format!("{stem}.report.json")),
+        dir.join(format!("{stem}.report.txt")),
+    )
+}
+
+/// A wall-clock time as UTC RFC 3339 with milliseconds (`2026-12-15T05:00:00.000Z`).
+pub fn utc_rfc3339(t: std::time::SystemTime) -> String {
+    let d = t.duration_since(std::time::UNIX_EPOCH).unwrap_or_default();
+    let secs = d.as_secs();
+    let (days, rem) = ((secs / 86_400) as i64, secs % 86_400);
+    // Civil date from days since 1970-01-01 (H. Hinnant's algorithm, proleptic Gregorian).
+    let z = days + 719_468;
+    let era = z.div_euclid(146_097);
+    let doe = z.rem_euclid(146_097);
+    let yoe = (doe - doe / 1460 + doe / 36_524 - doe / 146_096) / 365;
+    let doy = doe - (365 * yoe + yoe / 4 - yoe / 100);
+    let mp = (5 * doy + 2) / 153;
+    let day = doy - (153 * mp + 2) / 5 + 1;
+    let month = if mp < 10 { mp + 3 } else { mp - 9 };
+    let year = yoe + era * 400 + i64::from(month <= 2);
+    format!(
+        "{year:04}-{month:02}-{day:02}T{:02}:{:02}:{:02}.{:03}Z",
+        rem / 3600,
+        rem / 60 % 60,
+        rem % 60,
+        d.subsec_millis()
+    )
+}
+
+/// The readable run report. `details` are the result's own tables (the calibration, fit and verification,
+/// or the noise analysis), as `ratectl run` prints them.
+pub fn run_report_text(r: &RunReport, details: Option<&str>) -> String {
+    let mut s = String::new();
+    let p = &r.procedure;
+    let _ = writeln!(s, "ratectl run report");
+    let analysis = serde_json::to_value(p.analysis).unwrap_or_default();
+    let _ = writeln!(
+        s,
+        "procedure: {} ({}; {} analysis, {} steps at {} Hz)",
+        p.name,
+        p.source,
+        analysis.as_str().unwrap_or("?"),
+        p.steps,
+        p.sample_rate_hz
+    );
+    let _ = writeln!(s, "table link: {}", r.links.table);
+    let _ = writeln!(s, "IMU link: {}", r.links.imu);
+    if let Some(sim) = r.links.simulator {
+        let _ = writeln!(s, "simulator: seed {}, time scale {}", sim.seed, sim.time_scale);
+    }
+    let _ = writeln!(s, "started: {}", r.started);
+    let _ = writeln!(s, "ended: {} ({:.1} s)", r.ended, r.duration_s);
+    let o = &r.outcome;
+    let _ = writeln!(
+        s,
+        "outcome: {} (exit status {}): {}",
+        o.result, o.exit_status, o.message
+    );
+    let _ = writeln!(
+        s,
+        "steps: {} of {} measured, {} dwells in all",
+        r.steps_done, p.steps, r.dwells
+    );
+    for w in &r.warnings {
+        let _ = writeln!(s, "WARNING: {w}");
+    }
+    let _ = writeln!(s, "\nfaults seen");
+    let f = &r.faults;
+    match &f.imu_link {
+        Some(l) => {
+            let _ = writeln!(
+                s,
+                "  IMU link: {} frames, {} CRC errors, {} bytes dropped, {} gaps ({} samples missing)",
+                l.frames, l.crc_errors, l.bytes_dropped, l.gaps, l.samples_missing
+            );
+        }
+        None => {
+            let _ = writeln!(s, "  IMU link: no counters (the IMU task ended without them)");
+        }
+    }
+    if f.flagged.is_empty() {
+        let _ = writeln!(s, "  flagged steps: none");
+    }
+    for n in &f.flagged {
+        let _ = writeln!(s, "  step {} flagged: {}", n.step, n.message);
+    }
+    if f.alarms.is_empty() {
+        let _ = writeln!(s, "  health alarms: none");
+    }
+    for n in &f.alarms {
+        let _ = writeln!(s, "  step {} ALARM: {}", n.step, n.message);
+    }
+    if !r.remeasured.is_empty() {
+        let _ = writeln!(s, "\nre-measured steps");
+        for m in &r.remeasured {
+            let now = if m.flagged_again {
+                "flagged again by the final fit"
+            } else {
+                "in family now"
+            };
+            let _ = writeln!(s, "  step {} ({}): {now}", m.step, m.reason);
+        }
+    }
+    if let Some(d) = details {
+        let _ = writeln!(s, "\nresult");
+        s += d;
+        if !d.ends_with('\n') {
+            s.push('\n');
+        }
+    }
+    let _ = writeln!(s, "\nfiles written");
+    for file in &r.files {
+        let size = file.bytes.map_or("size unknown".to_string(), |b| format!("{b} bytes"));
+        let _ = writeln!(s, "  {:<12} {} ({size})", file.role, file.path.display());
+    }
+    s
+}
+
+/// Writes the report as JSON and as text (`details` as in [`run_report_text`]) to `json` and `txt`, each
+/// listed in `r.files` with its own final size: the sizes are settled by rendering until they hold (a size
+/// changes only the count of its digits, so this ends within a few rounds).
+pub fn write_run_report(r: &mut RunReport, details: Option<&str>, json: &Path, txt: &Path) -> anyhow::Result<()> {
+    use anyhow::Context as _;
+    r.files.retain(|f| f.role != "report_json" && f.role != "report_txt");
+    let mut sizes: (u64, u64) = (0, 0);
+    let (mut json_text, mut txt_text) = (String::new(), String::new());
+    let mut with = r.clone();
+    for _ in 0..8 {
+        with = r.clone();
+        with.files.push(ReportFile {
+            role: "report_json".into(),
+            path: json.to_path_buf(),
+            bytes: Some(sizes.0),
+        });
+        with.files.push(ReportFile {
+            role: "report_txt".into(),
+            path: txt.to_path_buf(),
+            bytes: Some(sizes.1),
+        });
+        json_text = serde_json::to_string_pretty(&with)? + "\n";
+        txt_text = run_report_text(&with, details);
+        let now = (json_text.len() as u64, txt_text.len() as u64);
+        if now == sizes {
+            break;
+        }
+        sizes = now;
+    }
+    *r = with;
+    std::fs::write(json, &json_text).with_context(|| format!("cannot write the run report {}", json.display()))?;
+    std::fs::write(txt, &txt_text).with_context(|| format!("cannot write the run report {}", txt.display()))?;
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::time::{Duration, UNIX_EPOCH};
+
+    #[test]
+    fn times_are_utc_rfc3339() {
+        // The truth from `date -u -d @SECONDS`.
+        let t = |s: u64, ms: u64| utc_rfc3339(UNIX_EPOCH + Duration::from_millis(s * 1000 + ms));
+        assert_eq!(t(1_797_309_118, 250), "2026-12-15T04:31:58.250Z");
+        assert_eq!(t(951_782_400, 0), "2000-02-29T00:00:00.000Z");
+        assert_eq!(t(4_107_542_399, 999), "2100-02-28T23:59:59.999Z");
+        assert_eq!(t(0, 0), "1970-01-01T00:00:00.000Z");
+    }
+
+    #[test]
+    fn report_paths_sit_beside_the_recording() {
+        let (j, t) = run_report_paths(Path::new("/data/run7.mcap"));
+        assert_eq!(j, Path::new("/data/run7.report.json"));
+        assert_eq!(t, Path::new("/data/run7.report.txt"));
+        assert_eq!(run_report_paths(Path::new("r.mcap")).0, Path::new("r.report.json"));
+    }
+
+    #[test]
+    fn the_written_report_lists_its_own_files_with_their_sizes() {
+        let dir = tempfile::tempdir().unwrap();
+        let rec = dir.path().join("r.mcap");
+        std::fs::write(&rec, [0u8; 1234]).unwrap();
+        let mut r = RunReport {
+            procedure: ReportProcedure {
+                name: "six-position".into(),
+                source: "six-position".into(),
+                analysis: ratectl_procedures::procedure::Analysis::Calibration,
+                steps: 12,
+                sample_rate_hz: 1000.0,
+            },
+            links: ReportLinks {
+                table: "acl+tcp://127.0.0.1:5000".into(),
+                imu: "spibridge+tcp://127.0.0.1:5001".into(),
+                simulator: None,
+            },
+            started: utc_rfc3339(UNIX_EPOCH),
+            ended: utc_rfc3339(UNIX_EPOCH + Duration::from_secs(90)),
+            duration_s: 90.0,
+            outcome: ReportOutcome {
+                result: "interrupted".into(),
+                exit_status: 130,
+                message: "interrupted: at rest".into(),
+            },
+            steps_done: 4,
+            dwells: 5,
+            result: None,
+            warnings: vec!["w".into()],
+            faults: ReportFaults {
+                flagged: vec![ReportStepNote {
+                    step: 3,
+                    message: "IMU gap in the dwell".into(),
+                }],
+                alarms: Vec::new(),
+                imu_link: Some(Default::default()),
+            },
+            remeasured: Vec::new(),
+            files: vec![ReportFile {
+                role: "recording".into(),
+                path: rec.clone(),
+                bytes: Some(1234),
+            }],
+        };
+        let (j, t) = run_report_paths(&rec);
+        write_run_report(&mut r, Some("details\n"), &j, &t).unwrap();
+        let doc: serde_json::Value = serde_json::from_slice(&std::fs::read(&j).unwrap()).unwrap();
+        let files = doc["files"].as_array().unwrap();
+        assert_eq!(files.len(), 3);
+        for f in files {
+            let on_disk = std::fs::metadata(f["path"].as_str().unwrap()).unwrap().len();
+            assert_eq!(f["bytes"], on_disk, "{f}");
+        }
+        let text = std::fs::read_to_string(&t).unwrap();
+        assert!(text.contains("outcome: interrupted (exit status 130): interrupted: at rest"));
+        assert!(text.contains("step 3 flagged: IMU gap in the dwell"));
+        assert!(text.contains("\nresult\ndetails\n"));
+        assert!(text.contains(&format!("report_txt   {} ({} bytes)", t.display(), text.len())));
+        assert_eq!(doc["outcome"]["exit_status"], 130);
+        assert_eq!(doc["procedure"]["analysis"], "calibration");
+    }
+}

@@ -35,6 +35,14 @@ pub struct RunArgs {
     /// Print the result as JSON: {"calibration", "truth" (with --sim), "verification", "fit", "remeasured"}.
     #[arg(long)]
     pub json: bool,
+    /// For lab automation: one JSON event per line on stdout (run_start, step_start, phase, step_done,
+    /// flagged, alarm, holding, resumed, run_end; see the README) and nothing else there: the result is in
+    /// the run report that run_end names.
+    #[arg(long, value_name = "FORMAT", conflicts_with_all = ["json", "dry_run"])]
+    pub events: Option<crate::progress::EventsFormat>,
+    /// No progress bar (by default one is drawn on stderr when it is a terminal).
+    #[arg(long)]
+    pub no_progress: bool,
     /// Do not re-measure the steps that the fit flags (by default each is measured once more at the end of the
     /// run and the fit redone with its new dwell).
     #[arg(long)]
@@ -53,7 +61,16 @@ pub struct RunArgs {
     pub fit: crate::fitting::FitArgs,
 }
 
+/// Runs the procedure; whatever the outcome, once the recording was opened, writes the run report beside
+/// it, and with `--events` ends with the `run_end` event.
 pub async fn run(args: RunArgs, cfg: Config) -> Result<ExitCode> {
+    let sim = args.links.sim.then_some((args.links.seed, args.links.time_scale));
+    let mut out = crate::progress::RunOutput::new(args.events, !args.no_progress, &args.procedure, sim);
+    let r = run_procedure(args, cfg, &mut out).await;
+    out.finish(r).await
+}
+
+async fn run_procedure(args: RunArgs, cfg: Config, out: &mut crate::progress::RunOutput) -> Result<ExitCode> {
     let ctx = cfg.context();
     let mut procedure = Procedure::load(&args.procedure, &ctx)?;
     if let Some(d) = args.dwell_s {
@@ -134,6 +151,7 @@ pub async fn run(args: RunArgs, cfg: Config) -> Result<ExitCode> {
     };
     let recorder = RecorderThread::start(&record_path, meta)?;
     let rec = recorder.handle();
+    out.opened(&procedure, &table_uri, &imu_uri, &record_path, &cfg);
 
     let cancel = CancellationToken::new();
     spawn_signal_handler(cancel.clone());
@@ -143,10 +161,17 @@ pub async fn run(args: RunArgs, cfg: Config) -> Result<ExitCode> {
     // The last sample counter received: lines the simulator's bias truth up with the recording.
     let last_counter = Arc::new(AtomicU64::new(0));
     let last_seen = last_counter.clone();
+    // Stopped rather than aborted at the end, so that it hands back the link's counters for the report.
+    let imu_stop = CancellationToken::new();
+    let stop_imu = imu_stop.clone();
     let imu_task = tokio::spawn(async move {
         let mut buf = Vec::with_capacity(4096);
         loop {
-            match imu.read_samples(&mut buf).await {
+            let read = tokio::select! {
+                r = imu.read_samples(&mut buf) => r,
+                _ = stop_imu.cancelled() => break,
+            };
+            match read {
                 Ok(()) => {
                     let batch = std::mem::take(&mut buf);
                     if let Some(s) = batch.last() {
@@ -166,7 +191,8 @@ pub async fn run(args: RunArgs, cfg: Config) -> Result<ExitCode> {
         imu.stats()
     });
 
-    let mut seq = Sequencer::new(&mut table, rx, rec.clone(), &procedure, &cfg, cancel.clone());
+    let mut seq =
+        Sequencer::new(&mut table, rx, rec.clone(), &procedure, &cfg, cancel.clone()).with_progress(out.sender());
     if let (Some(opts), false) = (&fit_opts, args.no_remeasure) {
         let opts = opts.clone();
         seq = seq.with_remeasure(Box::new(move |steps| flagged_by_fit(&steps, &opts)));
@@ -174,8 +200,9 @@ pub async fn run(args: RunArgs, cfg: Config) -> Result<ExitCode> {
     let (outcome, rest) = run_safely(&mut seq).await;
     let remeasured = std::mem::take(&mut seq.remeasured);
     drop(seq);
-    imu_task.abort();
+    imu_stop.cancel();
     let stats = imu_task.await.ok();
+    out.sequenced(stats.as_ref()).await;
     // Taken together, while the pipeline lag is all that separates them.
     let sim_sync = sim
         .as_ref()
@@ -205,6 +232,7 @@ pub async fn run(args: RunArgs, cfg: Config) -> Result<ExitCode> {
     let steps = match outcome {
         Ok(steps) => steps,
         Err(stop) => {
+            out.attach(&rec, Some(&stop));
             drop(rec);
             let path = recorder.finish();
             if let Some(h) = sim {
@@ -217,6 +245,7 @@ pub async fn run(args: RunArgs, cfg: Config) -> Result<ExitCode> {
             return match stop {
                 Stop::Interrupted => {
                     eprintln!("interrupted: {at_rest}; {saved}");
+                    out.set_message(format!("{at_rest}; {saved}"));
                     Ok(ExitCode::from(130))
                 }
                 Stop::Failed(e) => Err(e.context(format!("run aborted: {at_rest}; {saved}"))),
@@ -244,6 +273,8 @@ pub async fn run(args: RunArgs, cfg: Config) -> Result<ExitCode> {
             let bias = sim_bias_truth(h, sim_sync.unwrap_or_default());
             rec.attach_json("truth_bias.json", serde_json::to_value(bias)?);
         }
+        out.analysis(name, &report);
+        out.attach(&rec, None);
         drop(rec);
         let path = recorder.finish()?;
         if let Some(h) = sim {
@@ -259,7 +290,7 @@ pub async fn run(args: RunArgs, cfg: Config) -> Result<ExitCode> {
                 doc["sim_profile"] = serde_json::to_value(p)?;
             }
             println!("{}", serde_json::to_string_pretty(&doc)?);
-        } else {
+        } else if !out.events() {
             print!("{text}");
             println!("recording: {}", path.display());
         }
@@ -272,6 +303,8 @@ pub async fn run(args: RunArgs, cfg: Config) -> Result<ExitCode> {
     let opts = fit_opts.context("internal: a calibration run without fit options")?;
     let result = rec.fit_and_attach(&steps, &opts);
     rec.attach_truth(truth.as_ref());
+    out.calibration(&result, truth.as_ref(), &remeasured);
+    out.attach(&rec, None);
     drop(rec);
     let path = recorder.finish()?;
     if let Some(h) = sim {
@@ -290,7 +323,7 @@ pub async fn run(args: RunArgs, cfg: Config) -> Result<ExitCode> {
         let mut doc = report::result_json(&fit, &ver, truth.as_ref(), Some(&path))?;
         doc["remeasured"] = serde_json::to_value(&remeasured)?;
         println!("{}", serde_json::to_string_pretty(&doc)?);
-    } else {
+    } else if !out.events() {
         report::print_result(&fit, &ver, truth.as_ref(), Some(&path), false)?;
         print!(
             "{}",

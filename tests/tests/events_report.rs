@@ -1,0 +1,426 @@
+//! `ratectl run --events jsonl` and the run report, end to end on the simulator: the events are one JSON
+//! object per line and well formed against the procedure, and the report beside the recording tells what the
+//! recording itself holds, for a run that finishes and for one interrupted by SIGINT.
+
+use ratectl_tests::{bin, json_stdout, ratectl, Sim};
+use serde_json::Value;
+use std::io::{BufRead, BufReader};
+use std::path::Path;
+use std::process::{Command, Stdio};
+use std::time::{Duration, Instant};
+
+/// Every stdout line as JSON; fails the test on a line that is not.
+fn events(stdout: &[u8]) -> Vec<Value> {
+    String::from_utf8_lossy(stdout)
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap_or_else(|e| panic!("stdout line is not JSON ({e}): {l:?}")))
+        .collect()
+}
+
+fn named<'a>(ev: &'a [Value], name: &str) -> Vec<&'a Value> {
+    ev.iter().filter(|e| e["event"] == name).collect()
+}
+
+/// The step indices of a procedure in run order, from `procedure show --json`.
+fn step_indices(args: &[&str]) -> Vec<u64> {
+    let mut a = vec!["procedure", "show"];
+    a.extend_from_slice(args);
+    a.push("--json");
+    let doc = json_stdout(&ratectl(&a));
+    doc["steps"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|s| s["index"].as_u64().unwrap())
+        .collect()
+}
+
+/// Gaps in the recorded sample counter: places where it does not advance by one.
+fn recorded_gaps(rec: &ratectl_recordings::Recording) -> (u64, u64) {
+    let mut gaps = 0;
+    let mut missing = 0;
+    for w in rec.imu.windows(2) {
+        let d = w[1].counter.wrapping_sub(w[0].counter);
+        if d != 1 {
+            gaps += 1;
+            missing += d.saturating_sub(1);
+        }
+    }
+    (gaps, missing)
+}
+
+/// The structure every complete event stream has: run_start first, run_end last, and for the steps in run
+/// order a step_start, its phases, and its step_done before the next step starts; re-measures after them.
+fn assert_well_formed(ev: &[Value], indices: &[u64], complete: bool) {
+    let n = indices.len() as u64;
+    assert!(ev.len() >= 2, "too few events: {ev:?}");
+    assert_eq!(ev[0]["event"], "run_start", "first event");
+    assert_eq!(ev.last().unwrap()["event"], "run_end", "last event");
+    assert_eq!(named(ev, "run_start").len(), 1);
+    assert_eq!(named(ev, "run_end").len(), 1);
+    assert_eq!(ev[0]["steps"], n);
+    // Every elapsed_s is a number and they never go back.
+    let t: Vec<f64> = ev.iter().map(|e| e["elapsed_s"].as_f64().expect("elapsed_s")).collect();
+    assert!(t.windows(2).all(|w| w[0] <= w[1]), "elapsed_s goes back: {t:?}");
+    let mut current: Option<u64> = None;
+    let mut next_k = 1;
+    let mut done = Vec::new();
+    for e in &ev[1..ev.len() - 1] {
+        let name = e["event"].as_str().unwrap();
+        if let Some(en) = e.get("n") {
+            assert_eq!(*en, n, "{e}");
+        }
+        let k = e["k"].as_u64();
+        if let Some(k) = k {
+            assert_eq!(
+                e["index"].as_u64().unwrap(),
+                indices[(k - 1) as usize],
+                "index of k={k}: {e}"
+            );
+        }
+        match name {
+            "step_start" => {
+                assert_eq!(current, None, "step_start before the previous step_done: {e}");
+                if e["remeasure"] == false {
+                    assert_eq!(k, Some(next_k), "step_start out of order: {e}");
+                    next_k += 1;
+                } else {
+                    assert_eq!(next_k, n + 1, "a re-measure before the last step: {e}");
+                    assert!(done.contains(&k.unwrap()), "re-measure of a step not yet done: {e}");
+                }
+                current = k;
+            }
+            "phase" => {
+                assert_eq!(k, current, "phase outside its step: {e}");
+                assert!(["moving", "settling", "dwelling"].contains(&e["phase"].as_str().unwrap()));
+            }
+            "step_done" => {
+                assert_eq!(k, current, "step_done without its step_start: {e}");
+                current = None;
+                done.push(k.unwrap());
+            }
+            "flagged" | "alarm" | "holding" | "resumed" => {}
+            other => panic!("unknown event {other}: {e}"),
+        }
+    }
+    if complete {
+        assert_eq!(next_k, n + 1, "not every step started");
+        assert_eq!(current, None, "the last step never finished");
+    }
+}
+
+#[test]
+fn events_follow_the_procedure_and_the_report_tells_what_the_recording_holds() {
+    let dir = tempfile::tempdir().unwrap();
+    let rec_path = dir.path().join("six.mcap");
+    let rec = rec_path.to_str().unwrap();
+    let out = ratectl(&[
+        "run",
+        "six-position",
+        "--sim",
+        "--seed",
+        "5",
+        "--time-scale",
+        "50",
+        "--dwell-s",
+        "2",
+        "--record",
+        rec,
+        "--events",
+        "jsonl",
+    ]);
+    assert!(
+        out.status.success(),
+        "run failed:\n{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let ev = events(&out.stdout);
+    let indices = step_indices(&["six-position", "--dwell-s", "2"]);
+    assert_eq!(indices.len(), 12);
+    assert_well_formed(&ev, &indices, true);
+
+    // run_start: the procedure, the recording, and the dry run's estimate.
+    let dry = json_stdout(&ratectl(&[
+        "run",
+        "six-position",
+        "--dwell-s",
+        "2",
+        "--dry-run",
+        "--json",
+    ]));
+    let start = &ev[0];
+    assert_eq!(start["procedure"], "six-position");
+    assert_eq!(start["analysis"], "calibration");
+    assert_eq!(start["recording"], rec);
+    assert_eq!(start["estimated_duration_s"], dry["duration_s"]);
+    let wall = start["estimated_wall_s"].as_f64().unwrap();
+    assert!((wall - dry["duration_s"].as_f64().unwrap() / 50.0).abs() < 1e-9);
+
+    // Every dwell is the procedure's 2000 samples, and starts where the recording's dwell_start says.
+    let r = ratectl_recordings::read(&rec_path).unwrap();
+    let done = named(&ev, "step_done");
+    assert_eq!(
+        done.len(),
+        12 + named(&ev, "step_start")
+            .iter()
+            .filter(|e| e["remeasure"] == true)
+            .count()
+    );
+    for d in &done {
+        assert_eq!(d["dwell_samples"], 2000, "{d}");
+        let index = d["index"].as_u64().unwrap() as u32;
+        let first = d["first_sample"].as_u64().unwrap();
+        assert!(
+            r.events
+                .iter()
+                .any(|(_, e)| e.event == "dwell_start" && e.step == index && e.sample == first),
+            "no dwell_start event of step {index} at sample {first} in the recording"
+        );
+    }
+
+    // run_end names the report files, which are there.
+    let end = ev.last().unwrap();
+    assert_eq!(end["status"], 0);
+    assert_eq!(end["result"], "ok");
+    assert_eq!(end["recording"], rec);
+    assert_eq!(end["steps_done"], 12);
+    let json_path = dir.path().join("six.report.json");
+    let txt_path = dir.path().join("six.report.txt");
+    assert_eq!(end["report_json"], json_path.to_str().unwrap());
+    assert_eq!(end["report_txt"], txt_path.to_str().unwrap());
+
+    let report: Value = serde_json::from_slice(&std::fs::read(&json_path).unwrap()).unwrap();
+    assert_eq!(report["procedure"]["name"], "six-position");
+    assert_eq!(report["procedure"]["steps"], 12);
+    assert_eq!(report["links"]["simulator"]["seed"], 5);
+    assert_eq!(report["outcome"]["result"], "ok");
+    assert_eq!(report["outcome"]["exit_status"], 0);
+    assert_eq!(report["steps_done"], 12);
+    assert_eq!(report["dwells"], done.len());
+    assert!(report["duration_s"].as_f64().unwrap() > 0.0);
+    assert!(report["started"].as_str().unwrap() <= report["ended"].as_str().unwrap());
+    // The fit and verification are the ones the recording holds.
+    let result = &report["result"];
+    assert_eq!(result["calibration"], r.attachments["calibration.json"]);
+    assert_eq!(result["verification"], r.attachments["verification.json"]);
+    assert_eq!(result["fit"], r.attachments["fit.json"]);
+    assert_eq!(result["recording"], rec);
+    // The IMU link's counters: every frame decoded is a sample in the recording, and the gaps are the
+    // recording's.
+    let link = &report["faults"]["imu_link"];
+    assert_eq!(link["frames"], r.imu.len() as u64);
+    let (gaps, missing) = recorded_gaps(&r);
+    assert_eq!(link["gaps"], gaps);
+    assert_eq!(link["samples_missing"], missing);
+    assert_eq!(link["crc_errors"], 0);
+    // Flagged steps in the report are the flagged events, and the recording's step_flagged events.
+    let flagged_events = named(&ev, "flagged").len();
+    assert_eq!(report["faults"]["flagged"].as_array().unwrap().len(), flagged_events);
+    // The files, with their sizes on disk.
+    let files = report["files"].as_array().unwrap();
+    assert_eq!(files.len(), 3, "{files:?}");
+    for f in files {
+        let path = Path::new(f["path"].as_str().unwrap());
+        let size = std::fs::metadata(path).unwrap().len();
+        assert_eq!(f["bytes"], size, "{f}");
+    }
+    assert_eq!(files[0]["role"], "recording");
+    // The copy inside the recording, taken before it closed.
+    let inside = &r.attachments["run_report.json"];
+    assert_eq!(inside["outcome"]["result"], "ok");
+    assert_eq!(inside["procedure"], report["procedure"]);
+    assert_eq!(inside["result"]["calibration"], result["calibration"]);
+
+    let text = std::fs::read_to_string(&txt_path).unwrap();
+    assert!(text.contains("outcome: ok (exit status 0)"), "{text}");
+    assert!(text.contains(&format!("IMU link: {} frames", r.imu.len())), "{text}");
+    assert!(text.contains("verification over 12 steps"), "{text}");
+    assert!(text.contains(rec), "{text}");
+}
+
+#[test]
+fn events_are_refused_with_json_and_with_a_dry_run() {
+    for other in ["--json", "--dry-run"] {
+        let out = ratectl(&["run", "six-position", "--sim", "--events", "jsonl", other]);
+        assert!(!out.status.success());
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(err.contains("--events") && err.contains(other), "{err}");
+        assert!(out.stdout.is_empty());
+    }
+}
+
+#[test]
+fn a_run_that_cannot_start_still_ends_with_run_end() {
+    let dir = tempfile::tempdir().unwrap();
+    // A table link that does not exist: nothing opens, no recording, no report; the event says why.
+    let out = ratectl(&[
+        "run",
+        "six-position",
+        "--table",
+        "acl+serial:///nonexistent/tty",
+        "--imu",
+        "spibridge+serial:///nonexistent/tty2",
+        "--record",
+        dir.path().join("x.mcap").to_str().unwrap(),
+        "--events",
+        "jsonl",
+    ]);
+    assert_eq!(out.status.code(), Some(1));
+    let ev = events(&out.stdout);
+    assert_eq!(ev.len(), 1, "{ev:?}");
+    assert_eq!(ev[0]["event"], "run_end");
+    assert_eq!(ev[0]["result"], "failed");
+    assert_eq!(ev[0]["status"], 1);
+    assert!(ev[0]["recording"].is_null());
+    assert!(
+        ev[0]["message"].as_str().unwrap().contains("/nonexistent/tty"),
+        "{}",
+        ev[0]
+    );
+    assert!(!dir.path().join("x.report.json").exists());
+}
+
+#[test]
+fn an_interrupted_run_writes_its_report_and_run_end() {
+    let dir = tempfile::tempdir().unwrap();
+    let rec_path = dir.path().join("int.mcap");
+    let mut child = Command::new(bin("ratectl"))
+        .args([
+            "run",
+            "thesis",
+            "--sim",
+            "--time-scale",
+            "20",
+            "--record",
+            rec_path.to_str().unwrap(),
+            "--events",
+            "jsonl",
+        ])
+        .stdin(Stdio::null())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let stderr = child.stderr.take().unwrap();
+    let err_thread = std::thread::spawn(move || {
+        let mut s = String::new();
+        for l in BufReader::new(stderr).lines().map_while(Result::ok) {
+            s += &l;
+            s.push('\n');
+        }
+        s
+    });
+    let (tx, rx) = std::sync::mpsc::channel::<String>();
+    let stdout = child.stdout.take().unwrap();
+    let out_thread = std::thread::spawn(move || {
+        for l in BufReader::new(stdout).lines().map_while(Result::ok) {
+            let _ = tx.send(l);
+        }
+    });
+    // Interrupt once three steps are done: in the fourth step.
+    let mut lines = Vec::new();
+    let deadline = Instant::now() + Duration::from_secs(120);
+    loop {
+        let l = rx
+            .recv_timeout(deadline.saturating_duration_since(Instant::now()))
+            .expect("three step_done events within 120 s");
+        let v: Value = serde_json::from_str(&l).unwrap_or_else(|e| panic!("not JSON ({e}): {l}"));
+        lines.push(v.clone());
+        if v["event"] == "step_done" && v["k"] == 3 {
+            break;
+        }
+    }
+    let ok = Command::new("kill")
+        .args(["-INT", &child.id().to_string()])
+        .status()
+        .unwrap()
+        .success();
+    assert!(ok);
+    let status = child.wait().unwrap();
+    out_thread.join().unwrap();
+    lines.extend(rx.try_iter().map(|l| serde_json::from_str::<Value>(&l).unwrap()));
+    let stderr = err_thread.join().unwrap();
+    assert!(!stderr.contains("panicked"), "{stderr}");
+    assert_eq!(status.code(), Some(130), "{stderr}");
+
+    let indices = step_indices(&["thesis"]);
+    assert_well_formed(&lines, &indices, false);
+    let end = lines.last().unwrap();
+    assert_eq!(end["status"], 130);
+    assert_eq!(end["result"], "interrupted");
+    assert!(end["message"].as_str().unwrap().contains("at rest"), "{end}");
+    let done = named(&lines, "step_done").len() as u64;
+    assert!(done >= 3);
+    assert_eq!(end["steps_done"], done);
+
+    let json_path = dir.path().join("int.report.json");
+    assert_eq!(end["report_json"], json_path.to_str().unwrap());
+    let report: Value = serde_json::from_slice(&std::fs::read(&json_path).unwrap()).unwrap();
+    assert_eq!(report["outcome"]["result"], "interrupted");
+    assert_eq!(report["outcome"]["exit_status"], 130);
+    assert_eq!(report["steps_done"], done);
+    assert!(report["result"].is_null(), "no fit after an interrupt");
+    let r = ratectl_recordings::read(&rec_path).expect("the interrupted recording is readable");
+    assert_eq!(report["faults"]["imu_link"]["frames"], r.imu.len() as u64);
+    // The recording's completed dwells are the steps the events and the report count.
+    let dwells = r.events.iter().filter(|(_, e)| e.event == "dwell_end").count() as u64;
+    assert_eq!(dwells, done);
+    assert_eq!(r.attachments["run_report.json"]["outcome"]["result"], "interrupted");
+    let text = std::fs::read_to_string(dir.path().join("int.report.txt")).unwrap();
+    assert!(text.contains("outcome: interrupted (exit status 130)"), "{text}");
+}
+
+/// With IMU frames lost and corrupted by the simulator (`sim-table --fault`), the report's link counters
+/// are the driver's, and the gaps and missing samples are those of the recording.
+#[test]
+fn the_report_counts_the_imu_link_faults_the_recording_shows() {
+    let dir = tempfile::tempdir().unwrap();
+    let rec_path = dir.path().join("faulty.mcap");
+    let sim = Sim::start(&[
+        "--seed",
+        "4",
+        "--time-scale",
+        "50",
+        "--fault",
+        "imu-drop:at=3000,samples=40,prob=0.5",
+        "--fault",
+        "imu-crc:at=20000,samples=30",
+    ]);
+    let table = format!("acl+serial://{}", sim.acl_pty.as_ref().unwrap());
+    let imu = format!("spibridge+serial://{}", sim.imu_pty.as_ref().unwrap());
+    let out = ratectl(&[
+        "run",
+        "six-position",
+        "--dwell-s",
+        "2",
+        "--table",
+        &table,
+        "--imu",
+        &imu,
+        "--record",
+        rec_path.to_str().unwrap(),
+        "--events",
+        "jsonl",
+    ]);
+    let ev = events(&out.stdout);
+    let end = ev.last().unwrap();
+    assert_eq!(end["event"], "run_end");
+    let report: Value = serde_json::from_slice(&std::fs::read(dir.path().join("faulty.report.json")).unwrap()).unwrap();
+    assert_eq!(report["outcome"]["result"], end["result"]);
+    let r = ratectl_recordings::read(&rec_path).unwrap();
+    let link = &report["faults"]["imu_link"];
+    assert_eq!(link["frames"], r.imu.len() as u64);
+    let (gaps, missing) = recorded_gaps(&r);
+    assert!(gaps > 0, "the injected faults left no gap in the recording");
+    assert_eq!(link["gaps"], gaps);
+    assert_eq!(link["samples_missing"], missing);
+    assert_eq!(link["crc_errors"], 30, "{link}");
+    assert!(
+        report["warnings"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .any(|w| w.as_str().unwrap().contains("the IMU link had errors")),
+        "{report}"
+    );
+}
