@@ -10,7 +10,7 @@ use crate::recorder::RecorderHandle;
 use crate::settle::{channels, Baseline, Channels, SettleDetector};
 use anyhow::{anyhow, Result};
 use ratectl_drivers::bridge::ImuSample;
-use ratectl_drivers::table::{AxisSel, AxisState, Mode, Table};
+use ratectl_drivers::table::{AxisSel, AxisState, Interlock, Mode, Table};
 use ratectl_procedures::fit::StepData;
 use ratectl_procedures::frames::wrap_deg;
 use ratectl_procedures::procedure::{AxisDemand, Procedure, Step, StepKind};
@@ -414,6 +414,17 @@ impl<'a> Sequencer<'a> {
             if tokio::time::Instant::now() >= next_poll {
                 let st = self.table.read_state().await?;
                 self.recorder.table_state(self.time_ns(), st);
+                // An interlock that opened or faulted by itself has stopped the table, which will not move
+                // again until reset: waiting out the move budget would only hide why.
+                if let Some(why) = interlock_lost(&st) {
+                    return Err(anyhow!(
+                        "step {} ({}): {why}: the table stopped the run: {}",
+                        step.index,
+                        step.label,
+                        describe(&st)
+                    )
+                    .into());
+                }
                 let at = at_target(step, &st, &self.config.table);
                 match &mut phase {
                     Phase::Moving {
@@ -472,9 +483,10 @@ impl<'a> Sequencer<'a> {
                     if s.counter > *deadline {
                         let st = self.table.read_state().await?;
                         return Err(anyhow!(
-                            "step {} ({}): the table did not reach the target within the move budget: {}",
+                            "step {} ({}): {} within the move budget: {}",
                             step.index,
                             step.label,
+                            off_target(step, &st, &self.config.table),
                             describe(&st)
                         )
                         .into());
@@ -614,14 +626,58 @@ impl<'a> Sequencer<'a> {
 
 /// True when every axis does what the step asks, within the configured tolerances.
 pub fn at_target(step: &Step, st: &[AxisState; 3], tol: &TableConfig) -> bool {
-    step.demand.iter().zip(st).all(|(d, a)| match *d {
+    step.demand.iter().zip(st).all(|(d, a)| axis_at_target(d, a, tol))
+}
+
+fn axis_at_target(d: &AxisDemand, a: &AxisState, tol: &TableConfig) -> bool {
+    match *d {
         AxisDemand::PositionDeg(p) => {
             a.mode == Mode::Position
                 && wrap_deg(a.position_deg - p).abs() <= tol.position_tolerance_deg
                 && a.rate_dps.abs() <= tol.rate_tolerance_dps
         }
         AxisDemand::RateDps(r) => a.mode == Mode::Rate && (a.rate_dps - r).abs() <= tol.rate_tolerance_dps,
-    })
+    }
+}
+
+/// Names the axes that are not where the step wants them, with their demands ("axis 2 did not reach
+/// -90 deg"), so a stuck axis is named.
+fn off_target(step: &Step, st: &[AxisState; 3], tol: &TableConfig) -> String {
+    let off: Vec<String> = step
+        .demand
+        .iter()
+        .zip(st)
+        .enumerate()
+        .filter(|(_, (d, a))| !axis_at_target(d, a, tol))
+        .map(|(i, (d, _))| match *d {
+            AxisDemand::PositionDeg(p) => format!("axis {} did not reach {p} deg", i + 1),
+            AxisDemand::RateDps(r) => format!("axis {} did not reach {r} deg/s", i + 1),
+        })
+        .collect();
+    if off.is_empty() {
+        // On target at the last poll, but the data never settled.
+        "the IMU data did not settle".to_string()
+    } else {
+        off.join(", ")
+    }
+}
+
+/// Axes whose interlock is no longer closed (the run closed them all): the table opened them itself (a
+/// safety interlock) or latched a fault (a tracking-error trip, a drive fault).
+fn interlock_lost(st: &[AxisState; 3]) -> Option<String> {
+    let lost: Vec<String> = st
+        .iter()
+        .enumerate()
+        .filter_map(|(i, a)| match a.interlock {
+            Interlock::Close => None,
+            Interlock::Open => Some(format!("axis {} interlock opened by the table", i + 1)),
+            Interlock::Fault => Some(format!(
+                "axis {} faulted (interlock Fault: a tracking-error trip or drive fault)",
+                i + 1
+            )),
+        })
+        .collect();
+    (!lost.is_empty()).then(|| lost.join(", "))
 }
 
 fn describe(st: &[AxisState; 3]) -> String {

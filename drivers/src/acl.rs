@@ -29,6 +29,24 @@ pub mod codes {
     pub const WATCHDOG_EXPIRED: u16 = 301;
 }
 
+/// How often a request is sent when a byte was corrupted on the line (a reply that is not ASCII, or the
+/// table's syntax error for a request line that reached it not ASCII), in all.
+pub const CORRUPTION_ATTEMPTS: u32 = 3;
+
+/// The `what` of the protocol error for a reply that is not ASCII.
+const NOT_ASCII_REPLY: &str = "reply not ASCII (corrupted on the line?)";
+
+/// True for the errors of a byte corrupted on the line: ACL is ASCII, so a byte with bit 7 set (what a
+/// parity or framing error delivers) cannot be part of a good reply, and the table refuses a request that
+/// arrives with one without running any of it.
+fn corrupted(e: &Error) -> bool {
+    match e {
+        Error::Protocol { what, .. } => what == NOT_ASCII_REPLY,
+        Error::Acl { code, text, .. } => *code == codes::SYNTAX && text.contains("not ASCII"),
+        _ => false,
+    }
+}
+
 /// Longest reply line accepted; a peer that never sends a newline must not grow memory forever.
 const MAX_REPLY_LEN: usize = 64 * 1024;
 
@@ -61,7 +79,24 @@ impl<T: AsyncRead + AsyncWrite + Unpin + Send> AclClient<T> {
     ///
     /// `ERR` replies become [`Error::Acl`]; no reply within the timeout is [`Error::Timeout`], EOF is
     /// [`Error::Disconnected`].
+    ///
+    /// A request whose reply or request line was corrupted on the way (see [`corrupted`]) is sent again,
+    /// [`CORRUPTION_ATTEMPTS`] times in all; the requests of [`crate::table::AclTable`] are idempotent
+    /// (settings, demands, reads), except `:Query:Error?`, where a repeat can cost one queued error.
     pub async fn request(&mut self, line: &str) -> Result<String> {
+        let mut attempt = 1;
+        loop {
+            match self.request_once(line).await {
+                Err(e) if attempt < CORRUPTION_ATTEMPTS && corrupted(&e) => {
+                    tracing::warn!(command = line, attempt, error = %e, "ACL line corrupted: sending again");
+                    attempt += 1;
+                }
+                r => return r,
+            }
+        }
+    }
+
+    async fn request_once(&mut self, line: &str) -> Result<String> {
         if !line.is_ascii() || line.contains(['\r', '\n']) {
             return Err(Error::InvalidArgument(format!(
                 "ACL request must be one line of ASCII: {line:?}"
@@ -87,6 +122,9 @@ impl<T: AsyncRead + AsyncWrite + Unpin + Send> AclClient<T> {
             }
         };
         tracing::trace!(command = line, reply = %reply, "ACL");
+        if !reply.is_ascii() {
+            return Err(protocol(line, &reply, NOT_ASCII_REPLY));
+        }
         if let Some(err) = parse_err(line, &reply)? {
             tracing::debug!(error = %err, "ACL error reply");
             return Err(err);
@@ -222,6 +260,38 @@ mod tests {
         assert_eq!(acl.request("*IDN?").await.unwrap(), "ACUTROL,3-axis,SIM,1.0");
         assert_eq!(acl.request(":D:P 1,10").await.unwrap(), "OK");
         assert_eq!(acl.request(":R:P? 1;:R:P? 2").await.unwrap(), "1.5;-2.25");
+        server.await.unwrap();
+    }
+
+    #[tokio::test]
+    async fn corrupted_lines_are_sent_again_then_fail_clearly() {
+        let (c, s) = tokio::io::duplex(1024);
+        let bad_reply = "1\u{00b2}.5\r\n";
+        let bad_request = "ERR 101,\"line not ASCII (a corrupted byte?)\"\r\n";
+        let server = serve(
+            s,
+            vec![
+                (":R:P? 1\n", bad_reply),
+                (":R:P? 1\n", "1.5\r\n"),
+                (":D:P 1,10\n", bad_request),
+                (":D:P 1,10\n", "OK\r\n"),
+                (":M? 1\n", bad_reply),
+                (":M? 1\n", bad_request),
+                (":M? 1\n", bad_reply),
+                // A genuine syntax error is not repeated.
+                (":X\n", "ERR 101,\"syntax\"\r\n"),
+            ],
+        );
+        let mut acl = AclClient::new(c, Duration::from_secs(1));
+        assert_eq!(acl.request(":R:P? 1").await.unwrap(), "1.5");
+        assert_eq!(acl.request(":D:P 1,10").await.unwrap(), "OK");
+        let e = acl.request(":M? 1").await.unwrap_err();
+        assert!(
+            matches!(&e, Error::Protocol { what, .. } if what.contains("not ASCII")),
+            "{e:?}"
+        );
+        let e = acl.request(":X").await.unwrap_err();
+        assert!(matches!(e, Error::Acl { code: 101, .. }), "{e:?}");
         server.await.unwrap();
     }
 

@@ -6,10 +6,12 @@
 //!
 //! ```text
 //! SPEC  = KIND [":" PARAM {"," PARAM}]      PARAM = KEY "=" VALUE
-//! at=N        first sample the fault acts on (default 0)
+//! at=N        first sample the fault acts on (default 0); at=close+N: N samples after the first
+//!             `:Interlock:Close` (the controller taking the table), to place a fault inside a run
 //! samples=M   how many samples it lasts (default: for ever)
 //! prob=P      probability per IMU frame or per ACL line, 0 < P <= 1 (default 1)
 //! dir=D       ACL direction: reply (table to host), command (host to table) or both (default)
+//! count=K     ACL corruption: K lines at most (each direction counts)
 //! axis=A      table axis 1..3 (interlock also takes all, the default)
 //! ```
 //!
@@ -17,8 +19,8 @@
 //! | --- | --- | --- |
 //! | `acl-drop` | at, samples | the ACL TCP connection is closed and new ones are closed at once (on the pty: no more replies) until the window ends |
 //! | `acl-stall` | at, samples (required) | the table stops reading commands; what was sent meanwhile is answered after |
-//! | `acl-garbage` | at, samples, prob, dir | one random byte 0x80..=0xFF is inserted into the line |
-//! | `acl-flip` | at, samples, prob, dir | bit 7 of one random byte of the line is flipped |
+//! | `acl-garbage` | at, samples, prob, dir, count | one random byte 0x80..=0xFF is inserted into the line |
+//! | `acl-flip` | at, samples, prob, dir, count | bit 7 of one random byte of the line is flipped |
 //! | `imu-drop` | at, samples, prob | frames are not sent (a gap in the frame counter) |
 //! | `imu-crc` | at, samples, prob | frames are sent with a wrong CRC |
 //! | `imu-garbage` | at, samples, prob | 1 to 40 random bytes are sent before the frame |
@@ -39,16 +41,35 @@ use rand_chacha::ChaCha8Rng;
 use serde::Deserialize;
 use std::path::Path;
 
+/// When a fault starts: a sample index, or samples after the first interlock close.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum At {
+    Sample(u64),
+    AfterClose(u64),
+}
+
+impl At {
+    /// The sample index, once known (`close`: the sample of the first interlock close, if there was one).
+    pub fn resolve(self, close: Option<u64>) -> Option<u64> {
+        match self {
+            At::Sample(n) => Some(n),
+            At::AfterClose(n) => close.map(|c| c + n),
+        }
+    }
+}
+
 /// A window of samples: from `at`, for `samples` samples (`None`: for ever).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct Window {
-    pub at: u64,
+    pub at: At,
     pub samples: Option<u64>,
 }
 
 impl Window {
-    pub fn covers(&self, index: u64) -> bool {
-        index >= self.at && self.samples.is_none_or(|n| index - self.at < n)
+    pub fn covers(&self, index: u64, close: Option<u64>) -> bool {
+        self.at
+            .resolve(close)
+            .is_some_and(|at| index >= at && self.samples.is_none_or(|n| index - at < n))
     }
 }
 
@@ -73,15 +94,18 @@ impl Dir {
 pub enum Fault {
     AclDrop(Window),
     AclStall(Window),
+    /// `count`: corrupt this many lines at most.
     AclGarbage {
         window: Window,
         prob: f64,
         dir: Dir,
+        count: Option<u64>,
     },
     AclFlip {
         window: Window,
         prob: f64,
         dir: Dir,
+        count: Option<u64>,
     },
     ImuDrop {
         window: Window,
@@ -101,26 +125,31 @@ pub enum Fault {
     },
     AxisStuck {
         axis: u8,
-        at: u64,
+        at: At,
     },
     AxisTrip {
         axis: u8,
-        at: u64,
+        at: At,
     },
     /// `axis` `None`: every axis.
     Interlock {
         axis: Option<u8>,
-        at: u64,
+        at: At,
     },
-    BiasStep(BiasStep),
+    /// Offsets: gyroscopes deg/s, accelerometers mg.
+    BiasStep {
+        at: At,
+        gyro_dps: [f64; 3],
+        accel_mg: [f64; 3],
+    },
 }
 
 /// The kinds and the keys each takes.
 const KINDS: &[(&str, &[&str])] = &[
     ("acl-drop", &["at", "samples"]),
     ("acl-stall", &["at", "samples"]),
-    ("acl-garbage", &["at", "samples", "prob", "dir"]),
-    ("acl-flip", &["at", "samples", "prob", "dir"]),
+    ("acl-garbage", &["at", "samples", "prob", "dir", "count"]),
+    ("acl-flip", &["at", "samples", "prob", "dir", "count"]),
     ("imu-drop", &["at", "samples", "prob"]),
     ("imu-crc", &["at", "samples", "prob"]),
     ("imu-garbage", &["at", "samples", "prob"]),
@@ -170,7 +199,19 @@ impl std::str::FromStr for Fault {
                 })
                 .transpose()
         };
-        let at = count("at")?.unwrap_or(0);
+        let at = match get("at") {
+            None => At::Sample(0),
+            Some(v) => match v.strip_prefix("close+") {
+                Some(n) => At::AfterClose(
+                    n.parse()
+                        .map_err(|_| bad(format!("at `{v}`: `{n}` is not a sample count")))?,
+                ),
+                None => At::Sample(
+                    v.parse()
+                        .map_err(|_| bad(format!("at `{v}` is not a sample count or close+N")))?,
+                ),
+            },
+        };
         let samples = count("samples")?;
         if samples == Some(0) {
             return Err(bad("samples must be at least 1".into()));
@@ -212,8 +253,18 @@ impl std::str::FromStr for Fault {
                 }
                 Fault::AclStall(window)
             }
-            "acl-garbage" => Fault::AclGarbage { window, prob, dir },
-            "acl-flip" => Fault::AclFlip { window, prob, dir },
+            "acl-garbage" => Fault::AclGarbage {
+                window,
+                prob,
+                dir,
+                count: count("count")?,
+            },
+            "acl-flip" => Fault::AclFlip {
+                window,
+                prob,
+                dir,
+                count: count("count")?,
+            },
             "imu-drop" => Fault::ImuDrop { window, prob },
             "imu-crc" => Fault::ImuCrc { window, prob },
             "imu-garbage" => Fault::ImuGarbage { window, prob },
@@ -235,11 +286,11 @@ impl std::str::FromStr for Fault {
                 if !names.iter().any(|k| get(k).is_some()) {
                     return Err(bad(format!("give at least one offset of {}", names.join(", "))));
                 }
-                Fault::BiasStep(BiasStep {
-                    start_sample: at,
+                Fault::BiasStep {
+                    at,
                     gyro_dps: [off[0], off[1], off[2]],
                     accel_mg: [off[3], off[4], off[5]],
-                })
+                }
             }
         })
     }
@@ -284,14 +335,20 @@ pub enum AclLink {
 pub struct Faults {
     faults: Vec<Fault>,
     rng: ChaCha8Rng,
+    /// The sample of the first interlock close, the origin of `at=close+N`.
+    close: Option<u64>,
+    /// How often each fault struck (for `count=K`).
+    hits: Vec<u64>,
 }
 
 impl Faults {
     pub fn new(faults: Vec<Fault>, seed: u64) -> Self {
         Faults {
+            hits: vec![0; faults.len()],
             faults,
             // Apart from the IMU noise's stream, so adding a fault does not change the noise.
             rng: ChaCha8Rng::seed_from_u64(seed ^ 0x6661_756c_7473),
+            close: None,
         }
     }
 
@@ -300,17 +357,47 @@ impl Faults {
     }
 
     /// The bias steps, for the IMU model.
-    pub fn bias_steps(&self) -> impl Iterator<Item = BiasStep> + '_ {
-        self.faults.iter().filter_map(|f| match f {
-            Fault::BiasStep(b) => Some(*b),
-            _ => None,
-        })
+    /// The bias steps at a sample index, for the IMU model from the start.
+    pub fn bias_steps(&self) -> Vec<BiasStep> {
+        self.bias_steps_at(None)
+    }
+
+    /// The bias steps whose start `close` resolves: those at a sample index (`close` `None`), or those at
+    /// `close+N` (`close` given).
+    fn bias_steps_at(&self, close: Option<u64>) -> Vec<BiasStep> {
+        self.faults
+            .iter()
+            .filter_map(|f| match *f {
+                Fault::BiasStep { at, gyro_dps, accel_mg } if matches!(at, At::Sample(_)) == close.is_none() => {
+                    Some(BiasStep {
+                        start_sample: at.resolve(close)?,
+                        gyro_dps,
+                        accel_mg,
+                    })
+                }
+                _ => None,
+            })
+            .collect()
+    }
+
+    /// Notes that some interlock is closed at sample `index`; the first such sample is the origin of
+    /// `at=close+N`.
+    /// Returns the bias steps that start at `close+N`, now that their start is known.
+    pub fn interlock_closed(&mut self, index: u64) -> Vec<BiasStep> {
+        if self.close.is_some() {
+            return Vec::new();
+        }
+        tracing::info!(sample = index, "first interlock close: origin of at=close+N");
+        self.close = Some(index);
+        self.bias_steps_at(self.close)
     }
 
     /// The table faults that act at sample `index`.
     pub fn table_events(&self, index: u64) -> impl Iterator<Item = &Fault> + '_ {
         self.faults.iter().filter(move |f| match f {
-            Fault::AxisStuck { at, .. } | Fault::AxisTrip { at, .. } | Fault::Interlock { at, .. } => *at == index,
+            Fault::AxisStuck { at, .. } | Fault::AxisTrip { at, .. } | Fault::Interlock { at, .. } => {
+                at.resolve(self.close) == Some(index)
+            }
             _ => false,
         })
     }
@@ -320,8 +407,8 @@ impl Faults {
         let mut link = AclLink::Up;
         for f in &self.faults {
             match f {
-                Fault::AclDrop(w) if w.covers(index) => return AclLink::Dropped,
-                Fault::AclStall(w) if w.covers(index) => link = AclLink::Stalled,
+                Fault::AclDrop(w) if w.covers(index, self.close) => return AclLink::Dropped,
+                Fault::AclStall(w) if w.covers(index, self.close) => link = AclLink::Stalled,
                 _ => {}
             }
         }
@@ -331,14 +418,28 @@ impl Faults {
     /// Corrupts one ACL line (without its line end) going `dir` at sample `index`, as the faults say.
     pub fn corrupt_acl(&mut self, index: u64, dir: Dir, line: &mut Vec<u8>) {
         for i in 0..self.faults.len() {
-            let (window, prob, d, flip) = match self.faults[i] {
-                Fault::AclGarbage { window, prob, dir } => (window, prob, dir, false),
-                Fault::AclFlip { window, prob, dir } => (window, prob, dir, true),
+            let (window, prob, d, count, flip) = match self.faults[i] {
+                Fault::AclGarbage {
+                    window,
+                    prob,
+                    dir,
+                    count,
+                } => (window, prob, dir, count, false),
+                Fault::AclFlip {
+                    window,
+                    prob,
+                    dir,
+                    count,
+                } => (window, prob, dir, count, true),
                 _ => continue,
             };
-            if !(d.has(dir) && window.covers(index) && self.rng.random_bool(prob)) || line.is_empty() {
+            if count.is_some_and(|n| self.hits[i] >= n)
+                || line.is_empty()
+                || !(d.has(dir) && window.covers(index, self.close) && self.rng.random_bool(prob))
+            {
                 continue;
             }
+            self.hits[i] += 1;
             let at = self.rng.random_range(0..line.len());
             if flip {
                 line[at] ^= 0x80;
@@ -362,7 +463,7 @@ impl Faults {
                 | Fault::ImuFlip { window, prob } => (window, prob),
                 _ => continue,
             };
-            if !(window.covers(index) && self.rng.random_bool(prob)) {
+            if !(window.covers(index, self.close) && self.rng.random_bool(prob)) {
                 continue;
             }
             match self.faults[i] {
@@ -398,17 +499,32 @@ mod tests {
     fn specs_parse() {
         assert_eq!(
             "bias-step:at=20000,gz_dps=0.05,ax_mg=-2".parse::<Fault>().unwrap(),
-            Fault::BiasStep(BiasStep {
-                start_sample: 20000,
+            Fault::BiasStep {
+                at: At::Sample(20000),
                 gyro_dps: [0.0, 0.0, 0.05],
                 accel_mg: [-2.0, 0.0, 0.0]
-            })
+            }
         );
+        let mut f = Faults::new(
+            vec![
+                "bias-step:at=close+5,gx_dps=1".parse().unwrap(),
+                "bias-step:at=7,ay_mg=1".parse().unwrap(),
+            ],
+            0,
+        );
+        let step = |at, g: f64, a: f64| BiasStep {
+            start_sample: at,
+            gyro_dps: [g, 0.0, 0.0],
+            accel_mg: [0.0, a, 0.0],
+        };
+        assert_eq!(f.bias_steps(), [step(7, 0.0, 1.0)]);
+        assert_eq!(f.interlock_closed(100), [step(105, 1.0, 0.0)]);
+        assert_eq!(f.interlock_closed(200), []);
         assert_eq!(
             "imu-crc:at=5,samples=10,prob=0.5".parse::<Fault>().unwrap(),
             Fault::ImuCrc {
                 window: Window {
-                    at: 5,
+                    at: At::Sample(5),
                     samples: Some(10)
                 },
                 prob: 0.5
@@ -416,15 +532,24 @@ mod tests {
         );
         assert_eq!(
             "acl-drop:at=7".parse::<Fault>().unwrap(),
-            Fault::AclDrop(Window { at: 7, samples: None })
+            Fault::AclDrop(Window {
+                at: At::Sample(7),
+                samples: None
+            })
         );
         assert_eq!(
             "interlock:at=3".parse::<Fault>().unwrap(),
-            Fault::Interlock { axis: None, at: 3 }
+            Fault::Interlock {
+                axis: None,
+                at: At::Sample(3)
+            }
         );
         assert_eq!(
-            "axis-trip:axis=2,at=3".parse::<Fault>().unwrap(),
-            Fault::AxisTrip { axis: 2, at: 3 }
+            "axis-trip:axis=2,at=close+3".parse::<Fault>().unwrap(),
+            Fault::AxisTrip {
+                axis: 2,
+                at: At::AfterClose(3)
+            }
         );
         assert!(matches!(
             "acl-flip:dir=reply".parse::<Fault>().unwrap(),
@@ -436,7 +561,8 @@ mod tests {
     fn bad_specs_name_the_spec_and_the_problem() {
         for (spec, want) in [
             ("imu-lost:at=1", "unknown kind `imu-lost`"),
-            ("imu-crc:at=x", "at `x` is not a sample count"),
+            ("imu-crc:at=x", "at `x` is not a sample count or close+N"),
+            ("imu-crc:at=close+y", "`y` is not a sample count"),
             ("imu-crc:at=1,samples=0", "samples must be at least 1"),
             ("imu-crc:prob=2", "prob `2` is not a probability"),
             ("imu-crc:axis=1", "imu-crc takes no key `axis`"),
@@ -466,6 +592,11 @@ mod tests {
         let states: Vec<AclLink> = (9..16).map(|i| f.acl_link(i)).collect();
         use AclLink::*;
         assert_eq!(states, [Up, Stalled, Stalled, Dropped, Dropped, Stalled, Up]);
+        let mut f = Faults::new(vec!["axis-trip:axis=1,at=close+5".parse().unwrap()], 0);
+        assert_eq!(f.table_events(5).count(), 0, "no close yet");
+        f.interlock_closed(100);
+        f.interlock_closed(200);
+        assert_eq!((f.table_events(104).count(), f.table_events(105).count()), (0, 1));
     }
 
     /// What the controller's own decoder makes of the faulted frames: the truth for the IMU link faults.
@@ -501,7 +632,7 @@ mod tests {
         let mut f = Faults::new(
             vec![
                 "acl-flip:dir=reply".parse().unwrap(),
-                "acl-garbage:dir=command,at=5".parse().unwrap(),
+                "acl-garbage:dir=command,at=5,count=1".parse().unwrap(),
             ],
             2,
         );
@@ -514,5 +645,8 @@ mod tests {
         f.corrupt_acl(5, Dir::Command, &mut cmd);
         assert_eq!(cmd.len(), 10);
         assert_eq!(cmd.iter().filter(|b| !b.is_ascii()).count(), 1);
+        let mut again = b":D:R 1,10".to_vec();
+        f.corrupt_acl(6, Dir::Command, &mut again);
+        assert_eq!(again, b":D:R 1,10", "count=1: one line only");
     }
 }

@@ -386,6 +386,17 @@ fn physics(shared: Arc<Shared>, rate_hz: f64, time_scale: f64) {
             for _ in 0..n {
                 // Table faults strike before the sample of their index is taken.
                 let index = st.imu.index();
+                if !st.faults.is_empty()
+                    && st
+                        .table
+                        .snapshot()
+                        .iter()
+                        .any(|a| a.interlock == crate::table::Interlock::Close)
+                {
+                    for b in st.faults.interlock_closed(index) {
+                        st.imu.add_bias_step(b);
+                    }
+                }
                 for f in st.faults.table_events(index) {
                     strike(&mut st.table, f, index);
                 }
