@@ -52,8 +52,10 @@ struct Args {
     #[arg(long, value_name = "START,SAMPLES,ACCEL_MG,GYRO_DPS", allow_hyphen_values = true)]
     bump: Vec<sim_table::Bump>,
     /// Inject a fault (repeatable). SPEC is KIND[:KEY=VALUE,...]; times are IMU sample indices.
-    /// Keys: at=N (first sample, default 0), samples=M (duration, default for ever), prob=P (per frame or
-    /// per ACL line, default 1), dir=reply|command|both (ACL, default both), axis=1..3 (interlock: or all).
+    /// Keys: at=N (first sample, default 0) or at=close+N (N samples after the first :Interlock:Close),
+    /// samples=M (duration, default for ever), prob=P (per frame or per ACL line, default 1),
+    /// dir=reply|command|both (ACL, default both), count=K (ACL: K lines at most),
+    /// axis=1..3 (interlock: or all).
     /// Kinds: acl-drop (close the ACL connection, refuse new ones), acl-stall (samples= required: stop
     /// reading), acl-garbage / acl-flip (a byte with bit 7 set inserted / bit 7 of a byte flipped),
     /// imu-drop (frames lost), imu-crc (bad CRC), imu-garbage (random bytes before frames), imu-flip
