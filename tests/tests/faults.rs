@@ -4,7 +4,9 @@
 //! Every fault is placed at `at=close+N`: N IMU samples after ratectl first closes the interlocks, which lands
 //! it on the same point of the run whatever the time scale and the machine's load. The procedure
 //! (`tests/fixtures/fault-run.toml`) starts with a long rate step, so the faults land in its dwell (from about
-//! close+2500 to close+22500 samples) while the table turns at 30 deg/s.
+//! close+2500 to close+22500 samples on an idle machine) while the table turns at 30 deg/s. A loaded machine
+//! only delays the dwell (ratectl is late to command the step), so the faults sit late in it: close+16000
+//! is still inside after 13000 samples (650 ms at time scale 20) of delay.
 
 use ratectl_recordings::Recording;
 use ratectl_tests::{assert_at_rest_and_open, read_mcap_py, table_rates, Sim};
@@ -14,7 +16,7 @@ use std::process::{Command, ExitStatus, Stdio};
 use std::time::{Duration, Instant};
 
 /// Where the faults land: inside the first step's dwell.
-const AT: &str = "close+10000";
+const AT: &str = "close+16000";
 
 fn procedure() -> String {
     concat!(env!("CARGO_MANIFEST_DIR"), "/fixtures/fault-run.toml").to_string()
@@ -440,7 +442,7 @@ fn imu_bit_flips_and_garbage_mid_dwell_cost_frames_not_the_run() {
     // hundred frames (skipped by the decoder), both in step 1's dwell.
     let sim = sim(&[
         format!("imu-flip:at={AT},samples=10"),
-        "imu-garbage:at=close+14000,samples=100".to_string(),
+        "imu-garbage:at=close+19000,samples=100".to_string(),
     ]);
     let o = run(&sim);
     assert!(o.status.success(), "{}", o.stderr);
