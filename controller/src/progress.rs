@@ -569,7 +569,7 @@ impl RunOutput {
             Eta::new(steps, s.duration_s, scale, Instant::now())
         });
         let bar = self.bar_wanted.then(|| {
-            let style = ProgressStyle::with_template("{elapsed_precise} [{bar:24.cyan/blue}] {pos}/{len} {msg}")
+            let style = ProgressStyle::with_template("{elapsed_precise} [{bar:24.cyan/blue}] {msg}")
                 .unwrap_or_else(|_| ProgressStyle::default_bar())
                 .progress_chars("=> ");
             let b = ProgressBar::with_draw_target(Some(n as u64), ProgressDrawTarget::stderr()).with_style(style);

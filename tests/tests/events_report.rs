@@ -4,6 +4,7 @@
 
 use ratectl_tests::{bin, json_stdout, ratectl, Sim};
 use serde_json::Value;
+use std::collections::BTreeSet;
 use std::io::{BufRead, BufReader};
 use std::path::Path;
 use std::process::{Command, Stdio};
@@ -423,4 +424,102 @@ fn the_report_counts_the_imu_link_faults_the_recording_shows() {
             .any(|w| w.as_str().unwrap().contains("the IMU link had errors")),
         "{report}"
     );
+}
+
+fn tmux(args: &[&str]) -> String {
+    let out = Command::new("tmux")
+        .args(args)
+        .output()
+        .unwrap_or_else(|e| panic!("cannot run tmux ({e}): install it (tests/run.sh does: apt-get install -y tmux)"));
+    assert!(
+        out.status.success(),
+        "tmux {args:?}: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    String::from_utf8_lossy(&out.stdout).into_owned()
+}
+
+/// On a terminal (tmux), the bar shows "step k/N", the phase and the ETA on one line below the log lines,
+/// which it never garbles, and it is gone once the run ends; stdout (a file here) gets the result only. The
+/// pane is wide enough that no log line wraps.
+#[test]
+fn the_progress_bar_shows_step_k_of_n_below_intact_log_lines() {
+    let dir = tempfile::tempdir().unwrap();
+    let out_path = dir.path().join("stdout.txt");
+    let session = format!("ratectl-bar-{}", std::process::id());
+    let cmd = format!(
+        "{} run six-position --sim --time-scale 5 --dwell-s 2 --record {} > {}; echo EXIT=$?; sleep 600",
+        bin("ratectl").display(),
+        dir.path().join("bar.mcap").display(),
+        out_path.display()
+    );
+    tmux(&["new-session", "-d", "-s", &session, "-x", "400", "-y", "40", &cmd]);
+    struct Kill(String);
+    impl Drop for Kill {
+        fn drop(&mut self) {
+            let _ = Command::new("tmux").args(["kill-session", "-t", &self.0]).status();
+        }
+    }
+    let _kill = Kill(session.clone());
+    let is_bar = |l: &str| l.contains(" · ETA ") || l.contains("] step ") || l.contains("] preparing");
+    let deadline = Instant::now() + Duration::from_secs(120);
+    let mut ks = BTreeSet::new();
+    let exit_screen = loop {
+        let screen: Vec<String> = tmux(&["capture-pane", "-p", "-t", &session])
+            .lines()
+            .map(str::to_string)
+            .filter(|l| !l.trim().is_empty())
+            .collect();
+        if screen.iter().any(|l| l.starts_with("EXIT=")) {
+            break screen;
+        }
+        assert!(
+            Instant::now() < deadline,
+            "the run did not end; screen:\n{}",
+            screen.join("\n")
+        );
+        let bars: Vec<&String> = screen.iter().filter(|l| is_bar(l)).collect();
+        assert!(
+            bars.len() <= 1,
+            "more than one bar line on the screen:\n{}",
+            screen.join("\n")
+        );
+        if let Some(bar) = bars.first() {
+            assert_eq!(
+                Some(*bar),
+                screen.last(),
+                "the bar is not the last line:\n{}",
+                screen.join("\n")
+            );
+            // `step k/12 #index "label": phase · ETA m:ss`
+            if let Some(rest) = bar.split("] step ").nth(1) {
+                let (k, tail) = rest.split_once("/12 #").unwrap_or_else(|| panic!("bar: {bar}"));
+                let k: u32 = k.parse().unwrap_or_else(|_| panic!("bar: {bar}"));
+                assert!((1..=12).contains(&k), "{bar}");
+                assert!(tail.starts_with(&format!("{k} \"")), "{bar}");
+                if tail.contains(" · ETA ") {
+                    ks.insert(k);
+                }
+            }
+        }
+        // Log lines stay whole: a timestamp, a level, the message; never a piece of the bar inside.
+        for l in screen.iter().filter(|l| !is_bar(l)) {
+            assert!(
+                l.starts_with("20") && (l.contains(" INFO ") || l.contains(" WARN ")),
+                "a garbled line:\n{l}\nscreen:\n{}",
+                screen.join("\n")
+            );
+        }
+        std::thread::sleep(Duration::from_millis(150));
+    };
+    assert!(exit_screen.iter().any(|l| l == "EXIT=0"), "{}", exit_screen.join("\n"));
+    assert!(
+        !exit_screen.iter().any(|l| is_bar(l)),
+        "the bar was left behind:\n{}",
+        exit_screen.join("\n")
+    );
+    assert!(ks.len() >= 3, "saw the bar at steps {ks:?} only");
+    let stdout = std::fs::read_to_string(&out_path).unwrap();
+    assert!(stdout.contains("verification over 12 steps"), "{stdout}");
+    assert!(!stdout.contains("ETA"), "{stdout}");
 }
