@@ -22,7 +22,12 @@ fn procedure() -> String {
     concat!(env!("CARGO_MANIFEST_DIR"), "/fixtures/fault-run.toml").to_string()
 }
 
-/// A simulator with `faults`, both links on TCP.
+fn fixture(name: &str) -> String {
+    format!("{}/fixtures/{name}", env!("CARGO_MANIFEST_DIR"))
+}
+
+/// A simulator with `faults` (`--fault SPEC` each, or `--fault-script FILE` when one ends in `.toml`), both
+/// links on TCP.
 fn sim(faults: &[String]) -> Sim {
     let mut args = vec![
         "--seed",
@@ -36,7 +41,12 @@ fn sim(faults: &[String]) -> Sim {
         "127.0.0.1:0",
     ];
     for f in faults {
-        args.extend(["--fault", f.as_str()]);
+        let opt = if f.ends_with(".toml") {
+            "--fault-script"
+        } else {
+            "--fault"
+        };
+        args.extend([opt, f.as_str()]);
     }
     Sim::start(&args)
 }
@@ -154,7 +164,7 @@ fn link_stats(stderr: &str) -> (u64, u64, u64) {
 /// An IMU burst in the dwell: the step is flagged and measured again, the run completes, and the recording
 /// holds the flag, the gap where the frames were lost and a complete dwell after it.
 fn assert_remeasured(fault: &str, missing: u64, crc_errors: u64) {
-    let sim = sim(&[format!("{fault}:at={AT},samples={missing}")]);
+    let sim = sim(&[fault.to_string()]);
     let o = run(&sim);
     assert!(o.status.success(), "{}", o.stderr);
     assert_eq!(link_stats(&o.stderr), (crc_errors, 1, missing), "{}", o.stderr);
@@ -192,12 +202,13 @@ fn assert_remeasured(fault: &str, missing: u64, crc_errors: u64) {
 
 #[test]
 fn imu_crc_burst_mid_dwell_is_flagged_and_the_step_measured_again() {
-    assert_remeasured("imu-crc", 25, 25);
+    assert_remeasured(&format!("imu-crc:at={AT},samples=25"), 25, 25);
 }
 
 #[test]
 fn imu_frame_loss_mid_dwell_is_flagged_and_the_step_measured_again() {
-    assert_remeasured("imu-drop", 40, 0);
+    // From a fault script: the same spec, in a file.
+    assert_remeasured(&fixture("faults-imu-drop.toml"), 40, 0);
 }
 
 #[test]
@@ -471,4 +482,42 @@ fn imu_bit_flips_and_garbage_mid_dwell_cost_frames_not_the_run() {
         .and_then(|n| n.parse().ok())
         .unwrap_or_else(|| panic!("no bytes_dropped in {report}"));
     assert!(dropped >= 100, "the garbage was skipped: {dropped} bytes");
+}
+
+#[test]
+fn bad_fault_specs_are_refused_naming_the_spec_and_the_problem() {
+    let dir = tempfile::tempdir().unwrap();
+    let script = dir.path().join("bad.toml");
+    std::fs::write(&script, "faults = [\"imu-crc:at=close+10\", \"axis-trip:axis=5\"]\n").unwrap();
+    for (args, needles) in [
+        (
+            vec!["--fault", "imu-lost:at=5"],
+            vec!["fault `imu-lost:at=5`", "unknown kind `imu-lost`"],
+        ),
+        (
+            vec!["--fault", "acl-stall:at=close+x"],
+            vec!["fault `acl-stall:at=close+x`", "`x` is not a sample count"],
+        ),
+        (
+            vec!["--fault", "interlock:at=1,samples=3"],
+            vec!["interlock takes no key `samples`"],
+        ),
+        (
+            vec!["--fault-script", script.to_str().unwrap()],
+            vec!["bad.toml: faults[1]", "axis `5` is not 1, 2 or 3"],
+        ),
+    ] {
+        let out = Command::new(ratectl_tests::bin("sim-table"))
+            .args(["--no-pty"])
+            .args(&args)
+            .output()
+            .unwrap();
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert_eq!(out.status.code(), Some(2), "{args:?}: {err}");
+        assert!(!err.contains("panicked"), "{err}");
+        for n in needles {
+            assert!(err.contains(n), "{args:?}: {err} lacks {n}");
+        }
+        assert!(out.stdout.is_empty(), "nothing served");
+    }
 }
