@@ -13,6 +13,7 @@ use ratectl_drivers::bridge::ImuSample;
 use ratectl_drivers::table::{AxisSel, AxisState, Interlock, Mode, Table};
 use ratectl_procedures::fit::StepData;
 use ratectl_procedures::frames::wrap_deg;
+use ratectl_procedures::health::{dwell_variation, Alarm, ChannelSpec, HealthConfig, HealthMonitor};
 use ratectl_procedures::procedure::{AxisDemand, Procedure, Step, StepKind};
 use ratectl_recordings::ProcedureEvent;
 use std::time::Duration;
@@ -106,6 +107,13 @@ pub struct Sequencer<'a> {
     /// The data of the procedure's first steps, measured by an earlier part of the run (see
     /// [`Sequencer::with_done`]).
     done: Vec<StepData>,
+    /// The IMU health monitor of the dwells (`ratectl_procedures::health`).
+    health: HealthMonitor,
+    /// The steps with a health alarm in their dwell, each with the first alarm: measured again at the end of
+    /// the run with the steps the fit flags (see [`Sequencer::with_remeasure`]).
+    pub health_flagged: Vec<(u32, String)>,
+    /// Every health alarm of the run: (step index, alarm).
+    pub health_alarms: Vec<(u32, Alarm)>,
 }
 
 /// Judges a run's step data (the fit's step diagnostics): the indices of the steps to measure again, each
@@ -168,6 +176,9 @@ impl<'a> Sequencer<'a> {
             judge: None,
             remeasured: Vec::new(),
             done: Vec::new(),
+            health: HealthMonitor::new(health_config()),
+            health_flagged: Vec::new(),
+            health_alarms: Vec::new(),
         }
     }
 
@@ -500,6 +511,8 @@ impl<'a> Sequencer<'a> {
                             restarts: 0,
                         };
                         self.event_at("dwell_start", Some(step), None, s.counter + 1);
+                        self.health
+                            .start_dwell(dwell_variation(&self.config.context(), &step.demand));
                         self.report(SeqEvent::Phase(self.current, StepPhase::Dwelling));
                     }
                 }
@@ -524,10 +537,15 @@ impl<'a> Sequencer<'a> {
                         data.accel_g.clear();
                         *first = s.counter + 1;
                         self.event_at("dwell_start", Some(step), None, s.counter + 1);
+                        self.health
+                            .start_dwell(dwell_variation(&self.config.context(), &step.demand));
                         continue;
                     }
                     data.gyro_dps.push(s.gyro_dps);
                     data.accel_g.push(s.accel_g);
+                    for alarm in self.health.push(s.counter, channels(&s)) {
+                        self.health_alarm(step, alarm);
+                    }
                     if data.gyro_dps.len() as u64 == step.dwell_samples {
                         data.first_sample = *first;
                         self.event("dwell_end", Some(step), None);
@@ -544,6 +562,20 @@ impl<'a> Sequencer<'a> {
         }
     }
 
+    /// A health alarm in the dwell of `step`: recorded (`health_alarm`, at the sample of detection), reported,
+    /// and the step queued to be measured again at the end of the run. The dwell is not restarted: a
+    /// transient is better re-measured later than at once, and a permanent step would be seen again at once.
+    fn health_alarm(&mut self, step: &Step, alarm: Alarm) {
+        let message = alarm.message();
+        tracing::warn!("step {}: {message}", step.index);
+        self.event_at("health_alarm", Some(step), Some(message.clone()), alarm.sample);
+        self.report(SeqEvent::Alarm(self.current, message.clone()));
+        if !self.health_flagged.iter().any(|(i, _)| *i == step.index) {
+            self.health_flagged.push((step.index, message));
+        }
+        self.health_alarms.push((step.index, alarm));
+    }
+
     fn flag(&mut self, step: &Step, why: String) {
         tracing::warn!("step {}: {why}; measuring it again", step.index);
         self.event("step_flagged", Some(step), Some(why.clone()));
@@ -557,7 +589,8 @@ impl<'a> Sequencer<'a> {
     /// After the last step, judges the data with `judge` and measures each step it names once more, in
     /// procedure order, before the run ends: a `step_remeasure` event with the reason, then the step as ever
     /// (move, settle, dwell, the same events). The new dwell replaces the step's data. A step is measured
-    /// again once at most: the caller's final fit reports one that is still flagged.
+    /// again once at most: the caller's final fit reports one that is still flagged. The steps with an IMU
+    /// health alarm in their dwell ([`Sequencer::health_flagged`]) are measured again with them.
     pub fn with_remeasure(mut self, judge: Box<Judge>) -> Self {
         self.judge = Some(judge);
         self
@@ -567,10 +600,21 @@ impl<'a> Sequencer<'a> {
         let Some(judge) = self.judge.take() else {
             return Ok(());
         };
-        let mut flagged = self.judging(judge, data.to_vec()).await?;
+        let mut flagged: Vec<(u32, String, &str)> = self
+            .judging(judge, data.to_vec())
+            .await?
+            .into_iter()
+            .map(|(i, why)| (i, why, "the fit"))
+            .collect();
+        for (index, why) in &self.health_flagged {
+            match flagged.iter_mut().find(|(i, _, _)| i == index) {
+                Some(f) => f.1 = format!("{}; {why}", f.1),
+                None => flagged.push((*index, why.clone(), "an IMU health alarm")),
+            }
+        }
         let procedure = self.procedure;
-        flagged.sort_by_key(|(i, _)| procedure.steps.iter().position(|s| s.index == *i));
-        for (index, why) in flagged {
+        flagged.sort_by_key(|(i, _, _)| procedure.steps.iter().position(|s| s.index == *i));
+        for (index, why, after) in flagged {
             let (Some(pos), Some(slot)) = (
                 procedure.steps.iter().position(|s| s.index == index),
                 data.iter().position(|d| d.index == index),
@@ -588,7 +632,7 @@ impl<'a> Sequencer<'a> {
             self.event(
                 "step_remeasure",
                 Some(step),
-                Some(format!("re-measure after the fit: {why}")),
+                Some(format!("re-measure after {after}: {why}")),
             );
             self.report(SeqEvent::Flagged(pos, why.clone()));
             self.report(SeqEvent::StepStarted(pos));
@@ -622,6 +666,17 @@ impl<'a> Sequencer<'a> {
             }
         }
     }
+}
+
+/// The health monitor's configuration for the SPI bridge's output words (full scale ±2³¹ LSB).
+fn health_config() -> HealthConfig {
+    use ratectl_drivers::bridge::{ACCEL_LSB_G, GYRO_LSB_DPS};
+    let spec = |lsb: f64| ChannelSpec {
+        lsb,
+        full_scale: lsb * 2f64.powi(31),
+    };
+    let (g, a) = (spec(GYRO_LSB_DPS), spec(ACCEL_LSB_G));
+    HealthConfig::new([g, g, g, a, a, a])
 }
 
 /// True when every axis does what the step asks, within the configured tolerances.

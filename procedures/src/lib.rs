@@ -5,6 +5,7 @@
 //! - [`model`]: the thesis IMU error model (eq. 4.5 and 4.7) and the calibration JSON that carries it.
 //! - [`procedure`]: built-in and TOML procedures, their steps and reference inputs.
 //! - [`fit`]: least-squares estimation of the error model from step means (thesis section 5.1.5).
+//! - [`health`]: the IMU health monitor of a live dwell (CUSUM bias steps, stuck and saturated channels).
 //! - [`verify`]: compensation (thesis eq. 5.17, 5.18) and the residual statistics of thesis Tables 12, 16, 17.
 //! - [`csv`]: the offline CSV input of `ratectl fit --csv`.
 //! - [`noise`]: stochastic characterisation: Allan deviation, noise parameters, Kalman bias estimation, tests.
@@ -12,6 +13,7 @@
 pub mod csv;
 pub mod fit;
 pub mod frames;
+pub mod health;
 pub mod model;
 pub mod noise;
 pub mod plan;
