@@ -196,8 +196,11 @@ pub struct Eta {
     total_s: f64,
     /// Table seconds per wall second until the run has shown its own: the simulator's time scale, else 1.
     scale: f64,
-    /// Wall time of the run's start (the sequencer's `Started`).
-    t0: Option<Instant>,
+    /// Where this run's pace is measured from: the predicted table time and the wall time of its first
+    /// step's start (a resumed run starts mid-schedule), or of the sequencer's `Started` before that.
+    base: Option<(f64, Instant)>,
+    /// A step has started.
+    stepped: bool,
     /// The last milestone: predicted table time, reached at this wall time.
     at: (f64, Instant),
     /// The next milestone's table time: between milestones the prediction advances up to it, no further.
@@ -211,13 +214,18 @@ impl Eta {
             steps,
             total_s,
             scale: if scale.is_finite() && scale > 0.0 { scale } else { 1.0 },
-            t0: None,
+            base: None,
+            stepped: false,
             at: (0.0, now),
             next_s,
         }
     }
 
+    /// A milestone; one behind the last (a step measured again at the end) is not one.
     fn mark(&mut self, at_s: f64, next_s: f64, now: Instant) {
+        if at_s < self.at.0 {
+            return;
+        }
         self.at = (at_s, now);
         self.next_s = next_s.max(at_s);
     }
@@ -227,13 +235,18 @@ impl Eta {
         let dwell = |i: usize| self.steps.get(i).copied();
         match e {
             SeqEvent::Started => {
-                self.t0 = Some(now);
+                self.base = Some((0.0, now));
                 let next = dwell(0).map_or(self.total_s, |d| d.0);
                 self.mark(0.0, next, now);
             }
             SeqEvent::StepStarted(i) => {
                 let from = if *i == 0 { Some(0.0) } else { dwell(i - 1).map(|d| d.1) };
                 if let (Some(from), Some(d)) = (from, dwell(*i)) {
+                    if !self.stepped {
+                        self.stepped = true;
+                        self.base = Some((from, now));
+                        self.at = (from, now);
+                    }
                     self.mark(from, d.0, now);
                 }
             }
@@ -254,9 +267,9 @@ impl Eta {
 
     /// Table seconds per wall second: as the run has gone so far, once it has got somewhere.
     fn rate(&self) -> f64 {
-        match self.t0 {
-            Some(t0) if self.at.0 > 0.0 && self.at.1 > t0 => {
-                let r = self.at.0 / (self.at.1 - t0).as_secs_f64();
+        match self.base {
+            Some((p0, t0)) if self.at.0 > p0 && self.at.1 > t0 => {
+                let r = (self.at.0 - p0) / (self.at.1 - t0).as_secs_f64();
                 if r.is_finite() && r > 0.0 {
                     r
                 } else {
@@ -348,6 +361,7 @@ async fn observe(
 ) -> (Sink, Observed) {
     let n = steps.len();
     let mut seen = Observed::default();
+    let mut furthest: Option<usize> = None;
     let mut status = Status {
         n,
         ..Default::default()
@@ -376,7 +390,10 @@ async fn observe(
             SeqEvent::Started => {}
             SeqEvent::StepStarted(pos) => {
                 let (index, label) = at(*pos);
-                let remeasure = seen.done.contains(pos);
+                // Steps run in order: one started again, or before the furthest (a resumed run's
+                // re-measure of a step of the earlier part), is a re-measure.
+                let remeasure = seen.done.contains(pos) || furthest.is_some_and(|f| *pos < f);
+                furthest = furthest.max(Some(*pos));
                 status = Status {
                     k: pos + 1,
                     n,
@@ -451,7 +468,7 @@ async fn observe(
                     index,
                     label,
                     phase: None,
-                    remeasure: seen.done.contains(pos),
+                    remeasure: seen.done.contains(pos) || furthest.is_some_and(|f| *pos < f),
                     holding: true,
                 };
                 sink.emit(&Event::Holding { k: pos + 1, n, index });
@@ -970,6 +987,7 @@ mod tests {
         let at = |s: f64| t0 + Duration::from_secs_f64(s);
         let mut eta = Eta::new(vec![(10.0, 20.0), (30.0, 40.0)], 45.0, 10.0, t0);
         eta.observe(&SeqEvent::Started, t0);
+        eta.observe(&SeqEvent::StepStarted(0), t0);
         // Before the run shows its pace: the time scale, 45 s / 10.
         assert!((eta.remaining(t0).as_secs_f64() - 4.5).abs() < 1e-9);
         // It cannot run ahead of the first dwell's start (10 s) until that is seen.
@@ -993,5 +1011,22 @@ mod tests {
         // Late: never below zero.
         // Late: the prediction waits at the next milestone, the second dwell's start (30 s).
         assert!((eta.remaining(at(100.0)).as_secs_f64() - 15.0 / 5.0).abs() < 1e-9);
+        // A step measured again at the end does not take the prediction back.
+        eta.observe(&SeqEvent::StepStarted(0), at(101.0));
+        assert!((eta.remaining(at(101.0)).as_secs_f64() - 15.0 / 5.0).abs() < 1e-9);
+    }
+
+    #[test]
+    fn a_resumed_run_is_paced_from_its_first_step() {
+        // `run --resume` after step 1: the run starts at the first dwell's end (20 s of table time).
+        let t0 = Instant::now();
+        let at = |s: f64| t0 + Duration::from_secs_f64(s);
+        let mut eta = Eta::new(vec![(10.0, 20.0), (30.0, 40.0)], 45.0, 10.0, t0);
+        eta.observe(&SeqEvent::Started, t0);
+        eta.observe(&SeqEvent::StepStarted(1), at(1.0));
+        assert!((eta.remaining(at(1.0)).as_secs_f64() - 25.0 / 10.0).abs() < 1e-9);
+        // 10 s of table time in 2 s of wall time: 5× from here.
+        eta.observe(&SeqEvent::Phase(1, StepPhase::Dwelling), at(3.0));
+        assert!((eta.remaining(at(3.0)).as_secs_f64() - 15.0 / 5.0).abs() < 1e-9);
     }
 }

@@ -523,3 +523,46 @@ fn the_progress_bar_shows_step_k_of_n_below_intact_log_lines() {
     assert!(stdout.contains("verification over 12 steps"), "{stdout}");
     assert!(!stdout.contains("ETA"), "{stdout}");
 }
+
+/// A run that fails mid-way (the table link goes silent: `sim-table --fault acl-drop`) still ends with its
+/// report and a run_end event saying why.
+#[test]
+fn a_failed_run_writes_its_report_and_run_end() {
+    let dir = tempfile::tempdir().unwrap();
+    let rec_path = dir.path().join("failed.mcap");
+    // 100000 samples at 20× are 5 s after the simulator starts: inside the thesis run (18 s at 20×).
+    let sim = Sim::start(&["--seed", "2", "--time-scale", "20", "--fault", "acl-drop:at=100000"]);
+    let table = format!("acl+serial://{}", sim.acl_pty.as_ref().unwrap());
+    let imu = format!("spibridge+serial://{}", sim.imu_pty.as_ref().unwrap());
+    let out = ratectl(&[
+        "run",
+        "thesis",
+        "--table",
+        &table,
+        "--imu",
+        &imu,
+        "--record",
+        rec_path.to_str().unwrap(),
+        "--events",
+        "jsonl",
+    ]);
+    assert_eq!(out.status.code(), Some(1), "{}", String::from_utf8_lossy(&out.stderr));
+    let ev = events(&out.stdout);
+    assert_well_formed(&ev, &step_indices(&["thesis"]), false);
+    let end = ev.last().unwrap();
+    assert_eq!(end["status"], 1);
+    assert_eq!(end["result"], "failed");
+    let message = end["message"].as_str().unwrap();
+    assert!(message.contains("run aborted") && message.contains("no reply"), "{end}");
+    let done = named(&ev, "step_done").len() as u64;
+    assert!(done >= 1, "the link went silent before the first step: {end}");
+    let report: Value = serde_json::from_slice(&std::fs::read(dir.path().join("failed.report.json")).unwrap()).unwrap();
+    assert_eq!(report["outcome"]["result"], "failed");
+    assert_eq!(report["outcome"]["exit_status"], 1);
+    assert_eq!(report["outcome"]["message"], end["message"]);
+    assert_eq!(report["steps_done"], done);
+    assert!(report["result"].is_null());
+    let r = ratectl_recordings::read(&rec_path).expect("the recording of a failed run is readable");
+    assert_eq!(r.attachments["run_report.json"]["outcome"]["result"], "failed");
+    assert_eq!(report["faults"]["imu_link"]["frames"], r.imu.len() as u64);
+}
