@@ -566,3 +566,83 @@ fn a_failed_run_writes_its_report_and_run_end() {
     assert_eq!(r.attachments["run_report.json"]["outcome"]["result"], "failed");
     assert_eq!(report["faults"]["imu_link"]["frames"], r.imu.len() as u64);
 }
+
+/// A knock inside step 3's dwell (`--sim-bump`, placed from a clean run's step_done events with the same
+/// seed): the health monitor's alarms come as alarm events within the step, and the report lists the same
+/// alarms as the recording's health_alarm events, and warns of them.
+#[test]
+fn health_alarms_reach_the_events_and_the_report() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = |name: &str, extra: &[&str]| {
+        let rec = dir.path().join(format!("{name}.mcap"));
+        let mut args = vec![
+            "run",
+            "six-position",
+            "--sim",
+            "--seed",
+            "9",
+            "--time-scale",
+            "50",
+            "--record",
+            rec.to_str().unwrap(),
+            "--events",
+            "jsonl",
+        ];
+        args.extend_from_slice(extra);
+        let out = ratectl(&args);
+        assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+        (events(&out.stdout), rec)
+    };
+    let (clean, _) = run("clean", &["--no-remeasure"]);
+    assert!(
+        named(&clean, "alarm").is_empty(),
+        "alarms on a clean run: {:?}",
+        named(&clean, "alarm")
+    );
+    let step3 = named(&clean, "step_done")
+        .into_iter()
+        .find(|e| e["k"] == 3)
+        .cloned()
+        .unwrap();
+    let start = step3["first_sample"].as_u64().unwrap() + step3["dwell_samples"].as_u64().unwrap() / 2;
+    let bump = format!("{start},300,50,0.5");
+    let (ev, rec) = run("knock", &["--sim-bump", &bump]);
+    assert_well_formed(&ev, &step_indices(&["six-position"]), true);
+    let alarms = named(&ev, "alarm");
+    assert!(!alarms.is_empty(), "no alarm for a knock at sample {start}");
+    for a in &alarms {
+        assert_eq!(a["k"], 3, "{a}");
+        assert_eq!(a["index"], 3, "{a}");
+    }
+    let report: Value = serde_json::from_slice(&std::fs::read(dir.path().join("knock.report.json")).unwrap()).unwrap();
+    let r = ratectl_recordings::read(&rec).unwrap();
+    let recorded: Vec<(u64, String)> = r
+        .events
+        .iter()
+        .filter(|(_, e)| e.event == "health_alarm")
+        .map(|(_, e)| (u64::from(e.step), e.message.clone().unwrap_or_default()))
+        .collect();
+    let reported: Vec<(u64, String)> = report["faults"]["alarms"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|a| (a["step"].as_u64().unwrap(), a["message"].as_str().unwrap().to_string()))
+        .collect();
+    assert_eq!(reported, recorded);
+    let from_events: Vec<(u64, String)> = alarms
+        .iter()
+        .map(|a| (a["index"].as_u64().unwrap(), a["message"].as_str().unwrap().to_string()))
+        .collect();
+    assert_eq!(from_events, recorded);
+    let warned = format!("the IMU health monitor raised {} alarms", recorded.len());
+    assert!(
+        report["warnings"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .any(|w| *w == warned.as_str()),
+        "{report}"
+    );
+    let text = std::fs::read_to_string(dir.path().join("knock.report.txt")).unwrap();
+    assert!(text.contains("step 3 ALARM: "), "{text}");
+}
