@@ -16,7 +16,7 @@ use std::path::{Path, PathBuf};
 /// Sample counters of a part that restarted below the previous part's are moved this far beyond them: the
 /// fit's noise model correlates dwells by their distance in samples, and parts that are hours apart (a new
 /// IMU session) are uncorrelated.
-const PART_GAP_SAMPLES: u64 = 1_000_000_000;
+pub const PART_GAP_SAMPLES: u64 = 1_000_000_000;
 
 /// `ratectl recover`: a well-formed copy of a damaged recording.
 #[derive(clap::Args)]
@@ -73,7 +73,10 @@ pub fn recover_cmd(args: RecoverArgs) -> Result<()> {
         "{} steps have a complete dwell{}",
         steps.len(),
         match (steps.first(), steps.last()) {
-            (Some(a), Some(b)) => format!(" (steps {a}..{b}); `ratectl run … --resume {}` continues", out.display()),
+            (Some(a), Some(b)) => format!(
+                " (steps {a}..{b}); `ratectl run … --resume {}` continues",
+                out.display()
+            ),
             _ => String::new(),
         }
     );
@@ -82,7 +85,10 @@ pub fn recover_cmd(args: RecoverArgs) -> Result<()> {
 
 /// `x.mcap` → `x-recovered.mcap`.
 fn recovered_path(p: &Path) -> PathBuf {
-    let stem = p.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default();
+    let stem = p
+        .file_stem()
+        .map(|s| s.to_string_lossy().into_owned())
+        .unwrap_or_default();
     p.with_file_name(format!("{stem}-recovered.mcap"))
 }
 
@@ -126,7 +132,11 @@ pub fn steps_from_parts(parts: &[(String, &Recording)]) -> Result<Vec<StepData>>
     for (name, rec) in parts {
         let mut steps = dataset::dwells(rec, name)?;
         let first = rec.imu.first().map_or(0, |s| s.counter);
-        let offset = if first < end && end > 0 { end + PART_GAP_SAMPLES } else { 0 };
+        let offset = if first < end && end > 0 {
+            end + PART_GAP_SAMPLES
+        } else {
+            0
+        };
         end = rec.imu.last().map_or(end, |s| s.counter + offset + 1).max(end);
         for d in steps.drain(..) {
             let s = StepData {
@@ -170,7 +180,10 @@ impl Resume {
     /// The default file of the new part: `x.mcap` → `x.part2.mcap`, `x.part2.mcap` → `x.part3.mcap`.
     pub fn next_part_path(&self) -> PathBuf {
         let p = &self.previous;
-        let stem = p.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default();
+        let stem = p
+            .file_stem()
+            .map(|s| s.to_string_lossy().into_owned())
+            .unwrap_or_default();
         let stem = stem.strip_suffix("-recovered").unwrap_or(&stem).to_string();
         let (base, n) = match stem.rsplit_once(".part") {
             Some((b, n)) if n.parse::<u32>().is_ok() => (b.to_string(), n.parse::<u32>().unwrap_or(1)),
@@ -246,7 +259,11 @@ pub fn prepare(path: &Path, procedure: &mut Procedure) -> Result<Resume> {
         bail!(
             "--resume {name}: every step of '{}' has a complete dwell already; fit its parts with `ratectl fit {}`",
             procedure.name,
-            parts.iter().map(|p| p.display().to_string()).collect::<Vec<_>>().join(" ")
+            parts
+                .iter()
+                .map(|p| p.display().to_string())
+                .collect::<Vec<_>>()
+                .join(" ")
         );
     }
     let mut done = Vec::with_capacity(start);
@@ -360,8 +377,14 @@ mod tests {
             start: 0,
         };
         assert_eq!(r("/d/run.mcap").next_part_path(), PathBuf::from("/d/run.part2.mcap"));
-        assert_eq!(r("/d/run.part2.mcap").next_part_path(), PathBuf::from("/d/run.part3.mcap"));
-        assert_eq!(r("/d/run-recovered.mcap").next_part_path(), PathBuf::from("/d/run.part2.mcap"));
+        assert_eq!(
+            r("/d/run.part2.mcap").next_part_path(),
+            PathBuf::from("/d/run.part3.mcap")
+        );
+        assert_eq!(
+            r("/d/run-recovered.mcap").next_part_path(),
+            PathBuf::from("/d/run.part2.mcap")
+        );
         assert_eq!(r("/d/a.b.mcap").next_part_path(), PathBuf::from("/d/a.b.part2.mcap"));
     }
 }

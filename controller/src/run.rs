@@ -54,6 +54,12 @@ pub struct RunArgs {
     /// Run the steps in the order `procedure plan --optimize-order` finds (lower σ for the same steps).
     #[arg(long)]
     pub optimize_order: bool,
+    /// Continue the run recorded in FILE (cut short: killed, link lost, interrupted) from its first step without
+    /// a complete dwell, recording into a new part (default FILE's name with .part2, .part3, …); the run's
+    /// fit takes every part. Give the same procedure and options as the first run. A file cut short is
+    /// recovered first (`ratectl recover`).
+    #[arg(long, value_name = "FILE.mcap", conflicts_with = "optimize_order")]
+    pub resume: Option<PathBuf>,
     /// With --optimize-order: the reordered procedure may take at most this many times as long.
     #[arg(long, value_name = "RATIO", default_value_t = 1.5, requires = "optimize_order")]
     pub max_time_ratio: f64,
@@ -77,6 +83,10 @@ async fn run_procedure(args: RunArgs, cfg: Config, out: &mut crate::progress::Ru
         procedure.set_dwell_s(d)?;
     }
     safety::check_procedure(&procedure, &cfg.limits)?;
+    let resume = match &args.resume {
+        Some(p) => Some(crate::resume::prepare(p, &mut procedure)?),
+        None => None,
+    };
     if args.dry_run {
         return dry_run(&args, &cfg, procedure);
     }
@@ -126,14 +136,27 @@ async fn run_procedure(args: RunArgs, cfg: Config, out: &mut crate::progress::Ru
     let record_path = args
         .record
         .clone()
-        .unwrap_or_else(|| default_record_path(&procedure.name));
+        .unwrap_or_else(|| match &resume {
+            Some(r) => r.next_part_path(),
+            None => default_record_path(&procedure.name),
+        });
     let mut extra = BTreeMap::from([
         ("table".to_string(), table_uri.clone()),
         ("imu".to_string(), imu_uri.clone()),
     ]);
-    if args.optimize_order {
+    if args.optimize_order || resume.is_some() {
         let order: Vec<String> = procedure.steps.iter().map(|s| s.index.to_string()).collect();
         extra.insert("step_order".into(), order.join(","));
+    }
+    if let Some(r) = &resume {
+        extra.extend(r.meta());
+        tracing::info!(
+            "resuming {} at step {}/{} ({} steps done)",
+            r.previous.display(),
+            r.start + 1,
+            procedure.steps.len(),
+            r.start
+        );
     }
     if args.links.sim {
         extra.insert("sim_seed".into(), args.links.seed.to_string());
@@ -193,6 +216,9 @@ async fn run_procedure(args: RunArgs, cfg: Config, out: &mut crate::progress::Ru
 
     let mut seq =
         Sequencer::new(&mut table, rx, rec.clone(), &procedure, &cfg, cancel.clone()).with_progress(out.sender());
+    if let Some(r) = resume {
+        seq = seq.with_done(r.done);
+    }
     if let (Some(opts), false) = (&fit_opts, args.no_remeasure) {
         let opts = opts.clone();
         seq = seq.with_remeasure(Box::new(move |steps| flagged_by_fit(&steps, &opts)));

@@ -107,6 +107,10 @@ pub struct Sequencer<'a> {
     /// The data of the procedure's first steps, measured by an earlier part of the run (see
     /// [`Sequencer::with_done`]).
     done: Vec<StepData>,
+    /// Added to the first sample of every dwell this run takes: when the stream's counters restarted since
+    /// the `done` dwells (a new IMU session), this puts the new dwells beyond them, as the fit's noise model
+    /// needs (see [`crate::resume::PART_GAP_SAMPLES`]).
+    sample_offset: u64,
     /// The IMU health monitor of the dwells (`ratectl_procedures::health`).
     health: HealthMonitor,
     /// The steps with a health alarm in their dwell, each with the first alarm: measured again at the end of
@@ -176,6 +180,7 @@ impl<'a> Sequencer<'a> {
             judge: None,
             remeasured: Vec::new(),
             done: Vec::new(),
+            sample_offset: 0,
             health: HealthMonitor::new(health_config()),
             health_flagged: Vec::new(),
             health_alarms: Vec::new(),
@@ -303,6 +308,10 @@ impl<'a> Sequencer<'a> {
         self.event("run_start", None, Some(self.procedure.name.clone()));
         self.report(SeqEvent::Started);
         let mut out = Vec::with_capacity(self.procedure.steps.len());
+        let done_end = self.done.iter().map(|d| d.first_sample + d.gyro_dps.len() as u64).max();
+        if let Some(end) = done_end.filter(|&end| self.last < end) {
+            self.sample_offset = end + crate::resume::PART_GAP_SAMPLES;
+        }
         out.append(&mut self.done);
         for (i, step) in self.procedure.steps.iter().enumerate().skip(out.len()) {
             self.hold(i).await?;
@@ -547,7 +556,7 @@ impl<'a> Sequencer<'a> {
                         self.health_alarm(step, alarm);
                     }
                     if data.gyro_dps.len() as u64 == step.dwell_samples {
-                        data.first_sample = *first;
+                        data.first_sample = *first + self.sample_offset;
                         self.event("dwell_end", Some(step), None);
                         let xs = data
                             .gyro_dps

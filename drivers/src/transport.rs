@@ -196,8 +196,16 @@ pub async fn open_table(uri: &str, reply_timeout: Duration) -> Result<Box<dyn Ta
 /// Opens the IMU bridge at `uri` (`spibridge+serial://...` or `spibridge+tcp://...`).
 pub async fn open_imu(uri: &str) -> Result<Box<dyn ImuSource>> {
     match parse_for(uri, Service::SpiBridge)? {
-        // No input flush here: the decoder resynchronises on its own and stale samples are still real.
-        Endpoint::Serial { path, baud } => Ok(Box::new(BridgeImu::new(open_serial(uri, &path, baud)?))),
+        Endpoint::Serial { path, baud } => {
+            let port = open_serial(uri, &path, baud)?;
+            // Drop what the bridge sent while nobody listened (a controller that was killed, say): those
+            // samples are of another time, and a run that took them for now would baseline the table at
+            // rest on a table that was still braking.
+            if let Err(e) = port.clear(tokio_serial::ClearBuffer::Input) {
+                tracing::warn!(uri, error = %e, "could not flush serial input");
+            }
+            Ok(Box::new(BridgeImu::new(port)))
+        }
         Endpoint::Tcp { host, port } => Ok(Box::new(BridgeImu::new(connect_tcp(uri, &host, port).await?))),
     }
 }

@@ -103,7 +103,14 @@ pub struct AclServer {
     errors: VecDeque<AclError>,
     watchdog: Option<Duration>,
     last_feed: Instant,
+    /// When the watchdog was last checked: a longer silence of the simulator's own is not the host's.
+    last_check: Option<Instant>,
 }
+
+/// A gap between two watchdog checks longer than this is the simulator itself not running (a starved
+/// machine): the physics loop checks every millisecond or so. The gap is not counted against the host, whose
+/// requests waited in the socket meanwhile.
+const SIM_STALL: Duration = Duration::from_millis(50);
 
 impl Default for AclServer {
     fn default() -> Self {
@@ -125,6 +132,7 @@ impl AclServer {
             errors: VecDeque::new(),
             watchdog: None,
             last_feed: Instant::now(),
+            last_check: None,
         }
     }
 
@@ -138,6 +146,11 @@ impl AclServer {
         let Some(timeout) = self.watchdog else {
             return false;
         };
+        if let Some(stall) = self.last_check.replace(now).map(|t| now.saturating_duration_since(t)) {
+            if stall > SIM_STALL {
+                self.last_feed = (self.last_feed + stall).min(now);
+            }
+        }
         if table.watchdog_latched() || now.saturating_duration_since(self.last_feed) <= timeout {
             return false;
         }
@@ -555,5 +568,20 @@ mod tests {
         let now = t0 + Duration::from_millis(100);
         assert!(s.handle_line(&mut t, ":D:R 1,5", now).starts_with("ERR 301,"));
         assert_eq!(s.handle_line(&mut t, ":I:R;:D:R 1,5", now), "OK");
+    }
+
+    #[test]
+    fn the_simulators_own_stall_is_not_the_hosts_silence() {
+        let mut t = Table::new(&TableConfig::default());
+        let mut s = AclServer::new();
+        let t0 = Instant::now();
+        let ms = |m: u64| t0 + Duration::from_millis(m);
+        assert_eq!(s.handle_line(&mut t, ":C:W 50;:I:C 1;:M:R 1;:D:R 1,10", t0), "OK");
+        assert!(!s.check_watchdog(&mut t, ms(10)));
+        // The simulator did not run for 300 ms: that does not expire the host's watchdog...
+        assert!(!s.check_watchdog(&mut t, ms(310)));
+        // ...but the host's own silence does: 10 ms before the stall and 41 ms after it are 51 ms.
+        let expired: Vec<u64> = (311..=400).filter(|&m| s.check_watchdog(&mut t, ms(m))).collect();
+        assert_eq!(expired, [351]);
     }
 }
