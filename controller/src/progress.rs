@@ -814,9 +814,10 @@ impl RunOutput {
             }
         }
         if !r.faults.alarms.is_empty() {
+            let n = r.faults.alarms.len();
+            let s = if n == 1 { "" } else { "s" };
             r.warnings.push(format!(
-                "the IMU health monitor raised {} alarms",
-                r.faults.alarms.len()
+                "the IMU health monitor raised {n} alarm{s} (see faults.alarms)"
             ));
         }
         if let Some(res) = &self.result {

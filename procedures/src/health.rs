@@ -41,11 +41,14 @@
 //!
 //! **Noise σ.** Per dwell and channel, robustly from the first `guard + reference_min` samples: the median
 //! absolute deviation of the first differences, `σ = 1.4826 · MAD(Δx) / √2`. Differences remove the mean and any
-//! slow trend, and the median ignores a step or spike among them. A channel whose σ is below
-//! [`HealthConfig::min_noise_lsb`] LSB (a noise-free simulator) is not watched: a detector in σ units is
-//! meaningless there.
+//! slow trend, and the median ignores a step or spike among them. From 500 samples this estimate scatters by
+//! about 5 %, and a σ too small by 5 % makes false alarms ten times likelier, so the σ used is the larger of the
+//! dwell's and the median of the channel's earlier dwells in the run (a sensor's white noise does not change
+//! between steps; a noisier dwell still gets its own). A channel whose dwell σ is below
+//! [`HealthConfig::min_noise_lsb`] LSB (a noise-free simulator, a channel stuck from the dwell's start) is not
+//! watched: a detector in σ units is meaningless there.
 //!
-//! **Thresholds** ([`CusumDesign::DEFAULT`]): ν = 0.5 σ and h = 21 σ. ν is half the smallest shift the design is
+//! **Thresholds** ([`CusumDesign::DEFAULT`]): ν = 0.5 σ and h = 25 σ. ν is half the smallest shift the design is
 //! for (δ = 1 σ, e.g. 0.047 deg/s or 8.5 mg with the thesis noise of Table 7 at 1 kHz). Siegmund's
 //! approximation of the average run length of a one-sided CUSUM whose increments `r − ν` have mean Δ and unit
 //! variance, with `b = h + 1.166`,
@@ -54,11 +57,16 @@
 //! ARL(Δ) ≈ (exp(−2Δb) + 2Δb − 1) / (2Δ²)          (b² at Δ = 0)
 //! ```
 //!
-//! gives, without a change (Δ = −ν), ARL₀ ≈ 8.5·10⁹ samples per side: a thesis run watches about 2·10⁵ dwell
-//! samples on 6 channels × 2 sides, so a false alarm is expected once in about 3000 runs. A 1 σ step
-//! (Δ = +0.5) is detected after 42 samples on average; the delay's standard deviation is about
-//! `√(b/Δ³)` = 13 samples (the first-passage time of a drifted random walk), so
-//! [`CusumDesign::delay_bound_samples`] with 6 standard deviations gives 122 samples, half the guard.
+//! gives, without a change (Δ = −ν), ARL₀ ≈ 4.6·10¹¹ samples per side for white noise. A real residual is not
+//! quite white: the reference trails the sample by about a second, over which the Gauss-Markov bias moves
+//! (thesis Table 7: 0.5 mg with τ = 1 s on the accelerometers), which with the reference's own noise leaves a
+//! slowly varying offset ε of about s = 0.067 σ. Averaged over ε the false-alarm rate grows by
+//! E[exp(2εb)] = exp(2b²s²) ≈ 470, to about one per 10⁹ samples per side. A thesis run watches about 2.6·10⁵
+//! dwell samples on 6 channels × 2 sides: a false alarm about once in 300 runs. (With h = 21 σ, and σ from the
+//! dwell alone, a run in four had one.) A 1 σ step (Δ = +0.5) is detected after 50 samples on average; the
+//! delay's standard deviation is about `√(b/Δ³)` = 14.5 samples (the first-passage time of a drifted random
+//! walk), so [`CusumDesign::delay_bound_samples`] with 6 standard deviations gives 137 samples, about half the
+//! guard.
 //!
 //! # Stuck and saturated channels
 //!
@@ -91,10 +99,10 @@ pub struct CusumDesign {
 }
 
 impl CusumDesign {
-    /// ν = 0.5 σ, h = 21 σ: see the module documentation.
+    /// ν = 0.5 σ, h = 25 σ: see the module documentation.
     pub const DEFAULT: CusumDesign = CusumDesign {
         drift_sigma: 0.5,
-        threshold_sigma: 21.0,
+        threshold_sigma: 25.0,
     };
 
     fn b(&self) -> f64 {
@@ -439,6 +447,8 @@ pub struct HealthMonitor {
     channels: Vec<Channel>,
     /// Per channel: it has shown noise of at least `min_noise_lsb` LSB in some dwell.
     stuck_armed: [bool; 6],
+    /// Per channel: the σ of its earlier dwells in which it was noisy.
+    history: [Vec<f64>; 6],
 }
 
 impl HealthMonitor {
@@ -452,6 +462,7 @@ impl HealthMonitor {
             config,
             channels,
             stuck_armed: [false; 6],
+            history: Default::default(),
         }
     }
 
@@ -518,10 +529,21 @@ impl HealthMonitor {
                 ch.first.push(v);
                 if ch.first.len() >= sigma_samples {
                     let s = robust_sigma(&ch.first).unwrap_or(0.0);
-                    ch.sigma = Some(s);
                     ch.first = Vec::new();
                     let noisy = s >= cfg.min_noise_lsb * ch.spec.lsb;
                     self.stuck_armed[c] |= noisy;
+                    // The larger of this dwell's σ and the median of the earlier dwells': an estimate that came
+                    // out low by chance must not make the test trigger-happy.
+                    let earlier = if self.history[c].is_empty() {
+                        0.0
+                    } else {
+                        median(&mut self.history[c].clone())
+                    };
+                    if noisy {
+                        self.history[c].push(s);
+                    }
+                    let s = s.max(earlier);
+                    ch.sigma = Some(s);
                     ch.watched = noisy && ch.variation <= cfg.steady_fraction * s;
                 }
             }
@@ -696,10 +718,10 @@ mod tests {
         // The default design's figures quoted in the module documentation.
         let d = CusumDesign::DEFAULT;
         let arl0 = d.run_length_samples(0.0);
-        assert!((8.0e9..9.0e9).contains(&arl0), "{arl0}");
-        assert!((d.run_length_samples(1.0) - 42.3).abs() < 0.1);
-        assert!((d.delay_sd_samples(1.0) - 13.3).abs() < 0.1);
-        assert!((d.delay_bound_samples(1.0, 6.0) - 122.2).abs() < 0.5);
+        assert!((4.5e11..4.7e11).contains(&arl0), "{arl0}");
+        assert!((d.run_length_samples(1.0) - 50.3).abs() < 0.1);
+        assert!((d.delay_sd_samples(1.0) - 14.5).abs() < 0.1);
+        assert!((d.delay_bound_samples(1.0, 6.0) - 137.1).abs() < 0.5);
     }
 
     fn bridge_like() -> HealthConfig {
@@ -783,7 +805,7 @@ mod tests {
             delays.push(delay as f64);
         }
         let mean_delay = delays.iter().sum::<f64>() / delays.len() as f64;
-        // Siegmund's 42 samples with σ estimated from the dwell (a few per cent off) and a reference of its
+        // Siegmund's 50 samples with σ estimated from the dwell (a few per cent off) and a reference of its
         // own noise; the mean of 200 delays has a standard error of about 1 sample.
         assert!(
             (mean_delay - d.run_length_samples(1.0)).abs() < 6.0,
@@ -822,10 +844,12 @@ mod tests {
         // ARL₀/2 ≈ 1290 samples per channel.
         let mut low = cfg;
         low.design.threshold_sigma = 6.0;
-        let mut m = HealthMonitor::new(low);
         let mut rng = ChaCha8Rng::seed_from_u64(43);
         let (mut n, mut watched) = (0usize, 0u64);
         for _dwell in 0..40 {
+            // A monitor per dwell: σ from the dwell alone (the run's σ, larger of two estimates, would lower
+            // the count a little; that rule has its own test).
+            let mut m = HealthMonitor::new(low);
             m.start_dwell([0.0; 6]);
             for j in 0..20_000u64 {
                 n += m
@@ -878,6 +902,33 @@ mod tests {
         assert_eq!(a.sample, 1000 + 9 + cfg.stuck_samples - 1);
         assert_eq!(a.magnitude, stuck_value);
         assert!(!m.watched(4));
+    }
+
+    #[test]
+    fn sigma_is_the_larger_of_the_dwells_and_the_earlier_dwells_median() {
+        let cfg = bridge_like();
+        let mut m = HealthMonitor::new(cfg);
+        let mut rng = ChaCha8Rng::seed_from_u64(8);
+        let mut dwell = |m: &mut HealthMonitor, scale: f64| {
+            m.start_dwell([0.0; 6]);
+            for k in 0..1000 {
+                let x = noisy_sample(&mut rng, &cfg, [0.0; 6]).map(|v| v * scale);
+                m.push(k, x);
+            }
+            m.sigma(3).unwrap()
+        };
+        // The first dwell has only its own estimate.
+        let first = dwell(&mut m, 1.0);
+        assert!((first / 0.00854 - 1.0).abs() < 0.15, "{first}");
+        for _ in 0..4 {
+            dwell(&mut m, 1.0);
+        }
+        // A quieter dwell (as one whose estimate came out low) keeps the run's σ ...
+        let quiet = dwell(&mut m, 0.5);
+        assert!((quiet / 0.00854 - 1.0).abs() < 0.1, "{quiet}");
+        // ... a noisier one gets its own.
+        let loud = dwell(&mut m, 2.0);
+        assert!((loud / (2.0 * 0.00854) - 1.0).abs() < 0.15, "{loud}");
     }
 
     #[test]
