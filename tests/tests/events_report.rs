@@ -634,13 +634,17 @@ fn health_alarms_reach_the_events_and_the_report() {
         .map(|a| (a["index"].as_u64().unwrap(), a["message"].as_str().unwrap().to_string()))
         .collect();
     assert_eq!(from_events, recorded);
-    let warned = format!("the IMU health monitor raised {} alarms", recorded.len());
+    let n = recorded.len();
+    let warned = format!(
+        "the IMU health monitor raised {n} alarm{}",
+        if n == 1 { "" } else { "s" }
+    );
     assert!(
         report["warnings"]
             .as_array()
             .unwrap()
             .iter()
-            .any(|w| *w == warned.as_str()),
+            .any(|w| w.as_str().unwrap().starts_with(&warned)),
         "{report}"
     );
     let text = std::fs::read_to_string(dir.path().join("knock.report.txt")).unwrap();
