@@ -82,6 +82,10 @@ async fn run_procedure(args: RunArgs, cfg: Config, out: &mut crate::progress::Ru
     if let Some(d) = args.dwell_s {
         procedure.set_dwell_s(d)?;
     }
+    let cfg = Config {
+        limits: safety::limits_for(&procedure, &cfg.limits)?,
+        ..cfg
+    };
     safety::check_procedure(&procedure, &cfg.limits)?;
     let resume = match &args.resume {
         Some(p) => Some(crate::resume::prepare(p, &mut procedure)?),

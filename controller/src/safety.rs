@@ -12,21 +12,43 @@ use ratectl_drivers::{Error as DriverError, Result as DriverResult};
 use ratectl_procedures::procedure::{AxisDemand, Procedure};
 use std::time::Duration;
 
+/// The limits a run of `p` works to: the station's, lowered where the script's own `[limits]` ask (a script
+/// can never raise them).
+pub fn limits_for(p: &Procedure, station: &Limits) -> anyhow::Result<Limits> {
+    station
+        .tightened(&p.limits)
+        .map_err(|e| anyhow::anyhow!("procedure '{}': {e}", p.name))
+}
+
 /// Checks every step of `p` against the limits; the error lists every violation with its step.
 pub fn check_procedure(p: &Procedure, limits: &Limits) -> anyhow::Result<()> {
     let mut problems = Vec::new();
     for s in &p.steps {
+        let at = |i: usize| format!("step {} ({}): axis {}", s.index, s.label, i + 1);
         for (i, d) in s.demand.iter().enumerate() {
-            if let AxisDemand::RateDps(r) = d {
-                if r.abs() > limits.rate_dps[i] {
+            match *d {
+                AxisDemand::RateDps(r) if !limits.continuous(i) => problems.push(format!(
+                    "{}: a rate of {r} deg/s on an axis whose travel is limited to [{}, {}] deg",
+                    at(i),
+                    limits.position_min_deg[i],
+                    limits.position_max_deg[i]
+                )),
+                AxisDemand::RateDps(r) if r.abs() > limits.rate_dps[i] => problems.push(format!(
+                    "{}: rate {r} deg/s exceeds the limit {} deg/s",
+                    at(i),
+                    limits.rate_dps[i]
+                )),
+                AxisDemand::PositionDeg(p)
+                    if !(limits.position_min_deg[i]..=limits.position_max_deg[i]).contains(&p) =>
+                {
                     problems.push(format!(
-                        "step {} ({}): axis {} rate {r} deg/s exceeds the limit {} deg/s",
-                        s.index,
-                        s.label,
-                        i + 1,
-                        limits.rate_dps[i]
-                    ));
+                        "{}: position {p} deg is outside its travel [{}, {}] deg",
+                        at(i),
+                        limits.position_min_deg[i],
+                        limits.position_max_deg[i]
+                    ))
                 }
+                _ => {}
             }
         }
     }
@@ -92,15 +114,24 @@ impl Table for Supervised {
         self.inner.set_mode(axis, mode).await
     }
     async fn demand_position(&mut self, axis: u8, position_deg: f64) -> DriverResult<()> {
-        if !position_deg.is_finite() {
+        let i = usize::from(axis.clamp(1, 3)) - 1;
+        let (lo, hi) = (self.limits.position_min_deg[i], self.limits.position_max_deg[i]);
+        if !(position_deg.is_finite() && (lo..=hi).contains(&position_deg)) {
             return Err(Self::refuse(format!(
-                "position {position_deg} on axis {axis} is not finite"
+                "position {position_deg} deg on axis {axis} is outside its travel [{lo}, {hi}] deg"
             )));
         }
         self.inner.demand_position(axis, position_deg).await
     }
     async fn demand_rate(&mut self, axis: u8, rate_dps: f64) -> DriverResult<()> {
-        let max = self.limits.rate_dps[usize::from(axis.clamp(1, 3)) - 1];
+        let i = usize::from(axis.clamp(1, 3)) - 1;
+        let max = self.limits.rate_dps[i];
+        if !self.limits.continuous(i) && rate_dps != 0.0 {
+            return Err(Self::refuse(format!(
+                "rate {rate_dps} deg/s on axis {axis}, whose travel is limited to [{}, {}] deg",
+                self.limits.position_min_deg[i], self.limits.position_max_deg[i]
+            )));
+        }
         if !(rate_dps.is_finite() && rate_dps.abs() <= max) {
             return Err(Self::refuse(format!(
                 "rate {rate_dps} deg/s on axis {axis} exceeds the configured limit {max} deg/s"
@@ -266,6 +297,68 @@ mod tests {
         assert_eq!(*log.lock().unwrap(), ["rate 3 -150", "rate 1 299", "rate limit 3 120"]);
     }
 
+    #[tokio::test]
+    async fn an_axis_with_end_stops_gets_no_rate_and_no_position_beyond_them() {
+        let log = Arc::new(Mutex::new(Vec::new()));
+        let limits = Limits {
+            position_min_deg: [f64::NEG_INFINITY, -95.0, f64::NEG_INFINITY],
+            position_max_deg: [f64::INFINITY, 95.0, f64::INFINITY],
+            ..Limits::default()
+        };
+        let mut t = Supervised::new(Box::new(Logged(log.clone())), limits);
+        let e = t.demand_position(2, 95.5).await.unwrap_err().to_string();
+        assert!(e.contains("95.5") && e.contains("[-95, 95]"), "{e}");
+        let e = t.demand_rate(2, 1.0).await.unwrap_err().to_string();
+        assert!(e.contains("axis 2") && e.contains("travel"), "{e}");
+        assert!(log.lock().unwrap().is_empty(), "{:?}", log.lock().unwrap());
+        t.demand_position(2, -95.0).await.unwrap();
+        t.demand_position(1, 179.0).await.unwrap();
+        t.demand_rate(3, 10.0).await.unwrap();
+        // Rest is no motion: stopping an axis with end stops is always allowed.
+        t.demand_rate(2, 0.0).await.unwrap();
+        assert_eq!(
+            *log.lock().unwrap(),
+            ["position 2 -95", "position 1 179", "rate 3 10", "rate 2 0"]
+        );
+
+        // The thesis turns the middle axis through whole circles in its static group about y.
+        let p = thesis(&Context::default());
+        let e = check_procedure(&p, &limits).unwrap_err().to_string();
+        assert!(
+            e.contains("step 24 (group 3 (about y) θ = 112.5°): axis 2: position -112.5 deg is outside its travel"),
+            "{e}"
+        );
+        let rate_on_2 = Limits {
+            position_min_deg: [f64::NEG_INFINITY, f64::NEG_INFINITY, -180.0],
+            position_max_deg: [f64::INFINITY, f64::INFINITY, 180.0],
+            ..Limits::default()
+        };
+        let e = check_procedure(&p, &rate_on_2).unwrap_err().to_string();
+        assert!(e.contains("axis 3: a rate of") && e.contains("[-180, 180]"), "{e}");
+    }
+
+    #[test]
+    fn a_script_can_lower_the_limits_and_never_raise_them() {
+        use ratectl_procedures::timing::LimitOverrides;
+        let station = Limits::default();
+        let lower = LimitOverrides {
+            rate_dps: Some([50.0, 300.0, 20.0]),
+            ..Default::default()
+        };
+        let l = station.tightened(&lower).unwrap();
+        assert_eq!(l.rate_dps, [50.0, 300.0, 20.0]);
+        assert_eq!(l.rate_accel_dps2, station.rate_accel_dps2);
+        let higher = LimitOverrides {
+            rate_accel_dps2: Some([100.0, 500.0, 100.0]),
+            ..Default::default()
+        };
+        let e = station.tightened(&higher).unwrap_err();
+        assert!(
+            e.contains("rate_accel_dps2") && e.contains("axis 2 asks 500") && e.contains("absolute limit is 100"),
+            "{e}"
+        );
+    }
+
     #[test]
     fn thesis_fits_the_default_limits_and_not_tight_ones() {
         let p = thesis(&Context::default());
@@ -275,7 +368,7 @@ mod tests {
             ..Limits::default()
         };
         let e = check_procedure(&p, &tight).unwrap_err().to_string();
-        assert!(e.contains("axis 3 rate 200 deg/s exceeds the limit 150"), "{e}");
+        assert!(e.contains("axis 3: rate 200 deg/s exceeds the limit 150"), "{e}");
         assert_eq!(e.matches("exceeds").count(), 6, "{e}");
     }
 }

@@ -83,6 +83,8 @@ pub struct Procedure {
     pub analysis: Analysis,
     pub sample_rate_hz: f64,
     pub steps: Vec<Step>,
+    /// The script's own `[limits]`, which may only lower the station's.
+    pub limits: crate::timing::LimitOverrides,
 }
 
 /// The built-in procedure names.
@@ -180,6 +182,7 @@ impl<'a> Builder<'a> {
             analysis: Analysis::Calibration,
             sample_rate_hz: DEFAULT_SAMPLE_RATE_HZ,
             steps: self.steps,
+            limits: Default::default(),
         }
     }
 }
@@ -298,6 +301,9 @@ struct ProcedureFile {
     analysis: Option<Analysis>,
     dwell_samples: Option<u64>,
     settle_samples: Option<u64>,
+    /// Lower limits than the station's for this script (see [`crate::timing::MotionLimits::tightened`]).
+    #[serde(default)]
+    limits: crate::timing::LimitOverrides,
     #[serde(default)]
     step: Vec<StepFile>,
 }
@@ -424,6 +430,7 @@ impl Procedure {
         let mut p = b.finish(&name);
         p.sample_rate_hz = rate;
         p.analysis = file.analysis.unwrap_or_default();
+        p.limits = file.limits;
         Ok(p)
     }
 

@@ -41,6 +41,10 @@ pub struct MotionLimits {
     pub rate_dps: [f64; 3],
     /// Acceleration limit in rate mode, deg/s².
     pub rate_accel_dps2: [f64; 3],
+    /// The travel of an axis with end stops or a cable wrap, deg; `-inf` and `inf` (the default) for an axis
+    /// that turns without end. An axis with a finite travel cannot be given a rate.
+    pub position_min_deg: [f64; 3],
+    pub position_max_deg: [f64; 3],
 }
 
 impl Default for MotionLimits {
@@ -50,8 +54,20 @@ impl Default for MotionLimits {
             position_accel_dps2: [100.0; 3],
             rate_dps: [300.0; 3],
             rate_accel_dps2: [100.0; 3],
+            position_min_deg: [f64::NEG_INFINITY; 3],
+            position_max_deg: [f64::INFINITY; 3],
         }
     }
+}
+
+/// A script's own `[limits]`: each given one may only lower the station's (see [`MotionLimits::tightened`]).
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct LimitOverrides {
+    pub position_rate_dps: Option<[f64; 3]>,
+    pub position_accel_dps2: Option<[f64; 3]>,
+    pub rate_dps: Option<[f64; 3]>,
+    pub rate_accel_dps2: Option<[f64; 3]>,
 }
 
 impl MotionLimits {
@@ -67,7 +83,60 @@ impl MotionLimits {
                 return Err(format!("{name} must be three positive numbers, got {v:?}"));
             }
         }
+        for i in 0..3 {
+            let (lo, hi) = (self.position_min_deg[i], self.position_max_deg[i]);
+            if lo.is_nan() || hi.is_nan() || lo >= hi {
+                return Err(format!(
+                    "axis {}: position_min_deg {lo} must be below position_max_deg {hi} (-inf and inf for an \
+                     axis without end stops)",
+                    i + 1
+                ));
+            }
+        }
         Ok(())
+    }
+
+    /// Whether axis `i` (0-based) turns without end stops.
+    pub fn continuous(&self, i: usize) -> bool {
+        self.position_min_deg[i] == f64::NEG_INFINITY && self.position_max_deg[i] == f64::INFINITY
+    }
+
+    /// These limits lowered by a script's own: a script can ask for less than the station allows, never for
+    /// more. The error names the script's key, the axis, its value and the station's limit.
+    pub fn tightened(&self, by: &LimitOverrides) -> std::result::Result<MotionLimits, String> {
+        let mut out = *self;
+        for (name, mine, theirs) in [
+            ("position_rate_dps", &mut out.position_rate_dps, by.position_rate_dps),
+            (
+                "position_accel_dps2",
+                &mut out.position_accel_dps2,
+                by.position_accel_dps2,
+            ),
+            ("rate_dps", &mut out.rate_dps, by.rate_dps),
+            ("rate_accel_dps2", &mut out.rate_accel_dps2, by.rate_accel_dps2),
+        ] {
+            let Some(v) = theirs else { continue };
+            for i in 0..3 {
+                if !(v[i].is_finite() && v[i] > 0.0) {
+                    return Err(format!(
+                        "[limits] {name}: axis {} must be positive, got {}",
+                        i + 1,
+                        v[i]
+                    ));
+                }
+                if v[i] > mine[i] {
+                    return Err(format!(
+                        "[limits] {name}: axis {} asks {} but the table's absolute limit is {}; a script can only \
+                         lower the configured limits",
+                        i + 1,
+                        v[i],
+                        mine[i]
+                    ));
+                }
+                mine[i] = v[i];
+            }
+        }
+        Ok(out)
     }
 }
 

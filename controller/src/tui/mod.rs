@@ -208,13 +208,15 @@ pub async fn run(args: TuiArgs, cfg: Config) -> Result<ExitCode> {
         None => None,
     };
     let procedure = match &args.procedure {
-        Some(p) => {
-            let procedure = Procedure::load(p, &cfg.context())?;
-            safety::check_procedure(&procedure, &cfg.limits)?;
-            Some(procedure)
-        }
+        Some(p) => Some(Procedure::load(p, &cfg.context())?),
         None => None,
     };
+    // A script's own lower limits hold for the whole session, manual commands included.
+    let mut cfg = cfg;
+    if let Some(p) = &procedure {
+        cfg.limits = safety::limits_for(p, &cfg.limits)?;
+        safety::check_procedure(p, &cfg.limits)?;
+    }
     let rate = procedure
         .as_ref()
         .map_or(ratectl_procedures::procedure::DEFAULT_SAMPLE_RATE_HZ, |p| {
