@@ -40,6 +40,10 @@ pub struct LinkArgs {
         allow_hyphen_values = true
     )]
     pub sim_bump: Vec<sim_table::Bump>,
+    /// Inject a fault into the simulator, as `sim-table --fault SPEC` does (see "Fault injection" in the
+    /// README): e.g. `imu-crc:at=close+16000,samples=25` or `bias-step:at=close+5000,gz_dps=0.05`. Repeatable.
+    #[arg(long, value_name = "SPEC", requires = "sim")]
+    pub sim_fault: Vec<sim_table::Fault>,
 }
 
 /// The URIs to open, and the simulator behind them (kept alive as long as this lives).
@@ -87,6 +91,7 @@ impl LinkArgs {
             seed: self.seed,
             time_scale: self.time_scale,
             bumps: self.sim_bump.clone(),
+            faults: self.sim_fault.clone(),
             ..Default::default()
         };
         let serve = sim_table::ServeOptions {
