@@ -449,6 +449,7 @@ mod tests {
             analysis: Default::default(),
             sample_rate_hz: 1000.0,
             steps,
+            limits: Default::default(),
         }
     }
 
