@@ -137,13 +137,10 @@ async fn run_procedure(args: RunArgs, cfg: Config, out: &mut crate::progress::Ru
     let mut imu = ratectl_drivers::open_imu(&imu_uri).await?;
     let mut table = safety::Supervised::new(table, cfg.limits);
 
-    let record_path = args
-        .record
-        .clone()
-        .unwrap_or_else(|| match &resume {
-            Some(r) => r.next_part_path(),
-            None => default_record_path(&procedure.name),
-        });
+    let record_path = args.record.clone().unwrap_or_else(|| match &resume {
+        Some(r) => r.next_part_path(),
+        None => default_record_path(&procedure.name),
+    });
     let mut extra = BTreeMap::from([
         ("table".to_string(), table_uri.clone()),
         ("imu".to_string(), imu_uri.clone()),

@@ -698,7 +698,11 @@ pub fn recover(src: &Path, dst: &Path) -> Result<Recovered> {
             reason: "not an MCAP file (no MCAP magic at the start): nothing to recover".into(),
         });
     }
-    if src.canonicalize().ok().is_some_and(|a| dst.canonicalize().ok() == Some(a)) {
+    if src
+        .canonicalize()
+        .ok()
+        .is_some_and(|a| dst.canonicalize().ok() == Some(a))
+    {
         return Err(Error::Invalid {
             path: dst.to_path_buf(),
             reason: "the recovered copy must not overwrite the damaged file".into(),

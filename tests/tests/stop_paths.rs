@@ -39,7 +39,10 @@ fn assert_stopped_by_ratectl(sig: &str) {
     let (status, _) = run.finish();
     let took = signalled.elapsed();
     assert_eq!(status.code(), Some(130), "exit status after {sig}");
-    assert!(took < Duration::from_secs(2), "ratectl took {took:?} to stop after {sig}");
+    assert!(
+        took < Duration::from_secs(2),
+        "ratectl took {took:?} to stop after {sig}"
+    );
     // ratectl waited for rest before exiting: no delay needed here.
     assert_at_rest_and_open(&tcp);
     let r = ratectl_recordings::read(&rec).expect("the interrupted recording is readable");
