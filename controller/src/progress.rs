@@ -119,7 +119,8 @@ pub fn event_line(e: &Event, elapsed: Duration) -> String {
         elapsed_s: (elapsed.as_secs_f64() * 1e3).round() / 1e3,
     };
     // These types always serialise (no map with non-string keys, no failing Serialize impl).
-    serde_json::to_string(&line).unwrap_or_else(|e| format!("{{\"event\":\"error\",\"message\":\"{e}\"}}"))
+    serde_json::to_string(&line)
+        .unwrap_or_else(|e| serde_json::json!({"event": "error", "message": e.to_string()}).to_string())
 }
 
 /// The bar being drawn, for the log writer: a log line clears it, prints, and has it redrawn.
@@ -523,16 +524,17 @@ pub struct RunOutput {
 impl RunOutput {
     /// `procedure` as given on the command line; `sim` the simulator's seed and time scale with `--sim`.
     pub fn new(events: Option<EventsFormat>, progress: bool, procedure: &str, sim: Option<(u64, f64)>) -> Self {
+        let t0 = Instant::now();
         RunOutput {
             jsonl: events == Some(EventsFormat::Jsonl),
             bar_wanted: progress && std::io::stderr().is_terminal(),
-            t0: Instant::now(),
+            t0,
             started: SystemTime::now(),
             source: procedure.to_string(),
             sim: sim.map(|(seed, time_scale)| report::ReportSim { seed, time_scale }),
             sink: Some(Sink {
                 jsonl: events == Some(EventsFormat::Jsonl),
-                t0: Instant::now(),
+                t0,
                 broken: false,
             }),
             tx: None,
