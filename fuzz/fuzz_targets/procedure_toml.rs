@@ -4,12 +4,15 @@
 //! each with at least one dwell sample, finite demands with positions wrapped to (-180, 180], a rate step
 //! exactly when an axis turns, and finite reference inputs whose specific force is at most 1 g-local
 //! (exactly that for a static step); a step given as `imu_up` (and turning, if at all, about the outer,
-//! vertical axis) sees gravity along the direction it asked for, as the TOML says independently of the loader.
+//! vertical axis) sees gravity along the direction it asked for, as the TOML says independently of the loader;
+//! the script's `[limits]` either lower the station's (each limit at most the station's, all still valid) or
+//! are refused with a `[limits]` message.
 #![no_main]
 
 use libfuzzer_sys::fuzz_target;
 use nalgebra::Vector3;
 use ratectl_procedures::procedure::{AxisDemand, Context, Procedure, StepKind};
+use ratectl_procedures::timing::MotionLimits;
 
 const ORIGIN: &str = "fuzz.toml";
 
@@ -49,6 +52,19 @@ fuzz_target!(|data: &[u8]| {
         if s.kind == StepKind::Static {
             assert!((f - g).abs() <= 1e-9, "step {}: |f| = {f} g", s.index);
         }
+    }
+    let station = MotionLimits::default();
+    match station.tightened(&p.limits) {
+        Ok(t) => {
+            assert!(t.validate().is_ok(), "{:?} tightened to invalid limits {t:?}", p.limits);
+            for i in 0..3 {
+                assert!(t.position_rate_dps[i] <= station.position_rate_dps[i]);
+                assert!(t.position_accel_dps2[i] <= station.position_accel_dps2[i]);
+                assert!(t.rate_dps[i] <= station.rate_dps[i]);
+                assert!(t.rate_accel_dps2[i] <= station.rate_accel_dps2[i]);
+            }
+        }
+        Err(msg) => assert!(msg.starts_with("[limits] "), "{msg}"),
     }
     let json = p.to_json();
     assert_eq!(json["steps"].as_array().map(Vec::len), Some(p.steps.len()));
