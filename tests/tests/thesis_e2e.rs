@@ -166,7 +166,7 @@ fn thesis_over_ptys_recovers_the_truth_within_the_thesis_errors_and_records_it()
     );
     assert_eq!(
         pyv["attachments"],
-        serde_json::json!(["calibration.json", "fit.json", "verification.json"])
+        serde_json::json!(["calibration.json", "fit.json", "run_report.json", "verification.json"])
     );
     let last = r.imu.last().unwrap();
     let w = &pyv["last"]["angular_velocity"];
