@@ -5,7 +5,8 @@
 //!
 //! The bias step is the simulator's `--sim-bump START,SAMPLES,ACCEL_MG,GYRO_DPS` (an offset of every channel
 //! for SAMPLES samples): its START is a simulator sample index, found from a clean run of the same seed. The
-//! six-position procedure's first rate step is used: early, so the timing jitter between the runs is small.
+//! six-position procedure's first rate step is used, with long dwells, so the timing jitter between the runs
+//! cannot push the step out of the dwell.
 
 use ratectl_procedures::health::CusumDesign;
 use ratectl_recordings::Recording;
@@ -21,6 +22,10 @@ const STEP: u32 = 7;
 const STEP_GYRO_DPS: f64 = 0.05;
 const STEP_ACCEL_MG: f64 = 10.0;
 const STEP_SAMPLES: u64 = 1000;
+/// Long dwells, so that the bias step placed mid-dwell from the clean run stays inside the faulty run's dwell:
+/// the two runs' timing differs by a few thousand samples on a loaded machine (the moves and settles take
+/// wall-clock latencies, times the time scale).
+const DWELL_S: &str = "20";
 
 fn run(procedure: &str, rec: &Path, extra: &[&str]) -> serde_json::Value {
     let mut args = vec![
@@ -99,7 +104,7 @@ fn an_injected_bias_step_is_detected_on_every_channel_within_the_theoretical_del
     let dir = tempfile::tempdir().unwrap();
     // 1. A clean run shows where step 7's dwell lies in the sample stream, and has no alarm.
     let clean = dir.path().join("clean.mcap");
-    run("six-position", &clean, &["--no-remeasure"]);
+    run("six-position", &clean, &["--no-remeasure", "--dwell-s", DWELL_S]);
     let r = ratectl_recordings::read(&clean).unwrap();
     assert!(health_alarms(&r).is_empty(), "{:#?}", health_alarms(&r));
 
@@ -109,7 +114,7 @@ fn an_injected_bias_step_is_detected_on_every_channel_within_the_theoretical_del
     let bump = format!("{start},{STEP_SAMPLES},{STEP_ACCEL_MG},{STEP_GYRO_DPS}");
     eprintln!("--sim-bump {bump} (step {STEP}'s dwell {first}..={last} in the clean run)");
     let faulty = dir.path().join("bias-step.mcap");
-    let doc = run("six-position", &faulty, &["--sim-bump", &bump]);
+    let doc = run("six-position", &faulty, &["--sim-bump", &bump, "--dwell-s", DWELL_S]);
     let r = ratectl_recordings::read(&faulty).unwrap();
     let (d0, d1) = first_dwell(&r, STEP);
     assert!(
