@@ -79,7 +79,6 @@
 //! A channel is *saturated* when its value is at the output word's full scale (within 1.5 LSB), from the
 //! IMU/bridge scaling: one such sample is an alarm, since clipped samples bias the dwell's mean.
 
-use crate::frames;
 use crate::procedure::{AxisDemand, Context};
 
 /// The channels, in the monitor's order.
@@ -328,26 +327,13 @@ impl Alarm {
 /// channel's unit (deg/s, then g): 0 for a static step; for a turning axis, the swing over a revolution of
 /// the channel's own input plus the coupling bounds of the module documentation.
 pub fn dwell_variation(ctx: &Context, demand: &[AxisDemand; 3]) -> [f64; 6] {
-    let mut angles = [0.0; 3];
-    let mut rates = [0.0; 3];
-    let mut turning = None;
-    for (i, d) in demand.iter().enumerate() {
-        match *d {
-            AxisDemand::PositionDeg(p) => angles[i] = p,
-            AxisDemand::RateDps(r) => {
-                rates[i] = r;
-                turning = Some(i);
-            }
-        }
-    }
-    let Some(axis) = turning else {
+    let (inputs, turning) = crate::procedure::inputs_over_revolution(ctx, demand, 72);
+    if !turning {
         return [0.0; 6];
-    };
-    const N: usize = 72;
-    let inputs: Vec<[f64; 6]> = (0..N)
-        .map(|k| {
-            angles[axis] = 360.0 * k as f64 / N as f64;
-            let inp = frames::imu_inputs(&ctx.site, &ctx.mount, &angles, &rates);
+    }
+    let inputs: Vec<[f64; 6]> = inputs
+        .iter()
+        .map(|inp| {
             let (w, f) = (inp.angular_rate_dps, inp.specific_force_g);
             [w[0], w[1], w[2], f[0], f[1], f[2]]
         })

@@ -187,8 +187,9 @@ impl<'a> Builder<'a> {
     }
 }
 
-/// The reference inputs of a step: exact for static steps, the revolution average for a turning axis.
-pub fn reference_inputs(ctx: &Context, demand: &[AxisDemand; 3]) -> (Vector3<f64>, Vector3<f64>) {
+/// The IMU inputs of a step, exactly: one for a static step; for a turning axis, `n` at angles evenly spaced
+/// over one revolution (with `true`).
+pub fn inputs_over_revolution(ctx: &Context, demand: &[AxisDemand; 3], n: usize) -> (Vec<frames::ImuInputs>, bool) {
     let mut angles = [0.0; 3];
     let mut rates = [0.0; 3];
     let mut turning = None;
@@ -202,20 +203,26 @@ pub fn reference_inputs(ctx: &Context, demand: &[AxisDemand; 3]) -> (Vector3<f64
         }
     }
     let Some(axis) = turning else {
-        let inp = frames::imu_inputs(&ctx.site, &ctx.mount, &angles, &rates);
-        return (inp.specific_force_g, inp.angular_rate_dps);
+        return (vec![frames::imu_inputs(&ctx.site, &ctx.mount, &angles, &rates)], false);
     };
+    let inputs = (0..n)
+        .map(|k| {
+            angles[axis] = 360.0 * k as f64 / n as f64;
+            frames::imu_inputs(&ctx.site, &ctx.mount, &angles, &rates)
+        })
+        .collect();
+    (inputs, true)
+}
+
+/// The reference inputs of a step: exact for static steps, the revolution average for a turning axis.
+pub fn reference_inputs(ctx: &Context, demand: &[AxisDemand; 3]) -> (Vector3<f64>, Vector3<f64>) {
     // The inputs are first-order trigonometric in the turning angle, so a uniform average over N ≥ 3 points
     // is their exact revolution average.
-    const N: usize = 36;
-    let (mut f, mut w) = (Vector3::zeros(), Vector3::zeros());
-    for k in 0..N {
-        angles[axis] = 360.0 * k as f64 / N as f64;
-        let inp = frames::imu_inputs(&ctx.site, &ctx.mount, &angles, &rates);
-        f += inp.specific_force_g;
-        w += inp.angular_rate_dps;
-    }
-    (f / N as f64, w / N as f64)
+    let (inputs, _) = inputs_over_revolution(ctx, demand, 36);
+    let n = inputs.len() as f64;
+    let f: Vector3<f64> = inputs.iter().map(|i| i.specific_force_g).sum();
+    let w: Vector3<f64> = inputs.iter().map(|i| i.angular_rate_dps).sum();
+    (f / n, w / n)
 }
 
 /// Thesis chapter 5.1.3 and 5.1.4: the 27-position static test, then the 60-rate dynamic test.

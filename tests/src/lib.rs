@@ -77,6 +77,35 @@ impl Sim {
     }
 }
 
+impl Sim {
+    /// `--table URI --imu URI` for ratectl: the simulator's pseudo-terminals.
+    pub fn pty_links(&self) -> [String; 4] {
+        [
+            "--table".into(),
+            format!(
+                "acl+serial://{}",
+                self.acl_pty.as_ref().expect("the simulator serves ACL on a pty")
+            ),
+            "--imu".into(),
+            format!(
+                "spibridge+serial://{}",
+                self.imu_pty.as_ref().expect("the simulator serves the IMU on a pty")
+            ),
+        ]
+    }
+}
+
+/// Two JSON documents (calibrations, verifications) equal in every number up to rounding: the same data
+/// through the same computation, on another path (online and offline, recording and CSV).
+pub fn assert_same_numbers(a: &serde_json::Value, b: &serde_json::Value) {
+    let (a, b) = (flatten(a), flatten(b));
+    assert_eq!(a.len(), b.len());
+    for ((na, va), (nb, vb)) in a.iter().zip(&b) {
+        assert_eq!(na, nb);
+        assert!((va - vb).abs() <= 1e-9 * va.abs().max(1e-3), "{na}: {va} vs {vb}");
+    }
+}
+
 impl Drop for Sim {
     fn drop(&mut self) {
         let _ = self.child.kill();

@@ -3,8 +3,8 @@
 //! agrees with a run that was never interrupted.
 
 use ratectl_tests::{
-    acl, flatten, flatten_params, group_rms_vs_thesis, json_stdout, ratectl, read_mcap_py, table_rates, Running, Sim,
-    MAGNITUDE,
+    acl, assert_same_numbers, flatten_params, group_rms_vs_thesis, json_stdout, ratectl, read_mcap_py, table_rates,
+    Running, Sim, MAGNITUDE,
 };
 use std::time::{Duration, Instant};
 
@@ -13,27 +13,8 @@ const TIME_SCALE: f64 = 20.0;
 const WATCHDOG_S: f64 = 0.5;
 const DECEL_DPS2: f64 = 100.0;
 
-fn links(sim: &Sim) -> [String; 4] {
-    [
-        "--table".into(),
-        format!("acl+serial://{}", sim.acl_pty.as_ref().unwrap()),
-        "--imu".into(),
-        format!("spibridge+serial://{}", sim.imu_pty.as_ref().unwrap()),
-    ]
-}
-
 fn args<'a>(head: &[&'a str], links: &'a [String]) -> Vec<&'a str> {
     head.iter().copied().chain(links.iter().map(String::as_str)).collect()
-}
-
-/// The same calibration, up to rounding (the same data fitted twice, in another order of summation).
-fn assert_same(a: &serde_json::Value, b: &serde_json::Value) {
-    let (a, b) = (flatten(a), flatten(b));
-    assert_eq!(a.len(), b.len());
-    for ((na, va), (nb, vb)) in a.iter().zip(&b) {
-        assert_eq!(na, nb);
-        assert!((va - vb).abs() <= 1e-9 * va.abs().max(1e-3), "{na}: {va} vs {vb}");
-    }
 }
 
 /// Each parameter group of `est` is within `runs` × the thesis's error magnitude of `reference`: 1 against
@@ -61,7 +42,7 @@ fn a_run_killed_at_200_dps_stops_the_table_and_resumes_to_the_same_fit() {
         "127.0.0.1:0",
     ]);
     let tcp = sim.acl_tcp.clone().unwrap();
-    let links = links(&sim);
+    let links = sim.pty_links();
     let crashed = dir.path().join("run.mcap");
 
     // Step 37 turns IMU x at +200 deg/s; kill ratectl once the table turns at that rate (a query before the
@@ -138,7 +119,7 @@ fn a_run_killed_at_200_dps_stops_the_table_and_resumes_to_the_same_fit() {
         part2.to_str().unwrap(),
         "--json",
     ]));
-    assert_same(&resumed["calibration"], &offline["calibration"]);
+    assert_same_numbers(&resumed["calibration"], &offline["calibration"]);
 
     // The same procedure without a crash, on the same simulated unit. Both runs fit without a noise model
     // (the simulator is its own process), so their σ come from the residuals, which the bias wander that
@@ -208,7 +189,7 @@ fn an_interrupted_run_resumes_on_a_new_simulator_and_bad_resumes_are_refused() {
         part2.to_str().unwrap(),
         "--json",
     ]));
-    assert_same(&fit["calibration"], &resumed["calibration"]);
+    assert_same_numbers(&fit["calibration"], &resumed["calibration"]);
     // Six positions determine the accelerometer: its biases are those of the simulated unit.
     let truth = &resumed["truth"]["accelerometer"]["bias_mg"];
     for i in 0..3 {

@@ -6,18 +6,10 @@ use std::time::Duration;
 
 /// Starts `ratectl run thesis` on the simulator and returns once it is in a rate step (50 deg/s, step 34).
 fn start_run(sim: &Sim, rec: &std::path::Path) -> Running {
-    let table = format!("acl+serial://{}", sim.acl_pty.as_ref().unwrap());
-    let imu = format!("spibridge+serial://{}", sim.imu_pty.as_ref().unwrap());
-    let run = Running::spawn(&[
-        "run",
-        "thesis",
-        "--table",
-        &table,
-        "--imu",
-        &imu,
-        "--record",
-        rec.to_str().unwrap(),
-    ]);
+    let links = sim.pty_links();
+    let mut args = vec!["run", "thesis", "--record", rec.to_str().unwrap()];
+    args.extend(links.iter().map(String::as_str));
+    let run = Running::spawn(&args);
     run.wait_for("step 34/87");
     std::thread::sleep(Duration::from_millis(100));
     run

@@ -2,16 +2,10 @@
 //! pseudo-terminals, the MCAP read back by our reader, by the official Python readers, and by
 //! `ratectl fit` / `ratectl verify` offline.
 
-use ratectl_tests::{flatten, flatten_params, group_rms_vs_thesis, json_stdout, ratectl, read_mcap_py, Sim, MAGNITUDE};
-
-fn assert_close(a: &serde_json::Value, b: &serde_json::Value) {
-    let (a, b) = (flatten(a), flatten(b));
-    assert_eq!(a.len(), b.len());
-    for ((na, va), (nb, vb)) in a.iter().zip(&b) {
-        assert_eq!(na, nb);
-        assert!((va - vb).abs() <= 1e-9 * va.abs().max(1e-3), "{na}: {va} vs {vb}");
-    }
-}
+use ratectl_tests::{
+    assert_same_numbers, flatten, flatten_params, group_rms_vs_thesis, json_stdout, ratectl, read_mcap_py, Sim,
+    MAGNITUDE,
+};
 
 #[test]
 fn thesis_over_ptys_recovers_the_truth_within_the_thesis_errors_and_records_it() {
@@ -89,7 +83,7 @@ fn thesis_over_ptys_recovers_the_truth_within_the_thesis_errors_and_records_it()
     // Offline fit of the recording gives the same calibration as the run did.
     // (The recording holds SI units, so the values come back through a deg→rad→deg round trip.)
     let fit = json_stdout(&ratectl(&["fit", rec.to_str().unwrap(), "--json"]));
-    assert_close(&fit["calibration"], &doc["calibration"]);
+    assert_same_numbers(&fit["calibration"], &doc["calibration"]);
     let cal_path = dir.path().join("cal.json");
     std::fs::write(&cal_path, serde_json::to_string(&doc["calibration"]).unwrap()).unwrap();
     let ver = json_stdout(&ratectl(&[
@@ -101,7 +95,7 @@ fn thesis_over_ptys_recovers_the_truth_within_the_thesis_errors_and_records_it()
         "--plot",
         dir.path().join("residuals.svg").to_str().unwrap(),
     ]));
-    assert_close(&ver, &doc["verification"]);
+    assert_same_numbers(&ver, &doc["verification"]);
     // The residual plot (thesis Figures 48–53): a panel per sensor axis, raw and compensated.
     let svg = std::fs::read_to_string(dir.path().join("residuals.svg")).unwrap();
     for label in [
@@ -149,7 +143,7 @@ fn thesis_over_ptys_recovers_the_truth_within_the_thesis_errors_and_records_it()
         csv_path.to_str().unwrap(),
         "--json",
     ]));
-    assert_close(&from_csv["calibration"], &doc["calibration"]);
+    assert_same_numbers(&from_csv["calibration"], &doc["calibration"]);
 
     // The official Python readers decode every /imu message as sensor_msgs/msg/Imu.
     let pyv = read_mcap_py(&rec);
