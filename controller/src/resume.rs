@@ -96,7 +96,7 @@ fn recovered_path(p: &Path) -> PathBuf {
 fn read_or_recover(path: &Path) -> Result<(PathBuf, Recording)> {
     match ratectl_recordings::read(path) {
         Ok(r) => Ok((path.to_path_buf(), r)),
-        Err(ratectl_recordings::Error::Format { reason, .. }) if reason.starts_with("truncated") => {
+        Err(ratectl_recordings::Error::Truncated { .. }) => {
             let out = recovered_path(path);
             let r = ratectl_recordings::recover(path, &out)?;
             eprintln!(

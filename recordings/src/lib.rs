@@ -66,9 +66,16 @@ pub enum Error {
         #[source]
         source: mcap::McapError,
     },
-    /// The file is not MCAP, is truncated or corrupt, or lacks what a ratectl recording must have.
+    /// The file is not MCAP, is corrupt, or lacks what a ratectl recording must have.
     #[error("{} is not a valid ratectl recording: {reason}", path.display())]
     Format { path: PathBuf, reason: String },
+    /// The file has no MCAP footer: a run cut short, whose complete chunks [`recover`] copies out.
+    #[error(
+        "{} is not a valid ratectl recording: truncated: the file does not end with the MCAP footer magic (a run \
+         cut short? `ratectl recover` copies out everything it had recorded)",
+        path.display()
+    )]
+    Truncated { path: PathBuf },
     /// A value that cannot be recorded (bad sample rate, time out of range, colliding metadata key).
     #[error("recording {}: {reason}", path.display())]
     Invalid { path: PathBuf, reason: String },
@@ -477,11 +484,9 @@ pub fn read(path: &Path) -> Result<Recording> {
         return Err(format("not an MCAP file (no MCAP magic at the start)".into()));
     }
     if !bytes.ends_with(mcap::MAGIC) || bytes.len() < 2 * mcap::MAGIC.len() {
-        return Err(format(
-            "truncated: the file does not end with the MCAP footer magic (a run cut short? \
-             `ratectl recover` copies out everything it had recorded)"
-                .into(),
-        ));
+        return Err(Error::Truncated {
+            path: path.to_path_buf(),
+        });
     }
 
     let mut out = Recording::default();

@@ -190,7 +190,7 @@ fn truncated_and_foreign_files_are_errors_naming_the_file() {
         let short = dir.path().join(format!("cut{cut}.mcap"));
         std::fs::write(&short, &bytes[..cut]).unwrap();
         let e = read(&short).unwrap_err();
-        assert!(matches!(e, Error::Format { .. }), "{e:?}");
+        assert!(matches!(e, Error::Truncated { .. }), "{e:?}");
         let msg = e.to_string();
         assert!(
             msg.contains(&format!("cut{cut}.mcap")) && msg.contains("truncated"),
