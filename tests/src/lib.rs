@@ -78,6 +78,22 @@ impl Sim {
 }
 
 impl Sim {
+    /// `--table URI --imu URI` for ratectl: the simulator's TCP servers (`--acl-tcp`, `--imu-tcp`).
+    pub fn tcp_links(&self) -> [String; 4] {
+        [
+            "--table".into(),
+            format!(
+                "acl+tcp://{}",
+                self.acl_tcp.as_ref().expect("the simulator serves ACL on TCP")
+            ),
+            "--imu".into(),
+            format!(
+                "spibridge+tcp://{}",
+                self.imu_tcp.as_ref().expect("the simulator serves the IMU on TCP")
+            ),
+        ]
+    }
+
     /// `--table URI --imu URI` for ratectl: the simulator's pseudo-terminals.
     pub fn pty_links(&self) -> [String; 4] {
         [
@@ -93,6 +109,25 @@ impl Sim {
             ),
         ]
     }
+}
+
+/// `head` followed by `links` (from [`Sim::pty_links`] or [`Sim::tcp_links`]), as ratectl's arguments.
+pub fn with_links<'a>(head: &[&'a str], links: &'a [String]) -> Vec<&'a str> {
+    head.iter().copied().chain(links.iter().map(String::as_str)).collect()
+}
+
+/// Runs tmux with `args` and returns its stdout; fails the test when tmux is missing or fails.
+pub fn tmux(args: &[&str]) -> String {
+    let out = Command::new("tmux")
+        .args(args)
+        .output()
+        .unwrap_or_else(|e| panic!("cannot run tmux ({e}): install it (tests/run.sh does: apt-get install -y tmux)"));
+    assert!(
+        out.status.success(),
+        "tmux {args:?} failed: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    String::from_utf8_lossy(&out.stdout).into_owned()
 }
 
 /// Two JSON documents (calibrations, verifications) equal in every number up to rounding: the same data

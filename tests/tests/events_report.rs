@@ -2,7 +2,7 @@
 //! object per line and well formed against the procedure, and the report beside the recording tells what the
 //! recording itself holds, for a run that finishes and for one interrupted by SIGINT.
 
-use ratectl_tests::{bin, json_stdout, ratectl, Sim};
+use ratectl_tests::{bin, json_stdout, ratectl, tmux, with_links, Sim};
 use serde_json::Value;
 use std::collections::BTreeSet;
 use std::io::{BufRead, BufReader};
@@ -387,22 +387,20 @@ fn the_report_counts_the_imu_link_faults_the_recording_shows() {
         "--fault",
         "imu-crc:at=20000,samples=30",
     ]);
-    let table = format!("acl+serial://{}", sim.acl_pty.as_ref().unwrap());
-    let imu = format!("spibridge+serial://{}", sim.imu_pty.as_ref().unwrap());
-    let out = ratectl(&[
-        "run",
-        "six-position",
-        "--dwell-s",
-        "2",
-        "--table",
-        &table,
-        "--imu",
-        &imu,
-        "--record",
-        rec_path.to_str().unwrap(),
-        "--events",
-        "jsonl",
-    ]);
+    let links = sim.pty_links();
+    let out = ratectl(&with_links(
+        &[
+            "run",
+            "six-position",
+            "--dwell-s",
+            "2",
+            "--record",
+            rec_path.to_str().unwrap(),
+            "--events",
+            "jsonl",
+        ],
+        &links,
+    ));
     let ev = events(&out.stdout);
     let end = ev.last().unwrap();
     assert_eq!(end["event"], "run_end");
@@ -424,19 +422,6 @@ fn the_report_counts_the_imu_link_faults_the_recording_shows() {
             .any(|w| w.as_str().unwrap().contains("the IMU link had errors")),
         "{report}"
     );
-}
-
-fn tmux(args: &[&str]) -> String {
-    let out = Command::new("tmux")
-        .args(args)
-        .output()
-        .unwrap_or_else(|e| panic!("cannot run tmux ({e}): install it (tests/run.sh does: apt-get install -y tmux)"));
-    assert!(
-        out.status.success(),
-        "tmux {args:?}: {}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    String::from_utf8_lossy(&out.stdout).into_owned()
 }
 
 /// On a terminal (tmux), the bar shows "step k/N", the phase and the ETA on one line below the log lines,
@@ -532,20 +517,18 @@ fn a_failed_run_writes_its_report_and_run_end() {
     let rec_path = dir.path().join("failed.mcap");
     // 100000 samples at 20× are 5 s after the simulator starts: inside the thesis run (18 s at 20×).
     let sim = Sim::start(&["--seed", "2", "--time-scale", "20", "--fault", "acl-drop:at=100000"]);
-    let table = format!("acl+serial://{}", sim.acl_pty.as_ref().unwrap());
-    let imu = format!("spibridge+serial://{}", sim.imu_pty.as_ref().unwrap());
-    let out = ratectl(&[
-        "run",
-        "thesis",
-        "--table",
-        &table,
-        "--imu",
-        &imu,
-        "--record",
-        rec_path.to_str().unwrap(),
-        "--events",
-        "jsonl",
-    ]);
+    let links = sim.pty_links();
+    let out = ratectl(&with_links(
+        &[
+            "run",
+            "thesis",
+            "--record",
+            rec_path.to_str().unwrap(),
+            "--events",
+            "jsonl",
+        ],
+        &links,
+    ));
     assert_eq!(out.status.code(), Some(1), "{}", String::from_utf8_lossy(&out.stderr));
     let ev = events(&out.stdout);
     assert_well_formed(&ev, &step_indices(&["thesis"]), false);

@@ -62,17 +62,13 @@ struct Outcome {
 fn run(sim: &Sim) -> Outcome {
     let dir = tempfile::tempdir().unwrap();
     let rec = dir.path().join("r.mcap");
+    let procedure = procedure();
+    let links = sim.tcp_links();
     let out = Command::new(ratectl_tests::bin("ratectl"))
-        .args([
-            "run",
-            &procedure(),
-            "--table",
-            &format!("acl+tcp://{}", sim.acl_tcp.as_ref().unwrap()),
-            "--imu",
-            &format!("spibridge+tcp://{}", sim.imu_tcp.as_ref().unwrap()),
-            "--record",
-            rec.to_str().unwrap(),
-        ])
+        .args(ratectl_tests::with_links(
+            &["run", &procedure, "--record", rec.to_str().unwrap()],
+            &links,
+        ))
         .stdin(Stdio::null())
         .output()
         .expect("spawn ratectl");

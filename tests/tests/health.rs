@@ -241,16 +241,11 @@ fn sim_tables_bias_step_fault_is_detected_on_its_channels_only() {
     let dir = tempfile::tempdir().unwrap();
     let rec = dir.path().join("r.mcap");
     let procedure = concat!(env!("CARGO_MANIFEST_DIR"), "/fixtures/fault-run.toml");
-    let out = ratectl(&[
-        "run",
-        procedure,
-        "--table",
-        &format!("acl+tcp://{}", sim.acl_tcp.as_ref().unwrap()),
-        "--imu",
-        &format!("spibridge+tcp://{}", sim.imu_tcp.as_ref().unwrap()),
-        "--record",
-        rec.to_str().unwrap(),
-    ]);
+    let links = sim.tcp_links();
+    let out = ratectl(&ratectl_tests::with_links(
+        &["run", procedure, "--record", rec.to_str().unwrap()],
+        &links,
+    ));
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     let r = ratectl_recordings::read(&rec).unwrap();
     let alarms = health_alarms(&r);

@@ -279,20 +279,18 @@ fn ctrl_c_during_a_re_measure_brings_the_table_to_rest() {
     let profile = dir.path().join("imu.toml");
     std::fs::write(&profile, "").unwrap();
     let rec = dir.path().join("r.mcap");
-    let table = format!("acl+serial://{}", sim.acl_pty.as_ref().unwrap());
-    let imu = format!("spibridge+serial://{}", sim.imu_pty.as_ref().unwrap());
-    let run = Running::spawn(&[
-        "run",
-        "six-position",
-        "--table",
-        &table,
-        "--imu",
-        &imu,
-        "--imu-profile",
-        profile.to_str().unwrap(),
-        "--record",
-        rec.to_str().unwrap(),
-    ]);
+    let links = sim.pty_links();
+    let run = Running::spawn(&ratectl_tests::with_links(
+        &[
+            "run",
+            "six-position",
+            "--imu-profile",
+            profile.to_str().unwrap(),
+            "--record",
+            rec.to_str().unwrap(),
+        ],
+        &links,
+    ));
     run.wait_for("re-measuring it");
     run.signal("-INT");
     let (status, _) = run.finish();

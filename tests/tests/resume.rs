@@ -4,7 +4,7 @@
 
 use ratectl_tests::{
     acl, assert_same_numbers, flatten_params, group_rms_vs_thesis, json_stdout, ratectl, read_mcap_py, table_rates,
-    Running, Sim, MAGNITUDE,
+    with_links, Running, Sim, MAGNITUDE,
 };
 use std::time::{Duration, Instant};
 
@@ -12,10 +12,6 @@ const TIME_SCALE: f64 = 20.0;
 /// The configured host watchdog (the default configuration) and the rate limit's deceleration.
 const WATCHDOG_S: f64 = 0.5;
 const DECEL_DPS2: f64 = 100.0;
-
-fn args<'a>(head: &[&'a str], links: &'a [String]) -> Vec<&'a str> {
-    head.iter().copied().chain(links.iter().map(String::as_str)).collect()
-}
 
 /// Each parameter group of `est` is within `runs` × the thesis's error magnitude of `reference`: 1 against
 /// the truth, √2 against another run (the difference of two runs has twice the variance of one's error).
@@ -47,7 +43,10 @@ fn a_run_killed_at_200_dps_stops_the_table_and_resumes_to_the_same_fit() {
 
     // Step 37 turns IMU x at +200 deg/s; kill ratectl once the table turns at that rate (a query before the
     // kill feeds the watchdog, which is harmless then).
-    let run = Running::spawn(&args(&["run", "thesis", "--record", crashed.to_str().unwrap()], &links));
+    let run = Running::spawn(&with_links(
+        &["run", "thesis", "--record", crashed.to_str().unwrap()],
+        &links,
+    ));
     run.wait_for("step 37/87");
     let deadline = Instant::now() + Duration::from_secs(10);
     while table_rates(&tcp)[2] < 199.0 {
@@ -97,7 +96,7 @@ fn a_run_killed_at_200_dps_stops_the_table_and_resumes_to_the_same_fit() {
     assert_eq!(py["gaps"], 0, "{py}");
 
     // Resume: steps 37.. into a second part, then the fit of both parts.
-    let resumed = json_stdout(&ratectl(&args(
+    let resumed = json_stdout(&ratectl(&with_links(
         &["run", "thesis", "--resume", recovered.to_str().unwrap(), "--json"],
         &links,
     )));
@@ -125,7 +124,7 @@ fn a_run_killed_at_200_dps_stops_the_table_and_resumes_to_the_same_fit() {
     // (the simulator is its own process), so their σ come from the residuals, which the bias wander that
     // correlates neighbouring steps makes too small: the comparison is by the thesis's error magnitudes,
     // of each run with the truth and of the two runs with each other.
-    let clean = json_stdout(&ratectl(&args(
+    let clean = json_stdout(&ratectl(&with_links(
         &[
             "run",
             "thesis",

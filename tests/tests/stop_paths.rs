@@ -7,9 +7,10 @@ use std::time::Duration;
 /// Starts `ratectl run thesis` on the simulator and returns once it is in a rate step (50 deg/s, step 34).
 fn start_run(sim: &Sim, rec: &std::path::Path) -> Running {
     let links = sim.pty_links();
-    let mut args = vec!["run", "thesis", "--record", rec.to_str().unwrap()];
-    args.extend(links.iter().map(String::as_str));
-    let run = Running::spawn(&args);
+    let run = Running::spawn(&ratectl_tests::with_links(
+        &["run", "thesis", "--record", rec.to_str().unwrap()],
+        &links,
+    ));
     run.wait_for("step 34/87");
     std::thread::sleep(Duration::from_millis(100));
     run

@@ -3,8 +3,8 @@
 //! `ratectl fit` / `ratectl verify` offline.
 
 use ratectl_tests::{
-    assert_same_numbers, flatten, flatten_params, group_rms_vs_thesis, json_stdout, ratectl, read_mcap_py, Sim,
-    MAGNITUDE,
+    assert_same_numbers, flatten, flatten_params, group_rms_vs_thesis, json_stdout, ratectl, read_mcap_py, with_links,
+    Sim, MAGNITUDE,
 };
 
 #[test]
@@ -12,19 +12,11 @@ fn thesis_over_ptys_recovers_the_truth_within_the_thesis_errors_and_records_it()
     let dir = tempfile::tempdir().unwrap();
     let sim = Sim::start(&["--seed", "11", "--time-scale", "100"]);
     let rec = dir.path().join("thesis.mcap");
-    let table = format!("acl+serial://{}", sim.acl_pty.as_ref().unwrap());
-    let imu = format!("spibridge+serial://{}", sim.imu_pty.as_ref().unwrap());
-    let out = ratectl(&[
-        "run",
-        "thesis",
-        "--table",
-        &table,
-        "--imu",
-        &imu,
-        "--record",
-        rec.to_str().unwrap(),
-        "--json",
-    ]);
+    let links = sim.pty_links();
+    let out = ratectl(&with_links(
+        &["run", "thesis", "--record", rec.to_str().unwrap(), "--json"],
+        &links,
+    ));
     let doc = json_stdout(&out);
 
     // Against the simulator's truth, group by group.

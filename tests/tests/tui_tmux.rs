@@ -3,26 +3,13 @@
 //!
 //! These tests need tmux and FAIL without it (tests/run.sh installs it).
 
-use ratectl_tests::{acl, assert_at_rest_and_open, bin};
+use ratectl_tests::{acl, assert_at_rest_and_open, bin, tmux};
 use std::path::Path;
 use std::process::Command;
 use std::time::{Duration, Instant};
 
 struct Tmux {
     session: String,
-}
-
-fn tmux(args: &[&str]) -> String {
-    let out = Command::new("tmux")
-        .args(args)
-        .output()
-        .unwrap_or_else(|e| panic!("cannot run tmux ({e}): install it (tests/run.sh does: apt-get install -y tmux)"));
-    assert!(
-        out.status.success(),
-        "tmux {args:?} failed: {}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    String::from_utf8_lossy(&out.stdout).into_owned()
 }
 
 impl Tmux {
