@@ -3,9 +3,9 @@
 //! simulator.
 
 use anyhow::{bail, Context as _, Result};
-use ratectl_procedures::frames::Mount;
+use ratectl_procedures::geometry::frames::Mount;
+use ratectl_procedures::geometry::site::Site;
 use ratectl_procedures::procedure::Context;
-use ratectl_procedures::site::Site;
 use serde::Deserialize;
 use std::path::Path;
 
@@ -66,8 +66,8 @@ impl Default for TableConfig {
 
 /// Per-axis motion limits (index 0 = axis 1 = inner). The controller refuses anything beyond them before it
 /// reaches the table, and sets them on the table at the start of a run. The same type the procedure timing
-/// model (`ratectl_procedures::timing`) plans with.
-pub type Limits = ratectl_procedures::timing::MotionLimits;
+/// model (`ratectl_procedures::procedure::timing`) plans with.
+pub type Limits = ratectl_procedures::procedure::timing::MotionLimits;
 
 impl Config {
     pub fn load(path: Option<&Path>) -> Result<Config> {

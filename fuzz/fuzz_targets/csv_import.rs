@@ -8,7 +8,7 @@
 #![no_main]
 
 use libfuzzer_sys::fuzz_target;
-use ratectl_procedures::csv::{parse, parse_series};
+use ratectl_procedures::procedure::csv::{parse, parse_series};
 use ratectl_procedures::procedure::{six_position, Context};
 use ratectl_procedures::Error;
 

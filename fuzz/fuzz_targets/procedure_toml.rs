@@ -12,7 +12,7 @@
 use libfuzzer_sys::fuzz_target;
 use nalgebra::Vector3;
 use ratectl_procedures::procedure::{AxisDemand, Context, Procedure, StepKind};
-use ratectl_procedures::timing::MotionLimits;
+use ratectl_procedures::procedure::timing::MotionLimits;
 
 const ORIGIN: &str = "fuzz.toml";
 

@@ -1,31 +1,25 @@
-//! Procedures, reference inputs, and the calibration fit of ratectl.
+//! Procedures, reference inputs, and the calibration fit of ratectl. The modules by role:
 //!
-//! - [`frames`]: every frame convention of the project (site, table base, gimbal order, mounting), in one place.
-//! - [`site`]: where the table stands: latitude, heading, local gravity, Earth rate.
+//! - [`geometry`]: every frame convention of the project (site, table base, gimbal order, mounting), in one
+//!   place ([`geometry::frames`]), and where the table stands ([`geometry::site`]: latitude, heading, local
+//!   gravity, Earth rate).
 //! - [`model`]: the thesis IMU error model (eq. 4.5 and 4.7) and the calibration JSON that carries it.
-//! - [`procedure`]: built-in and TOML procedures, their steps and reference inputs.
-//! - [`fit`]: least-squares estimation of the error model from step means (thesis section 5.1.5).
-//! - [`health`]: the IMU health monitor of a live dwell (CUSUM bias steps, stuck and saturated channels).
-//! - [`verify`]: compensation (thesis eq. 5.17, 5.18) and the residual statistics of thesis Tables 12, 16, 17.
-//! - [`csv`]: the offline CSV input of `ratectl fit --csv`.
+//! - [`procedure`]: built-in and TOML procedures, their steps and reference inputs; their timing
+//!   ([`procedure::timing`]), the planner ([`procedure::plan`]) and the offline CSV input ([`procedure::csv`]).
+//! - [`estimate`]: what is estimated from step data: the least-squares fit (thesis section 5.1.5,
+//!   [`estimate::fit`]), its uncertainty, compensation and verification (thesis eq. 5.17, 5.18 and Tables 12,
+//!   16, 17), the thermal models and the magnetometer calibration.
 //! - [`noise`]: stochastic characterisation: Allan deviation, noise parameters, Kalman bias estimation, tests.
+//! - [`acceptance`]: the product's acceptance limits and the verdict on a calibration.
+//! - [`monitor`]: the IMU health monitor of a live dwell (CUSUM bias steps, stuck and saturated channels).
 
-pub mod csv;
-pub mod fit;
-pub mod frames;
-pub mod health;
-pub mod mag;
+pub mod acceptance;
+pub mod estimate;
+pub mod geometry;
 pub mod model;
+pub mod monitor;
 pub mod noise;
-pub mod plan;
 pub mod procedure;
-pub mod site;
-pub mod spec;
-pub mod thermal;
-pub mod timing;
-pub mod uncertainty;
-pub mod verify;
-
 pub use nalgebra::{Matrix3, Rotation3, Vector3};
 
 /// Standard gravity, the unit "g" of accelerometer outputs and of every `*_g` value.
@@ -40,6 +34,8 @@ pub enum Error {
     Procedure { path: String, message: String },
     #[error("{path}:{line}: {message}")]
     Csv { path: String, line: usize, message: String },
+    #[error("IMU profile: {0}")]
+    Profile(String),
     #[error("fit: {0}")]
     Fit(String),
     /// Bad input to an analysis (noise, statistics): the message names the channel, sample or τ.

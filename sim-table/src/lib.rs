@@ -25,7 +25,7 @@ pub mod serve;
 pub mod table;
 
 pub use fault::Fault;
-pub use imu::{BiasStep, Bump, ImuProfile};
+pub use imu::{BiasStep, Bump, ImuProfile, Varied};
 pub use serve::{
     default_unit_mounts, start, BiasTruthRow, CanServe, ServeOptions, SimConfig, SimHandle, SimUnit, UnitHandle,
     UnitLink, BIAS_TRUTH_EVERY,
@@ -37,6 +37,8 @@ pub use table::{AxisSnapshot, Interlock, Mode, TableConfig};
 pub enum Error {
     #[error("IMU profile: {0}")]
     Profile(String),
+    #[error(transparent)]
+    Procedures(#[from] ratectl_procedures::Error),
     #[error("configuration: {0}")]
     Config(String),
     #[error("pseudo-terminal: {0}")]

@@ -8,9 +8,9 @@
 
 use anyhow::Context;
 use clap::Parser;
-use ratectl_procedures::frames::Mount;
-use ratectl_procedures::site::Site;
-use sim_table::{ImuProfile, ServeOptions, SimConfig};
+use ratectl_procedures::geometry::frames::Mount;
+use ratectl_procedures::geometry::site::Site;
+use sim_table::{ImuProfile, ServeOptions, SimConfig, Varied};
 use std::io::Write;
 use std::net::SocketAddr;
 use std::path::PathBuf;

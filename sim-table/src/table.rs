@@ -8,7 +8,7 @@
 //! static positions. Rate mode slews the rate to the demand within the rate-mode acceleration limit and ends
 //! exactly on the demand.
 
-use ratectl_procedures::frames::{wrap_deg, AxisTriple};
+use ratectl_procedures::geometry::frames::{wrap_deg, AxisTriple};
 use serde::{Deserialize, Serialize};
 
 // The same words as the controller's driver reads them, so both ends of the link share one definition.

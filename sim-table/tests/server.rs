@@ -4,8 +4,8 @@
 mod common;
 
 use ratectl_drivers::bridge::{Burst, FRAME_LEN};
-use ratectl_procedures::frames::{imu_inputs, Mount};
-use ratectl_procedures::site::Site;
+use ratectl_procedures::geometry::frames::{imu_inputs, Mount};
+use ratectl_procedures::geometry::site::Site;
 use sim_table::{start, ImuProfile, Interlock, Mode, ServeOptions, SimConfig, SimHandle, TableConfig};
 use std::io::{BufRead, BufReader, Read, Write};
 use std::net::{SocketAddr, TcpStream};

@@ -4,10 +4,10 @@
 mod common;
 
 use ratectl_drivers::bridge::{Burst, Decoder, ImuSample};
-use ratectl_procedures::frames::{imu_inputs, AxisTriple, Mount};
-use ratectl_procedures::site::Site;
+use ratectl_procedures::geometry::frames::{imu_inputs, AxisTriple, Mount};
+use ratectl_procedures::geometry::site::Site;
 use sim_table::imu::Imu;
-use sim_table::{start, ImuProfile, ServeOptions, SimConfig, SimHandle, SimUnit, TableConfig, UnitLink};
+use sim_table::{start, ImuProfile, ServeOptions, SimConfig, SimHandle, SimUnit, TableConfig, UnitLink, Varied};
 use std::io::Read;
 use std::sync::mpsc;
 use std::time::Duration;

@@ -8,7 +8,7 @@
 //! six-position procedure's first rate step is used, with long dwells, so the timing jitter between the runs
 //! cannot push the step out of the dwell.
 
-use ratectl_procedures::health::CusumDesign;
+use ratectl_procedures::monitor::health::CusumDesign;
 use ratectl_recordings::Recording;
 use ratectl_tests::{json_stdout, ratectl};
 use std::path::Path;

@@ -14,9 +14,9 @@
 //! - the gyroscopes' g-sensitivity (0.05 deg/s/g) removed with the compensated, noisy accelerometer
 //!   carries 0.05 × the accelerometer error into them: 4e-4 deg/s white, against 0.047.
 
-use ratectl_procedures::frames::{imu_inputs, Mount};
+use ratectl_procedures::geometry::frames::{imu_inputs, Mount};
+use ratectl_procedures::geometry::site::Site;
 use ratectl_procedures::noise::kalman::{estimate, KalmanTuning, TruthStats, Tuning};
-use ratectl_procedures::site::Site;
 use ratectl_procedures::Vector3;
 use sim_table::imu::Imu;
 use sim_table::ImuProfile;

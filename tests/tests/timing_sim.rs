@@ -11,9 +11,9 @@
 //!   interleaved one (there a sample of difference in when a turning axis is stopped moves its stop point by
 //!   0.2°, which the braking and return can turn into ten samples).
 
-use ratectl_procedures::frames::wrap_deg;
+use ratectl_procedures::geometry::frames::wrap_deg;
+use ratectl_procedures::procedure::timing::{position_move_s, rate_slew_s, schedule, MotionLimits, SettleModel};
 use ratectl_procedures::procedure::{thesis, AxisDemand, Context, Procedure};
-use ratectl_procedures::timing::{position_move_s, rate_slew_s, schedule, MotionLimits, SettleModel};
 use sim_table::table::{AxisSnapshot, Limits, Table};
 use sim_table::{Mode, TableConfig};
 

@@ -4,11 +4,11 @@
 //! `on_*` data events (table state, IMU batches, log lines). Key handling never talks to the table: it
 //! returns [`Effect`]s that the event loop hands to the table task, so the state machine is tested without a
 //! terminal or a table. Every demand typed into a form is checked against the configured limits here,
-//! before any effect is produced; the table task checks it again through [`crate::safety::Supervised`].
+//! before any effect is produced; the table task checks it again through [`crate::engine::safety::Supervised`].
 
 use super::procedure::{FitView, ProcView, RunState};
 use crate::config::Limits;
-use crate::sequencer::SeqEvent;
+use crate::engine::sequencer::SeqEvent;
 use nalgebra::Vector3;
 use ratatui::crossterm::event::{KeyCode, KeyEvent, KeyEventKind, KeyModifiers};
 use ratectl_drivers::bridge::{BridgeStats, ImuSample};
@@ -1173,7 +1173,7 @@ fn describe(kind: FormKind, v: f64) -> String {
 #[cfg(test)]
 pub(crate) mod tests {
     use super::*;
-    use crate::sequencer::StepPhase;
+    use crate::engine::sequencer::StepPhase;
     use crate::tui::procedure::{FitView, StepState};
     use ratectl_procedures::model::Calibration;
 
@@ -1431,12 +1431,12 @@ pub(crate) mod tests {
         p: &ratectl_procedures::procedure::Procedure,
         i: usize,
         cal: &ratectl_procedures::model::Calibration,
-    ) -> ratectl_procedures::fit::StepData {
+    ) -> ratectl_procedures::estimate::fit::StepData {
         let s = &p.steps[i];
         let m = cal.model();
         let f = m.accel_output_g(&s.specific_force_g);
         let w = m.gyro_output_dps(&s.angular_rate_dps, &s.specific_force_g);
-        ratectl_procedures::fit::StepData {
+        ratectl_procedures::estimate::fit::StepData {
             index: s.index,
             kind: s.kind,
             specific_force_g: s.specific_force_g,

@@ -17,9 +17,9 @@ pub mod ui;
 pub mod worker;
 
 use crate::config::Config;
-use crate::recorder::{RecorderHandle, RecorderThread};
-use crate::safety;
-use crate::sequencer::{run_safely, ImuMsg, SeqEvent, Sequencer, Stop};
+use crate::engine::recorder::{RecorderHandle, RecorderThread};
+use crate::engine::safety;
+use crate::engine::sequencer::{run_safely, ImuMsg, SeqEvent, Sequencer, Stop};
 use anyhow::{bail, Context as _, Result};
 use app::{App, Effect, TableEvent};
 use clap::Args;
@@ -42,7 +42,7 @@ const FRAME: Duration = Duration::from_millis(50);
 #[derive(Args)]
 pub struct TuiArgs {
     #[command(flatten)]
-    pub links: crate::links::LinkArgs,
+    pub links: crate::engine::links::LinkArgs,
     /// Where the logs go while the TUI owns the screen.
     #[arg(long, value_name = "FILE", default_value = "ratectl-tui.log")]
     pub log: PathBuf,
@@ -84,7 +84,7 @@ struct ProcSetup {
     meta_extra: BTreeMap<String, String>,
     truth: Option<Calibration>,
     /// How the run's data are fitted: on the simulator its IMU profile is the noise model.
-    fit: ratectl_procedures::fit::FitOptions,
+    fit: ratectl_procedures::estimate::fit::FitOptions,
 }
 
 /// One procedure run: borrows the table from the table task, records, runs the sequencer (the same one
@@ -104,7 +104,7 @@ async fn run_procedure(
     let path = setup
         .record
         .clone()
-        .unwrap_or_else(|| crate::run::default_record_path(&p.name));
+        .unwrap_or_else(|| crate::cli::run::default_record_path(&p.name));
     let meta = RunMeta {
         procedure: p.name.clone(),
         sample_rate_hz: p.sample_rate_hz,
@@ -204,7 +204,7 @@ fn spawn_key_reader(tx: mpsc::UnboundedSender<Event>) {
 pub async fn run(args: TuiArgs, cfg: Config) -> Result<ExitCode> {
     // Read before anything connects or takes the screen: a bad file is refused with its name.
     let calibration = match &args.calibration {
-        Some(path) => Some((crate::load_calibration(path)?, path.display().to_string())),
+        Some(path) => Some((crate::cli::load_calibration(path)?, path.display().to_string())),
         None => None,
     };
     let procedure = match &args.procedure {
@@ -222,7 +222,7 @@ pub async fn run(args: TuiArgs, cfg: Config) -> Result<ExitCode> {
         .map_or(ratectl_procedures::procedure::DEFAULT_SAMPLE_RATE_HZ, |p| {
             p.sample_rate_hz
         });
-    let crate::links::Links {
+    let crate::engine::links::Links {
         table_uri,
         imu_uri,
         sim,
@@ -234,10 +234,10 @@ pub async fn run(args: TuiArgs, cfg: Config) -> Result<ExitCode> {
     if !units.is_empty() {
         bail!("the TUI operates one IMU: give a single --imu URI (a fixture runs with `ratectl run`)");
     }
-    let fit = ratectl_procedures::fit::FitOptions {
+    let fit = ratectl_procedures::estimate::fit::FitOptions {
         noise: sim_profile
             .as_ref()
-            .and_then(|p| crate::fitting::noise_from_profile(p, "the simulator's IMU profile")),
+            .and_then(|p| crate::cli::fit::noise_from_profile(p, "the simulator's IMU profile")),
         site: cfg.site,
         ..Default::default()
     };

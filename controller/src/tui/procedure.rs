@@ -3,13 +3,13 @@
 //! It changes only through [`ProcView::on_seq`] (the sequencer's [`SeqEvent`]s), [`ProcView::on_finished`]
 //! (the run's outcome) and the transitions that [`super::app::App`] makes on keys. No I/O.
 
-use crate::sequencer::{SeqEvent, StepPhase};
-use ratectl_procedures::fit::{fit, FitOptions, StepData};
+use crate::engine::sequencer::{SeqEvent, StepPhase};
+use ratectl_procedures::estimate::fit::{fit, FitOptions, StepData};
+use ratectl_procedures::estimate::verify::{verify, Verification};
 use ratectl_procedures::model::Calibration;
 use ratectl_procedures::procedure::{Procedure, StepKind};
-use ratectl_procedures::verify::{verify, Verification};
 
-/// The fit needs at least this many static and rate steps (see `ratectl_procedures::fit::fit`).
+/// The fit needs at least this many static and rate steps (see `ratectl_procedures::estimate::fit::fit`).
 pub const MIN_STATIC_STEPS: usize = 4;
 pub const MIN_RATE_STEPS: usize = 5;
 

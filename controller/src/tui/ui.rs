@@ -1032,7 +1032,7 @@ mod tests {
 
     #[test]
     fn procedure_running_screen() {
-        use crate::sequencer::{SeqEvent, StepPhase};
+        use crate::engine::sequencer::{SeqEvent, StepPhase};
         use crate::tui::app::tests::{proc_app, step_data, twelve_steps};
         let p = twelve_steps();
         let truth = ratectl_procedures::model::Calibration::thesis_table6();
@@ -1092,7 +1092,7 @@ mod tests {
 
     #[test]
     fn results_screen() {
-        use crate::sequencer::SeqEvent;
+        use crate::engine::sequencer::SeqEvent;
         use crate::tui::app::tests::{proc_app, step_data, twelve_steps};
         let p = twelve_steps();
         let truth = ratectl_procedures::model::Calibration::thesis_table6();

@@ -354,7 +354,7 @@ async fn do_estop(
 
 /// Opens every interlock and waits for rest, for the way out (quit, SIGTERM); the error says what is left.
 pub async fn stop_on_exit(table: &mut dyn Table) -> anyhow::Result<()> {
-    crate::safety::bring_to_rest(table, Duration::from_secs(30)).await?;
+    crate::engine::safety::bring_to_rest(table, Duration::from_secs(30)).await?;
     Ok(())
 }
 
@@ -594,7 +594,7 @@ pub(crate) mod tests {
         tokio::time::timeout(Duration::from_millis(50), cancel.cancelled())
             .await
             .expect("the E-stop did not cancel the run within 50 ms");
-        crate::safety::bring_to_rest(lease.table(), Duration::from_secs(1))
+        crate::engine::safety::bring_to_rest(lease.table(), Duration::from_secs(1))
             .await
             .unwrap();
         let latency = match tokio::time::timeout(Duration::from_secs(2), rx.recv()).await.unwrap() {

@@ -1,0 +1,287 @@
+//! `ratectl fit`, and how a calibration is fitted from the command line everywhere (`run`, `tui`, `bench
+//! accuracy`, `procedure plan`): the estimator, the optional terms, and where the
+//! noise model behind the uncertainties comes from (an IMU profile, a noise analysis, or the simulator's
+//! profile recorded with a run).
+
+use anyhow::{bail, Context as _, Result};
+use ratectl_procedures::estimate::fit::{Estimator, FitOptions, Term};
+use ratectl_procedures::estimate::uncertainty::{ChannelNoise, NoiseModel};
+use ratectl_procedures::geometry::site::Site;
+use ratectl_procedures::model::profile::ImuProfile;
+use ratectl_procedures::model::Calibration;
+use ratectl_procedures::procedure::Procedure;
+use ratectl_recordings::Recording;
+use serde_json::Value;
+use std::path::{Path, PathBuf};
+
+/// `ratectl fit`: a recording (or its parts), or a CSV that follows a procedure.
+#[derive(clap::Args)]
+pub struct FitCommand {
+    /// A recording made by `ratectl run`; several are the parts of one run (`run --resume`), oldest first.
+    pub recordings: Vec<PathBuf>,
+    /// The procedure the CSV data follow (with --csv).
+    #[arg(long, requires = "csv")]
+    pub procedure: Option<String>,
+    /// CSV with the header t_s,step,gx_dps,gy_dps,gz_dps,ax_g,ay_g,az_g.
+    #[arg(long, value_name = "FILE", requires = "procedure", conflicts_with = "recordings")]
+    pub csv: Option<PathBuf>,
+    /// Also write the calibration JSON to this file.
+    #[arg(long, short, value_name = "FILE")]
+    pub output: Option<PathBuf>,
+    #[arg(long)]
+    pub json: bool,
+    #[command(flatten)]
+    pub fit: FitArgs,
+}
+
+/// `ratectl fit`: fits, verifies and prints the calibration; `--output` writes its JSON too.
+pub fn fit_cmd(args: FitCommand, cfg: &crate::config::Config) -> Result<std::process::ExitCode> {
+    let (steps, truth, noise) = match (args.recordings.is_empty(), args.csv) {
+        (false, None) => {
+            let (recs, steps) = crate::engine::resume::read_parts(&args.recordings)?;
+            // The run's results are attached to the part that finished it.
+            let attached = |name: &str| recs.iter().rev().find(|r| r.attachments.contains_key(name));
+            let truth = attached("truth.json")
+                .and_then(|r| r.attachments.get("truth.json"))
+                .map(|v| serde_json::from_value::<Calibration>(v.clone()))
+                .transpose()?;
+            let rec = attached("sim_profile.json").or(recs.last());
+            let rate_hz = recs.first().map_or(0.0, |r| r.sample_rate_hz);
+            if let Some(r) = recs.iter().find(|r| r.sample_rate_hz != rate_hz) {
+                bail!(
+                    "the parts differ in sample rate ({} Hz and {} Hz): not one run",
+                    rate_hz,
+                    r.sample_rate_hz
+                );
+            }
+            let noise = noise_model(&args.fit, rec, rate_hz)?;
+            (steps, truth, noise)
+        }
+        (true, Some(csv)) => {
+            let name = args.procedure.unwrap_or_default();
+            let p = Procedure::load(&name, &cfg.context())?;
+            let noise = noise_model(&args.fit, None, p.sample_rate_hz)?;
+            (ratectl_procedures::procedure::csv::read(&csv, &p)?, None, noise)
+        }
+        _ => bail!("give a recording, or --procedure P --csv FILE"),
+    };
+    let opts = options(&args.fit, noise, cfg.site)?;
+    let result = ratectl_procedures::estimate::fit::fit(&steps, &opts)?;
+    let ver = ratectl_procedures::estimate::verify::verify(&steps, &result.model);
+    if let Some(out) = args.output {
+        std::fs::write(&out, serde_json::to_string_pretty(&result.calibration())? + "\n")
+            .with_context(|| format!("cannot write {}", out.display()))?;
+    }
+    crate::output::report::print_result(&result, &ver, truth.as_ref(), None, args.json)?;
+    Ok(std::process::ExitCode::SUCCESS)
+}
+
+#[derive(clap::Args, Debug, Clone, Default)]
+pub struct FitArgs {
+    /// `gls` (default: weighs the step means by their covariance under the noise model) or `ols` (the
+    /// thesis method, equal weights).
+    #[arg(long, default_value = "gls", value_parser = parse_estimator)]
+    pub estimator: Estimator,
+    /// Optional model terms to adopt, comma-separated: asymmetry, nonlinearity, lever-arm. The others are
+    /// tested and offered when the data support them.
+    #[arg(long, value_name = "LIST", value_parser = parse_terms, default_value = "")]
+    pub terms: Terms,
+    /// The noise model from an IMU profile (TOML, as sim-table takes).
+    #[arg(long, value_name = "FILE", conflicts_with = "noise")]
+    pub imu_profile: Option<PathBuf>,
+    /// The noise model from a noise analysis (`ratectl allan --json` output).
+    #[arg(long, value_name = "FILE")]
+    pub noise: Option<PathBuf>,
+}
+
+/// The `--terms` list.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct Terms(pub Vec<Term>);
+
+fn parse_estimator(s: &str) -> std::result::Result<Estimator, String> {
+    s.parse()
+}
+
+fn parse_terms(s: &str) -> std::result::Result<Terms, String> {
+    Term::parse_list(s).map(Terms)
+}
+
+/// The noise model of an IMU profile: its white noise and Gauss-Markov bias per channel. `None` for a
+/// profile without noise on some channel (a noise-free simulation): σ then comes from the residuals.
+pub fn noise_from_profile(p: &ImuProfile, source: &str) -> Option<NoiseModel> {
+    let g = &p.stochastic.gyro;
+    let a = &p.stochastic.accel;
+    let m = NoiseModel {
+        sample_rate_hz: p.sample_rate_hz,
+        gyro_dps: [0, 1, 2].map(|k| ChannelNoise {
+            white_density: g.noise_density_dps_per_rthz[k],
+            gm_sigma: g.bias_instability_dps[k],
+            gm_tau_s: g.time_constant_s[k],
+        }),
+        accel_g: [0, 1, 2].map(|k| ChannelNoise {
+            white_density: a.noise_density_g_per_rthz[k],
+            gm_sigma: a.bias_instability_mg[k] * 1e-3,
+            gm_tau_s: a.time_constant_s[k],
+        }),
+        source: source.to_string(),
+    };
+    m.validate().is_ok().then_some(m)
+}
+
+/// The channels of a noise analysis, in the order [`analysis_parameters`] gives them.
+pub const CHANNELS: [&str; 6] = ["gx", "gy", "gz", "ax", "ay", "az"];
+
+/// Every analysis in a noise-analysis document: `allan --json` itself, a noise run's `noise.json` (one
+/// analysis per static step, under `steps`) or the `run --json` of a noise run (that, under `noise`). Each
+/// as its rate and every channel's noise parameters, in [`CHANNELS`] order; the errors name what is missing
+/// where.
+pub fn analysis_parameters<'a>(v: &'a Value, source: &str) -> Result<Vec<(Option<f64>, [&'a Value; 6])>> {
+    let v = v.get("noise").unwrap_or(v);
+    let analyses: Vec<&Value> = match (v.get("channels"), v.get("steps")) {
+        (Some(_), _) => vec![v],
+        (None, Some(Value::Array(steps))) if !steps.is_empty() => steps.iter().collect(),
+        _ => bail!("{source}: not an Allan analysis: expected `channels` (allan --json) or `steps` (noise.json)"),
+    };
+    let several = analyses.len() > 1;
+    analyses
+        .iter()
+        .enumerate()
+        .map(|(k, a)| {
+            let at = if several { format!("steps[{k}].") } else { String::new() };
+            let mut params = [&Value::Null; 6];
+            for (slot, ch) in params.iter_mut().zip(CHANNELS) {
+                let c = a
+                    .get("channels")
+                    .and_then(|c| c.get(ch))
+                    .with_context(|| format!("{source}: no channel `{at}channels.{ch}`"))?;
+                *slot = c.get("parameters").filter(|p| !p.is_null()).with_context(|| {
+                    let why = c
+                        .get("parameters_error")
+                        .and_then(Value::as_str)
+                        .unwrap_or("no parameters");
+                    format!("{source}: `{at}channels.{ch}` has no noise parameters ({why})")
+                })?;
+            }
+            Ok((a.get("rate_hz").and_then(Value::as_f64), params))
+        })
+        .collect()
+}
+
+/// The noise model of a noise analysis: each channel's white noise (`random_walk`, in the channel's
+/// unit/√Hz) and, where the analysis kept one, its Gauss-Markov term. Over several analyses (a noise run's
+/// static steps) the largest of each, so that σ is not too small.
+pub fn noise_from_analysis(doc: &Value, rate_hz: f64, source: &str) -> Result<NoiseModel> {
+    let analyses = analysis_parameters(doc, source)?;
+    let mut channels = [ChannelNoise::default(); 6];
+    for (_, params) in &analyses {
+        for ((out, p), name) in channels.iter_mut().zip(params).zip(CHANNELS) {
+            let white = p
+                .pointer("/random_walk/value")
+                .and_then(Value::as_f64)
+                .with_context(|| format!("{source}: channel {name} has no white noise (random_walk) term"))?;
+            out.white_density = out.white_density.max(white);
+            let sigma = p.pointer("/gauss_markov/sigma/value").and_then(Value::as_f64);
+            let tau = p.pointer("/gauss_markov/tau_s/value").and_then(Value::as_f64);
+            if let (Some(sigma), Some(tau)) = (sigma, tau) {
+                if sigma > out.gm_sigma {
+                    (out.gm_sigma, out.gm_tau_s) = (sigma, tau);
+                }
+            }
+        }
+    }
+    let m = NoiseModel {
+        sample_rate_hz: analyses.iter().find_map(|a| a.0).unwrap_or(rate_hz),
+        gyro_dps: [channels[0], channels[1], channels[2]],
+        accel_g: [channels[3], channels[4], channels[5]],
+        source: source.to_string(),
+    };
+    m.validate()?;
+    Ok(m)
+}
+
+pub fn read_json(path: &Path) -> Result<Value> {
+    let text = std::fs::read_to_string(path).with_context(|| format!("cannot read {}", path.display()))?;
+    serde_json::from_str(&text).with_context(|| format!("{}: not JSON", path.display()))
+}
+
+/// The noise model the arguments name, else the simulator profile a recording carries, else none.
+pub fn noise_model(args: &FitArgs, rec: Option<&Recording>, rate_hz: f64) -> Result<Option<NoiseModel>> {
+    if let Some(p) = &args.imu_profile {
+        let profile = ImuProfile::from_file(p)?;
+        let source = format!("IMU profile {}", p.display());
+        return noise_from_profile(&profile, &source)
+            .map(Some)
+            .with_context(|| format!("{source} has a channel without noise: it gives no noise model"));
+    }
+    if let Some(p) = &args.noise {
+        let doc = read_json(p)?;
+        return noise_from_analysis(&doc, rate_hz, &format!("noise analysis {}", p.display())).map(Some);
+    }
+    if let Some(v) = rec.and_then(|r| r.attachments.get("sim_profile.json")) {
+        let profile: ImuProfile =
+            serde_json::from_value(v.clone()).context("the recording's sim_profile.json is not an IMU profile")?;
+        return Ok(noise_from_profile(
+            &profile,
+            "the simulator's IMU profile (sim_profile.json)",
+        ));
+    }
+    Ok(None)
+}
+
+pub fn options(args: &FitArgs, noise: Option<NoiseModel>, site: Site) -> Result<FitOptions> {
+    if args.estimator == Estimator::Gls && noise.is_none() {
+        tracing::warn!(
+            "no noise model (--imu-profile or --noise): GLS cannot weigh the steps, so the fit is the thesis method (OLS) and σ comes from the residuals"
+        );
+    }
+    let mut terms = args.terms.0.clone();
+    terms.dedup();
+    if terms.len() != args.terms.0.len() {
+        bail!("--terms names a term twice");
+    }
+    Ok(FitOptions {
+        estimator: args.estimator,
+        noise,
+        terms,
+        site,
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// One analysis as `allan --json` writes it, with the same noise on every channel.
+    fn analysis(white: f64, gm: Option<(f64, f64)>) -> Value {
+        let mut p = serde_json::json!({"random_walk": {"value": white}});
+        if let Some((sigma, tau)) = gm {
+            p["gauss_markov"] = serde_json::json!({"sigma": {"value": sigma}, "tau_s": {"value": tau}});
+        }
+        let channels: serde_json::Map<String, Value> = CHANNELS
+            .iter()
+            .map(|c| (c.to_string(), serde_json::json!({"parameters": p})))
+            .collect();
+        serde_json::json!({"rate_hz": 500.0, "channels": channels})
+    }
+
+    #[test]
+    fn a_noise_run_gives_the_largest_noise_of_its_steps() {
+        let one = noise_from_analysis(&analysis(0.002, Some((0.004, 12.0))), 1000.0, "t").unwrap();
+        assert_eq!(one.sample_rate_hz, 500.0);
+        assert_eq!((one.gyro_dps[0].white_density, one.accel_g[2].gm_tau_s), (0.002, 12.0));
+        let run =
+            serde_json::json!({"noise": {"steps": [analysis(0.001, Some((0.006, 20.0))), analysis(0.003, None)]}});
+        let m = noise_from_analysis(&run, 1000.0, "t").unwrap();
+        for c in m.gyro_dps.iter().chain(&m.accel_g) {
+            assert_eq!((c.white_density, c.gm_sigma, c.gm_tau_s), (0.003, 0.006, 20.0));
+        }
+        let mut broken = analysis(0.001, None);
+        broken["channels"]["ay"]["parameters"] = Value::Null;
+        broken["channels"]["ay"]["parameters_error"] = "too short".into();
+        let e = noise_from_analysis(&broken, 1000.0, "n.json").unwrap_err().to_string();
+        assert!(
+            e.contains("n.json") && e.contains("channels.ay") && e.contains("too short"),
+            "{e}"
+        );
+    }
+}

@@ -1,0 +1,159 @@
+//! Rebuilds the data of a run from its recording: the dwell segments that the procedure events delimit, as
+//! the fit's step data or as contiguous sample series for the noise analyses.
+//!
+//! A `dwell_start` event names the first sample of a dwell and a `dwell_end` its last; a dwell that was
+//! measured again after a gap has several `dwell_start`s, and the last one before its `dwell_end` counts.
+//!
+//! A step that the run re-measured after its fit flagged it (a `step_remeasure` event, then the step's
+//! events again) has several complete dwells. The last one is the step's data, in the place of the step's
+//! first dwell (procedure order); the earlier ones stay in the recording and are skipped here, so an offline
+//! fit uses the same data as the run's own final fit did.
+
+use anyhow::{bail, Result};
+use ratectl_drivers::bridge::ImuSample;
+use ratectl_procedures::procedure::StepKind;
+use ratectl_recordings::Recording;
+use std::collections::HashMap;
+
+/// One complete dwell of a recording.
+#[derive(Debug, Clone)]
+pub struct Dwell<'a> {
+    pub step: u32,
+    pub kind: StepKind,
+    pub specific_force_g: [f64; 3],
+    pub angular_rate_dps: [f64; 3],
+    /// IMU sample counter of the first sample.
+    pub first_sample: u64,
+    /// The samples, contiguous.
+    pub samples: &'a [ImuSample],
+}
+
+/// The complete dwell of every step, in the order of the steps' first dwells; a step with several complete
+/// dwells (re-measured) has its last.
+pub fn dwells<'a>(rec: &'a Recording, name: &str) -> Result<Vec<Dwell<'a>>> {
+    let index: HashMap<u64, usize> = rec.imu.iter().enumerate().map(|(i, s)| (s.counter, i)).collect();
+    let mut starts: HashMap<u32, u64> = HashMap::new();
+    // Where each step's dwell is in `out`.
+    let mut slot: HashMap<u32, usize> = HashMap::new();
+    let mut out: Vec<Dwell<'a>> = Vec::new();
+    for (_, e) in &rec.events {
+        match e.event.as_str() {
+            "dwell_start" => {
+                starts.insert(e.step, e.sample);
+            }
+            "dwell_end" => {
+                let Some(&first) = starts.get(&e.step) else {
+                    bail!("{name}: step {} has a dwell_end without a dwell_start", e.step);
+                };
+                let (Some(f), Some(w)) = (e.specific_force_g, e.angular_rate_dps) else {
+                    bail!(
+                        "{name}: the dwell_end event of step {} carries no reference vectors",
+                        e.step
+                    );
+                };
+                let kind = match e.kind.as_deref() {
+                    Some("static") => StepKind::Static,
+                    Some("rate") => StepKind::Rate,
+                    other => bail!(
+                        "{name}: step {} has kind {other:?}, expected \"static\" or \"rate\"",
+                        e.step
+                    ),
+                };
+                let (Some(&a), Some(&b)) = (index.get(&first), index.get(&e.sample)) else {
+                    bail!(
+                        "{name}: the samples {first}..={} of step {}'s dwell are not in /imu",
+                        e.sample,
+                        e.step
+                    );
+                };
+                let seg = &rec.imu[a..=b];
+                if seg.len() as u64 != e.sample - first + 1 {
+                    bail!(
+                        "{name}: the dwell of step {} misses samples ({} of {})",
+                        e.step,
+                        seg.len(),
+                        e.sample - first + 1
+                    );
+                }
+                let d = Dwell {
+                    step: e.step,
+                    kind,
+                    specific_force_g: f,
+                    angular_rate_dps: w,
+                    first_sample: first,
+                    samples: seg,
+                };
+                match slot.get(&e.step) {
+                    Some(&i) => out[i] = d,
+                    None => {
+                        slot.insert(e.step, out.len());
+                        out.push(d);
+                    }
+                }
+            }
+            _ => {}
+        }
+    }
+    Ok(out)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn event(event: &str, step: u32, sample: u64) -> (u64, ratectl_recordings::ProcedureEvent) {
+        let e = ratectl_recordings::ProcedureEvent {
+            event: event.into(),
+            step,
+            kind: Some("static".into()),
+            specific_force_g: Some([0.0, 0.0, 1.0]),
+            angular_rate_dps: Some([0.0; 3]),
+            sample,
+            message: None,
+        };
+        (sample, e)
+    }
+
+    #[test]
+    fn a_re_measured_step_keeps_its_place_and_takes_its_last_dwell() {
+        // Sample k reads k on gyro x, so a dwell's samples say which they are.
+        let imu = (0..100u64)
+            .map(|k| ImuSample {
+                counter: k,
+                gyro_dps: [k as f64, 0.0, 0.0],
+                accel_g: [0.0, 0.0, 1.0],
+                temp_c: 25.0,
+                diag: 0,
+                mag_ut: None,
+            })
+            .collect();
+        let events = vec![
+            event("dwell_start", 1, 10),
+            event("dwell_end", 1, 19),
+            event("dwell_start", 2, 30),
+            event("dwell_end", 2, 39),
+            // Step 1 re-measured after the fit; an interrupted dwell first, then a complete one.
+            event("step_remeasure", 1, 50),
+            event("dwell_start", 1, 60),
+            event("dwell_start", 1, 70),
+            event("dwell_end", 1, 74),
+        ];
+        let rec = Recording {
+            sample_rate_hz: 1000.0,
+            meta: Default::default(),
+            imu,
+            table_states: Vec::new(),
+            events,
+            ..Default::default()
+        };
+        let d = dwells(&rec, "test").unwrap();
+        assert_eq!(d.iter().map(|d| d.step).collect::<Vec<_>>(), [1, 2]);
+        assert_eq!((d[0].first_sample, d[0].samples.len()), (70, 5));
+        assert_eq!((d[1].first_sample, d[1].samples.len()), (30, 10));
+        let steps = crate::engine::resume::steps_from_parts(&[("test".into(), &rec)]).unwrap();
+        assert_eq!(
+            steps[0].gyro_dps.iter().map(|g| g[0]).collect::<Vec<_>>(),
+            [70.0, 71.0, 72.0, 73.0, 74.0]
+        );
+    }
+}

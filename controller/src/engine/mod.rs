@@ -1,0 +1,13 @@
+//! What runs a procedure on a table while the IMU streams: the links to the table and the IMUs (or the
+//! in-process simulator), the safety layer every table command passes, the sequencer and its settle
+//! detector, the recorder thread, fixtures of several units, and the resumption of a run cut short from its
+//! recording.
+
+pub mod dataset;
+pub mod fixture;
+pub mod links;
+pub mod recorder;
+pub mod resume;
+pub mod safety;
+pub mod sequencer;
+pub mod settle;

@@ -1,0 +1,3 @@
+//! Monitoring a live dwell: the IMU health monitor.
+
+pub mod health;
