@@ -1,7 +1,6 @@
 //! `ratectl run`: connect (or start the simulator), record, sequence, fit, verify, report. A calibration run
 //! measures the steps its fit flags once more before it ends, and fits again with their new dwells.
 
-use crate::cli::analysis;
 use crate::conclude::noise;
 use crate::config::Config;
 use crate::engine::recorder::RecorderThread;
@@ -78,7 +77,7 @@ pub struct RunArgs {
 /// Runs the procedure; whatever the outcome, once the recording was opened, writes the run report beside
 /// it, and with `--events` ends with the `run_end` event.
 pub async fn run(args: RunArgs, cfg: Config) -> Result<ExitCode> {
-    let sim = args.links.sim.then_some((args.links.seed, args.links.time_scale));
+    let sim = args.links.simulated();
     let mut out = crate::output::progress::RunOutput::new(args.events, !args.no_progress, &args.procedure, sim);
     let r = run_procedure(args, cfg, &mut out).await;
     out.finish(r).await
@@ -205,9 +204,9 @@ async fn run_procedure(args: RunArgs, cfg: Config, out: &mut crate::output::prog
             r.start
         );
     }
-    if args.links.sim {
-        extra.insert("sim_seed".into(), args.links.seed.to_string());
-        extra.insert("sim_time_scale".into(), args.links.time_scale.to_string());
+    if let Some((seed, time_scale)) = args.links.simulated() {
+        extra.insert("sim_seed".into(), seed.to_string());
+        extra.insert("sim_time_scale".into(), time_scale.to_string());
     }
     let meta = RunMeta {
         procedure: procedure.name.clone(),
@@ -446,7 +445,7 @@ async fn run_procedure(args: RunArgs, cfg: Config, out: &mut crate::output::prog
         if let (Some(h), Some(p)) = (&sim, &sim_profile) {
             rec.attach_truth(truth.as_ref());
             rec.attach_json("sim_profile.json", serde_json::to_value(p)?);
-            let bias = sim_bias_truth(h, sim_sync.unwrap_or_default());
+            let bias = crate::engine::sim::bias_truth(h, sim_sync.unwrap_or_default());
             rec.attach_json("truth_bias.json", serde_json::to_value(bias)?);
         }
         out.analysis(name, &report);
@@ -682,21 +681,6 @@ fn dry_run(args: &RunArgs, cfg: &Config, mut procedure: Procedure) -> Result<Exi
         }
     }
     Ok(ExitCode::SUCCESS)
-}
-
-/// The simulator's bias truth in the recording's sample counters. The IMU frame counter is 16 bits: the
-/// controller unwraps it from the first frame it sees, so its counters may differ from the simulator's
-/// sample index by a multiple of 65536, found from the last counter received and the simulator's sample count
-/// taken at the same moment (the pipeline lags the simulator by far less than 65536 samples).
-fn sim_bias_truth(h: &sim_table::SimHandle, (next_index, last_counter): (u64, u64)) -> analysis::BiasTruth {
-    let now = next_index.saturating_sub(1);
-    let wraps = now.saturating_sub(last_counter) / 65_536;
-    let offset = wraps * 65_536;
-    let rows = h.bias_truth(offset, last_counter + offset);
-    analysis::BiasTruth {
-        sample: rows.iter().map(|r| r.0 - offset).collect(),
-        bias: rows.iter().map(|r| r.1).collect(),
-    }
 }
 
 pub(crate) fn default_record_path(name: &str) -> PathBuf {

@@ -11,3 +11,4 @@ pub mod resume;
 pub mod safety;
 pub mod sequencer;
 pub mod settle;
+pub mod sim;

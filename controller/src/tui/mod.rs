@@ -304,9 +304,9 @@ pub async fn run(args: TuiArgs, cfg: Config) -> Result<ExitCode> {
             ("imu".to_string(), imu_uri.clone()),
             ("ui".to_string(), "tui".to_string()),
         ]);
-        if args.links.sim {
-            extra.insert("sim_seed".into(), args.links.seed.to_string());
-            extra.insert("sim_time_scale".into(), args.links.time_scale.to_string());
+        if let Some((seed, time_scale)) = args.links.simulated() {
+            extra.insert("sim_seed".into(), seed.to_string());
+            extra.insert("sim_time_scale".into(), time_scale.to_string());
         }
         std::sync::Arc::new(ProcSetup {
             procedure,
@@ -331,7 +331,7 @@ pub async fn run(args: TuiArgs, cfg: Config) -> Result<ExitCode> {
     let mut int_signal = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::interrupt())
         .context("cannot install the SIGINT handler")?;
 
-    let name = if args.links.sim {
+    let name = if args.links.simulated().is_some() {
         "sim (in-process)".to_string()
     } else {
         table_uri.clone()

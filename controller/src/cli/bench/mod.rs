@@ -1,6 +1,7 @@
 //! `ratectl bench`: speed measurements that `scripts/bench-*.sh` compare with peer tools in the same run,
 //! and the accuracy Monte Carlo. Benchmarks, not tests: they measure and report; nothing here asserts.
 
+#[cfg(feature = "sim")]
 pub mod accuracy;
 pub mod can;
 
@@ -16,6 +17,7 @@ pub enum BenchCommand {
     /// Overlapping ADEV of every channel of a raw file, timed.
     Allan(AllanBench),
     /// Monte Carlo of the calibration's accuracy: OLS and GLS errors against the predicted σ.
+    #[cfg(feature = "sim")]
     Accuracy(crate::cli::bench::accuracy::AccuracyBench),
     /// Procedure time: a simulator run's measured duration against the schedule model and the physical
     /// minimum, in simulated time (see scripts/bench-procedure-time.sh).
@@ -70,6 +72,7 @@ pub struct AllanBench {
 pub fn run(cmd: BenchCommand, cfg: &crate::config::Config) -> Result<()> {
     match cmd {
         BenchCommand::Allan(a) => allan_bench(a),
+        #[cfg(feature = "sim")]
         BenchCommand::Accuracy(a) => crate::cli::bench::accuracy::accuracy_bench(a, cfg),
         BenchCommand::ProcedureTime(a) => procedure_time_bench(a, cfg),
         BenchCommand::CanRecord(a) => crate::cli::bench::can::can_record_bench(a),
