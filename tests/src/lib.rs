@@ -1,6 +1,8 @@
 //! Helpers for the end-to-end tests in `tests/tests/`: find the built binaries, start `sim-table`, run
 //! `ratectl`. The tests themselves run the real binaries over pseudo-terminals and TCP.
 
+pub mod html;
+
 use std::io::{BufRead, BufReader, Write};
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Output, Stdio};
@@ -168,16 +170,68 @@ impl Drop for Sim {
     }
 }
 
+/// A `ratectl` command line for the end-to-end tests: every test starts ratectl through this one builder,
+/// so that each run has no stdin, is checked for a panic, and finds the binary the same way.
+pub struct Ratectl {
+    cmd: Command,
+}
+
+impl Ratectl {
+    pub fn new<S: AsRef<std::ffi::OsStr>>(args: impl IntoIterator<Item = S>) -> Ratectl {
+        let mut cmd = Command::new(bin("ratectl"));
+        cmd.args(args).stdin(Stdio::null());
+        Ratectl { cmd }
+    }
+
+    /// More arguments: the links of [`Sim::pty_links`] or [`Sim::tcp_links`], or any others.
+    pub fn args<S: AsRef<std::ffi::OsStr>>(mut self, args: impl IntoIterator<Item = S>) -> Ratectl {
+        self.cmd.args(args);
+        self
+    }
+
+    pub fn env(mut self, key: &str, value: impl AsRef<std::ffi::OsStr>) -> Ratectl {
+        self.cmd.env(key, value);
+        self
+    }
+
+    /// The command itself, for a test that wires its pipes itself (reads stdout as it comes, say).
+    pub fn command(self) -> Command {
+        self.cmd
+    }
+
+    /// Runs to completion; fails the test if ratectl panicked.
+    pub fn output(mut self) -> Output {
+        let out = self.cmd.output().expect("spawn ratectl");
+        let stderr = String::from_utf8_lossy(&out.stderr);
+        assert!(!stderr.contains("panicked"), "ratectl panicked:\n{stderr}");
+        out
+    }
+
+    /// Starts in the background, with stderr forwarded line by line (see [`Running`]).
+    pub fn spawn(mut self) -> Running {
+        let mut child = self
+            .cmd
+            .stdout(Stdio::null())
+            .stderr(Stdio::piped())
+            .spawn()
+            .expect("spawn ratectl");
+        let err = BufReader::new(child.stderr.take().expect("piped stderr"));
+        let (tx, rx) = std::sync::mpsc::channel();
+        std::thread::spawn(move || {
+            for line in err.lines().map_while(Result::ok) {
+                eprintln!("ratectl: {line}");
+                if tx.send(line).is_err() {
+                    break;
+                }
+            }
+        });
+        Running { child, stderr: rx }
+    }
+}
+
 /// Runs `ratectl` to completion.
 pub fn ratectl(args: &[&str]) -> Output {
-    let out = Command::new(bin("ratectl"))
-        .args(args)
-        .stdin(Stdio::null())
-        .output()
-        .expect("spawn ratectl");
-    let stderr = String::from_utf8_lossy(&out.stderr);
-    assert!(!stderr.contains("panicked"), "ratectl panicked:\n{stderr}");
-    out
+    Ratectl::new(args).output()
 }
 
 /// Runs `ratectl`, which must fail with a message containing every one of `needles`.
@@ -336,23 +390,7 @@ pub struct Running {
 
 impl Running {
     pub fn spawn(args: &[&str]) -> Running {
-        let mut child = Command::new(bin("ratectl"))
-            .args(args)
-            .stdout(Stdio::null())
-            .stderr(Stdio::piped())
-            .spawn()
-            .expect("spawn ratectl");
-        let err = BufReader::new(child.stderr.take().unwrap());
-        let (tx, rx) = std::sync::mpsc::channel();
-        std::thread::spawn(move || {
-            for line in err.lines().map_while(Result::ok) {
-                eprintln!("ratectl: {line}");
-                if tx.send(line).is_err() {
-                    break;
-                }
-            }
-        });
-        Running { child, stderr: rx }
+        Ratectl::new(args).spawn()
     }
 
     /// Waits (up to 60 s) for a stderr line containing `needle`.

@@ -175,21 +175,21 @@ fn candump_sees_the_simulators_frames_and_decodes_them_as_ratectl_records_them()
 /// `ratectl bench can-record --json` of the simulator's J1939 IMU into `rec` for `seconds`, started in the
 /// background; its stdout (the JSON) is collected by `wait_with_output`.
 fn record_j1939(rec: &std::path::Path, seconds: &str) -> std::process::Child {
-    Command::new(ratectl_tests::bin("ratectl"))
-        .args([
-            "bench",
-            "can-record",
-            "--imu",
-            &j1939_uri(),
-            "--seconds",
-            seconds,
-            "--json",
-            "--record",
-        ])
-        .arg(rec)
-        .stdout(Stdio::piped())
-        .spawn()
-        .expect("spawn ratectl")
+    ratectl_tests::Ratectl::new([
+        "bench",
+        "can-record",
+        "--imu",
+        &j1939_uri(),
+        "--seconds",
+        seconds,
+        "--json",
+        "--record",
+    ])
+    .args([rec])
+    .command()
+    .stdout(Stdio::piped())
+    .spawn()
+    .expect("spawn ratectl")
 }
 
 /// The JSON a [`record_j1939`] printed, once it has exited successfully.

@@ -3,32 +3,9 @@
 //! the simulator's truth and the recording's own hash.
 
 use ratectl_procedures::model::Calibration;
+use ratectl_tests::html::{one, sel, Html};
 use ratectl_tests::ratectl;
-use scraper::{Html, Selector};
 use std::process::Command;
-
-fn sel(s: &str) -> Selector {
-    Selector::parse(s).unwrap()
-}
-
-/// The whitespace-normalised text of every element matching `css`.
-fn texts(doc: &Html, css: &str) -> Vec<String> {
-    doc.select(&sel(css))
-        .map(|e| {
-            e.text()
-                .collect::<String>()
-                .split_whitespace()
-                .collect::<Vec<_>>()
-                .join(" ")
-        })
-        .collect()
-}
-
-fn one(doc: &Html, css: &str) -> String {
-    let t = texts(doc, css);
-    assert_eq!(t.len(), 1, "{css}: {t:?}");
-    t[0].clone()
-}
 
 #[test]
 fn a_fixture_run_certifies_each_unit_with_its_own_verdict_parameters_and_hash() {

@@ -285,23 +285,22 @@ fn a_run_that_cannot_start_still_ends_with_run_end() {
 fn an_interrupted_run_writes_its_report_and_run_end() {
     let dir = tempfile::tempdir().unwrap();
     let rec_path = dir.path().join("int.mcap");
-    let mut child = Command::new(bin("ratectl"))
-        .args([
-            "run",
-            "thesis",
-            "--sim",
-            "--time-scale",
-            "20",
-            "--record",
-            rec_path.to_str().unwrap(),
-            "--events",
-            "jsonl",
-        ])
-        .stdin(Stdio::null())
-        .stdout(Stdio::piped())
-        .stderr(Stdio::piped())
-        .spawn()
-        .unwrap();
+    let mut child = ratectl_tests::Ratectl::new([
+        "run",
+        "thesis",
+        "--sim",
+        "--time-scale",
+        "20",
+        "--record",
+        rec_path.to_str().unwrap(),
+        "--events",
+        "jsonl",
+    ])
+    .command()
+    .stdout(Stdio::piped())
+    .stderr(Stdio::piped())
+    .spawn()
+    .unwrap();
     let stderr = child.stderr.take().unwrap();
     let err_thread = std::thread::spawn(move || {
         let mut s = String::new();

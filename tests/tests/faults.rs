@@ -12,7 +12,7 @@ use ratectl_recordings::Recording;
 use ratectl_tests::{assert_at_rest_and_open, read_mcap_py, table_rates, Sim};
 use std::io::{BufRead, BufReader, Write};
 use std::path::{Path, PathBuf};
-use std::process::{Command, ExitStatus, Stdio};
+use std::process::{Command, ExitStatus};
 use std::time::{Duration, Instant};
 
 /// Where the faults land: inside the first step's dwell.
@@ -64,16 +64,10 @@ fn run(sim: &Sim) -> Outcome {
     let rec = dir.path().join("r.mcap");
     let procedure = procedure();
     let links = sim.tcp_links();
-    let out = Command::new(ratectl_tests::bin("ratectl"))
-        .args(ratectl_tests::with_links(
-            &["run", &procedure, "--record", rec.to_str().unwrap()],
-            &links,
-        ))
-        .stdin(Stdio::null())
-        .output()
-        .expect("spawn ratectl");
+    let out = ratectl_tests::Ratectl::new(["run", &procedure, "--record", rec.to_str().unwrap()])
+        .args(&links)
+        .output();
     let stderr = String::from_utf8_lossy(&out.stderr).into_owned();
-    assert!(!stderr.contains("panicked"), "ratectl panicked:\n{stderr}");
     Outcome {
         status: out.status,
         stderr,

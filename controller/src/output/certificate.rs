@@ -548,30 +548,7 @@ mod tests {
     use super::*;
     use ratectl_procedures::estimate::verify::{AccelStats, BeforeAfter, GyroStats};
     use ratectl_results::Parameter;
-    use scraper::{Html, Selector};
-
-    fn sel(s: &str) -> Selector {
-        Selector::parse(s).unwrap()
-    }
-
-    /// The whitespace-normalised text of every element matching `css`.
-    fn texts(doc: &Html, css: &str) -> Vec<String> {
-        doc.select(&sel(css))
-            .map(|e| {
-                e.text()
-                    .collect::<String>()
-                    .split_whitespace()
-                    .collect::<Vec<_>>()
-                    .join(" ")
-            })
-            .collect()
-    }
-
-    fn one(doc: &Html, css: &str) -> String {
-        let t = texts(doc, css);
-        assert_eq!(t.len(), 1, "{css}: {t:?}");
-        t[0].clone()
-    }
+    use ratectl_tests::html::{one, sel, texts, Html};
 
     /// SHA-256("abc"), FIPS 180-2 appendix B.1.
     const SHA256_ABC: &str = "ba7816bf8f01cfea414140de5dae2223b00361a396177a9cb410ff61f20015ad";
