@@ -35,6 +35,16 @@ fi
 export RATECTL_TEST_POSTGRES_URL
 # ---------------------------------------------------------------------------------------------------------------
 
+# The recordings crate is a file format: it takes only the plain types of ratectl-drivers (default-features =
+# false), none of its transports. A transport crate in its tree means a feature leaked back in.
+recordings_tree=$(cargo tree -p ratectl-recordings -e normal --prefix none)
+for transport in tokio-serial serialport socketcan tokio-modbus can-dbc spidev gpiocdev; do
+    if grep -q "^$transport v" <<<"$recordings_tree"; then
+        echo "ratectl-recordings depends on the transport crate $transport (cargo tree -p ratectl-recordings -i $transport)" >&2
+        exit 1
+    fi
+done
+
 # The end-to-end tests run the real binaries, so build them first.
 cargo build --release --workspace --bins
 cargo test --release --workspace

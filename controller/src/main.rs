@@ -91,7 +91,7 @@ fn main() -> ExitCode {
     if let Command::Tui(args) = &cli.command {
         // The TUI owns the screen: logs go to a file and the log panel.
         if let Err(e) = tui::log::init(&args.log) {
-            eprintln!("error: {}", error_chain(&e));
+            eprintln!("error: {e:#}");
             return ExitCode::FAILURE;
         }
     } else {
@@ -100,24 +100,11 @@ fn main() -> ExitCode {
     match dispatch(cli) {
         Ok(code) => code,
         Err(e) => {
-            eprintln!("error: {}", error_chain(&e));
+            // The error and its causes, `: `-separated: the library errors keep their causes in `source()`.
+            eprintln!("error: {e:#}");
             ExitCode::FAILURE
         }
     }
-}
-
-/// The error and its causes, `: `-separated like `{:#}`, but a cause the message before it already ends
-/// with is not repeated: the library errors name the I/O error in their text and also give it as source.
-fn error_chain(e: &anyhow::Error) -> String {
-    let mut out = e.to_string();
-    for cause in e.chain().skip(1) {
-        let c = cause.to_string();
-        if !out.ends_with(&c) {
-            out.push_str(": ");
-            out.push_str(&c);
-        }
-    }
-    out
 }
 
 fn init_stderr_logging() {

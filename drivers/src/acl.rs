@@ -33,15 +33,12 @@ pub mod codes {
 /// table's syntax error for a request line that reached it not ASCII), in all.
 pub const CORRUPTION_ATTEMPTS: u32 = 3;
 
-/// The `what` of the protocol error for a reply that is not ASCII.
-const NOT_ASCII_REPLY: &str = "reply not ASCII (corrupted on the line?)";
-
 /// True for the errors of a byte corrupted on the line: ACL is ASCII, so a byte with bit 7 set (what a
 /// parity or framing error delivers) cannot be part of a good reply, and the table refuses a request that
 /// arrives with one without running any of it.
 fn corrupted(e: &Error) -> bool {
     match e {
-        Error::Protocol { what, .. } => what == NOT_ASCII_REPLY,
+        Error::NotAscii { .. } => true,
         Error::Acl { code, text, .. } => *code == codes::SYNTAX && text.contains("not ASCII"),
         _ => false,
     }
@@ -123,7 +120,10 @@ impl<T: AsyncRead + AsyncWrite + Unpin + Send> AclClient<T> {
         };
         tracing::trace!(command = line, reply = %reply, "ACL");
         if !reply.is_ascii() {
-            return Err(protocol(line, &reply, NOT_ASCII_REPLY));
+            return Err(Error::NotAscii {
+                command: line.to_string(),
+                reply: reply.to_string(),
+            });
         }
         if let Some(err) = parse_err(line, &reply)? {
             tracing::debug!(error = %err, "ACL error reply");
@@ -287,7 +287,8 @@ mod tests {
         assert_eq!(acl.request(":D:P 1,10").await.unwrap(), "OK");
         let e = acl.request(":M? 1").await.unwrap_err();
         assert!(
-            matches!(&e, Error::Protocol { what, .. } if what.contains("not ASCII")),
+            matches!(&e, Error::NotAscii { command, .. } if command == ":M? 1")
+                && e.to_string().contains("reply not ASCII (corrupted on the line?)"),
             "{e:?}"
         );
         let e = acl.request(":X").await.unwrap_err();

@@ -24,8 +24,11 @@ use std::time::Duration;
 
 use async_trait::async_trait;
 use serde::{Deserialize, Serialize};
+#[cfg(feature = "modbus")]
 use tokio::net::TcpStream;
+#[cfg(feature = "modbus")]
 use tokio_modbus::client::{Context, Reader, Writer};
+#[cfg(feature = "modbus")]
 use tokio_modbus::Slave;
 use url::{Host, Url};
 
@@ -60,7 +63,7 @@ pub enum ChamberError {
     #[error("chamber refused {what}: Modbus exception {code}")]
     Exception { what: String, code: String },
     /// A well-formed URI whose port or host could not be opened.
-    #[error("cannot open chamber `{uri}`: {source}")]
+    #[error("cannot open chamber `{uri}`")]
     Open {
         uri: String,
         #[source]
@@ -568,6 +571,29 @@ pub async fn open_chamber(uri: &str, config: &ChamberConfig, timeout: Duration) 
             "the chamber's request timeout must be positive".into(),
         ));
     }
+    connect_modbus(uri, target, config, timeout).await
+}
+
+#[cfg(not(feature = "modbus"))]
+async fn connect_modbus(
+    uri: &str,
+    _target: ModbusTarget,
+    _config: &ChamberConfig,
+    _timeout: Duration,
+) -> Result<Box<dyn Chamber>> {
+    Err(ChamberError::Uri {
+        uri: uri.to_string(),
+        reason: "this build of ratectl-drivers has no `modbus` transport (cargo feature `modbus`)".into(),
+    })
+}
+
+#[cfg(feature = "modbus")]
+async fn connect_modbus(
+    uri: &str,
+    target: ModbusTarget,
+    config: &ChamberConfig,
+    timeout: Duration,
+) -> Result<Box<dyn Chamber>> {
     let mut c = ModbusChamber {
         uri: uri.to_string(),
         target,
@@ -587,6 +613,7 @@ pub async fn open_chamber(uri: &str, config: &ChamberConfig, timeout: Duration) 
 }
 
 /// A chamber controller on Modbus TCP or RTU (see the module docs).
+#[cfg(feature = "modbus")]
 pub struct ModbusChamber {
     uri: String,
     target: ModbusTarget,
@@ -596,6 +623,7 @@ pub struct ModbusChamber {
     ctx: Option<Context>,
 }
 
+#[cfg(feature = "modbus")]
 impl fmt::Debug for ModbusChamber {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         f.debug_struct("ModbusChamber")
@@ -606,12 +634,14 @@ impl fmt::Debug for ModbusChamber {
 }
 
 /// One Modbus request of the driver.
+#[cfg(feature = "modbus")]
 #[derive(Debug, Clone, Copy)]
 enum Op {
     Read(Register),
     Write(Register, u16),
 }
 
+#[cfg(feature = "modbus")]
 impl ModbusChamber {
     /// Opens the link. Takes the fields, not `&self`: the connection in `self` is `Send` but not `Sync`.
     async fn connect(target: &ModbusTarget, timeout: Duration) -> std::io::Result<Context> {
@@ -630,6 +660,12 @@ impl ModbusChamber {
                 stream.set_nodelay(true)?;
                 Ok(tokio_modbus::client::tcp::attach_slave(stream, slave))
             }
+            #[cfg(not(feature = "serial"))]
+            ModbusEndpoint::Serial { .. } => Err(std::io::Error::new(
+                std::io::ErrorKind::Unsupported,
+                "this build of ratectl-drivers has no `serial` transport (cargo feature `serial`)",
+            )),
+            #[cfg(feature = "serial")]
             ModbusEndpoint::Serial {
                 path,
                 baud,
@@ -747,6 +783,7 @@ impl ModbusChamber {
     }
 }
 
+#[cfg(feature = "modbus")]
 #[async_trait]
 impl Chamber for ModbusChamber {
     async fn identify(&mut self) -> Result<String> {
@@ -817,7 +854,7 @@ impl Chamber for ModbusChamber {
     }
 }
 
-#[cfg(test)]
+#[cfg(all(test, feature = "modbus"))]
 mod tests {
     use super::*;
     use tokio::io::AsyncReadExt;
@@ -1196,7 +1233,7 @@ mod tests {
 /// Modbus RTU end to end: ratectl's driver on one side of a pseudo-terminal pair, tokio-modbus's RTU server on
 /// the other with a plain register table (no chamber logic), so the RTU framing, the unit id and the scaling
 /// on the wire are checked against the words the server holds.
-#[cfg(all(test, unix))]
+#[cfg(all(test, unix, feature = "modbus", feature = "serial"))]
 mod rtu_tests {
     use super::*;
     use std::collections::HashMap;

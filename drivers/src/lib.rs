@@ -10,6 +10,10 @@
 //! - [`transport`]: URI parsing and opening serial ports / TCP connections; [`open_table`] and
 //!   [`open_imu`] build the boxed trait objects from a URI such as `acl+tcp://127.0.0.1:5025` or
 //!   `spibridge+serial:///dev/ttyACM0?baud=921600`.
+//!
+//! The plain types and the protocols build with no feature; each transport is a cargo feature (`serial`,
+//! `can`, `modbus`, `dbc`, `spidev`, all on by default). A URI whose transport a build leaves out is a
+//! [`Error::Uri`] saying so.
 
 pub mod acl;
 pub mod bridge;
@@ -21,7 +25,7 @@ pub mod spi;
 pub mod table;
 pub mod transport;
 
-pub use error::{Error, Result};
+pub use error::{chain, CanError, Error, Result};
 pub use imu::ImuSource;
 pub use table::Table;
 pub use transport::{open_imu, open_table};

@@ -358,6 +358,8 @@ pub enum Drdy {
 }
 
 impl Drdy {
+    // What the open spidev IMU logs and names in its errors; a build without spidev opens none.
+    #[cfg_attr(not(feature = "spidev"), allow(dead_code))]
     fn label(&self) -> String {
         match self {
             Drdy::Poll => "poll".into(),
@@ -493,7 +495,12 @@ pub fn open_spidev(uri: &str) -> Result<Box<dyn ImuSource>> {
     open_platform(uri, &cfg)
 }
 
-#[cfg(not(target_os = "linux"))]
+#[cfg(not(feature = "spidev"))]
+fn open_platform(uri: &str, _cfg: &SpidevConfig) -> Result<Box<dyn ImuSource>> {
+    Err(crate::error::not_built(uri, "spidev"))
+}
+
+#[cfg(all(not(target_os = "linux"), feature = "spidev"))]
 fn open_platform(uri: &str, _cfg: &SpidevConfig) -> Result<Box<dyn ImuSource>> {
     Err(Error::Uri {
         uri: uri.to_string(),
@@ -501,7 +508,7 @@ fn open_platform(uri: &str, _cfg: &SpidevConfig) -> Result<Box<dyn ImuSource>> {
     })
 }
 
-#[cfg(target_os = "linux")]
+#[cfg(all(target_os = "linux", feature = "spidev"))]
 fn open_platform(uri: &str, cfg: &SpidevConfig) -> Result<Box<dyn ImuSource>> {
     use spidev::{SpiModeFlags, Spidev, SpidevOptions};
 
@@ -539,10 +546,10 @@ fn open_platform(uri: &str, cfg: &SpidevConfig) -> Result<Box<dyn ImuSource>> {
     Ok(Box::new(SpidevImu::spawn(reader)?))
 }
 
-#[cfg(target_os = "linux")]
+#[cfg(all(target_os = "linux", feature = "spidev"))]
 struct SpidevBus(spidev::Spidev);
 
-#[cfg(target_os = "linux")]
+#[cfg(all(target_os = "linux", feature = "spidev"))]
 impl SpiTransfer for SpidevBus {
     fn transfer(&mut self, tx: &[u8], rx: &mut [u8]) -> io::Result<()> {
         let mut t = spidev::SpidevTransfer::read_write(tx, rx);
@@ -551,10 +558,10 @@ impl SpiTransfer for SpidevBus {
 }
 
 /// The data-ready line through the GPIO character device (uAPI v2).
-#[cfg(target_os = "linux")]
+#[cfg(all(target_os = "linux", feature = "spidev"))]
 struct GpioDrdy(gpiocdev::Request);
 
-#[cfg(target_os = "linux")]
+#[cfg(all(target_os = "linux", feature = "spidev"))]
 impl GpioDrdy {
     fn request(chip: &str, line: u32, edge: Edge) -> io::Result<Self> {
         use gpiocdev::line::EdgeDetection;
@@ -574,7 +581,7 @@ impl GpioDrdy {
     }
 }
 
-#[cfg(target_os = "linux")]
+#[cfg(all(target_os = "linux", feature = "spidev"))]
 impl DataReady for GpioDrdy {
     fn wait(&mut self, timeout: Duration) -> io::Result<bool> {
         if !self.0.wait_edge_event(timeout).map_err(io::Error::other)? {
@@ -1036,7 +1043,7 @@ mod tests {
         assert!(uri_err("spibridge+serial:///dev/ttyACM0").contains("expected spidev"));
     }
 
-    #[cfg(target_os = "linux")]
+    #[cfg(all(target_os = "linux", feature = "spidev"))]
     #[test]
     fn missing_spidev_device_is_an_open_error() {
         match open_spidev("spidev:///dev/spidev-does-not-exist?hz=500000") {

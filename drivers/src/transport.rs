@@ -18,11 +18,13 @@ use std::fmt;
 use std::time::Duration;
 
 use tokio::net::TcpStream;
+#[cfg(feature = "serial")]
 use tokio_serial::{SerialPort, SerialPortBuilderExt, SerialStream};
 use url::{Host, Url};
 
 use crate::acl::AclClient;
 use crate::can::cia402::{self, Cia402Config, Cia402Table};
+#[cfg(feature = "dbc")]
 use crate::can::dbc::DbcDecoder;
 use crate::can::imu::{CanImu, FrameDecoder};
 use crate::can::j1939::{self, J1939Decoder};
@@ -220,6 +222,7 @@ fn parse_for(uri: &str, want: &[Service]) -> Result<Target> {
     Ok(target)
 }
 
+#[cfg(feature = "serial")]
 fn open_serial(uri: &str, path: &str, baud: u32) -> Result<SerialStream> {
     let port = tokio_serial::new(path, baud)
         .open_native_async()
@@ -259,6 +262,9 @@ pub async fn open_table(uri: &str, reply_timeout: Duration) -> Result<Box<dyn Ta
         return Ok(Box::new(Cia402Table::open(bus, config).await?));
     }
     match target.endpoint {
+        #[cfg(not(feature = "serial"))]
+        Endpoint::Serial { .. } => Err(crate::error::not_built(uri, "serial")),
+        #[cfg(feature = "serial")]
         Endpoint::Serial { path, baud } => {
             let port = open_serial(uri, &path, baud)?;
             // Drop whatever the table sent before we were listening, so the first reply is ours.
@@ -285,6 +291,9 @@ pub async fn open_imu(uri: &str) -> Result<Box<dyn ImuSource>> {
         return open_can_imu(uri, iface, &target);
     }
     match target.endpoint {
+        #[cfg(not(feature = "serial"))]
+        Endpoint::Serial { .. } => Err(crate::error::not_built(uri, "serial")),
+        #[cfg(feature = "serial")]
         Endpoint::Serial { path, baud } => {
             let port = open_serial(uri, &path, baud)?;
             // Drop what the bridge sent while nobody listened (a controller that was killed, say): those
@@ -337,6 +346,13 @@ fn can_decoder(uri: &str, target: &Target) -> Result<(Box<dyn FrameDecoder>, boo
                 bad("missing sa=, the IMU's source address (e.g. sa=0x80)".into())
             })?))
         }
+        #[cfg(not(feature = "dbc"))]
+        Service::Dbc => {
+            // The parameters were checked above, so that a URI's mistakes show on any build.
+            let _ = (dbc, map, fd);
+            return Err(crate::error::not_built(uri, "dbc"));
+        }
+        #[cfg(feature = "dbc")]
         Service::Dbc => match (dbc, map) {
             (None, None) => Box::new(DbcDecoder::shipped(fd)?),
             (Some(d), Some(m)) if !fd => Box::new(DbcDecoder::from_files(
@@ -372,7 +388,7 @@ fn open_can_imu(uri: &str, iface: &str, target: &Target) -> Result<Box<dyn ImuSo
     Ok(Box::new(CanImu::new(bus.rx, decoder, keep_raw)))
 }
 
-#[cfg(target_os = "linux")]
+#[cfg(all(target_os = "linux", feature = "can"))]
 fn open_can(uri: &str, iface: &str, filters: &[crate::can::Filter]) -> Result<crate::can::Bus> {
     crate::can::socket::open_filtered(iface, filters).map_err(|e| match e {
         Error::Open { source, .. } => Error::Open {
@@ -383,12 +399,17 @@ fn open_can(uri: &str, iface: &str, filters: &[crate::can::Filter]) -> Result<cr
     })
 }
 
-#[cfg(not(target_os = "linux"))]
+#[cfg(all(not(target_os = "linux"), feature = "can"))]
 fn open_can(uri: &str, _iface: &str, _filters: &[crate::can::Filter]) -> Result<crate::can::Bus> {
     Err(Error::Uri {
         uri: uri.to_string(),
         reason: "CAN needs Linux (SocketCAN)".into(),
     })
+}
+
+#[cfg(not(feature = "can"))]
+fn open_can(uri: &str, _iface: &str, _filters: &[crate::can::Filter]) -> Result<crate::can::Bus> {
+    Err(crate::error::not_built(uri, "can"))
 }
 
 #[cfg(test)]

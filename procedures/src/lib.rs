@@ -41,7 +41,8 @@ pub enum Error {
     /// Bad input to an analysis (noise, statistics): the message names the channel, sample or τ.
     #[error("{0}")]
     Analysis(String),
-    #[error("{0}: {1}")]
+    /// An I/O failure; the text names the file and what was being done, the I/O error is the source.
+    #[error("{0}")]
     Io(String, #[source] std::io::Error),
 }
 

@@ -27,6 +27,9 @@
 //! Chunks are zstd-compressed. A [`Recorder`] dropped without [`Recorder::finish`] still writes the
 //! summary and footer, so a run cut short by Ctrl-C leaves a readable file.
 
+// Library code reports bad input as an error, never by panicking; tests may unwrap.
+#![cfg_attr(not(test), deny(clippy::unwrap_used, clippy::expect_used))]
+
 pub mod ros2;
 pub mod schemas;
 
@@ -53,22 +56,22 @@ pub const IMU_FRAME_ID: &str = "imu";
 /// Standard gravity, used to turn g into m/s².
 pub const STANDARD_GRAVITY_MPS2: f64 = 9.80665;
 
-/// Errors of writing or reading a recording; each names the file.
+/// Errors of writing or reading a recording; each names the file, and the I/O or MCAP error is the source.
 #[derive(Debug, thiserror::Error)]
 pub enum Error {
-    #[error("cannot create recording {}: {source}", path.display())]
+    #[error("cannot create recording {}", path.display())]
     Create {
         path: PathBuf,
         #[source]
         source: std::io::Error,
     },
-    #[error("cannot read recording {}: {source}", path.display())]
+    #[error("cannot read recording {}", path.display())]
     Read {
         path: PathBuf,
         #[source]
         source: std::io::Error,
     },
-    #[error("writing recording {}: {source}", path.display())]
+    #[error("writing recording {}", path.display())]
     Write {
         path: PathBuf,
         #[source]

@@ -6,6 +6,9 @@
 //! same answers: records come back in time order (then insertion order), floats exactly as stored, a missing
 //! sigma as `None`. Parameters sit one row each, so a parameter's trend across units is a query.
 
+// Library code reports bad input as an error, never by panicking; tests may unwrap.
+#![cfg_attr(not(test), deny(clippy::unwrap_used, clippy::expect_used))]
+
 use serde::{Deserialize, Serialize};
 use sqlx::migrate::{Migration, MigrationSource, MigrationType, Migrator};
 use sqlx::postgres::{PgConnectOptions, PgPool, PgPoolOptions};
@@ -28,24 +31,39 @@ pub const DEFAULT_URL: &str = "sqlite://ratectl-results.db";
 /// The values `CalibrationRecord::result` and `Filter::result` may take.
 pub const RESULTS: [&str; 3] = ["PASS", "FAIL", "NONE"];
 
-/// Why a results-database operation failed. URLs in messages have their password replaced by `***`.
+/// Why a results-database operation failed. URLs in messages have their password replaced by `***`. The
+/// cause, where there is one, is the [`DbError`] `source()`, not part of the message.
 #[derive(Debug, thiserror::Error)]
 pub enum ResultsError {
     /// The URL is neither `sqlite://PATH`, a bare path, nor `postgres://...`, or does not parse.
-    #[error("results database {url}: {cause}")]
-    BadUrl { url: String, cause: String },
+    #[error("results database {url}: {reason}")]
+    BadUrl {
+        url: String,
+        reason: String,
+        #[source]
+        source: Option<DbError>,
+    },
     /// The database could not be opened or reached (refused, timed out, authentication, no such file).
-    #[error("results database {url}: cannot open: {cause}")]
-    Open { url: String, cause: String },
+    #[error("results database {url}: cannot open")]
+    Open {
+        url: String,
+        #[source]
+        source: DbError,
+    },
     /// Applying the schema migrations failed.
-    #[error("results database {url}: schema migration failed: {cause}")]
-    Migrate { url: String, cause: String },
+    #[error("results database {url}: schema migration failed")]
+    Migrate {
+        url: String,
+        #[source]
+        source: DbError,
+    },
     /// A query failed (connection lost, constraint, ...).
-    #[error("results database {url}: {what} failed: {cause}")]
+    #[error("results database {url}: {what} failed")]
     Query {
         url: String,
         what: &'static str,
-        cause: String,
+        #[source]
+        source: DbError,
     },
     /// A record to insert is not storable as it stands.
     #[error("calibration record of unit {serial:?}: {problem}")]
@@ -60,6 +78,28 @@ pub enum ResultsError {
     /// A stored row does not decode (written by something else, or edited by hand).
     #[error("results database {url}: record {id}: {problem}")]
     Corrupt { url: String, id: i64, problem: String },
+}
+
+/// The cause of a [`ResultsError`]: what sqlx reported, or what was found before sqlx was asked.
+///
+/// sqlx's messages already end with their own cause (`error returned from database: <the server's words>`),
+/// so [`DbError::Sqlx`] shows sqlx's message and ends the chain there: printing the chain would otherwise
+/// say the server's words twice. The sqlx error itself is in the variant.
+#[derive(Debug, thiserror::Error)]
+pub enum DbError {
+    #[error("{0}")]
+    Sqlx(sqlx::Error),
+    #[error("{0}")]
+    Migrate(sqlx::migrate::MigrateError),
+    /// The server accepted no connection, or did not answer, within the connect timeout.
+    #[error("no answer within {timeout_s} s")]
+    Timeout { timeout_s: u64 },
+    /// A SQLite file that a read-only command wants does not exist.
+    #[error("{} does not exist (the first calibration stored creates it)", .0.display())]
+    NoFile(PathBuf),
+    /// The directory a new SQLite file would go in does not exist.
+    #[error("directory {} does not exist", .0.display())]
+    NoDirectory(PathBuf),
 }
 
 /// One fitted calibration parameter.
@@ -203,14 +243,15 @@ enum Target {
 }
 
 fn parse_url(url: &str, redacted: &str) -> Result<Target, ResultsError> {
-    let bad = |cause: String| ResultsError::BadUrl {
+    let bad = |reason: String| ResultsError::BadUrl {
         url: redacted.to_string(),
-        cause,
+        reason,
+        source: None,
     };
     if url.starts_with("postgres://") || url.starts_with("postgresql://") {
         return PgConnectOptions::from_str(url)
             .map(|o| Target::Postgres(Box::new(o)))
-            .map_err(|e| bad(format!("malformed PostgreSQL URL: {e}")));
+            .map_err(|e| malformed_postgres_url(redacted, e));
     }
     let path = if let Some(p) = url.strip_prefix("sqlite://").or_else(|| url.strip_prefix("sqlite:")) {
         p
@@ -230,6 +271,15 @@ fn parse_url(url: &str, redacted: &str) -> Result<Target, ResultsError> {
     Ok(Target::Sqlite(PathBuf::from(path)))
 }
 
+/// The error of a PostgreSQL URL that sqlx cannot parse (`redacted` is the URL without its password).
+fn malformed_postgres_url(redacted: &str, e: sqlx::Error) -> ResultsError {
+    ResultsError::BadUrl {
+        url: redacted.to_string(),
+        reason: "malformed PostgreSQL URL".into(),
+        source: Some(DbError::Sqlx(e)),
+    }
+}
+
 /// One connection within `CONNECT_TIMEOUT`, with the real cause on failure (a pool would retry a refused
 /// connection until its timeout and then report only the timeout).
 async fn connect<O: ConnectOptions>(opts: &O, url: &str) -> Result<O::Connection, ResultsError>
@@ -240,11 +290,13 @@ where
         Ok(Ok(conn)) => Ok(conn),
         Ok(Err(e)) => Err(ResultsError::Open {
             url: url.to_string(),
-            cause: e.to_string(),
+            source: DbError::Sqlx(e),
         }),
         Err(_) => Err(ResultsError::Open {
             url: url.to_string(),
-            cause: format!("no answer within {} s", CONNECT_TIMEOUT.as_secs()),
+            source: DbError::Timeout {
+                timeout_s: CONNECT_TIMEOUT.as_secs(),
+            },
         }),
     }
 }
@@ -254,12 +306,12 @@ async fn migrate<C: Connection + sqlx::migrate::Migrate>(
     migrations: Embedded,
     url: &str,
 ) -> Result<(), ResultsError> {
-    let err = |cause: String| ResultsError::Migrate {
+    let err = |e: sqlx::migrate::MigrateError| ResultsError::Migrate {
         url: url.to_string(),
-        cause,
+        source: DbError::Migrate(e),
     };
-    let migrator = Migrator::new(migrations).await.map_err(|e| err(e.to_string()))?;
-    migrator.run_direct(conn).await.map_err(|e| err(e.to_string()))
+    let migrator = Migrator::new(migrations).await.map_err(err)?;
+    migrator.run_direct(conn).await.map_err(err)
 }
 
 /// A calibration row before its parameters are attached.
@@ -313,17 +365,14 @@ impl Store {
                 if !create && !path.is_file() {
                     return Err(ResultsError::Open {
                         url: redacted,
-                        cause: format!(
-                            "{} does not exist (the first calibration stored creates it)",
-                            path.display()
-                        ),
+                        source: DbError::NoFile(path),
                     });
                 }
                 let dir = path.parent().filter(|d| !d.as_os_str().is_empty());
                 if let Some(dir) = dir.filter(|d| !d.is_dir()) {
                     return Err(ResultsError::Open {
                         url: redacted,
-                        cause: format!("directory {} does not exist", dir.display()),
+                        source: DbError::NoDirectory(dir.to_path_buf()),
                     });
                 }
                 let opts = SqliteConnectOptions::new()
@@ -381,7 +430,7 @@ impl Store {
         move |e| ResultsError::Query {
             url: self.url.clone(),
             what,
-            cause: e.to_string(),
+            source: DbError::Sqlx(e),
         }
     }
 

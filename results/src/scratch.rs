@@ -29,10 +29,7 @@ impl ScratchDatabase {
     /// Creates `<prefix>_<pid>_<nanoseconds>` on the server of `server_url`.
     pub async fn create(server_url: &str, prefix: &str) -> Result<ScratchDatabase, ResultsError> {
         let redacted = redact_url(server_url);
-        let server = PgConnectOptions::from_str(server_url).map_err(|e| ResultsError::BadUrl {
-            url: redacted.clone(),
-            cause: format!("malformed PostgreSQL URL: {e}"),
-        })?;
+        let server = PgConnectOptions::from_str(server_url).map_err(|e| crate::malformed_postgres_url(&redacted, e))?;
         let nanos = std::time::SystemTime::now()
             .duration_since(std::time::UNIX_EPOCH)
             .unwrap_or_default()
@@ -50,7 +47,8 @@ impl ScratchDatabase {
         let name = format!("{prefix}_{}_{nanos}", std::process::id());
         let url = with_database(server_url, &name).ok_or_else(|| ResultsError::BadUrl {
             url: redacted.clone(),
-            cause: "no scheme://".into(),
+            reason: "no scheme://".into(),
+            source: None,
         })?;
         let db = ScratchDatabase {
             url,
@@ -70,7 +68,7 @@ impl ScratchDatabase {
             .map_err(|e| ResultsError::Query {
                 url: self.server_url.clone(),
                 what: "creating or dropping a scratch database",
-                cause: e.to_string(),
+                source: crate::DbError::Sqlx(e),
             });
         let _ = conn.close().await;
         r.map(|_| ())

@@ -432,7 +432,7 @@ async fn both_backends_give_identical_answers() {
 async fn an_unreachable_server_is_a_prompt_clear_error() {
     let t0 = Instant::now();
     let e = Store::open("postgres://u:secret@127.0.0.1:1/x").await.err().unwrap();
-    let msg = e.to_string();
+    let msg = chain(&e);
     assert!(matches!(e, ResultsError::Open { .. }), "{msg}");
     assert!(msg.contains("postgres://u:***@127.0.0.1:1/x"), "names the URL: {msg}");
     assert!(!msg.contains("secret"), "hides the password: {msg}");
@@ -450,7 +450,7 @@ async fn an_unreachable_server_is_a_prompt_clear_error() {
     let t0 = Instant::now();
     let e = Store::open(&url).await.err().unwrap();
     let took = t0.elapsed();
-    let msg = e.to_string();
+    let msg = chain(&e);
     assert!(
         matches!(e, ResultsError::Open { .. }) && msg.contains("no answer within 5 s"),
         "{msg}"
@@ -474,17 +474,27 @@ async fn malformed_urls_are_named_errors() {
         ("sqlite:///tmp/x.db?mode=ro", "take no options"),
     ] {
         let e = Store::open(url).await.err().unwrap();
-        let msg = e.to_string();
+        let msg = chain(&e);
         assert!(matches!(e, ResultsError::BadUrl { .. }), "{url}: {msg}");
         assert!(msg.contains(says) && !msg.contains("secret"), "{url}: {msg}");
     }
     let dir = tempfile::tempdir().unwrap();
     let missing = dir.path().join("no/such/dir/results.db");
     let e = Store::open(missing.to_str().unwrap()).await.err().unwrap();
-    assert!(
-        e.to_string().contains("no/such/dir") && e.to_string().contains("does not exist"),
-        "{e}"
-    );
+    let msg = chain(&e);
+    assert!(msg.contains("no/such/dir") && msg.contains("does not exist"), "{msg}");
+}
+
+/// The error and its causes, `: `-separated, as `ratectl` prints them: the cause is the error's source, not
+/// part of its message.
+fn chain(e: &ResultsError) -> String {
+    let mut out = e.to_string();
+    let mut cause = std::error::Error::source(e);
+    while let Some(c) = cause {
+        out = format!("{out}: {c}");
+        cause = c.source();
+    }
+    out
 }
 
 /// Opens `url` from `n` tasks at once (racing to create the schema), inserts from each, and counts.

@@ -43,7 +43,8 @@ pub enum Error {
     Config(String),
     #[error("pseudo-terminal: {0}")]
     Pty(String),
-    #[error("{0}: {1}")]
+    /// An I/O failure; the text names the file or device, the I/O error is the source.
+    #[error("{0}")]
     Io(String, #[source] std::io::Error),
 }
 

@@ -580,7 +580,7 @@ async fn imu_task(
                 }
             }
             Err(e) => {
-                let _ = tx.send(ImuMsg::Failed(k, e.to_string()));
+                let _ = tx.send(ImuMsg::Failed(k, ratectl_drivers::chain(&e)));
                 break;
             }
         }

@@ -122,6 +122,7 @@ pub async fn open_units(
                 out.push(OpenUnit { link: u });
             }
             Err(e) => {
+                let e = ratectl_drivers::chain(&e);
                 tracing::error!("unit {}: cannot open {}: {e}; it is left out of the run", u.name, u.uri);
                 failed.push(format!("{} ({}): {e}", u.name, u.uri));
             }

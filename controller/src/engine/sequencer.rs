@@ -135,7 +135,7 @@ pub enum Stop {
 
 impl From<ratectl_drivers::Error> for Stop {
     fn from(e: ratectl_drivers::Error) -> Self {
-        Stop::Failed(anyhow!("table: {e}"))
+        Stop::Failed(anyhow!("table: {}", ratectl_drivers::chain(&e)))
     }
 }
 
@@ -1438,7 +1438,7 @@ pub async fn run_safely(seq: &mut Sequencer<'_>) -> (Result<Vec<StepData>, Stop>
     match &rest {
         Ok(()) => {
             if let Err(e) = seq.table.set_watchdog_ms(0).await {
-                tracing::warn!("could not disarm the table watchdog: {e}");
+                tracing::warn!("could not disarm the table watchdog: {}", ratectl_drivers::chain(&e));
             }
         }
         Err(e) => tracing::error!("could not bring the table to rest: {e:#}"),

@@ -847,7 +847,7 @@ impl RunOutput {
                 },
             ),
             Ok(_) => ("failed", 1, "the run failed".into()),
-            Err(e) => ("failed", 1, crate::error_chain(e)),
+            Err(e) => ("failed", 1, format!("{e:#}")),
         };
         let mut paths = None;
         if let (Some(mut report), Some(rec)) = (self.snapshot(result, status, message.clone()), &self.recording) {

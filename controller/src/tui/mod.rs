@@ -288,10 +288,11 @@ pub async fn run(args: TuiArgs, cfg: Config) -> Result<ExitCode> {
                     }
                 }
                 Err(e) => {
+                    let e = ratectl_drivers::chain(&e);
                     if let Some(f) = &feed {
-                        let _ = f.tx.send(ImuMsg::Failed(0, e.to_string()));
+                        let _ = f.tx.send(ImuMsg::Failed(0, e.clone()));
                     }
-                    let _ = imu_tx.send(ImuUpdate::Failed(e.to_string()));
+                    let _ = imu_tx.send(ImuUpdate::Failed(e));
                     break;
                 }
             }
@@ -449,7 +450,7 @@ pub async fn run(args: TuiArgs, cfg: Config) -> Result<ExitCode> {
     match &rest {
         Ok(()) => {
             if let Err(e) = table.set_watchdog_ms(0).await {
-                tracing::warn!("cannot disarm the watchdog: {e}");
+                tracing::warn!("cannot disarm the watchdog: {}", ratectl_drivers::chain(&e));
             }
             eprintln!("ratectl tui: the table is at rest with its interlocks open");
         }

@@ -132,7 +132,7 @@ impl Table for Observed {
                 let _ = self.events.send(TableEvent::State(*st));
             }
             Err(e) => {
-                let _ = self.events.send(TableEvent::LinkError(e.to_string()));
+                let _ = self.events.send(TableEvent::LinkError(ratectl_drivers::chain(e)));
             }
             _ => {}
         }
@@ -221,7 +221,7 @@ async fn run(
                     // The run's own stop opened the interlocks (reported); open them once more, quietly.
                     estop.mark_unchanged();
                     if let Err(e) = table.set_interlock(AxisSel::All, false).await {
-                        send(TableEvent::EStopFailed(e.to_string()));
+                        send(TableEvent::EStopFailed(ratectl_drivers::chain(&e)));
                     }
                 }
                 // Otherwise an E-stop stays marked changed, and the biased branch above carries it out next.
@@ -231,7 +231,7 @@ async fn run(
                 let what = cmd.to_string();
                 match unless_estop(&mut estop, execute(table.as_mut(), &cmd)).await {
                     Some(Ok(())) => send(TableEvent::Done(what)),
-                    Some(Err(e)) => send(TableEvent::Failed { what, error: e.to_string() }),
+                    Some(Err(e)) => send(TableEvent::Failed { what, error: ratectl_drivers::chain(&e) }),
                     None => {
                         send(TableEvent::Cancelled(what));
                         do_estop(table.as_mut(), &mut cmds, &estop, &send).await;
@@ -242,7 +242,7 @@ async fn run(
                 polls = (polls + 1) % ERROR_POLL_EVERY;
                 match unless_estop(&mut estop, table.read_state()).await {
                     Some(Ok(st)) => send(TableEvent::State(st)),
-                    Some(Err(e)) => send(TableEvent::LinkError(e.to_string())),
+                    Some(Err(e)) => send(TableEvent::LinkError(ratectl_drivers::chain(&e))),
                     None => {
                         do_estop(table.as_mut(), &mut cmds, &estop, &send).await;
                         continue;
@@ -346,7 +346,7 @@ async fn do_estop(
                 send(TableEvent::EStopSent { latency_ms: reached_ms });
                 return;
             }
-            Err(e) => last = e.to_string(),
+            Err(e) => last = ratectl_drivers::chain(&e),
         }
     }
     send(TableEvent::EStopFailed(last));

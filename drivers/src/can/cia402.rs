@@ -55,7 +55,7 @@ use async_trait::async_trait;
 use tokio::sync::oneshot;
 
 use super::{Bus, CanId, CanRx, CanTx, Event, Frame};
-use crate::error::{Error, Result};
+use crate::error::{CanError, Error, Result};
 use crate::table::{AxisSel, AxisState, Interlock, LimitMode, Mode, Table, AXIS_NAMES};
 
 /// Function codes: the COB-ID of a node's message is the code plus the node id.
@@ -871,7 +871,8 @@ struct Shared {
     errors: VecDeque<(u16, String)>,
     pending: Option<Pending>,
     bus_off: Option<String>,
-    closed: Option<String>,
+    /// The receive error that ended the receive task: the cause of every later failure.
+    closed: Option<Arc<Error>>,
     counters: Cia402Counters,
     /// When heartbeats were last checked: a longer gap is this task not running (a starved machine),
     /// not the nodes' silence, whose heartbeats waited in the socket meanwhile.
@@ -1122,20 +1123,19 @@ impl Cia402Table {
         };
         let c = t.config.clone();
         for i in 0..3 {
+            // The first request: no reply here is a node that is not there, which says more than a timeout.
             let device_type = t.read(i, obj::DEVICE_TYPE, 0).await.map_err(|e| match e {
-                Error::Can(m) if m.contains("did not answer") => Error::Can(format!(
-                    "{} does not answer (no SDO reply within {} ms): is it powered, on this bus, with this id?",
-                    t.who(i),
-                    c.sdo_timeout.as_millis()
-                )),
+                Error::Can(CanError::SdoTimeout { drive, timeout_ms, .. }) => {
+                    CanError::NoAnswer { drive, timeout_ms }.into()
+                }
                 e => e,
             })?;
             if device_type.to_u32() & 0xFFFF != 402 {
-                return Err(Error::Can(format!(
-                    "{} is not a CiA 402 drive (device type {:#010x})",
-                    t.who(i),
-                    device_type.to_u32()
-                )));
+                return Err(CanError::NotCia402 {
+                    drive: t.who(i),
+                    device_type: device_type.to_u32(),
+                }
+                .into());
             }
             t.write(i, obj::PRODUCER_HEARTBEAT, 0, SdoData::u16(c.node_heartbeat_ms))
                 .await?;
@@ -1169,11 +1169,11 @@ impl Cia402Table {
             match missing {
                 None => break,
                 Some(i) if Instant::now() >= deadline => {
-                    return Err(Error::Can(format!(
-                        "{} sends no TPDO after NMT start (expected COB-ID {:#05x})",
-                        t.who(i),
-                        cob::TPDO1 + u16::from(c.nodes[i])
-                    )))
+                    return Err(CanError::NoTpdoAfterStart {
+                        drive: t.who(i),
+                        cob_id: cob::TPDO1 + u16::from(c.nodes[i]),
+                    }
+                    .into())
                 }
                 Some(_) => tokio::time::sleep(Duration::from_millis(5)).await,
             }
@@ -1201,13 +1201,14 @@ impl Cia402Table {
 
     fn check_bus(&self) -> Result<()> {
         let s = lock(&self.shared);
-        if let Some(why) = &s.closed {
-            return Err(Error::Can(format!("CAN bus closed: {why}")));
+        if let Some(source) = &s.closed {
+            return Err(CanError::Closed { source: source.clone() }.into());
         }
-        if let Some(why) = &s.bus_off {
-            return Err(Error::Can(format!(
-                "CAN interface is bus-off ({why}): nothing can be sent"
-            )));
+        if let Some(description) = &s.bus_off {
+            return Err(CanError::BusOffNoSend {
+                description: description.clone(),
+            }
+            .into());
         }
         Ok(())
     }
@@ -1238,18 +1239,21 @@ impl Cia402Table {
                 reason: abort::text(code),
             }),
             Ok(Ok(r)) => Ok(r),
-            Ok(Err(_)) => Err(Error::Can(format!(
-                "CAN receive task ended: {}",
-                lock(&self.shared).closed.clone().unwrap_or_else(|| "stopped".into())
-            ))),
+            Ok(Err(_)) => Err(CanError::ReceiveTaskEnded {
+                source: lock(&self.shared).closed.clone(),
+            }
+            .into()),
             Err(_) => {
                 lock(&self.shared).pending = None;
                 self.check_bus()?;
-                Err(Error::Can(format!(
-                    "{} did not answer SDO {kind} of {index:04X}:{sub:02X} within {} ms",
-                    self.who(i),
-                    self.config.sdo_timeout.as_millis()
-                )))
+                Err(CanError::SdoTimeout {
+                    drive: self.who(i),
+                    kind,
+                    index,
+                    sub,
+                    timeout_ms: self.config.sdo_timeout.as_millis(),
+                }
+                .into())
             }
         }
     }
@@ -1257,20 +1261,28 @@ impl Cia402Table {
     async fn read(&self, i: usize, index: u16, sub: u8) -> Result<SdoData> {
         match self.sdo(i, SdoRequest::Upload { index, sub }).await? {
             SdoResponse::Uploaded { data, .. } => Ok(data),
-            r => Err(Error::Can(format!(
-                "{} answered an upload of {index:04X}:{sub:02X} with {r:?}",
-                self.who(i)
-            ))),
+            r => Err(CanError::UnexpectedSdoReply {
+                drive: self.who(i),
+                kind: "an upload",
+                index,
+                sub,
+                reply: format!("{r:?}"),
+            }
+            .into()),
         }
     }
 
     async fn write(&self, i: usize, index: u16, sub: u8, data: SdoData) -> Result<()> {
         match self.sdo(i, SdoRequest::Download { index, sub, data }).await? {
             SdoResponse::Downloaded { .. } => Ok(()),
-            r => Err(Error::Can(format!(
-                "{} answered a download of {index:04X}:{sub:02X} with {r:?}",
-                self.who(i)
-            ))),
+            r => Err(CanError::UnexpectedSdoReply {
+                drive: self.who(i),
+                kind: "a download",
+                index,
+                sub,
+                reply: format!("{r:?}"),
+            }
+            .into()),
         }
     }
 
@@ -1303,7 +1315,7 @@ impl Cia402Table {
 
     fn check_alive(&self, i: usize) -> Result<()> {
         match self.lost(i) {
-            Some(why) => Err(Error::Can(format!("{why}; reset faults once it is back"))),
+            Some(why) => Err(CanError::NodeLost { why }.into()),
             None => Ok(()),
         }
     }
@@ -1341,12 +1353,19 @@ impl Cia402Table {
             let next = match state {
                 DriveState::OperationEnabled => return Ok(()),
                 DriveState::Fault | DriveState::FaultReactionActive => {
-                    return Err(Error::Can(format!(
-                        "{}: fault latched ({state}), reset faults first",
-                        self.who(i)
-                    )))
+                    return Err(CanError::FaultLatched {
+                        drive: self.who(i),
+                        state: state.to_string(),
+                    }
+                    .into())
                 }
-                DriveState::NotReadyToSwitchOn => return Err(Error::Can(format!("{}: {state}", self.who(i)))),
+                DriveState::NotReadyToSwitchOn => {
+                    return Err(CanError::CannotEnable {
+                        drive: self.who(i),
+                        state: state.to_string(),
+                    }
+                    .into())
+                }
                 DriveState::SwitchOnDisabled => cw::SHUTDOWN,
                 DriveState::ReadyToSwitchOn => cw::SWITCH_ON,
                 DriveState::SwitchedOn => cw::ENABLE_OPERATION,
@@ -1355,10 +1374,11 @@ impl Cia402Table {
             self.write_controlword(i, next).await?;
         }
         let (state, _) = self.state(i).await?;
-        Err(Error::Can(format!(
-            "{} did not reach Operation enabled (stays in {state})",
-            self.who(i)
-        )))
+        Err(CanError::NotEnabled {
+            drive: self.who(i),
+            state: state.to_string(),
+        }
+        .into())
     }
 
     /// The axis must be enabled in `mode` for a demand.
@@ -1366,13 +1386,18 @@ impl Cia402Table {
         self.check_alive(i)?;
         let (state, _) = self.state(i).await?;
         if state != DriveState::OperationEnabled {
-            return Err(Error::Can(format!(
-                "{} not ready: {state} (interlock open)",
-                self.who(i)
-            )));
+            return Err(CanError::InterlockOpen {
+                drive: self.who(i),
+                state: state.to_string(),
+            }
+            .into());
         }
         if self.op_mode[i] != mode {
-            return Err(Error::Can(format!("{} not ready: not in {what} mode", self.who(i))));
+            return Err(CanError::WrongMode {
+                drive: self.who(i),
+                mode: what.to_string(),
+            }
+            .into());
         }
         Ok(())
     }
@@ -1394,8 +1419,8 @@ async fn run(mut rx: Box<dyn CanRx>, tx: Arc<dyn CanTx>, shared: Arc<Mutex<Share
                 Ok(ev) => lock(&shared).handle(ev, &config.nodes, tpdo_period_s, Instant::now()),
                 Err(e) => {
                     let mut s = lock(&shared);
-                    s.push_error(emcy::COMMUNICATION, format!("CAN bus closed: {e}"));
-                    s.closed = Some(e.to_string());
+                    s.push_error(emcy::COMMUNICATION, format!("CAN bus closed: {}", crate::error::chain(&e)));
+                    s.closed = Some(Arc::new(e));
                     s.pending = None;
                     return;
                 }
@@ -1500,10 +1525,11 @@ impl Table for Cia402Table {
                 Mode::Position | Mode::Rate => {
                     self.check_alive(i)?;
                     if !matches!(state, DriveState::OperationEnabled | DriveState::SwitchedOn) {
-                        return Err(Error::Can(format!(
-                            "{} not ready: {state} (interlock open)",
-                            self.who(i)
-                        )));
+                        return Err(CanError::InterlockOpen {
+                            drive: self.who(i),
+                            state: state.to_string(),
+                        }
+                        .into());
                     }
                     let m = if mode == Mode::Rate {
                         // A stale target velocity must not start the axis.
@@ -1549,10 +1575,11 @@ impl Table for Cia402Table {
         if acked {
             Ok(())
         } else {
-            Err(Error::Can(format!(
-                "{} did not acknowledge the set point {position_deg}° (statusword bit 12)",
-                self.who(i)
-            )))
+            Err(CanError::SetPointNotAcknowledged {
+                drive: self.who(i),
+                position_deg,
+            }
+            .into())
         }
     }
 
@@ -1612,9 +1639,7 @@ impl Table for Cia402Table {
         let mut out = [AxisState::AT_REST_OPEN; 3];
         for (i, st) in out.iter_mut().enumerate() {
             let n = &s.nodes[i];
-            let t = n
-                .tpdo1
-                .ok_or_else(|| Error::Can(format!("no TPDO1 received from {}", self.who(i))))?;
+            let t = n.tpdo1.ok_or_else(|| CanError::NoTpdo1 { drive: self.who(i) })?;
             let cpd = self.config.counts_per_deg[i];
             st.position_deg = f64::from(t.position_inc) / cpd;
             st.rate_dps = f64::from(n.velocity_inc_s) / cpd;

@@ -8,7 +8,7 @@ use async_trait::async_trait;
 
 use super::{CanRx, Event, Frame};
 use crate::bridge::{BridgeStats, ImuSample};
-use crate::error::{Error, Result};
+use crate::error::{CanError, Error, Result};
 use crate::imu::ImuSource;
 
 /// Turns CAN frames into IMU samples. Implementations never panic on any frame, and allocate nothing per
@@ -76,10 +76,10 @@ impl CanImu {
 }
 
 fn bus_off_error(description: &str) -> Error {
-    Error::Can(format!(
-        "the controller went bus-off ({description}); it receives nothing until the interface is restarted \
-         (e.g. `ip link set can0 type can restart-ms 100`)"
-    ))
+    CanError::BusOff {
+        description: description.to_string(),
+    }
+    .into()
 }
 
 #[async_trait]

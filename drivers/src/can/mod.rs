@@ -5,11 +5,12 @@
 //! feed them plain frames and run without any kernel CAN.
 
 pub mod cia402;
+#[cfg(feature = "dbc")]
 pub mod dbc;
 pub mod imu;
 pub mod j1939;
 pub mod mem;
-#[cfg(target_os = "linux")]
+#[cfg(all(target_os = "linux", feature = "can"))]
 pub mod socket;
 
 use async_trait::async_trait;

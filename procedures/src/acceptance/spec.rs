@@ -86,7 +86,7 @@ pub struct Judgement {
 /// A spec file that cannot be used. The message names the file, the table and the key.
 #[derive(Debug, thiserror::Error)]
 pub enum SpecError {
-    #[error("{path}: {source}")]
+    #[error("{path}")]
     Io {
         path: String,
         #[source]
