@@ -14,6 +14,11 @@ if ! python3 -c 'import pymodbus' 2>/dev/null; then
     python3 -m pip install --quiet 'pymodbus>=3.6'
 fi
 
+# PyYAML, a YAML 1.1 reader as kalibr's own, which the kalibr imu.yaml test loads ratectl's files with.
+if ! python3 -c 'import yaml' 2>/dev/null; then
+    python3 -m pip install --quiet 'PyYAML>=5.1'
+fi
+
 # tmux, which the TUI's end-to-end tests drive `ratectl tui` under (they fail without it).
 if ! command -v tmux >/dev/null; then
     apt-get install -y tmux || { apt-get update && apt-get install -y tmux; }

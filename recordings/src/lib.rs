@@ -99,12 +99,120 @@ pub struct RunMeta {
     pub extra: BTreeMap<String, String>,
 }
 
+/// What a `/procedure/events` message reports. The JSON Schema embedded in every recording lists exactly
+/// these ([`EventKind::ALL`], as the schema's `event` enum), so that a recording conforms to its own schema.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum EventKind {
+    /// The run begins; the message is the procedure's name.
+    RunStart,
+    /// A step begins: its table command is sent; the message is the step's label.
+    StepStart,
+    /// The table is at the step's target and its settling time has passed.
+    Settled,
+    /// The first sample of a step's dwell (its `sample`); again after a gap restarted the dwell.
+    DwellStart,
+    /// The last sample of a complete dwell.
+    DwellEnd,
+    /// The dwell was interrupted (a gap in the IMU stream, the table off target) and is measured again at
+    /// once; the message says why.
+    StepFlagged,
+    /// A fixture's lead unit was lost in the step: another unit leads and the step runs again.
+    StepRestart,
+    /// After the run, a step that the fit or the health monitor flagged is measured again; the message
+    /// says why.
+    StepRemeasure,
+    /// The health monitor raised an alarm in a dwell, at the sample of detection (its `sample`).
+    HealthAlarm,
+    /// A fixture unit's IMU stream was lost: the unit is given up and the run goes on with the others.
+    UnitFailed,
+    /// A fixture follower unit's dwell of the step, at its first sample; the message names the unit.
+    UnitDwell,
+    /// The temperature chamber's polled state, recorded every few polls; the message describes it.
+    ChamberStatus,
+    /// A step's chamber command was sent: the message gives the set point and ramp rate.
+    ChamberSetPoint,
+    /// A thermal soak begins, the table held still at the step's position.
+    SoakStart,
+    /// The IMU temperature is stable: the soak is done; the message gives the temperature and time.
+    SoakEnd,
+    /// The operator paused the run; it holds before the next step.
+    Paused,
+    /// The operator resumed the paused run.
+    Resumed,
+    /// The run's procedure is complete.
+    RunEnd,
+    /// The run stopped on an error or a cancellation; the message is the cause.
+    Aborted,
+}
+
+impl EventKind {
+    /// Every kind, in the order of the embedded schema's list.
+    pub const ALL: [EventKind; 19] = [
+        EventKind::RunStart,
+        EventKind::StepStart,
+        EventKind::Settled,
+        EventKind::DwellStart,
+        EventKind::DwellEnd,
+        EventKind::StepFlagged,
+        EventKind::StepRestart,
+        EventKind::StepRemeasure,
+        EventKind::HealthAlarm,
+        EventKind::UnitFailed,
+        EventKind::UnitDwell,
+        EventKind::ChamberStatus,
+        EventKind::ChamberSetPoint,
+        EventKind::SoakStart,
+        EventKind::SoakEnd,
+        EventKind::Paused,
+        EventKind::Resumed,
+        EventKind::RunEnd,
+        EventKind::Aborted,
+    ];
+
+    /// The name as recorded (serde's spelling).
+    pub fn as_str(self) -> &'static str {
+        match self {
+            EventKind::RunStart => "run_start",
+            EventKind::StepStart => "step_start",
+            EventKind::Settled => "settled",
+            EventKind::DwellStart => "dwell_start",
+            EventKind::DwellEnd => "dwell_end",
+            EventKind::StepFlagged => "step_flagged",
+            EventKind::StepRestart => "step_restart",
+            EventKind::StepRemeasure => "step_remeasure",
+            EventKind::HealthAlarm => "health_alarm",
+            EventKind::UnitFailed => "unit_failed",
+            EventKind::UnitDwell => "unit_dwell",
+            EventKind::ChamberStatus => "chamber_status",
+            EventKind::ChamberSetPoint => "chamber_set_point",
+            EventKind::SoakStart => "soak_start",
+            EventKind::SoakEnd => "soak_end",
+            EventKind::Paused => "paused",
+            EventKind::Resumed => "resumed",
+            EventKind::RunEnd => "run_end",
+            EventKind::Aborted => "aborted",
+        }
+    }
+}
+
+impl std::fmt::Display for EventKind {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.as_str())
+    }
+}
+
+/// So that a reader can write `e.event == "dwell_end"`.
+impl PartialEq<&str> for EventKind {
+    fn eq(&self, other: &&str) -> bool {
+        self.as_str() == *other
+    }
+}
+
 /// One sequencer event on `/procedure/events`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct ProcedureEvent {
-    /// run_start, step_start, settled, dwell_start, dwell_end, step_flagged, step_remeasure, paused, resumed,
-    /// run_end or aborted.
-    pub event: String,
+    pub event: EventKind,
     pub step: u32,
     /// `static` or `rate`.
     #[serde(default, skip_serializing_if = "Option::is_none")]

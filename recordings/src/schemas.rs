@@ -48,12 +48,16 @@ pub const TABLE_STATE_SCHEMA: &str = r#"{
 pub const PROCEDURE_EVENT_SCHEMA: &str = r#"{
   "$schema": "https://json-schema.org/draft/2020-12/schema",
   "title": "ratectl.ProcedureEvent",
-  "description": "A step of the calibration procedure starting, settling, dwelling, ending or being flagged",
+  "description": "An event of the calibration run: a step starting, settling, dwelling, ending, flagged or measured again; a fixture unit, the temperature chamber, a pause, the run's start and end",
   "type": "object",
   "properties": {
     "event": {
       "type": "string",
-      "enum": ["run_start", "step_start", "settled", "dwell_start", "dwell_end", "step_flagged", "paused", "resumed", "run_end", "aborted"]
+      "enum": [
+        "run_start", "step_start", "settled", "dwell_start", "dwell_end", "step_flagged", "step_restart",
+        "step_remeasure", "health_alarm", "unit_failed", "unit_dwell", "chamber_status", "chamber_set_point",
+        "soak_start", "soak_end", "paused", "resumed", "run_end", "aborted"
+      ]
     },
     "step": { "type": "integer", "minimum": 0 },
     "kind": { "type": "string", "enum": ["static", "rate"] },
@@ -64,3 +68,47 @@ pub const PROCEDURE_EVENT_SCHEMA: &str = r#"{
   },
   "required": ["event", "step", "sample"]
 }"#;
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::EventKind;
+
+    /// The schema's list of event kinds is the enum's, in its order: a kind the code can emit and the
+    /// schema does not allow would make recordings that do not conform to their own schema.
+    #[test]
+    fn the_event_schema_lists_exactly_the_event_kinds() {
+        let schema: serde_json::Value = serde_json::from_str(PROCEDURE_EVENT_SCHEMA).unwrap();
+        let listed: Vec<&str> = schema["properties"]["event"]["enum"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|v| v.as_str().unwrap())
+            .collect();
+        let kinds: Vec<&str> = EventKind::ALL.iter().map(|k| k.as_str()).collect();
+        assert_eq!(listed, kinds);
+        for k in EventKind::ALL {
+            // serde's spelling is the one the schema lists, both ways.
+            assert_eq!(serde_json::to_value(k).unwrap(), k.as_str());
+            assert_eq!(serde_json::from_value::<EventKind>(k.as_str().into()).unwrap(), k);
+        }
+        // ALL has every kind once: as_str is an exhaustive match, so a new kind needs a new name, and
+        // a name missing from ALL (or twice in it) shows here.
+        let mut names = kinds.clone();
+        names.sort_unstable();
+        names.dedup();
+        assert_eq!(names.len(), EventKind::ALL.len());
+    }
+
+    #[test]
+    fn the_embedded_schemas_are_json_with_their_titles() {
+        for (name, schema) in [
+            (TABLE_STATE_SCHEMA_NAME, TABLE_STATE_SCHEMA),
+            (PROCEDURE_EVENT_SCHEMA_NAME, PROCEDURE_EVENT_SCHEMA),
+            (IMU_STATUS_SCHEMA_NAME, IMU_STATUS_SCHEMA),
+        ] {
+            let v: serde_json::Value = serde_json::from_str(schema).unwrap();
+            assert_eq!(v["title"], name);
+        }
+    }
+}

@@ -7,7 +7,7 @@ use std::process::Command;
 use ratectl_drivers::bridge::ImuSample;
 use ratectl_drivers::can::{CanId, Frame};
 use ratectl_drivers::table::{AxisState, Interlock, Mode};
-use ratectl_recordings::{read, Error, ProcedureEvent, Recorder, RunMeta};
+use ratectl_recordings::{read, Error, EventKind, ProcedureEvent, Recorder, RunMeta};
 
 const RATE_HZ: f64 = 2000.0;
 const N: u64 = 300;
@@ -63,15 +63,15 @@ fn states() -> [AxisState; 3] {
     ]
 }
 
-fn event(event: &str, sample: u64) -> ProcedureEvent {
+fn event(event: EventKind, sample: u64) -> ProcedureEvent {
     ProcedureEvent {
-        event: event.into(),
+        event,
         step: 3,
         kind: Some("rate".into()),
         specific_force_g: Some([0.0, 0.0, 1.0]),
         angular_rate_dps: Some([0.0, 100.0, 0.0]),
         sample,
-        message: (event == "step_flagged").then(|| "rate ripple 0.2%".to_string()),
+        message: (event == EventKind::StepFlagged).then(|| "rate ripple 0.2%".to_string()),
     }
 }
 
@@ -85,7 +85,7 @@ fn write_recording(dir: &Path, finish: bool) -> PathBuf {
     };
     let mut rec = Recorder::create(&path, meta).unwrap();
     let t0 = rec.imu_time_ns(FIRST);
-    rec.write_event(t0, &event("run_start", FIRST)).unwrap();
+    rec.write_event(t0, &event(EventKind::RunStart, FIRST)).unwrap();
     for i in 0..N {
         rec.write_imu(&sample(i)).unwrap();
         if i % 100 == 0 {
@@ -95,8 +95,11 @@ fn write_recording(dir: &Path, finish: bool) -> PathBuf {
             rec.write_can_frames(rec.imu_time_ns(FIRST + i), &can_frames()).unwrap();
         }
     }
-    rec.write_event(rec.imu_time_ns(FIRST + N - 1), &event("step_flagged", FIRST + N - 1))
-        .unwrap();
+    rec.write_event(
+        rec.imu_time_ns(FIRST + N - 1),
+        &event(EventKind::StepFlagged, FIRST + N - 1),
+    )
+    .unwrap();
     rec.attach_json("calibration.json", &serde_json::json!({"gyro_scale": [1.0, 1.0, 1.0]}))
         .unwrap();
     rec.write_metadata("ratectl.site", BTreeMap::from([("latitude_deg".into(), "48.1".into())]))
@@ -147,8 +150,8 @@ fn round_trip() {
     assert_eq!(v["axes"][0]["position_deg"], 10.5);
 
     assert_eq!(rec.events.len(), 2);
-    assert_eq!(rec.events[0].1, event("run_start", FIRST));
-    assert_eq!(rec.events[1].1, event("step_flagged", FIRST + N - 1));
+    assert_eq!(rec.events[0].1, event(EventKind::RunStart, FIRST));
+    assert_eq!(rec.events[1].1, event(EventKind::StepFlagged, FIRST + N - 1));
     assert_eq!(rec.attachments["calibration.json"]["gyro_scale"][2], 1.0);
     assert_eq!(rec.can_frames, can_frames());
 }

@@ -94,7 +94,7 @@ fn events(r: &Recording, step: u32) -> Vec<(String, u64, String)> {
     r.events
         .iter()
         .filter(|(_, e)| e.step == step)
-        .map(|(_, e)| (e.event.clone(), e.sample, e.message.clone().unwrap_or_default()))
+        .map(|(_, e)| (e.event.to_string(), e.sample, e.message.clone().unwrap_or_default()))
         .collect()
 }
 

@@ -3,6 +3,7 @@
 //! channels to `ratectl_procedures::noise`, and render JSON, text and plots.
 
 use crate::engine::dataset;
+use crate::output::formats::kalibr::{self, KalibrNoise};
 use crate::output::plot::{self, Figure, Series, Style};
 use anyhow::{bail, Context as _, Result};
 use clap::Args;
@@ -407,9 +408,9 @@ fn log_grid(a: f64, b: f64, n: usize) -> Vec<f64> {
         .collect()
 }
 
-/// kalibr's imu.yaml: one noise density and random walk per sensor type, the largest over the axes (kalibr
-/// has one value for all three), in SI units.
-fn kalibr_yaml(data: &Data, result: &[ChannelNoise], rostopic: &str) -> Result<String> {
+/// kalibr's noise numbers of an analysis: one noise density and random walk per sensor type, the largest
+/// over the axes (kalibr has one value for all three), from each channel's kalibr block (SI already).
+fn kalibr_noise(data: &Data, result: &[ChannelNoise]) -> Result<KalibrNoise> {
     let worst = |gyro: bool| -> Result<(f64, f64)> {
         let mut out = (0.0f64, 0.0f64);
         let mut found = false;
@@ -438,17 +439,14 @@ fn kalibr_yaml(data: &Data, result: &[ChannelNoise], rostopic: &str) -> Result<S
     };
     let (gn, gw) = worst(true)?;
     let (an, aw) = worst(false)?;
-    Ok(format!(
-        "# kalibr IMU noise model, written by ratectl allan from {}\n\
-         # The largest value over the three axes; continuous-time densities (kalibr scales by the rate).\n\
-         accelerometer_noise_density: {an:.6e}  # m/s^2/sqrt(Hz)\n\
-         accelerometer_random_walk: {aw:.6e}  # m/s^3/sqrt(Hz)\n\
-         gyroscope_noise_density: {gn:.6e}  # rad/s/sqrt(Hz)\n\
-         gyroscope_random_walk: {gw:.6e}  # rad/s^2/sqrt(Hz)\n\
-         rostopic: {rostopic}\n\
-         update_rate: {}  # Hz\n",
-        data.source, data.rate_hz
-    ))
+    Ok(KalibrNoise {
+        accelerometer_noise_density: an,
+        accelerometer_random_walk: aw,
+        gyroscope_noise_density: gn,
+        gyroscope_random_walk: gw,
+        update_rate_hz: data.rate_hz,
+        source: "the Allan fit's kalibr block".into(),
+    })
 }
 
 pub fn allan(args: AllanArgs) -> Result<()> {
@@ -460,7 +458,7 @@ pub fn allan(args: AllanArgs) -> Result<()> {
         plot::draw_panels(&allan_figures(&result), 3, path)?;
     }
     if let Some(path) = &args.kalibr {
-        let yaml = kalibr_yaml(&data, &result, &args.rostopic)?;
+        let yaml = kalibr::noise_yaml(&kalibr_noise(&data, &result)?, &args.rostopic, "allan", &data.source);
         std::fs::write(path, yaml).with_context(|| format!("cannot write {}", path.display()))?;
     }
     if args.json {
@@ -998,7 +996,7 @@ pub fn modulation_analysis(still: &Data, turning: &Data) -> Result<Value> {
         );
     }
     let mut channels = serde_json::Map::new();
-    for (gyro, names) in [(true, ["gx", "gy"]), (false, ["ax", "ay"])] {
+    for (gyro, names) in [(true, [Channel::Gx, Channel::Gy]), (false, [Channel::Ax, Channel::Ay])] {
         let a = base_frame_xy(still, 0.0, gyro);
         let b = base_frame_xy(turning, rate_dps, gyro);
         for k in 0..2 {
@@ -1018,7 +1016,7 @@ pub fn modulation_analysis(still: &Data, turning: &Data) -> Result<Value> {
                     .total_cmp(&(ca.points[j].dev * ca.points[j].tau_s.sqrt()))
             });
             channels.insert(
-                names[k].to_string(),
+                names[k].name().to_string(),
                 json!({
                     "unit": if gyro { "deg/s" } else { "g" },
                     "tau_s": ca.points[..n].iter().map(|p| p.tau_s).collect::<Vec<_>>(),

@@ -12,7 +12,7 @@
 use anyhow::{bail, Result};
 use ratectl_drivers::bridge::ImuSample;
 use ratectl_procedures::procedure::StepKind;
-use ratectl_recordings::Recording;
+use ratectl_recordings::{EventKind, ProcedureEvent, Recording};
 use std::collections::HashMap;
 
 /// One complete dwell of a recording.
@@ -28,66 +28,57 @@ pub struct Dwell<'a> {
     pub samples: &'a [ImuSample],
 }
 
-/// The complete dwell of every step, in the order of the steps' first dwells; a step with several complete
-/// dwells (re-measured) has its last.
-pub fn dwells<'a>(rec: &'a Recording, name: &str) -> Result<Vec<Dwell<'a>>> {
-    let index: HashMap<u64, usize> = rec.imu.iter().enumerate().map(|(i, s)| (s.counter, i)).collect();
+/// Where one step's last complete dwell lies in a recording's events.
+#[derive(Debug, Clone, Copy)]
+pub struct DwellSpan<'a> {
+    pub step: u32,
+    /// IMU sample counter of the dwell's first sample: the last `dwell_start` of the step before its
+    /// `dwell_end`.
+    pub first_sample: u64,
+    /// The `dwell_end` event: its `sample` is the dwell's last sample, and it carries the step's kind and
+    /// reference vectors.
+    pub end: &'a ProcedureEvent,
+    /// How many complete dwells the step has (more than one when it was re-measured); this is the last.
+    pub complete: u32,
+}
+
+/// The segmentation of a run into dwells, from its events alone: every step's last complete dwell, in the
+/// order of the steps' first complete dwells (procedure order). `name` names the recording in errors.
+pub fn dwell_spans<'a>(events: &'a [(u64, ProcedureEvent)], name: &str) -> Result<Vec<DwellSpan<'a>>> {
     let mut starts: HashMap<u32, u64> = HashMap::new();
     // Where each step's dwell is in `out`.
     let mut slot: HashMap<u32, usize> = HashMap::new();
-    let mut out: Vec<Dwell<'a>> = Vec::new();
-    for (_, e) in &rec.events {
-        match e.event.as_str() {
-            "dwell_start" => {
+    let mut out: Vec<DwellSpan<'a>> = Vec::new();
+    for (_, e) in events {
+        match e.event {
+            EventKind::DwellStart => {
                 starts.insert(e.step, e.sample);
             }
-            "dwell_end" => {
+            EventKind::DwellEnd => {
                 let Some(&first) = starts.get(&e.step) else {
                     bail!("{name}: step {} has a dwell_end without a dwell_start", e.step);
                 };
-                let (Some(f), Some(w)) = (e.specific_force_g, e.angular_rate_dps) else {
+                if e.sample < first {
                     bail!(
-                        "{name}: the dwell_end event of step {} carries no reference vectors",
-                        e.step
-                    );
-                };
-                let kind = match e.kind.as_deref() {
-                    Some("static") => StepKind::Static,
-                    Some("rate") => StepKind::Rate,
-                    other => bail!(
-                        "{name}: step {} has kind {other:?}, expected \"static\" or \"rate\"",
-                        e.step
-                    ),
-                };
-                let (Some(&a), Some(&b)) = (index.get(&first), index.get(&e.sample)) else {
-                    bail!(
-                        "{name}: the samples {first}..={} of step {}'s dwell are not in /imu",
-                        e.sample,
-                        e.step
-                    );
-                };
-                let seg = &rec.imu[a..=b];
-                if seg.len() as u64 != e.sample - first + 1 {
-                    bail!(
-                        "{name}: the dwell of step {} misses samples ({} of {})",
+                        "{name}: step {}'s dwell ends at sample {} before it starts ({first})",
                         e.step,
-                        seg.len(),
-                        e.sample - first + 1
+                        e.sample
                     );
                 }
-                let d = Dwell {
+                let span = DwellSpan {
                     step: e.step,
-                    kind,
-                    specific_force_g: f,
-                    angular_rate_dps: w,
                     first_sample: first,
-                    samples: seg,
+                    end: e,
+                    complete: 1,
                 };
                 match slot.get(&e.step) {
-                    Some(&i) => out[i] = d,
+                    Some(&i) => {
+                        let complete = out[i].complete + 1;
+                        out[i] = DwellSpan { complete, ..span };
+                    }
                     None => {
                         slot.insert(e.step, out.len());
-                        out.push(d);
+                        out.push(span);
                     }
                 }
             }
@@ -97,13 +88,68 @@ pub fn dwells<'a>(rec: &'a Recording, name: &str) -> Result<Vec<Dwell<'a>>> {
     Ok(out)
 }
 
+/// The complete dwell of every step, in the order of the steps' first dwells; a step with several complete
+/// dwells (re-measured) has its last.
+pub fn dwells<'a>(rec: &'a Recording, name: &str) -> Result<Vec<Dwell<'a>>> {
+    let index: HashMap<u64, usize> = rec.imu.iter().enumerate().map(|(i, s)| (s.counter, i)).collect();
+    dwell_spans(&rec.events, name)?
+        .into_iter()
+        .map(|span| {
+            let (e, first) = (span.end, span.first_sample);
+            let (Some(f), Some(w)) = (e.specific_force_g, e.angular_rate_dps) else {
+                bail!(
+                    "{name}: the dwell_end event of step {} carries no reference vectors",
+                    e.step
+                );
+            };
+            let kind = match e.kind.as_deref() {
+                Some("static") => StepKind::Static,
+                Some("rate") => StepKind::Rate,
+                other => bail!(
+                    "{name}: step {} has kind {other:?}, expected \"static\" or \"rate\"",
+                    e.step
+                ),
+            };
+            let (Some(&a), Some(&b)) = (index.get(&first), index.get(&e.sample)) else {
+                bail!(
+                    "{name}: the samples {first}..={} of step {}'s dwell are not in /imu",
+                    e.sample,
+                    e.step
+                );
+            };
+            let Some(seg) = rec.imu.get(a..=b) else {
+                bail!(
+                    "{name}: the samples of step {}'s dwell are out of order in /imu",
+                    e.step
+                );
+            };
+            if seg.len() as u64 != e.sample - first + 1 {
+                bail!(
+                    "{name}: the dwell of step {} misses samples ({} of {})",
+                    e.step,
+                    seg.len(),
+                    e.sample - first + 1
+                );
+            }
+            Ok(Dwell {
+                step: e.step,
+                kind,
+                specific_force_g: f,
+                angular_rate_dps: w,
+                first_sample: first,
+                samples: seg,
+            })
+        })
+        .collect()
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
 
-    fn event(event: &str, step: u32, sample: u64) -> (u64, ratectl_recordings::ProcedureEvent) {
-        let e = ratectl_recordings::ProcedureEvent {
-            event: event.into(),
+    fn event(event: EventKind, step: u32, sample: u64) -> (u64, ProcedureEvent) {
+        let e = ProcedureEvent {
+            event,
             step,
             kind: Some("static".into()),
             specific_force_g: Some([0.0, 0.0, 1.0]),
@@ -128,15 +174,15 @@ mod tests {
             })
             .collect();
         let events = vec![
-            event("dwell_start", 1, 10),
-            event("dwell_end", 1, 19),
-            event("dwell_start", 2, 30),
-            event("dwell_end", 2, 39),
+            event(EventKind::DwellStart, 1, 10),
+            event(EventKind::DwellEnd, 1, 19),
+            event(EventKind::DwellStart, 2, 30),
+            event(EventKind::DwellEnd, 2, 39),
             // Step 1 re-measured after the fit; an interrupted dwell first, then a complete one.
-            event("step_remeasure", 1, 50),
-            event("dwell_start", 1, 60),
-            event("dwell_start", 1, 70),
-            event("dwell_end", 1, 74),
+            event(EventKind::StepRemeasure, 1, 50),
+            event(EventKind::DwellStart, 1, 60),
+            event(EventKind::DwellStart, 1, 70),
+            event(EventKind::DwellEnd, 1, 74),
         ];
         let rec = Recording {
             sample_rate_hz: 1000.0,
@@ -146,6 +192,14 @@ mod tests {
             events,
             ..Default::default()
         };
+        let spans = dwell_spans(&rec.events, "test").unwrap();
+        assert_eq!(
+            spans
+                .iter()
+                .map(|s| (s.step, s.first_sample, s.end.sample, s.complete))
+                .collect::<Vec<_>>(),
+            [(1, 70, 74, 2), (2, 30, 39, 1)]
+        );
         let d = dwells(&rec, "test").unwrap();
         assert_eq!(d.iter().map(|d| d.step).collect::<Vec<_>>(), [1, 2]);
         assert_eq!((d[0].first_sample, d[0].samples.len()), (70, 5));

@@ -242,7 +242,7 @@ pub fn read_parts(paths: &[PathBuf]) -> Result<(Vec<Recording>, Vec<StepData>)> 
 mod tests {
     use super::*;
     use ratectl_drivers::bridge::ImuSample;
-    use ratectl_recordings::ProcedureEvent;
+    use ratectl_recordings::{EventKind, ProcedureEvent};
 
     fn part(first: u64, n: u64, dwells: &[(u32, u64, u64)]) -> Recording {
         let imu = (first..first + n)
@@ -255,11 +255,11 @@ mod tests {
                 mag_ut: None,
             })
             .collect();
-        let ev = |event: &str, step, sample| {
+        let ev = |event: EventKind, step, sample| {
             (
                 sample,
                 ProcedureEvent {
-                    event: event.into(),
+                    event,
                     step,
                     kind: Some("static".into()),
                     specific_force_g: Some([0.0, 0.0, 1.0]),
@@ -271,7 +271,7 @@ mod tests {
         };
         let events = dwells
             .iter()
-            .flat_map(|&(step, a, b)| [ev("dwell_start", step, a), ev("dwell_end", step, b)])
+            .flat_map(|&(step, a, b)| [ev(EventKind::DwellStart, step, a), ev(EventKind::DwellEnd, step, b)])
             .collect();
         Recording {
             sample_rate_hz: 1000.0,

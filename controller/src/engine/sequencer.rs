@@ -16,7 +16,7 @@ use ratectl_procedures::estimate::fit::StepData;
 use ratectl_procedures::geometry::frames::wrap_deg;
 use ratectl_procedures::monitor::health::{dwell_variation, Alarm, ChannelSpec, HealthConfig, HealthMonitor};
 use ratectl_procedures::procedure::{AxisDemand, ChamberCommand, Procedure, Soak, Step, StepKind};
-use ratectl_recordings::ProcedureEvent;
+use ratectl_recordings::{EventKind, ProcedureEvent};
 use std::collections::{BTreeMap, VecDeque};
 use std::time::Duration;
 use tokio::sync::{mpsc, watch};
@@ -348,12 +348,12 @@ impl<'a> Sequencer<'a> {
         let Some(mut pause) = self.pause.take() else {
             return Ok(());
         };
-        self.event("paused", None, None);
+        self.event(EventKind::Paused, None, None);
         self.report(SeqEvent::Holding(next));
         let r = self.hold_until_resumed(&mut pause).await;
         self.pause = Some(pause);
         r?;
-        self.event("resumed", None, None);
+        self.event(EventKind::Resumed, None, None);
         self.report(SeqEvent::Resumed);
         Ok(())
     }
@@ -382,14 +382,14 @@ impl<'a> Sequencer<'a> {
         (self.last as f64 / self.procedure.sample_rate_hz * 1e9) as u64
     }
 
-    fn event(&self, event: &str, step: Option<&Step>, message: Option<String>) {
+    fn event(&self, event: EventKind, step: Option<&Step>, message: Option<String>) {
         self.event_at(event, step, message, self.last);
     }
 
     /// An event about sample `sample` (a dwell_start names the first sample of its dwell).
-    fn event_at(&self, event: &str, step: Option<&Step>, message: Option<String>, sample: u64) {
+    fn event_at(&self, event: EventKind, step: Option<&Step>, message: Option<String>, sample: u64) {
         let e = ProcedureEvent {
-            event: event.to_string(),
+            event,
             step: step.map_or(0, |s| s.index),
             kind: step.map(|s| match s.kind {
                 StepKind::Static => "static".to_string(),
@@ -442,7 +442,7 @@ impl<'a> Sequencer<'a> {
         self.span = (self.last, self.last);
         self.prepare().await?;
         self.baseline = Some(self.take_baseline().await?);
-        self.event("run_start", None, Some(self.procedure.name.clone()));
+        self.event(EventKind::RunStart, None, Some(self.procedure.name.clone()));
         self.report(SeqEvent::Started);
         let mut out = Vec::with_capacity(self.procedure.steps.len());
         let done_end = self.done.iter().map(|d| d.first_sample + d.gyro_dps.len() as u64).max();
@@ -467,7 +467,7 @@ impl<'a> Sequencer<'a> {
                             step.index
                         );
                         self.event(
-                            "step_restart",
+                            EventKind::StepRestart,
                             Some(step),
                             Some(format!("{e:#}; unit {lead} leads now")),
                         );
@@ -486,7 +486,7 @@ impl<'a> Sequencer<'a> {
         }
         self.remeasure_flagged(&mut out).await?;
         self.span.1 = self.last;
-        self.event("run_end", None, None);
+        self.event(EventKind::RunEnd, None, None);
         Ok(out)
     }
 
@@ -576,7 +576,7 @@ impl<'a> Sequencer<'a> {
     }
 
     async fn run_step(&mut self, step: &Step) -> Result<StepData, Stop> {
-        self.event("step_start", Some(step), Some(step.label.clone()));
+        self.event(EventKind::StepStart, Some(step), Some(step.label.clone()));
         tracing::info!("step {}/{}: {}", step.index, self.procedure.steps.len(), step.label);
         self.command(step).await?;
         let state = self.table.read_state().await?;
@@ -695,12 +695,12 @@ impl<'a> Sequencer<'a> {
                 }
                 Phase::Settling { until } => {
                     if s.counter >= *until {
-                        self.event("settled", Some(step), None);
+                        self.event(EventKind::Settled, Some(step), None);
                         phase = Phase::Dwelling {
                             first: s.counter + 1,
                             restarts: 0,
                         };
-                        self.event_at("dwell_start", Some(step), None, s.counter + 1);
+                        self.event_at(EventKind::DwellStart, Some(step), None, s.counter + 1);
                         self.health.start_dwell(dwell_variation(&self.context(), &step.demand));
                         self.report(SeqEvent::Phase(self.current, StepPhase::Dwelling));
                     }
@@ -726,7 +726,7 @@ impl<'a> Sequencer<'a> {
                         data.accel_g.clear();
                         (temp_sum, mag_sum) = (0.0, ([0.0; 3], 0));
                         *first = s.counter + 1;
-                        self.event_at("dwell_start", Some(step), None, s.counter + 1);
+                        self.event_at(EventKind::DwellStart, Some(step), None, s.counter + 1);
                         self.health.start_dwell(dwell_variation(&self.context(), &step.demand));
                         continue;
                     }
@@ -748,7 +748,7 @@ impl<'a> Sequencer<'a> {
                         if mag_sum.1 == data.gyro_dps.len() as u64 {
                             self.step_mag_ut.insert(step.index, mag_sum.0.map(|v| v / n));
                         }
-                        self.event("dwell_end", Some(step), None);
+                        self.event(EventKind::DwellEnd, Some(step), None);
                         self.baseline = Some(dwell_baseline(&data));
                         return Ok(data);
                     }
@@ -763,7 +763,7 @@ impl<'a> Sequencer<'a> {
     fn health_alarm(&mut self, step: &Step, alarm: Alarm) {
         let message = alarm.message();
         tracing::warn!("step {}: {message}", step.index);
-        self.event_at("health_alarm", Some(step), Some(message.clone()), alarm.sample);
+        self.event_at(EventKind::HealthAlarm, Some(step), Some(message.clone()), alarm.sample);
         self.report(SeqEvent::Alarm(self.current, message.clone()));
         if !self.health_flagged.iter().any(|(i, _)| *i == step.index) {
             self.health_flagged.push((step.index, message));
@@ -773,7 +773,7 @@ impl<'a> Sequencer<'a> {
 
     fn flag(&mut self, step: &Step, why: String) {
         tracing::warn!("step {}: {why}; measuring it again", step.index);
-        self.event("step_flagged", Some(step), Some(why.clone()));
+        self.event(EventKind::StepFlagged, Some(step), Some(why.clone()));
         self.report(SeqEvent::Flagged(self.current, why.clone()));
         self.flagged_steps.push((step.index, why));
     }
@@ -988,7 +988,7 @@ impl<'a> Sequencer<'a> {
         u.outcome.failed = Some(why.clone());
         u.phase = UnitPhase::Idle(None);
         tracing::error!("unit {name}: {why}; it is given up, the run goes on with the others");
-        self.event("unit_failed", None, Some(format!("unit {name}: {why}")));
+        self.event(EventKind::UnitFailed, None, Some(format!("unit {name}: {why}")));
         self.report(SeqEvent::Alarm(self.current, format!("unit {name} failed: {why}")));
         if k != self.lead {
             return Ok(());
@@ -1071,7 +1071,12 @@ impl<'a> Sequencer<'a> {
         }
         for u in &self.units {
             if let (Some(d), true) = (u.outcome.steps.last(), u.alive()) {
-                self.event_at("unit_dwell", Some(step), Some(u.outcome.name.clone()), d.first_sample);
+                self.event_at(
+                    EventKind::UnitDwell,
+                    Some(step),
+                    Some(u.outcome.name.clone()),
+                    d.first_sample,
+                );
             }
         }
         Ok(())
@@ -1107,7 +1112,7 @@ impl<'a> Sequencer<'a> {
         }
         self.chamber_polls += 1;
         if self.chamber_polls % CHAMBER_RECORD_EVERY == 1 {
-            self.event("chamber_status", step, Some(describe_chamber(&status)));
+            self.event(EventKind::ChamberStatus, step, Some(describe_chamber(&status)));
         }
         Ok(Some(status))
     }
@@ -1124,7 +1129,7 @@ impl<'a> Sequencer<'a> {
         chamber.set_set_point_c(c.set_point_c).await.map_err(lost)?;
         chamber.run(true).await.map_err(lost)?;
         self.event(
-            "chamber_set_point",
+            EventKind::ChamberSetPoint,
             Some(step),
             Some(format!("{} °C at {} °C/min", c.set_point_c, c.ramp_c_per_min)),
         );
@@ -1144,7 +1149,7 @@ impl<'a> Sequencer<'a> {
     }
 
     async fn soak(&mut self, step: &Step, set_point_c: f64, soak: &Soak) -> Result<(), Stop> {
-        self.event("soak_start", Some(step), Some(format!("{set_point_c} °C")));
+        self.event(EventKind::SoakStart, Some(step), Some(format!("{set_point_c} °C")));
         let rate_hz = self.procedure.sample_rate_hz;
         let start = self.last;
         let mut window = StabilityWindow::new(soak.window_samples as usize);
@@ -1181,7 +1186,7 @@ impl<'a> Sequencer<'a> {
                         (s.counter - start) as f64 / rate_hz
                     );
                     tracing::info!("soak done at {msg}");
-                    self.event("soak_end", Some(step), Some(msg));
+                    self.event(EventKind::SoakEnd, Some(step), Some(msg));
                     return Ok(());
                 }
             }
@@ -1305,7 +1310,7 @@ impl<'a> Sequencer<'a> {
             self.current = pos;
             tracing::warn!("step {index} ({}): {why}; re-measuring it", step.label);
             self.event(
-                "step_remeasure",
+                EventKind::StepRemeasure,
                 Some(step),
                 Some(format!("re-measure after {after}: {why}")),
             );
@@ -1444,7 +1449,7 @@ pub async fn run_safely(seq: &mut Sequencer<'_>) -> (Result<Vec<StepData>, Stop>
         Err(e) => tracing::error!("could not bring the table to rest: {e:#}"),
     }
     if let Err(e) = &result {
-        seq.event("aborted", None, Some(e.to_string()));
+        seq.event(EventKind::Aborted, None, Some(e.to_string()));
     }
     (result, rest)
 }

@@ -58,9 +58,9 @@ const CHI2_WARN: f64 = 2.0;
 
 /// What the reader of a fit must know: a noise model that under-predicts the scatter makes σ too small.
 pub fn fit_warnings(r: &FitResult) -> Vec<String> {
-    let names = ["ax", "ay", "az", "gx", "gy", "gz"];
-    let high: Vec<String> = names
+    let high: Vec<String> = ratectl_procedures::noise::Channel::ACCEL_FIRST
         .iter()
+        .map(|c| c.name())
         .zip(r.chi2_per_dof)
         .filter(|(_, c)| *c > CHI2_WARN)
         .map(|(n, c)| format!("{n} {c:.1}"))

@@ -40,7 +40,7 @@ pub const ADEV_PERIOD_S: f64 = 1.0;
 pub const ADEV_MIN_SAMPLES: usize = 64;
 
 /// IMU channel names, in [`ImuPoint::values`] order.
-pub const CHANNELS: [&str; 6] = ["gx", "gy", "gz", "ax", "ay", "az"];
+pub const CHANNELS: [&str; 6] = ratectl_procedures::noise::Channel::NAMES;
 
 /// A command for the table task. Built only from values already checked against the limits.
 #[derive(Debug, Clone, PartialEq)]

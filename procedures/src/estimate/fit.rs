@@ -262,7 +262,18 @@ pub const IN_DWELL_FLAG_P: f64 = 6.3e-5;
 /// A sensor's rate steps whose specific force turns by more than this for it are left out of its gyro fit.
 const TURNING_FORCE_LIMIT_G: f64 = 1e-4;
 const DEG: f64 = std::f64::consts::PI / 180.0;
-const CHANNELS: [&str; 6] = ["ax", "ay", "az", "gx", "gy", "gz"];
+/// The names of the fit's channels, in the order of its rows: accelerometers first.
+const CHANNELS: [&str; 6] = {
+    let c = crate::noise::Channel::ACCEL_FIRST;
+    [
+        c[0].name(),
+        c[1].name(),
+        c[2].name(),
+        c[3].name(),
+        c[4].name(),
+        c[5].name(),
+    ]
+};
 const XYZ: [&str; 3] = ["x", "y", "z"];
 
 /// True for a rate step whose reference rate lies along IMU axis `k`.

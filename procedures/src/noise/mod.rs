@@ -42,9 +42,22 @@ impl Channel {
         Channel::Az,
     ];
 
+    /// The channels in the order of the fit's rows and per-channel results: accelerometers first.
+    pub const ACCEL_FIRST: [Channel; 6] = [
+        Channel::Ax,
+        Channel::Ay,
+        Channel::Az,
+        Channel::Gx,
+        Channel::Gy,
+        Channel::Gz,
+    ];
+
+    /// The names of [`Channel::ALL`], in its order: the one spelling of the IMU's channels.
+    pub const NAMES: [&'static str; 6] = ["gx", "gy", "gz", "ax", "ay", "az"];
+
     /// `gx` … `az`, as on the command line and in JSON.
-    pub fn name(self) -> &'static str {
-        ["gx", "gy", "gz", "ax", "ay", "az"][self.index()]
+    pub const fn name(self) -> &'static str {
+        Self::NAMES[self as usize]
     }
 
     /// 0–5, the position in `[f64; 6]` arrays.

@@ -125,32 +125,20 @@ fn procedure_time_bench(a: ProcedureTimeBench, cfg: &crate::config::Config) -> R
     let c0 = first.counter;
     // Every step's last complete dwell, in the order of the steps' first dwell_end.
     let mut measured: Vec<MeasuredStep> = Vec::new();
-    let mut start: std::collections::HashMap<u32, u64> = Default::default();
-    for (_, e) in &rec.events {
-        match e.event.as_str() {
-            "dwell_start" => {
-                start.insert(e.step, e.sample - c0);
-            }
-            "dwell_end" => {
-                let Some(&s) = start.get(&e.step) else {
-                    bail!("{path}: step {} has a dwell_end without a dwell_start", e.step);
-                };
-                let end = e.sample + 1 - c0;
-                match measured.iter_mut().find(|m| m.index == e.step) {
-                    Some(m) => {
-                        (m.dwell_start, m.dwell_end) = (s, end);
-                        m.dwells += 1;
-                    }
-                    None => measured.push(MeasuredStep {
-                        index: e.step,
-                        dwell_start: s,
-                        dwell_end: end,
-                        dwells: 1,
-                    }),
-                }
-            }
-            _ => {}
+    for span in crate::engine::dataset::dwell_spans(&rec.events, &path)? {
+        if span.first_sample < c0 {
+            bail!(
+                "{path}: step {}'s dwell starts at sample {}, before the first /imu sample {c0}",
+                span.step,
+                span.first_sample
+            );
         }
+        measured.push(MeasuredStep {
+            index: span.step,
+            dwell_start: span.first_sample - c0,
+            dwell_end: span.end.sample + 1 - c0,
+            dwells: span.complete,
+        });
     }
     let order: Vec<u32> = measured.iter().map(|m| m.index).collect();
     let planned: Vec<u32> = p.steps.iter().map(|s| s.index).collect();
