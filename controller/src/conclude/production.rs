@@ -66,7 +66,7 @@ impl ProductionArgs {
 }
 
 /// What a fixture run needs besides a single IMU's: a calibration procedure, no resume, no chamber.
-pub fn check_fixture_run(procedure: &Procedure, resume: bool, args: &crate::cli::run::RunArgs) -> Result<()> {
+pub fn check_fixture_run(procedure: &Procedure, resume: bool, production: &ProductionArgs) -> Result<()> {
     if procedure.analysis != Analysis::Calibration {
         bail!(
             "procedure '{}': a fixture of several units runs calibration procedures (this one is a {:?} analysis)",
@@ -83,7 +83,7 @@ pub fn check_fixture_run(procedure: &Procedure, resume: bool, args: &crate::cli:
             procedure.name
         );
     }
-    if args.production.serial.is_some() {
+    if production.serial.is_some() {
         bail!("--serial names a single IMU: give each unit its serial=… (or serial in the fixture file)");
     }
     Ok(())

@@ -1,7 +1,7 @@
 //! What runs a procedure on a table while the IMU streams: the links to the table and the IMUs (or the
 //! in-process simulator), the safety layer every table command passes, the sequencer and its settle
-//! detector, the recorder thread, fixtures of several units, and the resumption of a run cut short from its
-//! recording.
+//! detector, the session that takes a run through its phases (prepare, connect, acquire, conclude), the
+//! recorder thread, fixtures of several units, and the resumption of a run cut short from its recording.
 
 pub mod dataset;
 pub mod fixture;
@@ -10,4 +10,5 @@ pub mod recorder;
 pub mod resume;
 pub mod safety;
 pub mod sequencer;
+pub mod session;
 pub mod settle;

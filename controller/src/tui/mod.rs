@@ -104,7 +104,7 @@ async fn run_procedure(
     let path = setup
         .record
         .clone()
-        .unwrap_or_else(|| crate::cli::run::default_record_path(&p.name));
+        .unwrap_or_else(|| crate::engine::session::default_record_path(&p.name));
     let meta = RunMeta {
         procedure: p.name.clone(),
         sample_rate_hz: p.sample_rate_hz,
@@ -143,7 +143,7 @@ async fn run_procedure(
     drop(lease);
     let _ = forward.await;
     let outcome = match (outcome, rest) {
-        (Ok(steps), Ok(())) => Ok(steps),
+        (Ok(o), Ok(())) => Ok(o.steps),
         (Ok(_), Err(e)) => Err((false, format!("{:#}", e.context("after the last step")))),
         (Err(Stop::Interrupted), Ok(())) => Err((true, "E-stop: the table is at rest, interlocks open".into())),
         (Err(stop), Ok(())) => Err((false, format!("{stop:#}; the table is at rest"))),
