@@ -3,7 +3,7 @@
 
 Usage: chamber_pymodbus.py HOST PORT [UNIT]
 
-Works from the default register map as README.md documents it ("Temperature chamber (Modbus)"), with the
+Works from the default register map as docs/src/hardware/chamber.md documents it, with the
 scaling done here by hand: holding register 100 is the process value, 300 the set point and 302 the ramp
 rate, each a signed 16-bit word in tenths (of °C, of °C/min); 102 is the alarm word, 2000 run/stop.
 

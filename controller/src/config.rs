@@ -16,13 +16,13 @@ pub struct Config {
     pub imu: ImuConfig,
     pub table: TableConfig,
     pub limits: Limits,
-    /// The temperature chamber's register map and limits (see README, "Temperature chamber").
+    /// The temperature chamber's register map and limits (see docs/src/hardware/chamber.md).
     pub chamber: ratectl_drivers::chamber::ChamberConfig,
     /// The production station: its name, and the results database every calibration is stored in.
     pub results: ResultsConfig,
 }
 
-/// `[results]`: who calibrates where, and where the results go (see README, "Results database").
+/// `[results]`: who calibrates where, and where the results go (see docs/src/guide/results-database.md).
 #[derive(Debug, Clone, Default, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct ResultsConfig {
@@ -36,7 +36,7 @@ pub struct ResultsConfig {
 #[derive(Debug, Clone, Default, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct ImuConfig {
-    /// `[roll, pitch, yaw]` of the IMU on the inner platform, degrees (see README, "Frame conventions").
+    /// `[roll, pitch, yaw]` of the IMU on the inner platform, degrees (see docs/src/method/frames.md).
     pub mount_rpy_deg: [f64; 3],
 }
 

@@ -435,8 +435,8 @@ fn units_given_as_imu_options_on_real_links_recover_the_simulators_truths() {
     let sim = Sim::start(&["--units", "3", "--units-tcp", "--time-scale", "20", "--seed", "4"]);
     let acl = format!("acl+serial://{}", sim.acl_pty.as_ref().expect("the ACL pty"));
     assert_eq!(sim.units.len(), 3);
-    // The simulator's built-in mounts of u1, u2, u3 (README: "Simulated fixture of several IMUs"), the third
-    // given as its rotation matrix.
+    // The simulator's built-in mounts of u1, u2, u3 (docs/src/guide/simulator.md, "Simulated fixture of several
+    // IMUs"), the third given as its rotation matrix.
     let mounts = ["mount=0,0,0", "mount=0,0,90", "mount=-1,0,0,0,-1,0,0,0,1"];
     let specs: Vec<String> = sim
         .units

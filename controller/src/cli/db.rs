@@ -1,6 +1,7 @@
-//! `ratectl db`: reading the results database that production runs store every calibration in (see README,
-//! "Results database"): list records by unit, product, time and result; one unit's history; a parameter's
-//! spread and trend across a product's units, with a plot; a CSV export, one row per record per parameter.
+//! `ratectl db`: reading the results database that production runs store every calibration in (see
+//! docs/src/guide/results-database.md): list records by unit, product, time and result; one unit's history; a
+//! parameter's spread and trend across a product's units, with a plot; a CSV export, one row per record per
+//! parameter.
 
 use crate::output::plot::{self, Figure, Series, Style};
 use anyhow::{bail, Context as _, Result};
@@ -82,7 +83,7 @@ pub enum DbCommand {
         #[arg(long)]
         json: bool,
     },
-    /// Every record, one CSV row per record per parameter (columns: see README, "Results database").
+    /// Every record, one CSV row per record per parameter (columns: see docs/src/guide/results-database.md).
     Export {
         /// Write CSV (the one format so far; required so that scripts say what they expect).
         #[arg(long, required = true)]

@@ -42,8 +42,8 @@ pub struct RunArgs {
     #[arg(long)]
     pub json: bool,
     /// For lab automation: one JSON event per line on stdout (run_start, step_start, phase, step_done,
-    /// flagged, alarm, holding, resumed, run_end; see the README) and nothing else there: the result is in
-    /// the run report that run_end names.
+    /// flagged, alarm, holding, resumed, run_end; see docs/src/guide/unattended.md) and nothing else there:
+    /// the result is in the run report that run_end names.
     #[arg(long, value_name = "FORMAT", conflicts_with_all = ["json", "dry_run"])]
     pub events: Option<crate::output::progress::EventsFormat>,
     /// No progress bar (by default one is drawn on stderr when it is a terminal).

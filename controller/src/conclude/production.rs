@@ -24,7 +24,7 @@ use std::process::ExitCode;
 
 #[derive(Args, Clone, Default)]
 pub struct ProductionArgs {
-    /// The product's acceptance limits (TOML; see "Acceptance limits" in the README): every unit calibrated
+    /// The product's acceptance limits (TOML; see docs/src/guide/acceptance.md): every unit calibrated
     /// is judged PASS or FAIL, naming each limit it violates.
     #[arg(long, value_name = "FILE")]
     pub spec: Option<PathBuf>,

@@ -18,8 +18,8 @@ pub struct LinkArgs {
     /// quoted value per unit).
     #[arg(long, value_name = "URI")]
     pub imu: Vec<String>,
-    /// A fixture TOML of several units (`[[unit]]` with name, uri, mount_rpy_deg or mount, serial; see the
-    /// README), instead of repeated --imu NAME=URI. With --sim the simulator serves its units.
+    /// A fixture TOML of several units (`[[unit]]` with name, uri, mount_rpy_deg or mount, serial; see
+    /// docs/src/guide/production.md), instead of repeated --imu NAME=URI. With --sim the simulator serves its units.
     #[arg(long, value_name = "FILE", conflicts_with = "imu")]
     pub fixture: Option<PathBuf>,
     /// With --sim: a fixture of N simulated units u1..uN, on eight different mounts, each with its own error
@@ -58,8 +58,9 @@ pub struct LinkArgs {
         allow_hyphen_values = true
     )]
     pub sim_bump: Vec<sim_table::Bump>,
-    /// Inject a fault into the simulator, as `sim-table --fault SPEC` does (see "Fault injection" in the
-    /// README): e.g. `imu-crc:at=close+16000,samples=25` or `bias-step:at=close+5000,gz_dps=0.05`. Repeatable.
+    /// Inject a fault into the simulator, as `sim-table --fault SPEC` does (see "Fault injection" in
+    /// docs/src/formats/simulator.md): e.g. `imu-crc:at=close+16000,samples=25` or
+    /// `bias-step:at=close+5000,gz_dps=0.05`. Repeatable.
     #[arg(long, value_name = "SPEC", requires = "sim")]
     pub sim_fault: Vec<sim_table::Fault>,
     /// Serve the simulated table as three CiA 402 drives (nodes 1, 2, 3) on this SocketCAN interface, e.g.

@@ -952,8 +952,8 @@ mod tests {
     }
 
     /// Thesis Table 6's unit on the thesis procedure, with white noise: the fit, the verification, a spec and
-    /// the residual figures go into one certificate. `RATECTL_CERTIFICATE_EXAMPLE=FILE` keeps it (README,
-    /// "Calibration certificates").
+    /// the residual figures go into one certificate. `RATECTL_CERTIFICATE_EXAMPLE=FILE` keeps it (see
+    /// docs/src/guide/certificates.md).
     #[test]
     fn a_certificate_of_a_fitted_unit() {
         use ratectl_procedures::procedure::{thesis, Context};

@@ -1,6 +1,6 @@
 //! The product acceptance spec: limits a calibrated unit must meet, and the judgement of one unit against them.
 //!
-//! A spec is a TOML file (README, "Acceptance limits (product spec)"):
+//! A spec is a TOML file (docs/src/guide/acceptance.md):
 //!
 //! ```toml
 //! product = "IMU-100"
@@ -1029,7 +1029,7 @@ mod tests {
         assert!(j.pass && j.checks.is_empty());
     }
 
-    /// The 1σ of a fit of the thesis procedure (README, "Accuracy: measured", GLS predicted).
+    /// The 1σ of a fit of the thesis procedure (docs/src/method/uncertainty.md, "Accuracy: measured", GLS predicted).
     fn thesis_sigma() -> Sigma {
         let mut s = Calibration::default();
         s.accelerometer.bias_mg = [0.114; 3];

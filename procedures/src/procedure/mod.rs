@@ -7,7 +7,7 @@
 //! Reference inputs of a rate step are the averages over one revolution of the turning axis. About a vertical
 //! axis (the built-in rate steps) that is exact for the specific force and for the vertical part of Earth rate;
 //! the horizontal part of Earth rate (Ω cos φ, ≤ 0.0042 deg/s) turns in the IMU frame and averages to zero over
-//! whole revolutions only, so it is left out of the reference (see README, "Reference inputs").
+//! whole revolutions only, so it is left out of the reference (see docs/src/method/reference-inputs.md).
 
 pub mod csv;
 pub mod plan;

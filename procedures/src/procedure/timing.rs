@@ -147,7 +147,7 @@ impl MotionLimits {
 /// dwell's last sample to the table moving a fixed wall time passes, which is `time_scale` times as many
 /// samples on a simulator running `time_scale` times faster than real time. [`SettleModel::simulator`]
 /// scales the wall-time parts measured on the simulator over pseudo-terminals; the default is its
-/// `time_scale = 1` (real time). See README, "Procedure timing", for the measurements.
+/// `time_scale = 1` (real time). See docs/src/method/timing.md for the measurements.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct SettleModel {
