@@ -50,10 +50,17 @@ for transport in tokio-serial serialport socketcan tokio-modbus can-dbc spidev g
     fi
 done
 
+# The hardware build of ratectl has no simulator: the `sim` feature (default) is what brings sim-table in.
+if cargo tree -p ratectl --no-default-features -e normal --prefix none | grep -q "^sim-table v"; then
+    echo "ratectl --no-default-features depends on sim-table (cargo tree -p ratectl --no-default-features -i sim-table)" >&2
+    exit 1
+fi
+cargo build --release -p ratectl --no-default-features
+
 # The end-to-end tests run the real binaries, so build them first.
 cargo build --release --workspace --bins
 cargo test --release --workspace
 
 # The CAN tests need a kernel with vcan: natively where this machine has one, else in a qemu VM (a few minutes;
-# installs qemu, busybox, cpio, can-utils and a Debian kernel on first use). See "CAN tests on vcan" in the README.
+# installs qemu, busybox, cpio, can-utils and a Debian kernel on first use). See docs/src/development/vcan.md.
 scripts/vcan-test.sh can vcan_smoke

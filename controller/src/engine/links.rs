@@ -16,8 +16,8 @@ pub struct LinkArgs {
     /// quoted value per unit).
     #[arg(long, value_name = "URI")]
     pub imu: Vec<String>,
-    /// A fixture TOML of several units (`[[unit]]` with name, uri, mount_rpy_deg or mount, serial; see the
-    /// README), instead of repeated --imu NAME=URI. With --sim the simulator serves its units.
+    /// A fixture TOML of several units (`[[unit]]` with name, uri, mount_rpy_deg or mount, serial; see
+    /// docs/src/guide/production.md), instead of repeated --imu NAME=URI. With --sim the simulator serves its units.
     #[arg(long, value_name = "FILE", conflicts_with = "imu")]
     pub fixture: Option<PathBuf>,
     /// Temperature chamber link, for a thermal procedure: modbus+tcp://HOST:PORT?unit=1 or

@@ -75,8 +75,9 @@ mod with_sim {
             allow_hyphen_values = true
         )]
         pub sim_bump: Vec<sim_table::Bump>,
-        /// Inject a fault into the simulator, as `sim-table --fault SPEC` does (see "Fault injection" in the
-        /// README): e.g. `imu-crc:at=close+16000,samples=25` or `bias-step:at=close+5000,gz_dps=0.05`. Repeatable.
+        /// Inject a fault into the simulator, as `sim-table --fault SPEC` does (see "Fault injection" in
+        /// docs/src/formats/simulator.md): e.g. `imu-crc:at=close+16000,samples=25` or
+        /// `bias-step:at=close+5000,gz_dps=0.05`. Repeatable.
         #[arg(long, value_name = "SPEC", requires = "sim")]
         pub sim_fault: Vec<sim_table::Fault>,
         /// Serve the simulated table as three CiA 402 drives (nodes 1, 2, 3) on this SocketCAN interface, e.g.
