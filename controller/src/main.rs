@@ -70,6 +70,11 @@ enum Command {
         #[command(subcommand)]
         command: ProcedureCommand,
     },
+    /// The command reference of the book (docs/src/reference/commands.md) as Markdown, from these clap
+    /// definitions, so that the book cannot drift from the binary; scripts/command-reference.sh writes it.
+    /// Hidden: it is for the docs, not for operators.
+    #[command(name = "command-reference", hide = true)]
+    Reference,
 }
 
 #[derive(Subcommand)]
@@ -162,5 +167,17 @@ fn dispatch(cli: Cli) -> Result<ExitCode> {
         Command::Procedure {
             command: ProcedureCommand::Show(args),
         } => cli::procedure::show_cmd(args, &cfg).map(|_| ExitCode::SUCCESS),
+        Command::Reference => {
+            print!("{}", command_reference());
+            Ok(ExitCode::SUCCESS)
+        }
     }
+}
+
+/// Every subcommand's usage, arguments and help text as one Markdown page (hidden commands left out).
+fn command_reference() -> String {
+    let options = clap_markdown::MarkdownOptions::new()
+        .title("Command reference".to_string())
+        .show_footer(false);
+    clap_markdown::help_markdown_custom::<Cli>(&options)
 }
