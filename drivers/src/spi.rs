@@ -960,7 +960,8 @@ mod tests {
             matches!(&err, Error::Io(e) if e.kind() == io::ErrorKind::TimedOut),
             "{err:?}"
         );
-        assert!(err.to_string().contains("gpiochip3:17"), "{err}");
+        // The timeout's words are in the I/O error, the source.
+        assert!(crate::error::chain(&err).contains("gpiochip3:17"), "{err:?}");
         assert_eq!(imu.stats().frames, 200);
         assert!(matches!(imu.read_samples(&mut out).await, Err(Error::Disconnected)));
     }

@@ -1461,7 +1461,16 @@ mod tests {
     async fn a_silent_node_fails_open_naming_it() {
         let bus = MemBus::new();
         let p = pump(&bus, [1, 2, 4]);
-        let e = Cia402Table::open(bus.open(), config()).await.unwrap_err().to_string();
+        let err = Cia402Table::open(bus.open(), config()).await.unwrap_err();
+        // A typed variant, which open decides on: the first request's timeout is a node that is not there.
+        assert!(
+            matches!(
+                err,
+                ratectl_drivers::Error::Can(ratectl_drivers::CanError::NoAnswer { .. })
+            ),
+            "{err:?}"
+        );
+        let e = err.to_string();
         assert!(e.contains("node 3 (axis 3, outer) does not answer"), "{e}");
         p.task.abort();
         // Nobody at all: the first node is named.

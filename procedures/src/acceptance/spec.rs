@@ -1021,8 +1021,9 @@ mod tests {
         let missing = Path::new("/nonexistent/spec.toml");
         let e = Spec::load(missing).unwrap_err();
         assert!(
-            matches!(e, SpecError::Io { .. }) && e.to_string().starts_with("/nonexistent/spec.toml: "),
-            "{e}"
+            matches!(&e, SpecError::Io { source, .. } if source.kind() == std::io::ErrorKind::NotFound)
+                && e.to_string() == "/nonexistent/spec.toml",
+            "{e:?}"
         );
         // A spec with a product and no limits is valid, and judges nothing.
         let j = parse("product = \"P\"\n").evaluate(&Calibration::default(), &good_verification());
