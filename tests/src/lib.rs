@@ -1,6 +1,8 @@
 //! Helpers for the end-to-end tests in `tests/tests/`: find the built binaries, start `sim-table`, run
 //! `ratectl`. The tests themselves run the real binaries over pseudo-terminals and TCP.
 
+pub mod schema_check;
+
 use std::io::{BufRead, BufReader, Write};
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Output, Stdio};
@@ -191,8 +193,10 @@ pub fn fails_with(args: &[&str], needles: &[&str]) {
 }
 
 /// What the official Python `mcap` readers make of a recording (`tests/read_mcap.py`: counts, gaps,
-/// attachments, the last sample). Fails the test when they cannot read it.
+/// attachments, the last sample). Fails the test when they cannot read it, or when a JSON message does not
+/// conform to the schema embedded with its channel ([`schema_check`]).
 pub fn read_mcap_py(path: &Path) -> serde_json::Value {
+    schema_check::assert_conforms(path);
     let script = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/read_mcap.py");
     let py = Command::new("python3").arg(script).arg(path).output().expect("python3");
     assert!(

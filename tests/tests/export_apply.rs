@@ -772,7 +772,8 @@ fn kalibr_from_a_real_allan_analysis_agrees_with_allan_kalibr() {
         "update_rate",
     ] {
         let (a, b) = (ours[key].as_f64().unwrap(), theirs[key].as_f64().unwrap());
-        // allan --kalibr prints 7 significant digits.
-        assert!(a > 0.0 && (a - b).abs() <= 1e-6 * b, "{key}: export {a}, allan {b}");
+        // One writer, which prints the digits that round-trip: the same numbers, but for the last bit that
+        // serde_json's float parsing of the `allan --json` document may change.
+        assert!(a > 0.0 && (a - b).abs() <= 1e-15 * b, "{key}: export {a}, allan {b}");
     }
 }
