@@ -278,90 +278,98 @@ fn acl_corruption_both_ways_is_sent_again_and_nothing_corrupted_runs() {
     assert_at_rest_and_open(&tcp);
 }
 
-#[test]
-fn acl_corruption_beyond_the_retries_fails_clearly_with_the_table_at_rest() {
-    let sim = sim(&[format!("acl-flip:at={AT},dir=reply,count=3")]);
-    let o = run(&sim);
-    assert_eq!(o.status.code(), Some(1), "{}", o.stderr);
-    assert!(
-        o.stderr.contains("not ASCII") && o.stderr.contains("the table is at rest with its interlocks open"),
-        "{}",
-        o.stderr
-    );
-    let r = read(&o.rec);
-    assert!(aborted(&r).contains("not ASCII"));
-    assert_at_rest_and_open(sim.acl_tcp.as_ref().unwrap());
+/// A fault that must end the run at once (exit status 1): the fault spec without its `at` (placed at [`AT`]), what the operator must be
+/// told on stderr, and what the recording's `aborted` event must say. Each row of [`abort_tests!`] is its own
+/// test, with its own simulator, so that they run in parallel.
+struct Abort {
+    fault: &'static str,
+    told: &'static [&'static str],
+    aborted: &'static str,
 }
 
-#[test]
-fn tracking_error_trip_aborts_naming_the_axis_with_the_table_at_rest() {
-    let sim = sim(&[format!("axis-trip:axis=3,at={AT}")]);
+/// Runs `row`'s fault to its abort and checks what every abort must show; returns the simulator (to read the
+/// table's state), the recording and the run's wall time for the row's own checks.
+fn assert_aborts(row: &Abort) -> (Sim, Recording, Duration) {
+    let sep = if row.fault.contains(':') { ',' } else { ':' };
+    let sim = sim(&[format!("{}{sep}at={AT}", row.fault)]);
     let t0 = Instant::now();
     let o = run(&sim);
-    assert_eq!(o.status.code(), Some(1), "{}", o.stderr);
-    assert!(
-        o.stderr.contains("step 1") && o.stderr.contains("axis 3 faulted"),
-        "{}",
-        o.stderr
-    );
-    assert!(
-        o.stderr.contains("the table is at rest with its interlocks open"),
-        "{}",
-        o.stderr
-    );
-    let r = read(&o.rec);
-    assert!(aborted(&r).contains("axis 3 faulted"));
-    assert!(
-        !r.events.iter().any(|(_, e)| e.event == "step_flagged"),
-        "aborted, not re-measured"
-    );
-    let tcp = sim.acl_tcp.clone().unwrap();
-    assert_eq!(table_rates(&tcp), vec![0.0, 0.0, 0.0]);
-    // The fault stays latched for the operator to see; the other axes are open.
-    assert_eq!(ratectl_tests::acl(&tcp, ":Interlock? 3"), "Fault");
-    for a in [1, 2] {
-        assert_eq!(ratectl_tests::acl(&tcp, &format!(":Interlock? {a}")), "Open");
+    let took = t0.elapsed();
+    assert_eq!(o.status.code(), Some(1), "{}: {}", row.fault, o.stderr);
+    for needle in row.told {
+        assert!(
+            o.stderr.contains(needle),
+            "{}: stderr lacks {needle:?}:\n{}",
+            row.fault,
+            o.stderr
+        );
     }
-    // At once, not after the move budget (80 s of samples, 4 s here).
-    assert!(t0.elapsed() < Duration::from_secs(30), "{:?}", t0.elapsed());
-}
-
-#[test]
-fn interlock_fault_aborts_clearly_with_the_table_at_rest() {
-    let sim = sim(&[format!("interlock:at={AT}")]);
-    let o = run(&sim);
-    assert_eq!(o.status.code(), Some(1), "{}", o.stderr);
-    assert!(
-        o.stderr.contains("axis 1 interlock opened by the table") && o.stderr.contains("axis 3 interlock opened"),
-        "{}",
-        o.stderr
-    );
     let r = read(&o.rec);
-    assert!(aborted(&r).contains("interlock opened by the table"));
-    assert_at_rest_and_open(sim.acl_tcp.as_ref().unwrap());
+    let why = aborted(&r);
+    assert!(why.contains(row.aborted), "{}: aborted with {why:?}", row.fault);
+    (sim, r, took)
 }
 
-#[test]
-fn stuck_axis_aborts_naming_the_axis_with_the_table_at_rest() {
+/// One test per row: `name => Abort { … }, then |sim, recording, took| { the row's own checks };`.
+macro_rules! abort_tests {
+    ($($name:ident => $row:expr, then $then:expr;)+) => {$(
+        #[test]
+        fn $name() {
+            let (sim, r, took) = assert_aborts(&$row);
+            let then: fn(&Sim, &Recording, Duration) = $then;
+            then(&sim, &r, took);
+        }
+    )+};
+}
+
+abort_tests! {
+    acl_corruption_beyond_the_retries_fails_clearly_with_the_table_at_rest => Abort {
+        fault: "acl-flip:dir=reply,count=3",
+        told: &["not ASCII", "the table is at rest with its interlocks open"],
+        aborted: "not ASCII",
+    }, then |sim, _, _| assert_at_rest_and_open(sim.acl_tcp.as_ref().unwrap());
+
+    tracking_error_trip_aborts_naming_the_axis_with_the_table_at_rest => Abort {
+        fault: "axis-trip:axis=3",
+        told: &["step 1", "axis 3 faulted", "the table is at rest with its interlocks open"],
+        aborted: "axis 3 faulted",
+    }, then |sim, r, took| {
+        assert!(
+            !r.events.iter().any(|(_, e)| e.event == "step_flagged"),
+            "aborted, not re-measured"
+        );
+        let tcp = sim.acl_tcp.clone().unwrap();
+        assert_eq!(table_rates(&tcp), vec![0.0, 0.0, 0.0]);
+        // The fault stays latched for the operator to see; the other axes are open.
+        assert_eq!(ratectl_tests::acl(&tcp, ":Interlock? 3"), "Fault");
+        for a in [1, 2] {
+            assert_eq!(ratectl_tests::acl(&tcp, &format!(":Interlock? {a}")), "Open");
+        }
+        // At once, not after the move budget (80 s of samples, 4 s here).
+        assert!(took < Duration::from_secs(30), "{took:?}");
+    };
+
+    interlock_fault_aborts_clearly_with_the_table_at_rest => Abort {
+        fault: "interlock",
+        told: &["axis 1 interlock opened by the table", "axis 3 interlock opened"],
+        aborted: "interlock opened by the table",
+    }, then |sim, _, _| assert_at_rest_and_open(sim.acl_tcp.as_ref().unwrap());
+
     // Axis 2 seizes during step 1 (where it holds 0 deg); step 2 needs it at -90 deg.
-    let sim = sim(&[format!("axis-stuck:axis=2,at={AT}")]);
-    let o = run(&sim);
-    assert_eq!(o.status.code(), Some(1), "{}", o.stderr);
-    assert!(
-        o.stderr.contains("step 2") && o.stderr.contains("axis 2 did not reach -90 deg"),
-        "{}",
-        o.stderr
-    );
-    let r = read(&o.rec);
-    assert!(aborted(&r).contains("axis 2 did not reach"));
-    let complete: Vec<u32> = r
-        .events
-        .iter()
-        .filter(|(_, e)| e.event == "dwell_end")
-        .map(|(_, e)| e.step)
-        .collect();
-    assert_eq!(complete, [1], "step 1 measured, step 2 never reached");
-    assert_at_rest_and_open(sim.acl_tcp.as_ref().unwrap());
+    stuck_axis_aborts_naming_the_axis_with_the_table_at_rest => Abort {
+        fault: "axis-stuck:axis=2",
+        told: &["step 2", "axis 2 did not reach -90 deg"],
+        aborted: "axis 2 did not reach",
+    }, then |sim, r, _| {
+        let complete: Vec<u32> = r
+            .events
+            .iter()
+            .filter(|(_, e)| e.event == "dwell_end")
+            .map(|(_, e)| e.step)
+            .collect();
+        assert_eq!(complete, [1], "step 1 measured, step 2 never reached");
+        assert_at_rest_and_open(sim.acl_tcp.as_ref().unwrap());
+    };
 }
 
 #[test]
