@@ -54,7 +54,7 @@ if [ "$native" = 1 ]; then
         exit 2
     }
     echo "vcan-test: running on this machine's vcan0" >&2
-    cargo build --release --workspace --bins || exit 2
+    cargo build --release --workspace --bins --tests || exit 2
     rc=0
     for t in "${targets[@]}"; do
         RATECTL_VCAN=vcan0 cargo test --release -p ratectl-tests --test "$t" -- "${test_args[@]}" || rc=1
@@ -63,21 +63,30 @@ if [ "$native" = 1 ]; then
 fi
 
 echo "vcan-test: this kernel has no vcan: running the tests in a qemu VM (scripts/vcan-vm.sh)" >&2
-# The workspace's binaries (the tests run them from beside their own executable) and the test executables.
-cargo build --release --workspace --bins --message-format=json-render-diagnostics >"$root/target/vcan-bins.json" ||
-    exit 2
-# The whole workspace's test executables, as `cargo test --release --workspace` builds them: with `-p` cargo
-# unifies features differently and builds everything again.
-cargo test --release --workspace --no-run --message-format=json-render-diagnostics \
-    >"$root/target/vcan-tests.json" || exit 2
+# One build of the workspace's binaries (the tests run them from beside their own executable) and its test
+# executables, with the features `cargo test --release --workspace` unifies: built apart, or with `-p`, cargo
+# resolves features differently and builds much of the workspace again.
+cargo build --release --workspace --bins --tests --message-format=json-render-diagnostics \
+    >"$root/target/vcan-build.json" || exit 2
+# executables bin|test: the built executables of that kind, one a line.
 executables() {
-    sed -n 's/.*"executable":"\([^"]*\)".*/\1/p' "$1" | sort -u
+    python3 - "$1" "$root/target/vcan-build.json" <<'PY'
+import json, sys
+kind, path = sys.argv[1], sys.argv[2]
+for line in open(path):
+    m = json.loads(line)
+    if m.get("reason") != "compiler-artifact" or not m.get("executable"):
+        continue
+    is_test = m["profile"]["test"]
+    if (kind == "test") == is_test and (kind == "test" or "bin" in m["target"]["kind"]):
+        print(m["executable"])
+PY
 }
 files=()
-while read -r exe; do files+=(--files "$exe"); done < <(executables "$root/target/vcan-bins.json")
+while read -r exe; do files+=(--files "$exe"); done < <(executables bin | sort -u)
 cmd='rc=0'
 for t in "${targets[@]}"; do
-    exe="$(executables "$root/target/vcan-tests.json" | grep "/deps/$t-[0-9a-f]*$" || true)"
+    exe="$(executables test | grep "/deps/$t-[0-9a-f]*$" || true)"
     [ -n "$exe" ] || { echo "vcan-test: cargo built no executable for test target $t" >&2; exit 2; }
     files+=(--files "$exe")
     cmd+="; echo \"vcan-test: $t\"; $(printf '%q ' "$exe" "${test_args[@]}") || rc=1"

@@ -55,10 +55,12 @@ if cargo tree -p ratectl --no-default-features -e normal --prefix none | grep -q
     echo "ratectl --no-default-features depends on sim-table (cargo tree -p ratectl --no-default-features -i sim-table)" >&2
     exit 1
 fi
-cargo build --release -p ratectl --no-default-features
+cargo check --release -p ratectl --no-default-features
 
-# The end-to-end tests run the real binaries, so build them first.
-cargo build --release --workspace --bins
+# The end-to-end tests run the real binaries, so build them first. With the test targets in the same build, so
+# that the binaries get the features the tests' dev-dependencies unify in (jsonschema's regex features, for one)
+# and `cargo test` then finds every crate built: built apart, each half rebuilds what the other built.
+cargo build --release --workspace --bins --tests
 cargo test --release --workspace
 
 # The CAN tests need a kernel with vcan: natively where this machine has one, else in a qemu VM (a few minutes;

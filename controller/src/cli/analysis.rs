@@ -9,6 +9,7 @@ use anyhow::{bail, Context as _, Result};
 use clap::Args;
 use ratectl_procedures::estimate::fit::StepData;
 use ratectl_procedures::noise::allan::{self, AllanCurve, Deviation, TauSpec};
+use ratectl_procedures::noise::document::{AllanDocument, ChannelAnalysis};
 use ratectl_procedures::noise::{kalman, stats, strapdown, terms, Channel};
 use ratectl_procedures::procedure::StepKind;
 use ratectl_recordings::Recording;
@@ -222,49 +223,21 @@ pub fn allan_channels(
     Ok(out)
 }
 
-/// The `allan --json` document: `{"channels": {"gx": {"tau_s", "adev", "adev_lo", "adev_hi", "parameters"}}}`.
-pub fn allan_json(data: &Data, result: &[ChannelNoise]) -> Value {
-    let mut channels = serde_json::Map::new();
-    for r in result {
-        let col = |f: fn(&allan::AllanPoint) -> f64| r.curve.points.iter().map(f).collect::<Vec<_>>();
-        let mut v = json!({
-            "unit": r.channel.unit(),
-            "tau_s": col(|p| p.tau_s),
-            "adev": col(|p| p.dev),
-            "adev_lo": col(|p| p.lo),
-            "adev_hi": col(|p| p.hi),
-            "edf": col(|p| p.edf),
-            "parameters": match &r.parameters {
-                Ok(p) => serde_json::to_value(p).unwrap_or(Value::Null),
-                Err(_) => Value::Null,
-            },
-        });
-        if let Err(e) = &r.parameters {
-            v["parameters_error"] = json!(e);
-        }
-        if !r.other.is_empty() {
-            let mut o = serde_json::Map::new();
-            for c in &r.other {
-                o.insert(
-                    c.kind.name().to_string(),
-                    json!({
-                        "tau_s": c.points.iter().map(|p| p.tau_s).collect::<Vec<_>>(),
-                        "dev": c.points.iter().map(|p| p.dev).collect::<Vec<_>>(),
-                        "lo": c.points.iter().map(|p| p.lo).collect::<Vec<_>>(),
-                        "hi": c.points.iter().map(|p| p.hi).collect::<Vec<_>>(),
-                    }),
-                );
-            }
-            v["other"] = Value::Object(o);
-        }
-        channels.insert(r.channel.name().to_string(), v);
+/// The `allan --json` document of an analysis (a noise run's `noise.json` has one per static step).
+pub fn allan_document<'a>(data: &Data, result: &'a [ChannelNoise]) -> AllanDocument<&'a terms::NoiseParameters> {
+    AllanDocument {
+        source: data.source.clone(),
+        rate_hz: data.rate_hz,
+        samples: data.gyro_dps.len(),
+        channels: result
+            .iter()
+            .map(|r| {
+                let parameters = r.parameters.as_ref().map_err(Clone::clone);
+                (r.channel, ChannelAnalysis::new(r.channel, &r.curve, parameters, &r.other))
+            })
+            .collect(),
+        step: None,
     }
-    json!({
-        "source": data.source,
-        "rate_hz": data.rate_hz,
-        "samples": data.gyro_dps.len(),
-        "channels": channels,
-    })
 }
 
 /// The human-readable report: each channel's curve and parameters.
@@ -462,7 +435,9 @@ pub fn allan(args: AllanArgs) -> Result<()> {
         std::fs::write(path, yaml).with_context(|| format!("cannot write {}", path.display()))?;
     }
     if args.json {
-        println!("{}", serde_json::to_string_pretty(&allan_json(&data, &result))?);
+        // Through a Value, whose map sorts the keys, as `allan --json` has always written them.
+        let doc = serde_json::to_value(allan_document(&data, &result))?;
+        println!("{}", serde_json::to_string_pretty(&doc)?);
     } else {
         print!("{}", allan_text(&data, &result));
     }

@@ -15,6 +15,8 @@ use crate::output::formats::c_header;
 use crate::output::formats::kalibr::{self, noise_from_profile, KalibrNoise};
 use anyhow::{bail, Context as _, Result};
 use ratectl_procedures::estimate::thermal::ThermalCalibration;
+use ratectl_procedures::noise::terms::Estimate;
+use ratectl_procedures::noise::Channel;
 use serde_json::Value;
 use std::path::{Path, PathBuf};
 
@@ -122,36 +124,31 @@ fn kalibr_noise(args: &ExportArgs) -> Result<KalibrNoise> {
 /// largest over the axes and, for a noise run with several static steps, over the steps.
 pub fn noise_from_json(v: &Value, source: &str) -> Result<KalibrNoise> {
     let mut out = [0.0f64; 4];
-    let mut rate_hz = None;
-    let analyses = crate::cli::fit::analysis_parameters(v, source)?;
-    for (k, (rate, params)) in analyses.iter().enumerate() {
-        let at = if analyses.len() > 1 {
-            format!("steps[{k}].")
-        } else {
-            String::new()
-        };
-        for (p, ch) in params.iter().zip(crate::cli::fit::CHANNELS) {
-            let num = |key: &str| {
-                p.pointer(&format!("/kalibr/{key}/value")).and_then(Value::as_f64).with_context(|| {
-                    let from = p.pointer("/kalibr/random_walk_from").and_then(Value::as_str).unwrap_or("?");
+    let analyses = crate::cli::fit::read_analyses(v, source)?;
+    for a in &analyses {
+        for (p, ch) in a.channels.iter().zip(Channel::ALL) {
+            let num = |e: &Option<Estimate>, key: &str| {
+                e.as_ref().map(|e| e.value).with_context(|| {
                     format!(
-                        "{source}: `{at}channels.{ch}.parameters.kalibr.{key}.value` is missing (random walk from: {from})"
+                        "{source}: `{}channels.{}.parameters.kalibr.{key}.value` is missing (random walk from: {})",
+                        a.at,
+                        ch.name(),
+                        p.kalibr.random_walk_from
                     )
                 })
             };
-            let (n, w) = (num("noise_density")?, num("random_walk")?);
-            let base = if ch.starts_with('g') { 2 } else { 0 };
+            let (n, w) = (num(&p.kalibr.noise_density, "noise_density")?, num(&p.kalibr.random_walk, "random_walk")?);
+            let base = if ch.is_gyro() { 2 } else { 0 };
             out[base] = out[base].max(n);
             out[base + 1] = out[base + 1].max(w);
         }
-        rate_hz = rate_hz.or(*rate);
     }
     Ok(KalibrNoise {
         accelerometer_noise_density: out[0],
         accelerometer_random_walk: out[1],
         gyroscope_noise_density: out[2],
         gyroscope_random_walk: out[3],
-        update_rate_hz: rate_hz.with_context(|| format!("{source}: no `rate_hz`"))?,
+        update_rate_hz: analyses.first().map_or(0.0, |a| a.rate_hz),
         source: format!("{source}: the Allan fit's kalibr block"),
     })
 }

@@ -11,6 +11,8 @@ use ratectl_procedures::model::profile::ImuProfile;
 use ratectl_procedures::model::Calibration;
 use ratectl_procedures::procedure::Procedure;
 use ratectl_recordings::Recording;
+use ratectl_procedures::noise::document::{AllanDocument, NoiseRunDocument, ParameterTerms};
+use ratectl_procedures::noise::Channel;
 use serde_json::Value;
 use std::path::{Path, PathBuf};
 
@@ -54,13 +56,13 @@ pub fn fit_cmd(args: FitCommand, cfg: &crate::config::Config) -> Result<std::pro
                     r.sample_rate_hz
                 );
             }
-            let noise = noise_model(&args.fit, rec, rate_hz)?;
+            let noise = noise_model(&args.fit, rec)?;
             (steps, truth, noise)
         }
         (true, Some(csv)) => {
             let name = args.procedure.unwrap_or_default();
             let p = Procedure::load(&name, &cfg.context())?;
-            let noise = noise_model(&args.fit, None, p.sample_rate_hz)?;
+            let noise = noise_model(&args.fit, None)?;
             (ratectl_procedures::procedure::csv::read(&csv, &p)?, None, noise)
         }
         _ => bail!("give a recording, or --procedure P --csv FILE"),
@@ -128,41 +130,54 @@ pub fn noise_from_profile(p: &ImuProfile, source: &str) -> Option<NoiseModel> {
     m.validate().is_ok().then_some(m)
 }
 
-/// The channels of a noise analysis, in the order [`analysis_parameters`] gives them.
-pub const CHANNELS: [&str; 6] = ["gx", "gy", "gz", "ax", "ay", "az"];
+/// One analysis of a noise-analysis document, as the fit and the kalibr export take it.
+pub struct Analysis {
+    /// `steps[k].` in a document of several analyses (a noise run's), else empty: where in the document the
+    /// analysis is, for messages.
+    pub at: String,
+    pub rate_hz: f64,
+    /// Every channel's noise parameters, in [`Channel::ALL`] order.
+    pub channels: Vec<ParameterTerms>,
+}
 
 /// Every analysis in a noise-analysis document: `allan --json` itself, a noise run's `noise.json` (one
 /// analysis per static step, under `steps`) or the `run --json` of a noise run (that, under `noise`). Each
-/// as its rate and every channel's noise parameters, in [`CHANNELS`] order; the errors name what is missing
-/// where.
-pub fn analysis_parameters<'a>(v: &'a Value, source: &str) -> Result<Vec<(Option<f64>, [&'a Value; 6])>> {
+/// must have all six channels with their parameters; the errors name what is missing or wrong where.
+pub fn read_analyses(v: &Value, source: &str) -> Result<Vec<Analysis>> {
+    fn typed<T: serde::de::DeserializeOwned>(v: &Value, source: &str) -> Result<T> {
+        serde_path_to_error::deserialize(v).map_err(|e| anyhow::anyhow!("{source}: `{}`: {}", e.path(), e.inner()))
+    }
     let v = v.get("noise").unwrap_or(v);
-    let analyses: Vec<&Value> = match (v.get("channels"), v.get("steps")) {
-        (Some(_), _) => vec![v],
-        (None, Some(Value::Array(steps))) if !steps.is_empty() => steps.iter().collect(),
+    let docs: Vec<AllanDocument<ParameterTerms>> = match (v.get("channels"), v.get("steps")) {
+        (Some(_), _) => vec![typed(v, source)?],
+        (None, Some(Value::Array(steps))) if !steps.is_empty() => {
+            typed::<NoiseRunDocument<ParameterTerms>>(v, source)?.steps
+        }
         _ => bail!("{source}: not an Allan analysis: expected `channels` (allan --json) or `steps` (noise.json)"),
     };
-    let several = analyses.len() > 1;
-    analyses
-        .iter()
+    let several = docs.len() > 1;
+    docs.into_iter()
         .enumerate()
-        .map(|(k, a)| {
+        .map(|(k, mut doc)| {
             let at = if several { format!("steps[{k}].") } else { String::new() };
-            let mut params = [&Value::Null; 6];
-            for (slot, ch) in params.iter_mut().zip(CHANNELS) {
-                let c = a
-                    .get("channels")
-                    .and_then(|c| c.get(ch))
-                    .with_context(|| format!("{source}: no channel `{at}channels.{ch}`"))?;
-                *slot = c.get("parameters").filter(|p| !p.is_null()).with_context(|| {
-                    let why = c
-                        .get("parameters_error")
-                        .and_then(Value::as_str)
-                        .unwrap_or("no parameters");
-                    format!("{source}: `{at}channels.{ch}` has no noise parameters ({why})")
-                })?;
-            }
-            Ok((a.get("rate_hz").and_then(Value::as_f64), params))
+            let channels = Channel::ALL
+                .iter()
+                .map(|ch| {
+                    let name = ch.name();
+                    let c = doc
+                        .channels
+                        .remove(ch)
+                        .with_context(|| format!("{source}: no channel `{at}channels.{name}`"))?;
+                    let why = c.parameters_error.as_deref().unwrap_or("no parameters");
+                    let why = format!("{source}: `{at}channels.{name}` has no noise parameters ({why})");
+                    c.parameters.context(why)
+                })
+                .collect::<Result<_>>()?;
+            Ok(Analysis {
+                at,
+                rate_hz: doc.rate_hz,
+                channels,
+            })
         })
         .collect()
 }
@@ -170,27 +185,24 @@ pub fn analysis_parameters<'a>(v: &'a Value, source: &str) -> Result<Vec<(Option
 /// The noise model of a noise analysis: each channel's white noise (`random_walk`, in the channel's
 /// unit/√Hz) and, where the analysis kept one, its Gauss-Markov term. Over several analyses (a noise run's
 /// static steps) the largest of each, so that σ is not too small.
-pub fn noise_from_analysis(doc: &Value, rate_hz: f64, source: &str) -> Result<NoiseModel> {
-    let analyses = analysis_parameters(doc, source)?;
+pub fn noise_from_analysis(doc: &Value, source: &str) -> Result<NoiseModel> {
+    let analyses = read_analyses(doc, source)?;
     let mut channels = [ChannelNoise::default(); 6];
-    for (_, params) in &analyses {
-        for ((out, p), name) in channels.iter_mut().zip(params).zip(CHANNELS) {
-            let white = p
-                .pointer("/random_walk/value")
-                .and_then(Value::as_f64)
-                .with_context(|| format!("{source}: channel {name} has no white noise (random_walk) term"))?;
-            out.white_density = out.white_density.max(white);
-            let sigma = p.pointer("/gauss_markov/sigma/value").and_then(Value::as_f64);
-            let tau = p.pointer("/gauss_markov/tau_s/value").and_then(Value::as_f64);
-            if let (Some(sigma), Some(tau)) = (sigma, tau) {
-                if sigma > out.gm_sigma {
-                    (out.gm_sigma, out.gm_tau_s) = (sigma, tau);
+    for a in &analyses {
+        for ((out, p), ch) in channels.iter_mut().zip(&a.channels).zip(Channel::ALL) {
+            let white = p.random_walk.as_ref().with_context(|| {
+                format!("{source}: channel {} has no white noise (random_walk) term", ch.name())
+            })?;
+            out.white_density = out.white_density.max(white.estimate.value);
+            if let Some(gm) = &p.gauss_markov {
+                if gm.sigma.estimate.value > out.gm_sigma {
+                    (out.gm_sigma, out.gm_tau_s) = (gm.sigma.estimate.value, gm.tau_s.value);
                 }
             }
         }
     }
     let m = NoiseModel {
-        sample_rate_hz: analyses.iter().find_map(|a| a.0).unwrap_or(rate_hz),
+        sample_rate_hz: analyses.first().map_or(0.0, |a| a.rate_hz),
         gyro_dps: [channels[0], channels[1], channels[2]],
         accel_g: [channels[3], channels[4], channels[5]],
         source: source.to_string(),
@@ -205,7 +217,7 @@ pub fn read_json(path: &Path) -> Result<Value> {
 }
 
 /// The noise model the arguments name, else the simulator profile a recording carries, else none.
-pub fn noise_model(args: &FitArgs, rec: Option<&Recording>, rate_hz: f64) -> Result<Option<NoiseModel>> {
+pub fn noise_model(args: &FitArgs, rec: Option<&Recording>) -> Result<Option<NoiseModel>> {
     if let Some(p) = &args.imu_profile {
         let profile = ImuProfile::from_file(p)?;
         let source = format!("IMU profile {}", p.display());
@@ -215,7 +227,7 @@ pub fn noise_model(args: &FitArgs, rec: Option<&Recording>, rate_hz: f64) -> Res
     }
     if let Some(p) = &args.noise {
         let doc = read_json(p)?;
-        return noise_from_analysis(&doc, rate_hz, &format!("noise analysis {}", p.display())).map(Some);
+        return noise_from_analysis(&doc, &format!("noise analysis {}", p.display())).map(Some);
     }
     if let Some(v) = rec.and_then(|r| r.attachments.get("sim_profile.json")) {
         let profile: ImuProfile =
@@ -251,37 +263,51 @@ pub fn options(args: &FitArgs, noise: Option<NoiseModel>, site: Site) -> Result<
 mod tests {
     use super::*;
 
-    /// One analysis as `allan --json` writes it, with the same noise on every channel.
+    /// One analysis as `allan --json` writes it (curves left empty), with the same noise on every channel.
     fn analysis(white: f64, gm: Option<(f64, f64)>) -> Value {
-        let mut p = serde_json::json!({"random_walk": {"value": white}});
+        let est = |value: f64| serde_json::json!({"value": value, "sigma": null, "unit": "u", "forms": {}});
+        let mut p = serde_json::json!({
+            "random_walk": est(white),
+            "kalibr": {"noise_density": null, "random_walk": null, "random_walk_from": "none"},
+        });
         if let Some((sigma, tau)) = gm {
-            p["gauss_markov"] = serde_json::json!({"sigma": {"value": sigma}, "tau_s": {"value": tau}});
+            p["gauss_markov"] = serde_json::json!({"sigma": est(sigma), "tau_s": est(tau), "driving_density": est(0.0)});
         }
-        let channels: serde_json::Map<String, Value> = CHANNELS
+        let curve = serde_json::json!([]);
+        let channels: serde_json::Map<String, Value> = Channel::NAMES
             .iter()
-            .map(|c| (c.to_string(), serde_json::json!({"parameters": p})))
+            .map(|c| {
+                let c_json = serde_json::json!({"unit": "u", "tau_s": curve, "adev": curve, "adev_lo": curve,
+                    "adev_hi": curve, "edf": curve, "parameters": p});
+                (c.to_string(), c_json)
+            })
             .collect();
-        serde_json::json!({"rate_hz": 500.0, "channels": channels})
+        serde_json::json!({"source": "t", "rate_hz": 500.0, "samples": 10, "channels": channels})
     }
 
     #[test]
     fn a_noise_run_gives_the_largest_noise_of_its_steps() {
-        let one = noise_from_analysis(&analysis(0.002, Some((0.004, 12.0))), 1000.0, "t").unwrap();
+        let one = noise_from_analysis(&analysis(0.002, Some((0.004, 12.0))), "t").unwrap();
         assert_eq!(one.sample_rate_hz, 500.0);
         assert_eq!((one.gyro_dps[0].white_density, one.accel_g[2].gm_tau_s), (0.002, 12.0));
         let run =
             serde_json::json!({"noise": {"steps": [analysis(0.001, Some((0.006, 20.0))), analysis(0.003, None)]}});
-        let m = noise_from_analysis(&run, 1000.0, "t").unwrap();
+        let m = noise_from_analysis(&run, "t").unwrap();
         for c in m.gyro_dps.iter().chain(&m.accel_g) {
             assert_eq!((c.white_density, c.gm_sigma, c.gm_tau_s), (0.003, 0.006, 20.0));
         }
         let mut broken = analysis(0.001, None);
         broken["channels"]["ay"]["parameters"] = Value::Null;
         broken["channels"]["ay"]["parameters_error"] = "too short".into();
-        let e = noise_from_analysis(&broken, 1000.0, "n.json").unwrap_err().to_string();
+        let e = noise_from_analysis(&broken, "n.json").unwrap_err().to_string();
         assert!(
             e.contains("n.json") && e.contains("channels.ay") && e.contains("too short"),
             "{e}"
         );
+        // A wrong type is named where it is (to the term: its value is flattened into it).
+        let mut wrong = analysis(0.001, None);
+        wrong["channels"]["gz"]["parameters"]["random_walk"]["value"] = "fast".into();
+        let e = noise_from_analysis(&wrong, "n.json").unwrap_err().to_string();
+        assert!(e.contains("n.json") && e.contains("`channels.gz.parameters.random_walk`") && e.contains("fast"), "{e}");
     }
 }

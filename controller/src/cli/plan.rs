@@ -34,8 +34,8 @@ pub struct PlanArgs {
 }
 
 /// The noise model for a plan: the one given, else [`default_noise`].
-pub fn plan_noise(args: &FitArgs, rate_hz: f64) -> Result<NoiseModel> {
-    Ok(fitting::noise_model(args, None, rate_hz)?.unwrap_or_else(default_noise))
+pub fn plan_noise(args: &FitArgs) -> Result<NoiseModel> {
+    Ok(fitting::noise_model(args, None)?.unwrap_or_else(default_noise))
 }
 
 /// The default simulated IMU's noise (thesis Table 7), for plans made without one.
@@ -60,7 +60,7 @@ pub fn plan_cmd(args: PlanArgs, cfg: &Config) -> Result<()> {
     if let Some(d) = args.dwell_s {
         p.set_dwell_s(d)?;
     }
-    let noise = plan_noise(&args.fit, p.sample_rate_hz)?;
+    let noise = plan_noise(&args.fit)?;
     let source = noise.source.clone();
     let opts = fitting::options(&args.fit, Some(noise), cfg.site)?;
     let t = table(cfg);

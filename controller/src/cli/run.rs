@@ -97,7 +97,7 @@ async fn run_procedure(args: RunArgs, cfg: Config, out: &mut crate::output::prog
 fn dry_run(args: &RunArgs, cfg: &Config, mut procedure: Procedure) -> Result<ExitCode> {
     let table = crate::cli::plan::table(cfg);
     if args.optimize_order {
-        let noise = crate::cli::plan::plan_noise(&args.fit, procedure.sample_rate_hz)?;
+        let noise = crate::cli::plan::plan_noise(&args.fit)?;
         let opts = crate::cli::fit::options(&args.fit, Some(noise), cfg.site)?;
         let best = ratectl_procedures::procedure::plan::optimize_order(&procedure, &table, &opts, args.max_time_ratio)?;
         procedure = ratectl_procedures::procedure::plan::reordered(&procedure, &best.order)?;

@@ -2,31 +2,39 @@
 //! or the modulation comparison of its static and turning dwells, computed as `ratectl allan` and
 //! `ratectl modulation` compute them from a recording.
 
-use crate::cli::analysis::{allan_channels, allan_json, allan_text, modulation_analysis, modulation_text, Data};
+use crate::cli::analysis::{allan_channels, allan_document, allan_text, modulation_analysis, modulation_text, Data};
 use anyhow::{bail, Context as _, Result};
 use ratectl_procedures::estimate::fit::StepData;
 use ratectl_procedures::noise::allan::TauSpec;
 use ratectl_procedures::noise::Channel;
 use ratectl_procedures::procedure::StepKind;
-use serde_json::{json, Value};
+use ratectl_procedures::noise::document::{AllanDocument, NoiseRunDocument};
+use serde_json::Value;
 
 /// The noise report of a noise procedure's run, as JSON and as text: every static dwell's Allan analysis.
 pub fn noise_report(steps: Vec<StepData>, rate_hz: f64, name: &str) -> Result<(Value, String)> {
-    let mut out = Vec::new();
-    let mut text = String::new();
-    for st in steps.into_iter().filter(|s| s.kind == StepKind::Static) {
-        let index = st.index;
-        let data = Data::from_step(st, rate_hz, name);
-        let result = allan_channels(&data, &Channel::ALL, &TauSpec::Octave, false)?;
-        let mut v = allan_json(&data, &result);
-        v["step"] = json!(index);
-        out.push(v);
-        text.push_str(&allan_text(&data, &result));
-    }
-    if out.is_empty() {
+    let analysed = steps
+        .into_iter()
+        .filter(|s| s.kind == StepKind::Static)
+        .map(|st| {
+            let index = st.index;
+            let data = Data::from_step(st, rate_hz, name);
+            let result = allan_channels(&data, &Channel::ALL, &TauSpec::Octave, false)?;
+            Ok((index, data, result))
+        })
+        .collect::<Result<Vec<_>>>()?;
+    if analysed.is_empty() {
         bail!("{name}: no complete static dwell to analyse");
     }
-    Ok((json!({ "steps": out }), text))
+    let steps = analysed
+        .iter()
+        .map(|(index, data, result)| AllanDocument {
+            step: Some(*index),
+            ..allan_document(data, result)
+        })
+        .collect();
+    let text = analysed.iter().map(|(_, data, result)| allan_text(data, result)).collect();
+    Ok((serde_json::to_value(NoiseRunDocument { steps })?, text))
 }
 
 /// The modulation report of a rotation-modulation run: its first static and first turning dwell.

@@ -141,7 +141,7 @@ pub async fn connect(req: &Request<'_>, prepared: Prepared, out: &mut RunOutput)
     let fitted = matches!(procedure.analysis, Analysis::Calibration | Analysis::Thermal);
     let noise = if req.optimize_order || fitted {
         match (
-            crate::cli::fit::noise_model(req.fit, None, procedure.sample_rate_hz)?,
+            crate::cli::fit::noise_model(req.fit, None)?,
             &sim_profile,
         ) {
             (Some(n), _) => Some(n),

@@ -7,11 +7,13 @@
 //! - [`kalman`]: Kalman estimation of the Gauss-Markov bias instability (thesis eq. 6.1–6.7).
 //! - [`stats`]: normality, stationarity (ADF), equal variances (Bartlett) and whiteness (Ljung–Box) tests.
 //! - [`psd`]: Welch power spectral density and its log-log slope.
+//! - [`document`]: the analysis as `allan --json` and a noise run's `noise.json` write it and readers take it.
 //! - [`strapdown`]: how a static segment's errors grow into attitude, velocity and position.
 //!
 //! Every function takes rate data in the channel's own units: gyroscopes in deg/s, accelerometers in g.
 
 pub mod allan;
+pub mod document;
 pub mod kalman;
 pub mod psd;
 pub mod stats;
@@ -21,8 +23,11 @@ pub mod terms;
 use serde::{Deserialize, Serialize};
 
 /// The six IMU channels, in the order of the CSV columns and of every `[f64; 6]` in this module.
+///
+/// Read from its name as a string (not as a serde enum), so that a document's errors can name the channel a
+/// bad value is under (serde_path_to_error records string keys only).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]
-#[serde(rename_all = "lowercase")]
+#[serde(rename_all = "lowercase", try_from = "String")]
 pub enum Channel {
     Gx,
     Gy,
@@ -83,13 +88,18 @@ impl Channel {
         }
     }
 
+    /// The channel of a name (`gx` … `az`); an unknown name is an error that names it.
+    pub fn parse(name: &str) -> crate::Result<Channel> {
+        Channel::ALL.into_iter().find(|c| c.name() == name).ok_or_else(|| {
+            crate::Error::Analysis(format!("unknown channel '{name}': expected gx, gy, gz, ax, ay or az"))
+        })
+    }
+
     /// Parses a comma-separated list such as `gx,gy,az`; an unknown name is an error that names it.
     pub fn parse_list(list: &str) -> crate::Result<Vec<Channel>> {
         let mut out = Vec::new();
         for name in list.split(',').map(str::trim).filter(|s| !s.is_empty()) {
-            let c = Channel::ALL.into_iter().find(|c| c.name() == name).ok_or_else(|| {
-                crate::Error::Analysis(format!("unknown channel '{name}': expected gx, gy, gz, ax, ay or az"))
-            })?;
+            let c = Channel::parse(name)?;
             if !out.contains(&c) {
                 out.push(c);
             }
@@ -98,6 +108,14 @@ impl Channel {
             return Err(crate::Error::Analysis("no channels given".into()));
         }
         Ok(out)
+    }
+}
+
+impl TryFrom<String> for Channel {
+    type Error = crate::Error;
+
+    fn try_from(name: String) -> crate::Result<Channel> {
+        Channel::parse(&name)
     }
 }
 

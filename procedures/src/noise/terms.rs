@@ -36,7 +36,7 @@ use super::allan::{AllanCurve, Deviation};
 use super::Channel;
 use crate::{Error, Result, G0_MPS2};
 use nalgebra::{DMatrix, DVector};
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
 use std::f64::consts::{LN_2, PI};
 
@@ -119,10 +119,12 @@ pub fn gauss_markov_avar(tau_s: f64, t_s: f64) -> f64 {
     }
 }
 
-/// A value with its 1σ uncertainty and unit.
-#[derive(Debug, Clone, PartialEq, Serialize)]
+/// A value with its 1σ uncertainty and unit. A σ that is not finite is written `null` (JSON has no NaN) and
+/// read back as NaN.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Estimate {
     pub value: f64,
+    #[serde(deserialize_with = "super::document::null_as_nan")]
     pub sigma: f64,
     pub unit: String,
 }
@@ -143,7 +145,7 @@ impl Estimate {
 
 /// One noise term: the continuous form in the channel's units, and the same quantity in the other forms
 /// users meet (`si`, `per_hour`, `per_sample`, …), each with its unit.
-#[derive(Debug, Clone, PartialEq, Serialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Term {
     #[serde(flatten)]
     pub estimate: Estimate,
@@ -154,7 +156,7 @@ pub struct Term {
 }
 
 /// The first-order Gauss–Markov term.
-#[derive(Debug, Clone, PartialEq, Serialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct GaussMarkov {
     /// Standard deviation of the process.
     pub sigma: Term,
@@ -165,7 +167,7 @@ pub struct GaussMarkov {
 }
 
 /// The noise parameters in kalibr's imu.yaml convention (SI).
-#[derive(Debug, Clone, PartialEq, Serialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Kalibr {
     /// rad/s/√Hz or m/s²/√Hz.
     pub noise_density: Option<Estimate>,
