@@ -200,12 +200,34 @@ impl Ratectl {
         self.cmd
     }
 
-    /// Runs to completion; fails the test if ratectl panicked.
+    /// Runs to completion; fails the test if ratectl panicked, or if the recording it was told to make
+    /// (`--record FILE`) has a message that does not conform to its channel's schema ([`schema_check`]).
     pub fn output(mut self) -> Output {
         let out = self.cmd.output().expect("spawn ratectl");
         let stderr = String::from_utf8_lossy(&out.stderr);
         assert!(!stderr.contains("panicked"), "ratectl panicked:\n{stderr}");
+        if let Some(rec) = self.recording().filter(|p| p.exists()) {
+            schema_check::assert_conforms(&rec);
+        }
         out
+    }
+
+    /// The file of `--record FILE` (or `--record=FILE`), relative to the command's directory.
+    fn recording(&self) -> Option<PathBuf> {
+        let mut args = self.cmd.get_args().map(|a| a.to_string_lossy().into_owned());
+        let file = loop {
+            let a = args.next()?;
+            if a == "--record" {
+                break args.next()?;
+            }
+            if let Some(f) = a.strip_prefix("--record=") {
+                break f.to_string();
+            }
+        };
+        Some(match self.cmd.get_current_dir() {
+            Some(dir) => dir.join(file),
+            None => PathBuf::from(file),
+        })
     }
 
     /// Starts in the background, with stderr forwarded line by line (see [`Running`]).
@@ -259,6 +281,15 @@ pub fn read_mcap_py(path: &Path) -> serde_json::Value {
         String::from_utf8_lossy(&py.stderr)
     );
     serde_json::from_slice(&py.stdout).expect("read_mcap.py prints JSON")
+}
+
+/// A recording read back as ratectl reads it, once every JSON message in it is checked against the schema
+/// embedded with its channel ([`schema_check`]; that failing fails the test). The end-to-end tests read
+/// every recording through here, so that each one they make is checked.
+pub fn read_recording(path: &Path) -> ratectl_recordings::Result<ratectl_recordings::Recording> {
+    let r = ratectl_recordings::read(path)?;
+    schema_check::assert_conforms(path);
+    Ok(r)
 }
 
 /// A calibration flattened to (name, value) pairs.

@@ -28,7 +28,7 @@ fn j1939_uri() -> String {
 /// What the recording of an IMU on CAN must hold: every sample on /imu without a gap, and the raw frames
 /// on /can/frames, `per_sample` of them for each sample, and nothing the IMU's kernel filter should stop.
 fn assert_recording(path: &std::path::Path, per_sample: usize) {
-    let r = ratectl_recordings::read(path).expect("the recording reads back");
+    let r = ratectl_tests::read_recording(path).expect("the recording reads back");
     assert!(r.imu.len() > 100_000, "{} samples", r.imu.len());
     let gaps = r.imu.windows(2).filter(|w| w[1].counter != w[0].counter + 1).count();
     assert_eq!(gaps, 0, "counter gaps in /imu");
@@ -106,7 +106,7 @@ fn thesis_with_the_in_process_simulator_on_cia402_and_dbc_recovers_the_truth() {
         "--no-progress",
     ]);
     let doc = json_stdout(&out);
-    let r = ratectl_recordings::read(&rec).unwrap();
+    let r = ratectl_tests::read_recording(&rec).unwrap();
     assert_recovers_truth(&doc, &r.attachments["truth.json"]);
     assert_recording(&rec, 3);
 }
@@ -152,7 +152,7 @@ fn candump_sees_the_simulators_frames_and_decodes_them_as_ratectl_records_them()
         ari.len(),
         dumped.len()
     );
-    let r = ratectl_recordings::read(&rec).unwrap();
+    let r = ratectl_tests::read_recording(&rec).unwrap();
     assert!(r.imu.len() > 1500, "{} samples recorded", r.imu.len());
     // The frames candump saw are frames ratectl recorded, and each decodes by hand to a recorded sample.
     let mut matched = 0;
@@ -243,7 +243,7 @@ fn frames_sent_with_cansend_are_decoded_and_bad_ones_counted() {
     assert_eq!(stats["frames"], 10, "{doc}");
     assert_eq!(stats["bad_frames"], 2, "the short ARI and the FD one: {doc}");
     assert_eq!(stats["unknown_frames"], 1, "the unknown PGN: {doc}");
-    let r = ratectl_recordings::read(&rec).unwrap();
+    let r = ratectl_tests::read_recording(&rec).unwrap();
     assert_eq!(r.imu.len(), 5, "{:?}", r.imu);
     let s = &r.imu[0];
     for (got, want) in s.gyro_dps.iter().zip([-5.0, 10.0, 100.0]) {

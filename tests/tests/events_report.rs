@@ -158,7 +158,7 @@ fn events_follow_the_procedure_and_the_report_tells_what_the_recording_holds() {
     assert!((wall - dry["duration_s"].as_f64().unwrap() / 50.0).abs() < 1e-9);
 
     // Every dwell is the procedure's 2000 samples, and starts where the recording's dwell_start says.
-    let r = ratectl_recordings::read(&rec_path).unwrap();
+    let r = ratectl_tests::read_recording(&rec_path).unwrap();
     let done = named(&ev, "step_done");
     assert_eq!(
         done.len(),
@@ -360,7 +360,7 @@ fn an_interrupted_run_writes_its_report_and_run_end() {
     assert_eq!(report["outcome"]["exit_status"], 130);
     assert_eq!(report["steps_done"], done);
     assert!(report["result"].is_null(), "no fit after an interrupt");
-    let r = ratectl_recordings::read(&rec_path).expect("the interrupted recording is readable");
+    let r = ratectl_tests::read_recording(&rec_path).expect("the interrupted recording is readable");
     assert_eq!(report["faults"]["imu_link"]["frames"], r.imu.len() as u64);
     // The recording's completed dwells are the steps the events and the report count.
     let dwells = r.events.iter().filter(|(_, e)| e.event == "dwell_end").count() as u64;
@@ -405,7 +405,7 @@ fn the_report_counts_the_imu_link_faults_the_recording_shows() {
     assert_eq!(end["event"], "run_end");
     let report: Value = serde_json::from_slice(&std::fs::read(dir.path().join("faulty.report.json")).unwrap()).unwrap();
     assert_eq!(report["outcome"]["result"], end["result"]);
-    let r = ratectl_recordings::read(&rec_path).unwrap();
+    let r = ratectl_tests::read_recording(&rec_path).unwrap();
     let link = &report["faults"]["imu_link"];
     assert_eq!(link["frames"], r.imu.len() as u64);
     let (gaps, missing) = recorded_gaps(&r);
@@ -544,7 +544,7 @@ fn a_failed_run_writes_its_report_and_run_end() {
     assert_eq!(report["outcome"]["message"], end["message"]);
     assert_eq!(report["steps_done"], done);
     assert!(report["result"].is_null());
-    let r = ratectl_recordings::read(&rec_path).expect("the recording of a failed run is readable");
+    let r = ratectl_tests::read_recording(&rec_path).expect("the recording of a failed run is readable");
     assert_eq!(r.attachments["run_report.json"]["outcome"]["result"], "failed");
     assert_eq!(report["faults"]["imu_link"]["frames"], r.imu.len() as u64);
 }
@@ -597,7 +597,7 @@ fn health_alarms_reach_the_events_and_the_report() {
         assert_eq!(a["index"], 3, "{a}");
     }
     let report: Value = serde_json::from_slice(&std::fs::read(dir.path().join("knock.report.json")).unwrap()).unwrap();
-    let r = ratectl_recordings::read(&rec).unwrap();
+    let r = ratectl_tests::read_recording(&rec).unwrap();
     let recorded: Vec<(u64, String)> = r
         .events
         .iter()

@@ -663,7 +663,7 @@ fn a_noise_free_run_compensated_with_its_truth_fits_to_the_identity_and_reads_in
 
     // The official Python reader opens the copy: every sample, in order, and the compensated values.
     let pyv = read_mcap_py(&comp);
-    let raw_rec = ratectl_recordings::read(&rec).unwrap();
+    let raw_rec = ratectl_tests::read_recording(&rec).unwrap();
     assert_eq!(pyv["imu_count"].as_u64(), Some(raw_rec.imu.len() as u64));
     assert_eq!(pyv["gaps"], 0);
     let attachments: Vec<String> = serde_json::from_value(pyv["attachments"].clone()).unwrap();

@@ -77,7 +77,7 @@ fn run(sim: &Sim) -> Outcome {
 }
 
 fn read(rec: &Path) -> Recording {
-    let r = ratectl_recordings::read(rec).expect("the recording is readable");
+    let r = ratectl_tests::read_recording(rec).expect("the recording is readable");
     // The official Python readers too.
     read_mcap_py(rec);
     r

@@ -81,7 +81,7 @@ fn eight_units_on_mixed_mounts_each_recover_their_own_truth_without_a_lost_sampl
     }
 
     // The recording holds each unit's whole stream on its own channel, gap-free.
-    let rec = ratectl_recordings::read(Path::new(doc["recording"].as_str().unwrap())).unwrap();
+    let rec = ratectl_tests::read_recording(Path::new(doc["recording"].as_str().unwrap())).unwrap();
     assert!(rec.imu.is_empty(), "a fixture records nothing on /imu");
     assert_eq!(rec.units.len(), 8);
     for (name, samples) in &rec.units {
@@ -168,7 +168,7 @@ fn a_unit_whose_link_fails_mid_run_is_given_up_and_the_other_seven_complete() {
             }
         }
         assert_eq!(us.iter().filter(|u| u["status"] == "calibrated").count(), 7);
-        let rec = ratectl_recordings::read(Path::new(doc["recording"].as_str().unwrap())).unwrap();
+        let rec = ratectl_tests::read_recording(Path::new(doc["recording"].as_str().unwrap())).unwrap();
         let failed: Vec<&str> = rec
             .events
             .iter()
@@ -421,7 +421,7 @@ fn bad_fixtures_specs_and_databases_are_named() {
         stderr.contains(&format!("the recording {} is kept", rec.display())),
         "{stderr}"
     );
-    let r = ratectl_recordings::read(&rec).unwrap();
+    let r = ratectl_tests::read_recording(&rec).unwrap();
     assert_eq!(r.units.len(), 2);
     assert!(r.attachments.contains_key("units.json"));
 }

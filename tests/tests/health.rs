@@ -88,7 +88,7 @@ fn a_clean_thesis_run_raises_no_health_alarm() {
     // 4·10⁹ per channel by Siegmund's approximation.
     let clean = dir.path().join("clean.mcap");
     run("thesis", &clean, &["--no-remeasure"]);
-    let r = ratectl_recordings::read(&clean).unwrap();
+    let r = ratectl_tests::read_recording(&clean).unwrap();
     let alarms = health_alarms(&r);
     let dwells = r.events.iter().filter(|(_, e)| e.event == "dwell_end").count();
     eprintln!(
@@ -105,7 +105,7 @@ fn an_injected_bias_step_is_detected_on_every_channel_within_the_theoretical_del
     // 1. A clean run shows where step 7's dwell lies in the sample stream, and has no alarm.
     let clean = dir.path().join("clean.mcap");
     run("six-position", &clean, &["--no-remeasure", "--dwell-s", DWELL_S]);
-    let r = ratectl_recordings::read(&clean).unwrap();
+    let r = ratectl_tests::read_recording(&clean).unwrap();
     assert!(health_alarms(&r).is_empty(), "{:#?}", health_alarms(&r));
 
     // 2. The same run with a bias step from the middle of the step's dwell.
@@ -115,7 +115,7 @@ fn an_injected_bias_step_is_detected_on_every_channel_within_the_theoretical_del
     eprintln!("--sim-bump {bump} (step {STEP}'s dwell {first}..={last} in the clean run)");
     let faulty = dir.path().join("bias-step.mcap");
     let doc = run("six-position", &faulty, &["--sim-bump", &bump, "--dwell-s", DWELL_S]);
-    let r = ratectl_recordings::read(&faulty).unwrap();
+    let r = ratectl_tests::read_recording(&faulty).unwrap();
     let (d0, d1) = first_dwell(&r, STEP);
     assert!(
         d0 + 500 <= start && start + 200 <= d1,
@@ -247,7 +247,7 @@ fn sim_tables_bias_step_fault_is_detected_on_its_channels_only() {
         &links,
     ));
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
-    let r = ratectl_recordings::read(&rec).unwrap();
+    let r = ratectl_tests::read_recording(&rec).unwrap();
     let alarms = health_alarms(&r);
     let mut channels: Vec<&str> = alarms.iter().map(|(_, m)| field(m, "channel")).collect();
     channels.sort();

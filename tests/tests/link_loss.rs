@@ -74,7 +74,7 @@ fn run_and_cut(table: &str, imu: &str, cut: &Proxy) -> (std::process::ExitStatus
     std::thread::sleep(Duration::from_millis(100));
     cut.cut();
     let out = run.finish();
-    ratectl_recordings::read(&rec).expect("recording readable after the link loss");
+    ratectl_tests::read_recording(&rec).expect("recording readable after the link loss");
     out
 }
 

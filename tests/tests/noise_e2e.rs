@@ -194,7 +194,7 @@ fn a_noise_run_recovers_the_simulated_noise_and_the_kalman_filter_tracks_the_tru
     let pyv = read_mcap_py(&out_rec);
     assert_eq!(
         pyv["imu_count"].as_u64().unwrap(),
-        ratectl_recordings::read(&rec).unwrap().imu.len() as u64
+        ratectl_tests::read_recording(&rec).unwrap().imu.len() as u64
     );
     assert_eq!(pyv["json_counts"]["/kalman/bias"], 120_000, "100 Hz over 1200 s");
 

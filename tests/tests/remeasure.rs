@@ -112,7 +112,7 @@ fn a_bumped_step_is_flagged_and_re_measured_and_without_the_re_measure_it_biases
     let clean = dir.path().join("clean.mcap");
     let out = run_thesis(&clean, &["--no-remeasure", "--json"]);
     json_stdout(&out);
-    let clean_rec = ratectl_recordings::read(&clean).unwrap();
+    let clean_rec = ratectl_tests::read_recording(&clean).unwrap();
     let (first, last) = dwells_of(&clean_rec, STEP)[0];
     assert_eq!(last - first + 1, 3000);
     let start = first + (last - first + 1 - BUMP_SAMPLES) / 2;
@@ -123,7 +123,7 @@ fn a_bumped_step_is_flagged_and_re_measured_and_without_the_re_measure_it_biases
     let out = run_thesis(&fixed, &["--sim-bump", &bump, "--json"]);
     // Exit status 0: the run ended with the table at rest and its interlocks open (run fails otherwise).
     let doc = json_stdout(&out);
-    let r = ratectl_recordings::read(&fixed).unwrap();
+    let r = ratectl_tests::read_recording(&fixed).unwrap();
     let dwells = dwells_of(&r, STEP);
     assert_eq!(
         dwells.len(),
@@ -234,7 +234,7 @@ fn a_bumped_step_is_flagged_and_re_measured_and_without_the_re_measure_it_biases
         .find(|l| l.starts_with("flagged steps not re-measured (--no-remeasure):"))
         .unwrap_or_else(|| panic!("no not-re-measured line:\n{text}"));
     assert!(line.split([':', ',']).any(|w| w.trim() == STEP.to_string()), "{line}");
-    let r = ratectl_recordings::read(&biased).unwrap();
+    let r = ratectl_tests::read_recording(&biased).unwrap();
     assert_eq!(dwells_of(&r, STEP).len(), 1);
     assert!(!r.events.iter().any(|(_, e)| e.event == "step_remeasure"));
     assert!(flagged(&r.attachments["fit.json"]).contains(&STEP));
@@ -296,7 +296,7 @@ fn ctrl_c_during_a_re_measure_brings_the_table_to_rest() {
     let (status, _) = run.finish();
     assert_eq!(status.code(), Some(130));
     assert_at_rest_and_open(sim.acl_tcp.as_ref().unwrap());
-    let r = ratectl_recordings::read(&rec).expect("the interrupted recording is readable");
+    let r = ratectl_tests::read_recording(&rec).expect("the interrupted recording is readable");
     let events: Vec<&str> = r.events.iter().map(|(_, e)| e.event.as_str()).collect();
     let re = events
         .iter()

@@ -69,7 +69,7 @@ fn a_run_killed_at_200_dps_stops_the_table_and_resumes_to_the_same_fit() {
 
     // The killed run's file has no footer; the recovered copy opens in the official reader.
     assert!(
-        ratectl_recordings::read(&crashed).is_err(),
+        ratectl_tests::read_recording(&crashed).is_err(),
         "a killed run's file is not finished"
     );
     let recovered = dir.path().join("rec.mcap");
@@ -102,7 +102,7 @@ fn a_run_killed_at_200_dps_stops_the_table_and_resumes_to_the_same_fit() {
     )));
     let part2 = dir.path().join("rec.part2.mcap");
     assert_eq!(resumed["recording"].as_str().unwrap(), part2.to_str().unwrap());
-    let rec2 = ratectl_recordings::read(&part2).unwrap();
+    let rec2 = ratectl_tests::read_recording(&part2).unwrap();
     let meta = &rec2.meta["ratectl.run"];
     assert!(meta["resumes"].ends_with("rec.mcap"), "{meta:?}");
     let first_step = rec2.events.iter().find(|(_, e)| e.event == "step_start").unwrap();

@@ -25,7 +25,7 @@ fn every_json_message_of_a_simulated_run_conforms_to_its_embedded_schema() {
         "--json",
     ]));
     let checked = schema_check::assert_conforms(&rec);
-    let r = ratectl_recordings::read(&rec).unwrap();
+    let r = ratectl_tests::read_recording(&rec).unwrap();
     // Every event and table state was checked, not only some.
     assert_eq!(checked.get("/procedure/events"), Some(&r.events.len()), "{checked:?}");
     assert_eq!(checked.get("/table/state"), Some(&r.table_states.len()), "{checked:?}");

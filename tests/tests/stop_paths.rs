@@ -38,7 +38,7 @@ fn assert_stopped_by_ratectl(sig: &str) {
     );
     // ratectl waited for rest before exiting: no delay needed here.
     assert_at_rest_and_open(&tcp);
-    let r = ratectl_recordings::read(&rec).expect("the interrupted recording is readable");
+    let r = ratectl_tests::read_recording(&rec).expect("the interrupted recording is readable");
     assert!(r.events.iter().any(|(_, e)| e.event == "aborted"));
     assert!(!r.imu.is_empty());
 }

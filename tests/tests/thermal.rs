@@ -238,7 +238,7 @@ fn stopped_by(fault: &str, needle: &str) {
     assert!(!status.success(), "the run went on after {fault}");
     assert!(stderr.contains(needle), "stderr lacks {needle:?}:\n{stderr}");
     assert_at_rest_and_open(sim.acl_tcp.as_ref().unwrap());
-    let r = ratectl_recordings::read(&rec).expect("the recording is closed and readable");
+    let r = ratectl_tests::read_recording(&rec).expect("the recording is closed and readable");
     let aborted = r
         .events
         .iter()

@@ -60,7 +60,7 @@ fn thesis_over_ptys_recovers_the_truth_within_the_thesis_errors_and_records_it()
     }
 
     // Our reader: the whole stream, the events, the table states, the attachments.
-    let r = ratectl_recordings::read(&rec).unwrap();
+    let r = ratectl_tests::read_recording(&rec).unwrap();
     assert!(r.imu.len() >= 87 * 3500, "{} IMU samples", r.imu.len());
     assert!(
         r.imu.windows(2).all(|w| w[1].counter == w[0].counter + 1),

@@ -315,11 +315,8 @@ fn tui_procedure_runs_to_the_fit_table_and_quits() {
     );
     let text = std::fs::read_to_string(&log).unwrap();
     assert!(text.contains("(closed, readable)"), "{text}");
-    assert!(
-        std::fs::metadata(&rec).map(|m| m.len() > 1000).unwrap_or(false),
-        "no recording at {}",
-        rec.display()
-    );
+    let r = ratectl_tests::read_recording(&rec).unwrap_or_else(|e| panic!("no recording at {}: {e}", rec.display()));
+    assert!(!r.imu.is_empty(), "the recording has no IMU samples");
 }
 
 #[test]
@@ -465,7 +462,8 @@ fn tui_sigterm_during_a_procedure_stops_the_run_closes_the_recording_and_restore
         text.contains("(closed, readable)"),
         "the recording was not closed:\n{text}"
     );
-    assert!(std::fs::metadata(&rec).map(|m| m.len() > 1000).unwrap_or(false));
+    let r = ratectl_tests::read_recording(&rec).unwrap_or_else(|e| panic!("no recording at {}: {e}", rec.display()));
+    assert!(!r.imu.is_empty(), "the recording has no IMU samples");
 }
 
 /// The E-stop latency (key press to driver, ms) that the TUI logs.

@@ -233,7 +233,10 @@ pub fn allan_document<'a>(data: &Data, result: &'a [ChannelNoise]) -> AllanDocum
             .iter()
             .map(|r| {
                 let parameters = r.parameters.as_ref().map_err(Clone::clone);
-                (r.channel, ChannelAnalysis::new(r.channel, &r.curve, parameters, &r.other))
+                (
+                    r.channel,
+                    ChannelAnalysis::new(r.channel, &r.curve, parameters, &r.other),
+                )
             })
             .collect(),
         step: None,

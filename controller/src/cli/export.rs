@@ -137,7 +137,10 @@ pub fn noise_from_json(v: &Value, source: &str) -> Result<KalibrNoise> {
                     )
                 })
             };
-            let (n, w) = (num(&p.kalibr.noise_density, "noise_density")?, num(&p.kalibr.random_walk, "random_walk")?);
+            let (n, w) = (
+                num(&p.kalibr.noise_density, "noise_density")?,
+                num(&p.kalibr.random_walk, "random_walk")?,
+            );
             let base = if ch.is_gyro() { 2 } else { 0 };
             out[base] = out[base].max(n);
             out[base + 1] = out[base + 1].max(w);

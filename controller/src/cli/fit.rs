@@ -9,10 +9,10 @@ use ratectl_procedures::estimate::uncertainty::{ChannelNoise, NoiseModel};
 use ratectl_procedures::geometry::site::Site;
 use ratectl_procedures::model::profile::ImuProfile;
 use ratectl_procedures::model::Calibration;
-use ratectl_procedures::procedure::Procedure;
-use ratectl_recordings::Recording;
 use ratectl_procedures::noise::document::{AllanDocument, NoiseRunDocument, ParameterTerms};
 use ratectl_procedures::noise::Channel;
+use ratectl_procedures::procedure::Procedure;
+use ratectl_recordings::Recording;
 use serde_json::Value;
 use std::path::{Path, PathBuf};
 
@@ -190,9 +190,10 @@ pub fn noise_from_analysis(doc: &Value, source: &str) -> Result<NoiseModel> {
     let mut channels = [ChannelNoise::default(); 6];
     for a in &analyses {
         for ((out, p), ch) in channels.iter_mut().zip(&a.channels).zip(Channel::ALL) {
-            let white = p.random_walk.as_ref().with_context(|| {
-                format!("{source}: channel {} has no white noise (random_walk) term", ch.name())
-            })?;
+            let white = p
+                .random_walk
+                .as_ref()
+                .with_context(|| format!("{source}: channel {} has no white noise (random_walk) term", ch.name()))?;
             out.white_density = out.white_density.max(white.estimate.value);
             if let Some(gm) = &p.gauss_markov {
                 if gm.sigma.estimate.value > out.gm_sigma {
@@ -271,7 +272,8 @@ mod tests {
             "kalibr": {"noise_density": null, "random_walk": null, "random_walk_from": "none"},
         });
         if let Some((sigma, tau)) = gm {
-            p["gauss_markov"] = serde_json::json!({"sigma": est(sigma), "tau_s": est(tau), "driving_density": est(0.0)});
+            p["gauss_markov"] =
+                serde_json::json!({"sigma": est(sigma), "tau_s": est(tau), "driving_density": est(0.0)});
         }
         let curve = serde_json::json!([]);
         let channels: serde_json::Map<String, Value> = Channel::NAMES
@@ -308,6 +310,9 @@ mod tests {
         let mut wrong = analysis(0.001, None);
         wrong["channels"]["gz"]["parameters"]["random_walk"]["value"] = "fast".into();
         let e = noise_from_analysis(&wrong, "n.json").unwrap_err().to_string();
-        assert!(e.contains("n.json") && e.contains("`channels.gz.parameters.random_walk`") && e.contains("fast"), "{e}");
+        assert!(
+            e.contains("n.json") && e.contains("`channels.gz.parameters.random_walk`") && e.contains("fast"),
+            "{e}"
+        );
     }
 }

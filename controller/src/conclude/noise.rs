@@ -6,9 +6,9 @@ use crate::cli::analysis::{allan_channels, allan_document, allan_text, modulatio
 use anyhow::{bail, Context as _, Result};
 use ratectl_procedures::estimate::fit::StepData;
 use ratectl_procedures::noise::allan::TauSpec;
+use ratectl_procedures::noise::document::{AllanDocument, NoiseRunDocument};
 use ratectl_procedures::noise::Channel;
 use ratectl_procedures::procedure::StepKind;
-use ratectl_procedures::noise::document::{AllanDocument, NoiseRunDocument};
 use serde_json::Value;
 
 /// The noise report of a noise procedure's run, as JSON and as text: every static dwell's Allan analysis.
@@ -33,7 +33,10 @@ pub fn noise_report(steps: Vec<StepData>, rate_hz: f64, name: &str) -> Result<(V
             ..allan_document(data, result)
         })
         .collect();
-    let text = analysed.iter().map(|(_, data, result)| allan_text(data, result)).collect();
+    let text = analysed
+        .iter()
+        .map(|(_, data, result)| allan_text(data, result))
+        .collect();
     Ok((serde_json::to_value(NoiseRunDocument { steps })?, text))
 }
 

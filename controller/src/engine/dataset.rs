@@ -143,11 +143,28 @@ pub fn dwells<'a>(rec: &'a Recording, name: &str) -> Result<Vec<Dwell<'a>>> {
         .collect()
 }
 
+/// Recordings for the tests of what reads them back (here and in `resume`).
 #[cfg(test)]
-mod tests {
-    use super::*;
+pub(crate) mod fixture {
+    use ratectl_drivers::bridge::ImuSample;
+    use ratectl_recordings::{EventKind, ProcedureEvent, Recording};
 
-    fn event(event: EventKind, step: u32, sample: u64) -> (u64, ProcedureEvent) {
+    /// Samples `counters`, at rest, with gyro x reading the counter: a dwell's samples say which they are.
+    pub fn counted_samples(counters: std::ops::Range<u64>) -> Vec<ImuSample> {
+        counters
+            .map(|k| ImuSample {
+                counter: k,
+                gyro_dps: [k as f64, 0.0, 0.0],
+                accel_g: [0.0, 0.0, 1.0],
+                temp_c: 25.0,
+                diag: 0,
+                mag_ut: None,
+            })
+            .collect()
+    }
+
+    /// A static step's event at `sample`, keyed by its sample as a recording keeps it.
+    pub fn event(event: EventKind, step: u32, sample: u64) -> (u64, ProcedureEvent) {
         let e = ProcedureEvent {
             event,
             step,
@@ -160,19 +177,25 @@ mod tests {
         (sample, e)
     }
 
+    /// A 1 kHz recording of these samples and events.
+    pub fn recording(imu: Vec<ImuSample>, events: Vec<(u64, ProcedureEvent)>) -> Recording {
+        Recording {
+            sample_rate_hz: 1000.0,
+            imu,
+            events,
+            ..Default::default()
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::fixture::{counted_samples, event, recording};
+    use super::*;
+
     #[test]
     fn a_re_measured_step_keeps_its_place_and_takes_its_last_dwell() {
-        // Sample k reads k on gyro x, so a dwell's samples say which they are.
-        let imu = (0..100u64)
-            .map(|k| ImuSample {
-                counter: k,
-                gyro_dps: [k as f64, 0.0, 0.0],
-                accel_g: [0.0, 0.0, 1.0],
-                temp_c: 25.0,
-                diag: 0,
-                mag_ut: None,
-            })
-            .collect();
+        let imu = counted_samples(0..100);
         let events = vec![
             event(EventKind::DwellStart, 1, 10),
             event(EventKind::DwellEnd, 1, 19),
@@ -184,14 +207,7 @@ mod tests {
             event(EventKind::DwellStart, 1, 70),
             event(EventKind::DwellEnd, 1, 74),
         ];
-        let rec = Recording {
-            sample_rate_hz: 1000.0,
-            meta: Default::default(),
-            imu,
-            table_states: Vec::new(),
-            events,
-            ..Default::default()
-        };
+        let rec = recording(imu, events);
         let spans = dwell_spans(&rec.events, "test").unwrap();
         assert_eq!(
             spans

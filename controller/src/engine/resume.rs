@@ -241,44 +241,20 @@ pub fn read_parts(paths: &[PathBuf]) -> Result<(Vec<Recording>, Vec<StepData>)> 
 #[cfg(test)]
 mod tests {
     use super::*;
-    use ratectl_drivers::bridge::ImuSample;
-    use ratectl_recordings::{EventKind, ProcedureEvent};
+    use crate::engine::dataset::fixture::{counted_samples, event, recording};
+    use ratectl_recordings::EventKind;
 
     fn part(first: u64, n: u64, dwells: &[(u32, u64, u64)]) -> Recording {
-        let imu = (first..first + n)
-            .map(|k| ImuSample {
-                counter: k,
-                gyro_dps: [k as f64, 0.0, 0.0],
-                accel_g: [0.0, 0.0, 1.0],
-                temp_c: 25.0,
-                diag: 0,
-                mag_ut: None,
-            })
-            .collect();
-        let ev = |event: EventKind, step, sample| {
-            (
-                sample,
-                ProcedureEvent {
-                    event,
-                    step,
-                    kind: Some("static".into()),
-                    specific_force_g: Some([0.0, 0.0, 1.0]),
-                    angular_rate_dps: Some([0.0; 3]),
-                    sample,
-                    message: None,
-                },
-            )
-        };
         let events = dwells
             .iter()
-            .flat_map(|&(step, a, b)| [ev(EventKind::DwellStart, step, a), ev(EventKind::DwellEnd, step, b)])
+            .flat_map(|&(step, a, b)| {
+                [
+                    event(EventKind::DwellStart, step, a),
+                    event(EventKind::DwellEnd, step, b),
+                ]
+            })
             .collect();
-        Recording {
-            sample_rate_hz: 1000.0,
-            imu,
-            events,
-            ..Default::default()
-        }
+        recording(counted_samples(first..first + n), events)
     }
 
     #[test]

@@ -140,10 +140,7 @@ pub async fn connect(req: &Request<'_>, prepared: Prepared, out: &mut RunOutput)
     // stop the run before it starts; the profile is kept in the recording so that an offline fit has it too.
     let fitted = matches!(procedure.analysis, Analysis::Calibration | Analysis::Thermal);
     let noise = if req.optimize_order || fitted {
-        match (
-            crate::cli::fit::noise_model(req.fit, None)?,
-            &sim_profile,
-        ) {
+        match (crate::cli::fit::noise_model(req.fit, None)?, &sim_profile) {
             (Some(n), _) => Some(n),
             (None, Some(p)) => crate::cli::fit::noise_from_profile(p, "the simulator's IMU profile"),
             (None, None) => None,
@@ -388,21 +385,6 @@ impl Session {
     /// calibration its fit and verification (and with a production option its verdict, record and
     /// certificate). The report and the attachments go into the recording, the result to stdout.
     pub async fn conclude(self, req: &Request<'_>, acquired: Acquired, out: &mut RunOutput) -> Result<ExitCode> {
-        let Session {
-            procedure,
-            cfg,
-            ctx,
-            units,
-            sim,
-            sim_profile,
-            truth,
-            noise,
-            fit_opts,
-            record_path,
-            recorder,
-            rec,
-            ..
-        } = self;
         let Acquired {
             outcome,
             at_rest,
@@ -410,169 +392,218 @@ impl Session {
             usage,
             sim_sync,
         } = acquired;
-        let stats = all_stats.first().cloned().flatten();
+        let outcome = match outcome {
+            Ok(o) => o,
+            Err(stop) => return self.cut_short(stop, &at_rest, out),
+        };
+        if !self.units.is_empty() {
+            self.fixture(req, outcome, all_stats, usage, out).await
+        } else if self.procedure.analysis != Analysis::Calibration {
+            self.analysis(req, outcome, sim_sync, out)
+        } else {
+            let stats = all_stats.into_iter().next().flatten();
+            self.calibration(req, outcome, stats, out).await
+        }
+    }
+
+    /// A run cut short: the recording closed with why, and where the table was left said.
+    fn cut_short(self, stop: Stop, at_rest: &str, out: &mut RunOutput) -> Result<ExitCode> {
+        let closed = Closing::of(self.rec, self.recorder, self.sim).close(out, Some(&stop));
+        let saved = match &closed {
+            Ok(p) => format!("the recording {} is closed and readable", p.display()),
+            Err(e) => format!("the recording could not be closed: {e:#}"),
+        };
+        match stop {
+            Stop::Interrupted => {
+                eprintln!("interrupted: {at_rest}; {saved}");
+                out.set_message(format!("{at_rest}; {saved}"));
+                Ok(ExitCode::from(130))
+            }
+            Stop::Failed(e) => Err(e.context(format!("run aborted: {at_rest}; {saved}"))),
+        }
+    }
+
+    /// A fixture's run: every unit fitted, then judged, stored and certified.
+    async fn fixture(
+        self,
+        req: &Request<'_>,
+        outcome: RunOutcome,
+        all_stats: Vec<Option<BridgeStats>>,
+        usage: production::Elapsed,
+        out: &mut RunOutput,
+    ) -> Result<ExitCode> {
+        let Session {
+            procedure,
+            cfg,
+            ctx,
+            units,
+            sim,
+            noise,
+            recorder,
+            rec,
+            ..
+        } = self;
+        let run = production::FixtureRun {
+            procedure: &procedure,
+            units: &units,
+            outcomes: outcome.units,
+            stats: all_stats,
+            site: ctx.site,
+            noise: noise.clone(),
+            fit_args: req.fit,
+        };
+        // On the simulator its time, from the first sample of the run to its end (the simulator ran before
+        // the run began); on a real table the wall clock's.
+        let table_time_s = if sim.is_some() {
+            outcome.span_samples as f64 / procedure.sample_rate_hz
+        } else {
+            usage.wall_s
+        };
+        let fitted = run.fit_all(&rec);
+        let path = Closing::of(rec, recorder, sim).close(out, None)?;
+        let units = fitted?;
+        let conclusion = production::Conclusion {
+            production: req.production,
+            cfg: &cfg,
+            procedure: &procedure.name,
+            site: ctx.site,
+        };
+        let (concluded, db) = conclusion.conclude(&units, &path).await?;
+        let done = production::FixtureDone {
+            units,
+            concluded,
+            db,
+            usage,
+            table_time_s,
+            json: req.json,
+            quiet: out.events(),
+        };
+        done.print(&path)
+    }
+
+    /// A noise, thermal, magnetometer or modulation run: its analysis, into the recording and to stdout.
+    fn analysis(
+        self,
+        req: &Request<'_>,
+        outcome: RunOutcome,
+        sim_sync: Option<(u64, u64)>,
+        out: &mut RunOutput,
+    ) -> Result<ExitCode> {
+        let Session {
+            procedure,
+            ctx,
+            sim,
+            sim_profile,
+            truth,
+            fit_opts,
+            record_path,
+            recorder,
+            rec,
+            ..
+        } = self;
         let RunOutcome {
             steps,
-            remeasured,
             step_temp_c,
             step_mag_ut,
-            units: outcomes,
-            span_samples,
             ..
-        } = match outcome {
-            Ok(o) => o,
-            Err(stop) => {
-                out.attach(&rec, Some(&stop));
-                drop(rec);
-                let path = recorder.finish();
-                if let Some(h) = sim {
-                    h.shutdown();
-                }
-                let saved = match &path {
-                    Ok(p) => format!("the recording {} is closed and readable", p.display()),
-                    Err(e) => format!("the recording could not be closed: {e:#}"),
-                };
-                return match stop {
-                    Stop::Interrupted => {
-                        eprintln!("interrupted: {at_rest}; {saved}");
-                        out.set_message(format!("{at_rest}; {saved}"));
-                        Ok(ExitCode::from(130))
-                    }
-                    Stop::Failed(e) => Err(e.context(format!("run aborted: {at_rest}; {saved}"))),
-                };
+        } = outcome;
+        let mut thermal_cal = None;
+        let (name, report) = match procedure.analysis {
+            Analysis::Noise => (
+                "noise",
+                noise::noise_report(steps, procedure.sample_rate_hz, &procedure.name),
+            ),
+            Analysis::Thermal => {
+                let opts = fit_opts
+                    .as_ref()
+                    .context("internal: a thermal run without fit options")?;
+                let truth = sim_profile.as_ref().and_then(|p| {
+                    p.thermal.as_ref().map(|c| crate::conclude::thermal::ThermalTruth {
+                        base: &p.deterministic,
+                        coefficients: c,
+                    })
+                });
+                let r = crate::conclude::thermal::block_fits(&steps, &step_temp_c, &procedure, opts)
+                    .and_then(|blocks| crate::conclude::thermal::report(&blocks, truth));
+                let r = r.map(|(doc, text, cal, ver)| {
+                    thermal_cal = Some((cal, ver));
+                    (doc, text)
+                });
+                ("thermal", r)
             }
+            Analysis::Magnetometer => {
+                let truth = sim_profile.as_ref().and_then(|p| p.magnetometer.as_ref());
+                let r =
+                    crate::conclude::magnetic::report(&steps, &step_mag_ut, &procedure, &ctx.site, &ctx.mount, truth);
+                ("magnetometer", r)
+            }
+            _ => (
+                "modulation",
+                noise::modulation_report(steps, procedure.sample_rate_hz, &procedure.name),
+            ),
         };
-
-        if !units.is_empty() {
-            let run = production::FixtureRun {
-                procedure: &procedure,
-                units: &units,
-                outcomes,
-                stats: all_stats,
-                site: ctx.site,
-                noise: noise.clone(),
-                fit_args: req.fit,
-            };
-            // On the simulator its time, from the first sample of the run to its end (the simulator ran before
-            // the run began); on a real table the wall clock's.
-            let table_time_s = if sim.is_some() {
-                span_samples as f64 / procedure.sample_rate_hz
-            } else {
-                usage.wall_s
-            };
-            let fitted = run.fit_all(&rec);
-            out.attach(&rec, None);
-            drop(rec);
-            let path = recorder.finish()?;
-            if let Some(h) = sim {
-                h.shutdown();
-            }
-            let units = fitted?;
-            let conclusion = production::Conclusion {
-                production: req.production,
-                cfg: &cfg,
-                procedure: &procedure.name,
-                site: ctx.site,
-            };
-            let (concluded, db) = conclusion.conclude(&units, &path).await?;
-            let done = production::FixtureDone {
-                units,
-                concluded,
-                db,
-                usage,
-                table_time_s,
-                json: req.json,
-                quiet: out.events(),
-            };
-            return done.print(&path);
+        let mut report = report;
+        if let (Some((cal, ver)), Ok((doc, text))) = (&thermal_cal, &mut report) {
+            let file = record_path.with_extension("thermal.json");
+            std::fs::write(&file, serde_json::to_string_pretty(cal)?)
+                .with_context(|| format!("cannot write {}", file.display()))?;
+            doc["thermal_calibration_file"] = serde_json::json!(file);
+            text.push_str(&format!("thermal calibration: {}\n", file.display()));
+            let svg = record_path.with_extension("thermal.svg");
+            crate::conclude::thermal::plot(ver, &svg)?;
+            doc["residual_plot"] = serde_json::json!(svg);
+            text.push_str(&format!("residuals across temperature (plot): {}\n", svg.display()));
         }
-        if procedure.analysis != Analysis::Calibration {
-            let mut thermal_cal = None;
-            let (name, report) = match procedure.analysis {
-                Analysis::Noise => (
-                    "noise",
-                    noise::noise_report(steps, procedure.sample_rate_hz, &procedure.name),
-                ),
-                Analysis::Thermal => {
-                    let opts = fit_opts
-                        .as_ref()
-                        .context("internal: a thermal run without fit options")?;
-                    let truth = sim_profile.as_ref().and_then(|p| {
-                        p.thermal.as_ref().map(|c| crate::conclude::thermal::ThermalTruth {
-                            base: &p.deterministic,
-                            coefficients: c,
-                        })
-                    });
-                    let r = crate::conclude::thermal::block_fits(&steps, &step_temp_c, &procedure, opts)
-                        .and_then(|blocks| crate::conclude::thermal::report(&blocks, truth));
-                    let r = r.map(|(doc, text, cal, ver)| {
-                        thermal_cal = Some((cal, ver));
-                        (doc, text)
-                    });
-                    ("thermal", r)
-                }
-                Analysis::Magnetometer => {
-                    let truth = sim_profile.as_ref().and_then(|p| p.magnetometer.as_ref());
-                    let r = crate::conclude::magnetic::report(
-                        &steps,
-                        &step_mag_ut,
-                        &procedure,
-                        &ctx.site,
-                        &ctx.mount,
-                        truth,
-                    );
-                    ("magnetometer", r)
-                }
-                _ => (
-                    "modulation",
-                    noise::modulation_report(steps, procedure.sample_rate_hz, &procedure.name),
-                ),
-            };
-            let mut report = report;
-            if let (Some((cal, ver)), Ok((doc, text))) = (&thermal_cal, &mut report) {
-                let file = record_path.with_extension("thermal.json");
-                std::fs::write(&file, serde_json::to_string_pretty(cal)?)
-                    .with_context(|| format!("cannot write {}", file.display()))?;
-                doc["thermal_calibration_file"] = serde_json::json!(file);
-                text.push_str(&format!("thermal calibration: {}\n", file.display()));
-                let svg = record_path.with_extension("thermal.svg");
-                crate::conclude::thermal::plot(ver, &svg)?;
-                doc["residual_plot"] = serde_json::json!(svg);
-                text.push_str(&format!("residuals across temperature (plot): {}\n", svg.display()));
-            }
-            if let Ok((r, _)) = &report {
-                rec.attach_json(&format!("{name}.json"), r.clone());
-            }
-            if let (Some(h), Some(p)) = (&sim, &sim_profile) {
-                rec.attach_truth(truth.as_ref());
-                rec.attach_json("sim_profile.json", serde_json::to_value(p)?);
-                let bias = crate::engine::sim::bias_truth(h, sim_sync.unwrap_or_default());
-                rec.attach_json("truth_bias.json", serde_json::to_value(bias)?);
-            }
-            out.analysis(name, &report);
-            out.attach(&rec, None);
-            drop(rec);
-            let path = recorder.finish()?;
-            if let Some(h) = sim {
-                h.shutdown();
-            }
-            let (report, text) = report.context("the analysis failed (the recording is kept)")?;
-            if req.json {
-                let mut doc = serde_json::json!({ name: report, "recording": path });
-                if let Some(t) = &truth {
-                    doc["truth"] = serde_json::to_value(t)?;
-                }
-                if let Some(p) = &sim_profile {
-                    doc["sim_profile"] = serde_json::to_value(p)?;
-                }
-                println!("{}", serde_json::to_string_pretty(&doc)?);
-            } else if !out.events() {
-                print!("{text}");
-                println!("recording: {}", path.display());
-            }
-            return Ok(ExitCode::SUCCESS);
+        if let Ok((r, _)) = &report {
+            rec.attach_json(&format!("{name}.json"), r.clone());
         }
+        if let (Some(h), Some(p)) = (&sim, &sim_profile) {
+            rec.attach_truth(truth.as_ref());
+            rec.attach_json("sim_profile.json", serde_json::to_value(p)?);
+            let bias = crate::engine::sim::bias_truth(h, sim_sync.unwrap_or_default());
+            rec.attach_json("truth_bias.json", serde_json::to_value(bias)?);
+        }
+        out.analysis(name, &report);
+        let path = Closing::of(rec, recorder, sim).close(out, None)?;
+        let (report, text) = report.context("the analysis failed (the recording is kept)")?;
+        if req.json {
+            let mut doc = serde_json::json!({ name: report, "recording": path });
+            if let Some(t) = &truth {
+                doc["truth"] = serde_json::to_value(t)?;
+            }
+            if let Some(p) = &sim_profile {
+                doc["sim_profile"] = serde_json::to_value(p)?;
+            }
+            println!("{}", serde_json::to_string_pretty(&doc)?);
+        } else if !out.events() {
+            print!("{text}");
+            println!("recording: {}", path.display());
+        }
+        Ok(ExitCode::SUCCESS)
+    }
 
+    /// A calibration run: the fit and its verification (and with a production option its verdict, record and
+    /// certificate), into the recording and to stdout.
+    async fn calibration(
+        self,
+        req: &Request<'_>,
+        outcome: RunOutcome,
+        stats: Option<BridgeStats>,
+        out: &mut RunOutput,
+    ) -> Result<ExitCode> {
+        let Session {
+            procedure,
+            cfg,
+            ctx,
+            sim,
+            sim_profile,
+            truth,
+            fit_opts,
+            recorder,
+            rec,
+            ..
+        } = self;
+        let RunOutcome { steps, remeasured, .. } = outcome;
         if let Some(p) = &sim_profile {
             rec.attach_json("sim_profile.json", serde_json::to_value(p)?);
         }
@@ -580,12 +611,7 @@ impl Session {
         let result = rec.fit_and_attach(&steps, &opts);
         rec.attach_truth(truth.as_ref());
         out.calibration(&result, truth.as_ref(), &remeasured);
-        out.attach(&rec, None);
-        drop(rec);
-        let path = recorder.finish()?;
-        if let Some(h) = sim {
-            h.shutdown();
-        }
+        let path = Closing::of(rec, recorder, sim).close(out, None)?;
         let (fit, ver) = result.context("the fit failed")?;
         let remeasured: Vec<Remeasured> = remeasured
             .into_iter()
@@ -641,6 +667,32 @@ impl Session {
             }
         }
         Ok(concluded.map_or(ExitCode::SUCCESS, |(c, db)| c.exit_code(&db)))
+    }
+}
+
+/// What a run closes at its end: the recording (its writer thread and the handle the run wrote through) and
+/// the simulator.
+struct Closing {
+    rec: RecorderHandle,
+    recorder: RecorderThread,
+    sim: Option<crate::engine::sim::SimHandle>,
+}
+
+impl Closing {
+    fn of(rec: RecorderHandle, recorder: RecorderThread, sim: Option<crate::engine::sim::SimHandle>) -> Closing {
+        Closing { rec, recorder, sim }
+    }
+
+    /// The run's own attachments (with why it stopped, if it did) into the recording, the recording closed,
+    /// the simulator stopped. The handle goes first: the writer finishes once every handle is gone.
+    fn close(self, out: &mut RunOutput, stop: Option<&Stop>) -> Result<PathBuf> {
+        out.attach(&self.rec, stop);
+        drop(self.rec);
+        let path = self.recorder.finish();
+        if let Some(h) = self.sim {
+            h.shutdown();
+        }
+        path
     }
 }
 

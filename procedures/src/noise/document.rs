@@ -17,12 +17,17 @@ use serde::{Deserialize, Deserializer, Serialize};
 use std::collections::BTreeMap;
 
 /// One analysis of a stretch of data: every analysed channel's Allan curve and noise parameters.
+///
+/// A reader needs only `rate_hz` and each channel's `parameters`: the rest defaults when missing, so that a
+/// document written by hand (or by another tool) with just the numbers reads.
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct AllanDocument<P> {
     /// Where the data came from (a recording and step, or a CSV file).
+    #[serde(default)]
     pub source: String,
     pub rate_hz: f64,
     /// Samples per channel.
+    #[serde(default)]
     pub samples: usize,
     /// The channels analysed (all six, or those `--channels` named).
     pub channels: BTreeMap<Channel, ChannelAnalysis<P>>,
@@ -35,17 +40,18 @@ pub struct AllanDocument<P> {
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct ChannelAnalysis<P> {
     /// The channel's unit (deg/s or g), which the deviations are in.
+    #[serde(default)]
     pub unit: String,
-    #[serde(deserialize_with = "nulls_as_nan")]
+    #[serde(default, deserialize_with = "nulls_as_nan")]
     pub tau_s: Vec<f64>,
-    #[serde(deserialize_with = "nulls_as_nan")]
+    #[serde(default, deserialize_with = "nulls_as_nan")]
     pub adev: Vec<f64>,
     /// The confidence interval of each point (IEEE Std 952, from its equivalent degrees of freedom).
-    #[serde(deserialize_with = "nulls_as_nan")]
+    #[serde(default, deserialize_with = "nulls_as_nan")]
     pub adev_lo: Vec<f64>,
-    #[serde(deserialize_with = "nulls_as_nan")]
+    #[serde(default, deserialize_with = "nulls_as_nan")]
     pub adev_hi: Vec<f64>,
-    #[serde(deserialize_with = "nulls_as_nan")]
+    #[serde(default, deserialize_with = "nulls_as_nan")]
     pub edf: Vec<f64>,
     /// The fitted noise parameters; `null` when the fit failed, and then `parameters_error` says why.
     pub parameters: Option<P>,
@@ -76,11 +82,13 @@ pub struct NoiseRunDocument<P> {
 }
 
 /// What a reader takes back from a channel's `parameters`: the white noise and Gauss-Markov terms (the fit's
-/// noise model) and the kalibr block (the kalibr export).
+/// noise model) and the kalibr block (the kalibr export). Each may be missing; the reader that needs it says
+/// so.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct ParameterTerms {
     pub random_walk: Option<Term>,
     pub gauss_markov: Option<GaussMarkov>,
+    #[serde(default)]
     pub kalibr: Kalibr,
 }
 
@@ -150,7 +158,7 @@ mod tests {
     fn white(n: usize, seed: u64) -> Vec<f64> {
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
         (0..n)
-            .map(|_| (0..12).map(|_| rng.gen::<f64>()).sum::<f64>() - 6.0)
+            .map(|_| (0..12).map(|_| rng.random::<f64>()).sum::<f64>() - 6.0)
             .collect()
     }
 
@@ -178,7 +186,10 @@ mod tests {
         assert_eq!(gy.parameters.as_ref(), Some(&ParameterTerms::from(&params)));
         assert!(params.random_walk.is_some(), "white noise has a random walk term");
         assert!(gy.adev_hi[0].is_nan());
-        assert_eq!(gy.adev[1..], curve.points[1..].iter().map(|p| p.dev).collect::<Vec<_>>()[..]);
+        assert_eq!(
+            gy.adev[1..],
+            curve.points[1..].iter().map(|p| p.dev).collect::<Vec<_>>()[..]
+        );
     }
 
     /// A failed fit is written as `null` parameters with the reason, and the other deviations by name.

@@ -167,7 +167,7 @@ pub struct GaussMarkov {
 }
 
 /// The noise parameters in kalibr's imu.yaml convention (SI).
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
 pub struct Kalibr {
     /// rad/s/√Hz or m/s²/√Hz.
     pub noise_density: Option<Estimate>,
