@@ -9,8 +9,8 @@ use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Output, Stdio};
 use std::time::{Duration, Instant};
 
-/// A built binary of the workspace (`cargo build --release --bins` must have run: the test command,
-/// `./tests/run.sh`, does it).
+/// A built binary of the workspace (`cargo build --release --workspace --bins --tests` must have run: the
+/// test command, `./tests/run.sh`, does it).
 pub fn bin(name: &str) -> PathBuf {
     // The test executable lives in target/<profile>/deps/.
     let exe = std::env::current_exe().expect("current_exe");
@@ -18,7 +18,7 @@ pub fn bin(name: &str) -> PathBuf {
     let p = dir.join(name);
     assert!(
         p.exists(),
-        "{} is not built: run `cargo build --release --workspace --bins` before the tests (./tests/run.sh does)",
+        "{} is not built: run `cargo build --release --workspace --bins --tests` before the tests (./tests/run.sh does)",
         p.display()
     );
     p
