@@ -4,7 +4,9 @@
 
 use std::collections::btree_map::Entry;
 use std::collections::BTreeMap;
-use std::path::Path;
+use std::path::{Path, PathBuf};
+use std::sync::Mutex;
+use std::time::SystemTime;
 
 /// What [`check`] found valid: messages per topic.
 pub type Checked = BTreeMap<String, usize>;
@@ -56,7 +58,24 @@ pub fn check(path: &Path) -> Result<Checked, String> {
     Ok(checked)
 }
 
-/// [`check`], failing the test on a message that does not conform.
+/// A file as it was: its path, length and modification time.
+type FileVersion = (PathBuf, u64, Option<SystemTime>);
+
+/// [`check`], failing the test on a message that does not conform. A file already found conforming, and not
+/// changed since (same length and modification time), is not read again: a test that records a run and then
+/// reads the recording back checks it once.
 pub fn assert_conforms(path: &Path) -> Checked {
-    check(path).unwrap_or_else(|e| panic!("{e}"))
+    static CONFORMING: Mutex<BTreeMap<FileVersion, Checked>> = Mutex::new(BTreeMap::new());
+    let key = std::fs::metadata(path)
+        .ok()
+        .map(|m| (path.to_path_buf(), m.len(), m.modified().ok()));
+    let done = |k: &_| CONFORMING.lock().ok().and_then(|m| m.get(k).cloned());
+    if let Some(checked) = key.as_ref().and_then(done) {
+        return checked;
+    }
+    let checked = check(path).unwrap_or_else(|e| panic!("{e}"));
+    if let (Some(k), Ok(mut m)) = (key, CONFORMING.lock()) {
+        m.insert(k, checked.clone());
+    }
+    checked
 }
