@@ -106,7 +106,7 @@ impl<P> ChannelAnalysis<P> {
     /// The analysis of one channel's curve: its points, the fit's parameters (or why there are none) and the
     /// other deviations.
     pub fn new(channel: Channel, curve: &AllanCurve, parameters: Result<P, String>, other: &[AllanCurve]) -> Self {
-        let col = |f: fn(&AllanPoint) -> f64| curve.points.iter().map(f).collect::<Vec<_>>();
+        let col = |f| column(curve, f);
         let (parameters, parameters_error) = match parameters {
             Ok(p) => (Some(p), None),
             Err(e) => (None, Some(e)),
@@ -123,18 +123,22 @@ impl<P> ChannelAnalysis<P> {
             other: other
                 .iter()
                 .map(|c| {
-                    let col = |f: fn(&AllanPoint) -> f64| c.points.iter().map(f).collect::<Vec<_>>();
                     let curve = DeviationCurve {
-                        tau_s: col(|p| p.tau_s),
-                        dev: col(|p| p.dev),
-                        lo: col(|p| p.lo),
-                        hi: col(|p| p.hi),
+                        tau_s: column(c, |p| p.tau_s),
+                        dev: column(c, |p| p.dev),
+                        lo: column(c, |p| p.lo),
+                        hi: column(c, |p| p.hi),
                     };
                     (c.kind.name().to_string(), curve)
                 })
                 .collect(),
         }
     }
+}
+
+/// One field of every point of a curve, as a document's column.
+fn column(curve: &AllanCurve, field: fn(&AllanPoint) -> f64) -> Vec<f64> {
+    curve.points.iter().map(field).collect()
 }
 
 /// A number, with `null` (what serde_json writes for NaN and ±∞) read as NaN.
