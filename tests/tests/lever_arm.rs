@@ -57,7 +57,13 @@ fn an_imu_50_mm_off_centre_is_run_offered_and_recovered() {
     assert!(plain["calibration"]["accelerometer"].get("lever_arm_mm").is_none());
     // The recording's own noise model explains the scatter; one without the correlated bias does not, and
     // the fit says its σ are then too small.
-    assert_eq!(plain["fit"]["warnings"], serde_json::json!([]));
+    // The term the fit left out is a warning: the σ of a model without it do not carry it.
+    let w = plain["fit"]["warnings"].as_array().unwrap();
+    assert!(
+        w.len() == 1 && w[0].as_str().unwrap().contains("the data show the optional lever-arm term")
+            && w[0].as_str().unwrap().contains("--terms lever-arm"),
+        "{w:?}"
+    );
     let white = dir.path().join("white.toml");
     std::fs::write(
         &white,
@@ -72,8 +78,10 @@ fn an_imu_50_mm_off_centre_is_run_offered_and_recovered() {
         "--json",
     ]));
     let w = optimistic["fit"]["warnings"].as_array().unwrap();
+    // Too optimistic a noise model also makes the terms' tests look significant: the first warning says why.
+    assert!(w[0].as_str().unwrap().contains("σ are too small"), "{w:?}");
     assert!(
-        w.len() == 1 && w[0].as_str().unwrap().contains("σ are too small"),
+        w.iter().any(|w| w.as_str().unwrap().contains("optional lever-arm term")),
         "{w:?}"
     );
 }

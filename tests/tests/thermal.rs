@@ -76,42 +76,51 @@ fn a_soak_run_recovers_the_temperature_coefficients_within_sigma() {
         assert!((got - want).abs() < 1.5, "block at {got} °C for set point {want} °C");
     }
 
-    let mut checked = 0;
+    let mut reached = 0;
     let mut worst = 0.0f64;
     for c in t["truth_comparison"].as_array().unwrap() {
         let name = c["name"].as_str().unwrap();
-        let order = c["order"].as_u64().unwrap();
+        let likeliest = c["most_probable_order"].as_u64().unwrap();
         let true_order = c["true_order"].as_u64().unwrap();
-        // The polynomial against the truth at every temperature of the run, in its own σ there. Where BIC
-        // chose a lower order than the truth's, the term it dropped (one the data could not tell from zero)
-        // is a bias that σ does not carry: over many seeds such models are off by 1.6σ RMS, where the others
-        // are off by 1.1σ, so they get a wider bound.
-        let bound = if order >= true_order { 4.5 } else { 6.0 };
+        // The polynomial (the average over the orders) against the truth at every temperature of the run,
+        // in its own σ there. One bound for every parameter, whichever order the data favoured: a term they
+        // could not tell from zero is in σ, not a bias beside it.
         for z in c["z_at_temperatures"].as_array().unwrap() {
             let z = z.as_f64().unwrap();
             worst = worst.max(z.abs());
             assert!(
-                z.abs() < bound,
-                "{name}: the thermal model (order {order}, truth's {true_order}) is {z:.2}σ off the truth"
+                z.abs() < 4.5,
+                "{name}: the thermal model (likeliest order {likeliest}, truth's {true_order}) is {z:.2}σ off the truth"
             );
         }
-        // The coefficients themselves, where the order chosen reaches the truth's.
-        if order >= true_order {
-            for (k, z) in c["z"].as_array().unwrap().iter().enumerate() {
-                let z = z.as_f64().unwrap();
-                assert!(z.abs() < 4.5, "{name}: c{k} is {z:.2}σ off the truth {}", c["truth"][k]);
-            }
-            checked += 1;
+        // The coefficients themselves, every one of them (the truth's are 0 above its order).
+        for (k, z) in c["z"].as_array().unwrap().iter().enumerate() {
+            let z = z.as_f64().unwrap();
+            assert!(z.abs() < 4.5, "{name}: c{k} is {z:.2}σ off the truth {}", c["truth"][k]);
         }
+        reached += usize::from(likeliest >= true_order);
     }
-    eprintln!("{checked} parameters' coefficients checked; largest |z| at a temperature {worst:.2}");
-    // BIC keeps a term only where the data show it: the weak cubic and quadratic terms of the default
-    // coefficients may go, but the constant parameters and most others reach their true order.
-    assert!(checked >= 12, "only {checked} parameters reached their true order");
-    // The strong linear terms are always seen: every bias gets at least a slope.
+    eprintln!("{reached} parameters' likeliest order reaches the truth's; largest |z| at a temperature {worst:.2}");
+    // BIC favours a term only where the data show it: the weak cubic and quadratic terms of the default
+    // coefficients may be given little weight, but the constant parameters and most others reach their
+    // true order.
+    assert!(reached >= 12, "only {reached} parameters' likeliest order reached the truth's");
+    // The strong linear terms are always seen: every bias is likeliest with at least a slope, and the data
+    // tell that apart from a constant.
+    let thermal_file: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(t["thermal_calibration_file"].as_str().unwrap()).unwrap())
+            .unwrap();
     for c in t["truth_comparison"].as_array().unwrap() {
         if c["name"].as_str().unwrap().contains(".bias_") {
-            assert!(c["order"].as_u64().unwrap() >= 1, "{}", c);
+            assert!(c["most_probable_order"].as_u64().unwrap() >= 1, "{}", c);
+            let p = thermal_file["parameters"]
+                .as_array()
+                .unwrap()
+                .iter()
+                .find(|p| p["name"] == c["name"])
+                .unwrap();
+            let w0 = p["order_choice"]["weights"][0].as_f64().unwrap();
+            assert!(w0 < 1e-3, "{}: a constant still weighs {w0}", c["name"]);
         }
     }
 

@@ -274,9 +274,24 @@ mod tests {
             matches!(cc_ok, Ok(true)),
             "this test compiles C: no working `cc` on PATH (install gcc or clang)"
         );
-        let th = thermal();
+        let mut th = thermal();
         assert_eq!(th.parameters.len(), 30);
-        assert!(th.parameters.iter().any(|p| p.order == 3) && th.parameters.iter().any(|p| p.order == 0));
+        let most_probable = |k: usize| {
+            th.parameters
+                .iter()
+                .any(|p| p.order_choice.as_ref().is_some_and(|c| c.most_probable == k))
+        };
+        assert!(most_probable(3) && most_probable(0));
+        // The fit carries every order; a file of lower orders (an older one, or one cut by hand) mixes
+        // them, and the header pads each with zeros above its own.
+        let p = &mut th.parameters[1];
+        assert_eq!(p.order, 3);
+        p.order = 1;
+        p.coefficients.truncate(2);
+        p.sigma.truncate(2);
+        p.covariance.truncate(2);
+        p.covariance.iter_mut().for_each(|r| r.truncate(2));
+        th.validate().unwrap();
         let dir = tempfile::tempdir().unwrap();
         let header = thermal_text(&th, Format::CHeader, "thermal */ test.json").unwrap();
         assert!(header.contains("#define RATECTL_THERMAL_REFERENCE_TEMP_C (2.5e1)"));

@@ -106,8 +106,13 @@ pub fn report(
     );
     let _ = writeln!(
         text,
-        "{:<40} {:>5} {:>40}",
-        "parameter", "order", "coefficients c0 c1 … (± 1σ)"
+        "{:<40} {:>9} {:>7} {:>7}  coefficients c0 c1 … (± 1σ)",
+        "parameter", "order", "weight", "σ² from"
+    );
+    let _ = writeln!(
+        text,
+        "{:<40} {:>9} {:>7} {:>7}",
+        "", "(likeliest)", "", "order"
     );
     let mut compared = Vec::new();
     for p in thermal.parameters.iter().filter(|p| !p.fixed) {
@@ -117,7 +122,30 @@ pub fn report(
             .zip(&p.sigma)
             .map(|(c, s)| format!("{c:.4e}±{s:.1e}"))
             .collect();
-        let _ = writeln!(text, "{:<40} {:>5}  {}", p.name, p.order, coeffs.join("  "));
+        // The polynomial is the average over the orders (each weighted by its BIC): the likeliest order, its
+        // weight (`?` where the data could not tell the orders apart) and the share of the variance that
+        // not knowing the order adds.
+        let (likeliest, weight, share) = match &p.order_choice {
+            Some(c) => (
+                c.most_probable.to_string(),
+                format!(
+                    "{:.2}{}",
+                    c.weights[c.most_probable],
+                    if c.distinguished { "" } else { "?" }
+                ),
+                format!("{:.0} %", 100.0 * c.variance_share),
+            ),
+            None => (p.order.to_string(), "-".into(), "-".into()),
+        };
+        let _ = writeln!(
+            text,
+            "{:<40} {:>9} {:>7} {:>7}  {}",
+            p.name,
+            likeliest,
+            weight,
+            share,
+            coeffs.join("  ")
+        );
         if let Some(tc) = truth
             .as_ref()
             .and_then(|t| truth_coefficients(t, &p.name, thermal.reference_temp_c))
@@ -141,6 +169,8 @@ pub fn report(
                 .collect();
             compared.push(json!({
                 "name": p.name, "order": p.order, "true_order": true_order,
+                "most_probable_order": p.order_choice.as_ref().map(|c| c.most_probable),
+                "orders_distinguished": p.order_choice.as_ref().map(|c| c.distinguished),
                 "truth": &tc[..], "z": z, "z_at_temperatures": z_at,
             }));
         }

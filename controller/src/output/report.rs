@@ -56,8 +56,41 @@ pub fn fit_json(r: &FitResult) -> serde_json::Value {
 /// degrees of freedom of a thesis fit's rows, an honest model exceeds it with a chance below 0.3 %.
 const CHI2_WARN: f64 = 2.0;
 
-/// What the reader of a fit must know: a noise model that under-predicts the scatter makes σ too small.
+/// Below this p-value an optional term's test is evidence for it, if not the proof that offers it (p < 0.001
+/// and a lower BIC): an IMU without the term gives such a p in one fit in a hundred.
+const TERM_EVIDENCE_P: f64 = 0.01;
+
+/// What the reader of a fit must know: a noise model that under-predicts the scatter makes σ too small,
+/// and an optional term the fit left out although the data show it, or hint at it: the σ of a model
+/// without the term do not carry what the term would change, so it is said here, with how to carry it.
 pub fn fit_warnings(r: &FitResult) -> Vec<String> {
+    let mut out = noise_warnings(r);
+    for t in r.terms.iter().filter(|t| !t.adopted) {
+        let how = format!(
+            "the calibration is fitted without it, and the σ of its other parameters do not carry what it \
+             would change; fit with --terms {} to estimate it with its σ",
+            t.term.name()
+        );
+        if t.offered {
+            out.push(format!(
+                "the data show the optional {} term (F-test p = {:.1e}, ΔBIC {:+.1}): {how}",
+                t.term.name(),
+                t.p_value,
+                t.delta_bic
+            ));
+        } else if t.p_value < TERM_EVIDENCE_P {
+            out.push(format!(
+                "the data hint at the optional {} term (F-test p = {:.1e}, too weak to offer it): {how} if the IMU may have it",
+                t.term.name(),
+                t.p_value
+            ));
+        }
+    }
+    out
+}
+
+/// A noise model that under-predicts the scatter of the step means.
+fn noise_warnings(r: &FitResult) -> Vec<String> {
     let high: Vec<String> = ratectl_procedures::noise::Channel::ACCEL_FIRST
         .iter()
         .map(|c| c.name())
@@ -109,8 +142,10 @@ pub fn fit_text(r: &FitResult) -> String {
             "adopted"
         } else if t.offered {
             "OFFERED: the data support it (adopt with --terms)"
+        } else if t.p_value < TERM_EVIDENCE_P {
+            "hinted at by the data, not adopted (see the warning)"
         } else {
-            "not supported by the data"
+            "not shown by the data (one of the estimate's size could still hide in them)"
         };
         let _ = writeln!(
             s,

@@ -11,15 +11,20 @@
 //!   (the per-temperature fit's own 1σ). A calibration without `sigma`, or with no σ for one of its
 //!   parameters, is an error: without σ there are no weights and no χ², so neither the order test nor
 //!   the coefficients' σ would mean anything.
-//! - **Order**: every order from 0 to 3 is fitted and the one with the lowest BIC = χ² + (order+1)·ln n is
-//!   kept (BIC with known variance; ties go to the lower order). An order needs at least order+2
-//!   temperatures, so that one degree of freedom is left to judge it by: with fewer the highest order
-//!   considered is capped, and the parameter's `order_capped` says so.
-//! - **Covariance** of the coefficients: `(AᵀWA)⁻¹`, multiplied by the reduced χ² when that exceeds 1. A
-//!   reduced χ² above 1 says the points scatter more than their σ (thermal hysteresis, a bias that
-//!   wandered between set points, a model order too low): the coefficients are then known only as well
-//!   as the scatter allows. Below 1 the stated σ is kept: with a handful of degrees of freedom a small χ²
-//!   is mostly luck, and shrinking σ by it would claim a precision the calibrations do not have.
+//! - **Order**: every order from 0 to 3 is fitted and scored by BIC = χ² + (order+1)·ln n (BIC with known
+//!   variance). The polynomial carried is not the lowest-BIC order's alone but the average of all of them,
+//!   each weighted by exp(−BIC/2) ([`average_orders`], which says why): where the data decide, the average
+//!   is the winner; where they cannot tell a small term from none, both are in it and σ carries the
+//!   difference. `order_choice` gives the most probable order, the weights, whether the data told the
+//!   orders apart and the share of the variance that not knowing the order adds. An order needs at least
+//!   order+2 temperatures, so that one degree of freedom is left to judge it by: with fewer the highest
+//!   order considered is capped, and the parameter's `order_capped` says so.
+//! - **Covariance** of each order's coefficients: `(AᵀWA)⁻¹`, multiplied by the reduced χ² when that
+//!   exceeds 1. A reduced χ² above 1 says the points scatter more than their σ (thermal hysteresis, a bias
+//!   that wandered between set points, a model order too low): the coefficients are then known only as
+//!   well as the scatter allows. Below 1 the stated σ is kept: with a handful of degrees of freedom a small
+//!   χ² is mostly luck, and shrinking σ by it would claim a precision the calibrations do not have. The
+//!   average's covariance is the weighted mean of the orders' plus the weighted spread between them.
 //! - **Fixed parameters**: a parameter with σ 0 and the same value at every temperature was held fixed by
 //!   the per-temperature fits (a term the procedure does not estimate); it is carried as a constant,
 //!   `fixed: true`. σ 0 anywhere else is an error (it would weight infinitely).
@@ -78,31 +83,57 @@ pub struct OrderScore {
     pub bic: f64,
 }
 
+/// How a parameter's orders were weighed against each other.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct OrderChoice {
+    /// The order of lowest BIC.
+    pub most_probable: usize,
+    /// Each order's weight in the average, exp(−BIC/2) normalised, order 0 first.
+    pub weights: Vec<f64>,
+    /// Whether the data tell the orders apart: the most probable order carries at least
+    /// [`DISTINGUISHED_WEIGHT`] of the weight.
+    pub distinguished: bool,
+    /// The share of the variance, summed over the temperatures fitted, that comes from the spread between
+    /// the orders rather than from within each: what not knowing the order costs (0 when the data decide).
+    pub variance_share: f64,
+}
+
+/// The weight above which the most probable order counts as told apart from the others.
+pub const DISTINGUISHED_WEIGHT: f64 = 0.95;
+
 /// One parameter's polynomial.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct ThermalParameter {
     /// The [`Calibration::named_values`] name, e.g. `accelerometer.bias_mg.x`.
     pub name: String,
-    /// The order chosen.
+    /// The order of the polynomial carried: the highest order considered, since every order the data
+    /// cannot rule out is in the average (`order_choice`).
     pub order: usize,
     /// c_0..c_order: the parameter's unit per °C^k (`accelerometer.bias_mg.x`: mg, mg/°C, mg/°C², mg/°C³).
+    /// The weighted average of the orders' polynomials; zero-padded above an order's own.
     pub coefficients: Vec<f64>,
     /// Their 1σ, the square roots of the covariance's diagonal.
     pub sigma: Vec<f64>,
-    /// The coefficients' covariance, row by row, (order+1)², scaled by `covariance_scale`.
+    /// The coefficients' covariance, row by row, (order+1)²: within each order (each scaled by its own
+    /// max(1, reduced χ²)) plus the spread between the orders, weighted.
     pub covariance: Vec<Vec<f64>>,
-    /// χ² of the chosen order's residuals under the calibrations' σ, and its degrees of freedom.
+    /// χ² of the most probable order's residuals under the calibrations' σ, and its degrees of freedom.
     pub chi2: f64,
     pub dof: usize,
-    /// χ²/dof (0 for a fixed parameter).
+    /// χ²/dof of the most probable order (0 for a fixed parameter).
     pub reduced_chi2: f64,
-    /// What the covariance was multiplied by: max(1, reduced χ²).
+    /// What the most probable order's covariance was multiplied by: max(1, its reduced χ²).
     pub covariance_scale: f64,
     /// The highest order considered.
     pub max_order: usize,
     /// Every order considered, with its χ² and BIC.
     pub orders: Vec<OrderScore>,
+    /// How the orders were weighed; absent for a fixed parameter (and in files written before the orders
+    /// were averaged, whose polynomial is the lowest-BIC order's alone).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub order_choice: Option<OrderChoice>,
     /// Why `max_order` is below the one asked for; absent when it is not.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub order_capped: Option<String>,
@@ -223,6 +254,101 @@ pub fn fit_polynomial(
         chi2,
         dof,
         covariance_scale,
+    })
+}
+
+/// One parameter's polynomial averaged over the orders 0..=`max_order`, each weighted by exp(−BIC/2): the
+/// coefficients are the weighted mean (orders zero-padded to `max_order`), and the covariance is the
+/// weighted mean of the orders' own plus the weighted spread of their coefficients about the mean, so
+/// that σ at any temperature is √(Σ w_k (σ_k(T)² + (p_k(T) − p̄(T))²)). `name` and `order_capped` are
+/// left empty for the caller.
+///
+/// Why average rather than keep the lowest BIC: a term the data cannot tell from zero but that is really
+/// there is dropped by the selection, and the selected polynomial is then biased by it while its σ says
+/// nothing of it. Over single terms of every order hidden at 0.5 to 6σ at the range's end, five
+/// temperatures, the selected order's errors reach 1.45σ RMS with 5 % beyond 3σ; the average's stay within
+/// 0.8–1.05σ RMS with under 1 % beyond 3σ (`tests::sigma_covers_a_term_the_data_can_hardly_see`). Fitting
+/// always at the highest order would be as honest but needlessly wide where the data are simple: σ 1.04 of
+/// one point's against the average's 0.78 for a constant parameter.
+pub fn average_orders(
+    temps_c: &[f64],
+    values: &[f64],
+    sigmas: &[f64],
+    reference_temp_c: f64,
+    max_order: usize,
+) -> Result<ThermalParameter> {
+    let fits: Vec<PolynomialFit> = (0..=max_order)
+        .map(|k| fit_polynomial(temps_c, values, sigmas, reference_temp_c, k))
+        .collect::<Result<_>>()?;
+    let ln_n = (temps_c.len() as f64).ln();
+    let orders: Vec<OrderScore> = fits
+        .iter()
+        .enumerate()
+        .map(|(k, f)| OrderScore {
+            order: k,
+            chi2: f.chi2,
+            bic: f.chi2 + (k + 1) as f64 * ln_n,
+        })
+        .collect();
+    // The first minimum: a tie goes to the lower order.
+    let best = orders
+        .iter()
+        .enumerate()
+        .fold(0, |b, (k, o)| if o.bic < orders[b].bic { k } else { b });
+    let raw: Vec<f64> = orders
+        .iter()
+        .map(|o| (-(o.bic - orders[best].bic) / 2.0).exp())
+        .collect();
+    let total: f64 = raw.iter().sum();
+    let weights: Vec<f64> = raw.iter().map(|w| w / total).collect();
+    let p = max_order + 1;
+    let padded = |f: &PolynomialFit| DVector::from_fn(p, |k, _| f.coefficients.get(k).copied().unwrap_or(0.0));
+    let mean = fits
+        .iter()
+        .zip(&weights)
+        .fold(DVector::zeros(p), |m, (f, w)| m + padded(f) * *w);
+    let (mut within, mut between) = (DMatrix::zeros(p, p), DMatrix::zeros(p, p));
+    for (f, w) in fits.iter().zip(&weights) {
+        let q = f.covariance.nrows();
+        let mut own = within.view_mut((0, 0), (q, q));
+        own += &f.covariance * *w;
+        let d = padded(f) - &mean;
+        between += &d * d.transpose() * *w;
+    }
+    let covariance = &within + &between;
+    // The share of the variance the order choice adds, over the temperatures fitted.
+    let at = |c: &DMatrix<f64>| -> f64 {
+        temps_c
+            .iter()
+            .map(|t| {
+                let v = DVector::from_fn(p, |k, _| (t - reference_temp_c).powi(k as i32));
+                (v.transpose() * c * &v)[0]
+            })
+            .sum()
+    };
+    let total_var = at(&covariance);
+    let variance_share = if total_var > 0.0 { (at(&between) / total_var).clamp(0.0, 1.0) } else { 0.0 };
+    let f = &fits[best];
+    Ok(ThermalParameter {
+        name: String::new(),
+        order: max_order,
+        coefficients: mean.iter().copied().collect(),
+        sigma: (0..p).map(|k| covariance[(k, k)].max(0.0).sqrt()).collect(),
+        covariance: (0..p).map(|i| (0..p).map(|j| covariance[(i, j)]).collect()).collect(),
+        chi2: f.chi2,
+        dof: f.dof,
+        reduced_chi2: f.chi2 / f.dof as f64,
+        covariance_scale: f.covariance_scale,
+        max_order,
+        orders,
+        order_choice: Some(OrderChoice {
+            most_probable: best,
+            distinguished: weights[best] >= DISTINGUISHED_WEIGHT,
+            weights,
+            variance_share,
+        }),
+        order_capped: None,
+        fixed: false,
     })
 }
 
@@ -392,6 +518,7 @@ pub fn fit_thermal(points: &[(f64, Calibration)], opts: &ThermalOptions) -> Resu
                 covariance_scale: 1.0,
                 max_order: 0,
                 orders: Vec::new(),
+                order_choice: None,
                 order_capped: None,
                 fixed: true,
             });
@@ -406,41 +533,12 @@ pub fn fit_thermal(points: &[(f64, Calibration)], opts: &ThermalOptions) -> Resu
                 s.name
             )));
         }
-        let fits: Vec<PolynomialFit> = (0..=max_order)
-            .map(|k| fit_polynomial(&temps, &s.values, &s.sigmas, t_ref, k))
-            .collect::<Result<_>>()
+        let fitted = average_orders(&temps, &s.values, &s.sigmas, t_ref, max_order)
             .map_err(|e| Error::Fit(format!("thermal: {}: {e}", s.name)))?;
-        let ln_n = (n as f64).ln();
-        let orders: Vec<OrderScore> = fits
-            .iter()
-            .enumerate()
-            .map(|(k, f)| OrderScore {
-                order: k,
-                chi2: f.chi2,
-                bic: f.chi2 + (k + 1) as f64 * ln_n,
-            })
-            .collect();
-        // The first minimum: a tie goes to the lower order.
-        let best = orders
-            .iter()
-            .enumerate()
-            .fold(0, |b, (k, o)| if o.bic < orders[b].bic { k } else { b });
-        let f = &fits[best];
-        let p = f.coefficients.len();
         parameters.push(ThermalParameter {
             name: s.name.clone(),
-            order: best,
-            coefficients: f.coefficients.clone(),
-            sigma: (0..p).map(|k| f.covariance[(k, k)].max(0.0).sqrt()).collect(),
-            covariance: (0..p).map(|i| (0..p).map(|j| f.covariance[(i, j)]).collect()).collect(),
-            chi2: f.chi2,
-            dof: f.dof,
-            reduced_chi2: f.chi2 / f.dof as f64,
-            covariance_scale: f.covariance_scale,
-            max_order,
-            orders,
             order_capped: order_capped.clone(),
-            fixed: false,
+            ..fitted
         });
     }
     Ok(ThermalCalibration {
@@ -847,14 +945,18 @@ mod tests {
                 let p = th.parameter(&tr.name).unwrap();
                 let true_order = tr.coefficients.len() - 1;
                 tried[true_order] += 1;
-                right[true_order] += usize::from(p.order == true_order);
+                let choice = p.order_choice.as_ref().unwrap();
+                let best = choice.most_probable;
+                right[true_order] += usize::from(best == true_order);
                 assert_eq!(p.orders.len(), 4);
-                assert!(p.orders.iter().all(|o| o.bic >= p.orders[p.order].bic));
-                for k in 0..=p.order.max(true_order) {
+                assert_eq!(p.order, 3, "the average carries every order considered");
+                assert!(p.orders.iter().all(|o| o.bic >= p.orders[best].bic));
+                assert!((choice.weights.iter().sum::<f64>() - 1.0).abs() < 1e-12);
+                assert!(choice.weights.iter().all(|w| *w <= choice.weights[best]));
+                for k in 0..=3 {
                     total += 1;
                     let truth = tr.coefficients.get(k).copied().unwrap_or(0.0);
-                    // A term the fit left out counts as missed.
-                    if k <= p.order && (p.coefficients[k] - truth).abs() <= 3.0 * p.sigma[k] {
+                    if (p.coefficients[k] - truth).abs() <= 3.0 * p.sigma[k] {
                         inside += 1;
                     }
                 }
@@ -862,7 +964,7 @@ mod tests {
         }
         let within = inside as f64 / total as f64;
         let rates: Vec<f64> = (0..4).map(|k| right[k] as f64 / tried[k] as f64).collect();
-        println!("{seeds} seeds: {within:.4} of {total} coefficients within 3σ; BIC picks the true order 0/1/2/3 in {rates:.3?}");
+        println!("{seeds} seeds: {within:.4} of {total} coefficients within 3σ; BIC's most probable order is the true 0/1/2/3 in {rates:.3?}");
         assert!(within > 0.99, "{within}");
         for (k, r) in rates.iter().enumerate() {
             // BIC's penalty ln 11 = 2.4 per term: an extra term's Δχ² (χ²₁) exceeds it in about 12% of
@@ -871,6 +973,81 @@ mod tests {
         }
         // A cubic cannot be over-fitted (3 is the highest order) and its 12σ term is always seen.
         assert!(rates[3] > 0.99, "{rates:?}");
+    }
+
+    /// The polynomial's errors at five soak temperatures, in its own σ there, for one parameter whose truth is
+    /// a single term of `order` worth `size_sigma` of one point's σ at the range's end: (RMS, share beyond 3).
+    fn coverage(order: usize, size_sigma: f64, reps: u64) -> (f64, f64) {
+        let temps = [-40.0, -10.0, 25.0, 55.0, 85.0];
+        let mut z = Vec::new();
+        for rep in 0..reps {
+            let mut rng = ChaCha8Rng::seed_from_u64(rep * 31 + order as u64 * 7 + (size_sigma * 100.0) as u64);
+            let truth = |t: f64| size_sigma * ((t - T_REF) / 60.0).powi(order as i32);
+            let values: Vec<f64> = temps.iter().map(|&t| truth(t) + rng.sample::<f64, _>(StandardNormal)).collect();
+            let p = average_orders(&temps, &values, &[1.0; 5], T_REF, 3).unwrap();
+            for &t in &temps {
+                z.push((p.value_at(T_REF, t) - truth(t)) / p.sigma_at(T_REF, t));
+            }
+        }
+        let beyond = z.iter().filter(|v| v.abs() > 3.0).count() as f64 / z.len() as f64;
+        (rms(&z), beyond)
+    }
+
+    #[test]
+    fn sigma_covers_a_term_the_data_can_hardly_see() {
+        // A term of every order, from too small to matter to plain to see. The lowest-BIC order alone (the
+        // fit before the average) gave up to 1.45 RMS and 5 % beyond 3σ here, worst for terms of 1 to 3σ:
+        // those it dropped, biased by them, with a σ that did not say so.
+        let mut worst: (f64, f64) = (0.0, 0.0);
+        for order in 1..=3 {
+            for size in [0.5, 1.0, 1.5, 2.0, 3.0, 4.0, 6.0] {
+                let (r, beyond) = coverage(order, size, 1500);
+                println!("true order {order}, term {size}σ at the range's end: RMS z {r:.3}, {:.2} % beyond 3", 100.0 * beyond);
+                assert!(r > 0.75 && r < 1.12, "order {order} size {size}: RMS z {r}");
+                assert!(beyond < 0.012, "order {order} size {size}: {beyond} beyond 3σ");
+                worst = (worst.0.max(r), worst.1.max(beyond));
+            }
+        }
+        // And no term at all: the average is not made wider than it need be.
+        let (r, beyond) = coverage(0, 0.0, 1500);
+        println!("no term: RMS z {r:.3}, {:.2} % beyond 3; worst with a term {worst:.3?}", 100.0 * beyond);
+        assert!(r > 0.75 && r < 1.0 && beyond < 0.005, "{r} {beyond}");
+    }
+
+    #[test]
+    fn the_order_choice_says_whether_the_data_decided_and_what_it_cost() {
+        let temps = [-40.0, -10.0, 25.0, 55.0, 85.0];
+        // A slope of 40σ over the range: order 1 carries the weight, the choice costs little.
+        let line: Vec<f64> = temps.iter().map(|t| 2.0 + 0.3 * (t - T_REF)).collect();
+        let p = average_orders(&temps, &line, &[0.5; 5], T_REF, 3).unwrap();
+        let c = p.order_choice.as_ref().unwrap();
+        assert_eq!(c.most_probable, 1);
+        assert!(c.weights[0] < 1e-12, "{c:?}");
+        // Orders 2 and 3 fit as well (χ² 0 for all), so only their BIC penalty separates them.
+        let ln5 = 5f64.ln();
+        let expect = [1.0, (-ln5 / 2.0).exp(), (-ln5).exp()];
+        let sum: f64 = expect.iter().sum();
+        for k in 1..=3 {
+            assert!((c.weights[k] - expect[k - 1] / sum).abs() < 1e-9, "{c:?}");
+        }
+        assert!(!c.distinguished, "weight {} is not ≥ {DISTINGUISHED_WEIGHT}", c.weights[1]);
+        // Every order reproduces the line exactly, so there is no spread between them.
+        assert!(c.variance_share < 1e-9, "{c:?}");
+        assert!((p.coefficients[1] - 0.3).abs() < 1e-12 && p.coefficients[2].abs() < 1e-12);
+        // Points that could be a step or a slope: the orders disagree, and σ says so.
+        let vague = [0.0, 0.0, 0.0, 1.4, 1.4];
+        let p = average_orders(&temps, &vague, &[1.0; 5], T_REF, 3).unwrap();
+        let c = p.order_choice.as_ref().unwrap();
+        assert!(!c.distinguished && c.variance_share > 0.05, "{c:?}");
+        let one = average_orders(&temps, &vague, &[1.0; 5], T_REF, 0).unwrap();
+        assert_eq!(one.order_choice.as_ref().unwrap().weights, [1.0]);
+        assert_eq!(one.order_choice.as_ref().unwrap().variance_share, 0.0);
+        // A quadratic far above the noise: decided.
+        let bowl: Vec<f64> = temps.iter().map(|t| 0.01 * (t - T_REF).powi(2)).collect();
+        let noisy: Vec<f64> = bowl.iter().zip([0.3, -0.2, 0.1, -0.3, 0.2]).map(|(v, e)| v + e * 0.05).collect();
+        let c = average_orders(&temps, &noisy, &[0.05; 5], T_REF, 2).unwrap().order_choice.unwrap();
+        assert_eq!(c.most_probable, 2);
+        assert!(c.distinguished && c.weights[2] > 0.999, "{c:?}");
     }
 
     #[test]

@@ -332,6 +332,35 @@ mod tests {
     }
 
     #[test]
+    fn a_term_left_out_that_the_data_show_or_hint_at_is_a_warning() {
+        use crate::output::report::fit_warnings;
+        let mut profile = ImuProfile::default();
+        profile.deterministic.gyroscope.scale_factor_asymmetry_ppm = Some([400.0, -300.0, 350.0]);
+        let plain = run_once(&profile, &[], 11);
+        let w = fit_warnings(&plain);
+        // Left out, the asymmetry also leaks into the nonlinearity's test and the χ²; its own warning says
+        // how to carry it.
+        assert!(
+            w.iter()
+                .any(|w| w.contains("the data show the optional asymmetry term") && w.contains("--terms asymmetry")),
+            "{w:?}"
+        );
+        // Adopted, its σ carries it: nothing to say.
+        let w = fit_warnings(&run_once(&profile, &[Term::Asymmetry], 11));
+        assert!(w.is_empty(), "{w:?}");
+        // No terms in the IMU: no warning; a test short of offering but below p 0.01 is a hint.
+        let mut clean = run_once(&ImuProfile::default(), &[], 1);
+        assert!(fit_warnings(&clean).is_empty(), "{:?}", fit_warnings(&clean));
+        let t = clean.terms.iter_mut().find(|t| t.term == Term::Nonlinearity).unwrap();
+        t.p_value = 0.004;
+        let w = fit_warnings(&clean);
+        assert!(
+            w.len() == 1 && w[0].contains("hint at the optional nonlinearity term") && w[0].contains("--terms nonlinearity"),
+            "{w:?}"
+        );
+    }
+
+    #[test]
     fn no_term_is_offered_for_an_imu_without_them() {
         for seed in [1, 2] {
             let r = run_once(&ImuProfile::default(), &[], seed);
