@@ -60,7 +60,11 @@ fn an_imu_50_mm_off_centre_is_run_offered_and_recovered() {
     // The term the fit left out is a warning: the σ of a model without it do not carry it.
     let w = plain["fit"]["warnings"].as_array().unwrap();
     assert!(
-        w.len() == 1 && w[0].as_str().unwrap().contains("the data show the optional lever-arm term")
+        w.len() == 1
+            && w[0]
+                .as_str()
+                .unwrap()
+                .contains("the data show the optional lever-arm term")
             && w[0].as_str().unwrap().contains("--terms lever-arm"),
         "{w:?}"
     );
@@ -81,7 +85,8 @@ fn an_imu_50_mm_off_centre_is_run_offered_and_recovered() {
     // Too optimistic a noise model also makes the terms' tests look significant: the first warning says why.
     assert!(w[0].as_str().unwrap().contains("σ are too small"), "{w:?}");
     assert!(
-        w.iter().any(|w| w.as_str().unwrap().contains("optional lever-arm term")),
+        w.iter()
+            .any(|w| w.as_str().unwrap().contains("optional lever-arm term")),
         "{w:?}"
     );
 }

@@ -104,7 +104,10 @@ fn a_soak_run_recovers_the_temperature_coefficients_within_sigma() {
     // BIC favours a term only where the data show it: the weak cubic and quadratic terms of the default
     // coefficients may be given little weight, but the constant parameters and most others reach their
     // true order.
-    assert!(reached >= 12, "only {reached} parameters' likeliest order reached the truth's");
+    assert!(
+        reached >= 12,
+        "only {reached} parameters' likeliest order reached the truth's"
+    );
     // The strong linear terms are always seen: every bias is likeliest with at least a slope, and the data
     // tell that apart from a constant.
     let thermal_file: serde_json::Value =

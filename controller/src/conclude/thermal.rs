@@ -109,11 +109,7 @@ pub fn report(
         "{:<40} {:>9} {:>7} {:>7}  coefficients c0 c1 … (± 1σ)",
         "parameter", "order", "weight", "σ² from"
     );
-    let _ = writeln!(
-        text,
-        "{:<40} {:>9} {:>7} {:>7}",
-        "", "(likeliest)", "", "order"
-    );
+    let _ = writeln!(text, "{:<40} {:>9} {:>7} {:>7}", "", "(likeliest)", "", "order");
     let mut compared = Vec::new();
     for p in thermal.parameters.iter().filter(|p| !p.fixed) {
         let coeffs: Vec<String> = p

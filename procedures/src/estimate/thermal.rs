@@ -19,10 +19,11 @@
 //!   orders apart and the share of the variance that not knowing the order adds. An order needs at least
 //!   order+2 temperatures, so that one degree of freedom is left to judge it by: with fewer the highest
 //!   order considered is capped, and the parameter's `order_capped` says so.
-//! - **Covariance** of each order's coefficients: `(AᵀWA)⁻¹`, multiplied by the reduced χ² when that
-//!   exceeds 1. A reduced χ² above 1 says the points scatter more than their σ (thermal hysteresis, a bias
-//!   that wandered between set points, a model order too low): the coefficients are then known only as
-//!   well as the scatter allows. Below 1 the stated σ is kept: with a handful of degrees of freedom a small
+//! - **Covariance** of each order's coefficients: `(AᵀWA)⁻¹`, multiplied by the most probable order's
+//!   reduced χ² when that exceeds 1 (one estimate for all orders: they describe the same points, and the
+//!   highest order's own χ² has one or two degrees of freedom). A reduced χ² above 1 says the points
+//!   scatter more than their σ (thermal hysteresis, a bias that wandered between set points, a model order
+//!   too low): the coefficients are then known only as well as the scatter allows. Below 1 the stated σ is kept: with a handful of degrees of freedom a small
 //!   χ² is mostly luck, and shrinking σ by it would claim a precision the calibrations do not have. The
 //!   average's covariance is the weighted mean of the orders' plus the weighted spread between them.
 //! - **Fixed parameters**: a parameter with σ 0 and the same value at every temperature was held fixed by
@@ -116,15 +117,15 @@ pub struct ThermalParameter {
     pub coefficients: Vec<f64>,
     /// Their 1σ, the square roots of the covariance's diagonal.
     pub sigma: Vec<f64>,
-    /// The coefficients' covariance, row by row, (order+1)²: within each order (each scaled by its own
-    /// max(1, reduced χ²)) plus the spread between the orders, weighted.
+    /// The coefficients' covariance, row by row, (order+1)²: within each order (each order's `(AᵀWA)⁻¹`
+    /// scaled by `covariance_scale`) plus the spread between the orders, weighted.
     pub covariance: Vec<Vec<f64>>,
     /// χ² of the most probable order's residuals under the calibrations' σ, and its degrees of freedom.
     pub chi2: f64,
     pub dof: usize,
     /// χ²/dof of the most probable order (0 for a fixed parameter).
     pub reduced_chi2: f64,
-    /// What the most probable order's covariance was multiplied by: max(1, its reduced χ²).
+    /// What every order's covariance was multiplied by: max(1, the most probable order's reduced χ²).
     pub covariance_scale: f64,
     /// The highest order considered.
     pub max_order: usize,
@@ -267,9 +268,9 @@ pub fn fit_polynomial(
 /// there is dropped by the selection, and the selected polynomial is then biased by it while its σ says
 /// nothing of it. Over single terms of every order hidden at 0.5 to 6σ at the range's end, five
 /// temperatures, the selected order's errors reach 1.45σ RMS with 5 % beyond 3σ; the average's stay within
-/// 0.8–1.05σ RMS with under 1 % beyond 3σ (`tests::sigma_covers_a_term_the_data_can_hardly_see`). Fitting
-/// always at the highest order would be as honest but needlessly wide where the data are simple: σ 1.04 of
-/// one point's against the average's 0.78 for a constant parameter.
+/// 0.87–1.06σ RMS with at most 0.7 % beyond 3σ (`tests::sigma_covers_a_term_the_data_can_hardly_see`).
+/// Fitting always at the highest order would be as honest but needlessly wide where the data are simple:
+/// σ 1.04 of one point's against the average's 0.75 for a constant parameter.
 pub fn average_orders(
     temps_c: &[f64],
     values: &[f64],
@@ -307,11 +308,15 @@ pub fn average_orders(
         .iter()
         .zip(&weights)
         .fold(DVector::zeros(p), |m, (f, w)| m + padded(f) * *w);
+    // One estimate of how much the points scatter beyond their σ, the most probable order's max(1, χ²/dof),
+    // scales every order's (AᵀWA)⁻¹: the orders describe the same points, and the highest order's own
+    // reduced χ² rests on one or two degrees of freedom, which is mostly noise.
+    let scale = fits[best].covariance_scale;
     let (mut within, mut between) = (DMatrix::zeros(p, p), DMatrix::zeros(p, p));
     for (f, w) in fits.iter().zip(&weights) {
         let q = f.covariance.nrows();
         let mut own = within.view_mut((0, 0), (q, q));
-        own += &f.covariance * *w;
+        own += &f.covariance * (*w * scale / f.covariance_scale);
         let d = padded(f) - &mean;
         between += &d * d.transpose() * *w;
     }
@@ -327,7 +332,11 @@ pub fn average_orders(
             .sum()
     };
     let total_var = at(&covariance);
-    let variance_share = if total_var > 0.0 { (at(&between) / total_var).clamp(0.0, 1.0) } else { 0.0 };
+    let variance_share = if total_var > 0.0 {
+        (at(&between) / total_var).clamp(0.0, 1.0)
+    } else {
+        0.0
+    };
     let f = &fits[best];
     Ok(ThermalParameter {
         name: String::new(),
@@ -983,7 +992,10 @@ mod tests {
         for rep in 0..reps {
             let mut rng = ChaCha8Rng::seed_from_u64(rep * 31 + order as u64 * 7 + (size_sigma * 100.0) as u64);
             let truth = |t: f64| size_sigma * ((t - T_REF) / 60.0).powi(order as i32);
-            let values: Vec<f64> = temps.iter().map(|&t| truth(t) + rng.sample::<f64, _>(StandardNormal)).collect();
+            let values: Vec<f64> = temps
+                .iter()
+                .map(|&t| truth(t) + rng.sample::<f64, _>(StandardNormal))
+                .collect();
             let p = average_orders(&temps, &values, &[1.0; 5], T_REF, 3).unwrap();
             for &t in &temps {
                 z.push((p.value_at(T_REF, t) - truth(t)) / p.sigma_at(T_REF, t));
@@ -1002,7 +1014,10 @@ mod tests {
         for order in 1..=3 {
             for size in [0.5, 1.0, 1.5, 2.0, 3.0, 4.0, 6.0] {
                 let (r, beyond) = coverage(order, size, 1500);
-                println!("true order {order}, term {size}σ at the range's end: RMS z {r:.3}, {:.2} % beyond 3", 100.0 * beyond);
+                println!(
+                    "true order {order}, term {size}σ at the range's end: RMS z {r:.3}, {:.2} % beyond 3",
+                    100.0 * beyond
+                );
                 assert!(r > 0.75 && r < 1.12, "order {order} size {size}: RMS z {r}");
                 assert!(beyond < 0.012, "order {order} size {size}: {beyond} beyond 3σ");
                 worst = (worst.0.max(r), worst.1.max(beyond));
@@ -1010,7 +1025,10 @@ mod tests {
         }
         // And no term at all: the average is not made wider than it need be.
         let (r, beyond) = coverage(0, 0.0, 1500);
-        println!("no term: RMS z {r:.3}, {:.2} % beyond 3; worst with a term {worst:.3?}", 100.0 * beyond);
+        println!(
+            "no term: RMS z {r:.3}, {:.2} % beyond 3; worst with a term {worst:.3?}",
+            100.0 * beyond
+        );
         assert!(r > 0.75 && r < 1.0 && beyond < 0.005, "{r} {beyond}");
     }
 
@@ -1030,7 +1048,11 @@ mod tests {
         for k in 1..=3 {
             assert!((c.weights[k] - expect[k - 1] / sum).abs() < 1e-9, "{c:?}");
         }
-        assert!(!c.distinguished, "weight {} is not ≥ {DISTINGUISHED_WEIGHT}", c.weights[1]);
+        assert!(
+            !c.distinguished,
+            "weight {} is not ≥ {DISTINGUISHED_WEIGHT}",
+            c.weights[1]
+        );
         // Every order reproduces the line exactly, so there is no spread between them.
         assert!(c.variance_share < 1e-9, "{c:?}");
         assert!((p.coefficients[1] - 0.3).abs() < 1e-12 && p.coefficients[2].abs() < 1e-12);
@@ -1044,8 +1066,15 @@ mod tests {
         assert_eq!(one.order_choice.as_ref().unwrap().variance_share, 0.0);
         // A quadratic far above the noise: decided.
         let bowl: Vec<f64> = temps.iter().map(|t| 0.01 * (t - T_REF).powi(2)).collect();
-        let noisy: Vec<f64> = bowl.iter().zip([0.3, -0.2, 0.1, -0.3, 0.2]).map(|(v, e)| v + e * 0.05).collect();
-        let c = average_orders(&temps, &noisy, &[0.05; 5], T_REF, 2).unwrap().order_choice.unwrap();
+        let noisy: Vec<f64> = bowl
+            .iter()
+            .zip([0.3, -0.2, 0.1, -0.3, 0.2])
+            .map(|(v, e)| v + e * 0.05)
+            .collect();
+        let c = average_orders(&temps, &noisy, &[0.05; 5], T_REF, 2)
+            .unwrap()
+            .order_choice
+            .unwrap();
         assert_eq!(c.most_probable, 2);
         assert!(c.distinguished && c.weights[2] > 0.999, "{c:?}");
     }

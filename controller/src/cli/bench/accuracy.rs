@@ -355,7 +355,9 @@ mod tests {
         t.p_value = 0.004;
         let w = fit_warnings(&clean);
         assert!(
-            w.len() == 1 && w[0].contains("hint at the optional nonlinearity term") && w[0].contains("--terms nonlinearity"),
+            w.len() == 1
+                && w[0].contains("hint at the optional nonlinearity term")
+                && w[0].contains("--terms nonlinearity"),
             "{w:?}"
         );
     }
