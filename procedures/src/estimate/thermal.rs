@@ -23,9 +23,10 @@
 //!   reduced χ² when that exceeds 1 (one estimate for all orders: they describe the same points, and the
 //!   highest order's own χ² has one or two degrees of freedom). A reduced χ² above 1 says the points
 //!   scatter more than their σ (thermal hysteresis, a bias that wandered between set points, a model order
-//!   too low): the coefficients are then known only as well as the scatter allows. Below 1 the stated σ is kept: with a handful of degrees of freedom a small
-//!   χ² is mostly luck, and shrinking σ by it would claim a precision the calibrations do not have. The
-//!   average's covariance is the weighted mean of the orders' plus the weighted spread between them.
+//!   too low): the coefficients are then known only as well as the scatter allows. Below 1 the stated σ
+//!   is kept: with a handful of degrees of freedom a small χ² is mostly luck, and shrinking σ by it would
+//!   claim a precision the calibrations do not have. The average's covariance is the weighted mean of the
+//!   orders' plus the weighted spread between them.
 //! - **Fixed parameters**: a parameter with σ 0 and the same value at every temperature was held fixed by
 //!   the per-temperature fits (a term the procedure does not estimate); it is carried as a constant,
 //!   `fixed: true`. σ 0 anywhere else is an error (it would weight infinitely).
@@ -311,7 +312,8 @@ pub fn average_orders(
     // One estimate of how much the points scatter beyond their σ, the most probable order's max(1, χ²/dof),
     // scales every order's (AᵀWA)⁻¹: the orders describe the same points, and the highest order's own
     // reduced χ² rests on one or two degrees of freedom, which is mostly noise.
-    let scale = fits[best].covariance_scale;
+    let likeliest = &fits[best];
+    let scale = likeliest.covariance_scale;
     let (mut within, mut between) = (DMatrix::zeros(p, p), DMatrix::zeros(p, p));
     for (f, w) in fits.iter().zip(&weights) {
         let q = f.covariance.nrows();
@@ -337,17 +339,16 @@ pub fn average_orders(
     } else {
         0.0
     };
-    let f = &fits[best];
     Ok(ThermalParameter {
         name: String::new(),
         order: max_order,
         coefficients: mean.iter().copied().collect(),
         sigma: (0..p).map(|k| covariance[(k, k)].max(0.0).sqrt()).collect(),
         covariance: (0..p).map(|i| (0..p).map(|j| covariance[(i, j)]).collect()).collect(),
-        chi2: f.chi2,
-        dof: f.dof,
-        reduced_chi2: f.chi2 / f.dof as f64,
-        covariance_scale: f.covariance_scale,
+        chi2: likeliest.chi2,
+        dof: likeliest.dof,
+        reduced_chi2: likeliest.chi2 / likeliest.dof as f64,
+        covariance_scale: scale,
         max_order,
         orders,
         order_choice: Some(OrderChoice {
