@@ -772,6 +772,16 @@ pub struct Recording {
 
 /// Reads a whole recording.
 pub fn read(path: &Path) -> Result<Recording> {
+    read_from(path, true)
+}
+
+/// Reads a recording that is still being written: everything in the chunks its recorder has flushed, with
+/// no summary or footer yet. The run reads its own dwells back this way before it closes the recording.
+pub fn read_unfinished(path: &Path) -> Result<Recording> {
+    read_from(path, false)
+}
+
+fn read_from(path: &Path, whole: bool) -> Result<Recording> {
     let format = |reason: String| Error::Format {
         path: path.to_path_buf(),
         reason,
@@ -783,11 +793,16 @@ pub fn read(path: &Path) -> Result<Recording> {
     if !bytes.starts_with(mcap::MAGIC) {
         return Err(format("not an MCAP file (no MCAP magic at the start)".into()));
     }
-    if !bytes.ends_with(mcap::MAGIC) || bytes.len() < 2 * mcap::MAGIC.len() {
+    if whole && (!bytes.ends_with(mcap::MAGIC) || bytes.len() < 2 * mcap::MAGIC.len()) {
         return Err(Error::Truncated {
             path: path.to_path_buf(),
         });
     }
+    let options = if whole {
+        Default::default()
+    } else {
+        mcap::read::Options::IgnoreEndMagic.into()
+    };
 
     let mut out = Recording::default();
     let mut topics: BTreeMap<u16, String> = BTreeMap::new();
@@ -798,7 +813,7 @@ pub fn read(path: &Path) -> Result<Recording> {
     let mut mag_raw: Vec<(u32, ros2::MagneticField)> = Vec::new();
     // The same for each fixture unit's `/imu/<name>` streams, by name.
     let mut units: BTreeMap<String, UnitRaw> = BTreeMap::new();
-    let records = mcap::read::ChunkFlattener::new(&bytes).map_err(|e| format(e.to_string()))?;
+    let records = mcap::read::ChunkFlattener::new_with_options(&bytes, options).map_err(|e| format(e.to_string()))?;
     for record in records {
         let record = record.map_err(|e| format(format!("corrupt or truncated ({e})")))?;
         match record {

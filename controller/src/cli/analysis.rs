@@ -7,7 +7,6 @@ use crate::output::formats::kalibr::{self, KalibrNoise};
 use crate::output::plot::{self, Figure, Series, Style};
 use anyhow::{bail, Context as _, Result};
 use clap::Args;
-use ratectl_procedures::estimate::fit::StepData;
 use ratectl_procedures::noise::allan::{self, AllanCurve, Deviation, TauSpec};
 use ratectl_procedures::noise::document::{AllanDocument, ChannelAnalysis};
 use ratectl_procedures::noise::{kalman, stats, strapdown, terms, Channel};
@@ -56,7 +55,8 @@ impl Data {
         }
     }
 
-    fn from_dwell(rec: &Recording, d: &dataset::Dwell, name: &str) -> Data {
+    /// A recording's dwell; `name` names where it came from.
+    pub fn from_dwell(rec: &Recording, d: &dataset::Dwell, name: &str) -> Data {
         Data {
             source: format!("{name}, step {}", d.step),
             rate_hz: rec.sample_rate_hz,
@@ -64,18 +64,6 @@ impl Data {
             gyro_dps: d.samples.iter().map(|s| s.gyro_dps).collect(),
             accel_g: d.samples.iter().map(|s| s.accel_g).collect(),
             reference: Some((d.specific_force_g, d.angular_rate_dps)),
-        }
-    }
-
-    /// A step's dwell as the sequencer hands it over at the end of a run.
-    pub fn from_step(step: StepData, rate_hz: f64, name: &str) -> Data {
-        Data {
-            source: format!("{name}, step {}", step.index),
-            rate_hz,
-            first_sample: 0,
-            gyro_dps: step.gyro_dps,
-            accel_g: step.accel_g,
-            reference: Some((step.specific_force_g.into(), step.angular_rate_dps.into())),
         }
     }
 }

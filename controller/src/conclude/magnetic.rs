@@ -80,7 +80,7 @@ pub fn report(
             field_imu_ut: field_in_imu_ut(site, mount, &angles).into(),
             mag_ut: m,
             sigma_ut: None,
-            samples: s.gyro_dps.len() as u64,
+            samples: s.samples(),
         });
         if step.label.starts_with(MAG_SWEEP_LABEL) {
             // The table's attitude gives the level: the heading error is the magnetometer's alone.

@@ -268,7 +268,7 @@ impl UnitResult {
             doc["failure"] = serde_json::json!(f);
         }
         doc["steps"] = serde_json::json!(self.steps.len());
-        doc["samples"] = serde_json::json!(self.steps.iter().map(|s| s.gyro_dps.len()).sum::<usize>());
+        doc["samples"] = serde_json::json!(self.steps.iter().map(|s| s.samples()).sum::<u64>());
         if let Some(s) = &self.stats {
             doc["link"] = serde_json::json!({
                 "frames": s.frames, "crc_errors": s.crc_errors, "bytes_dropped": s.bytes_dropped,
@@ -580,7 +580,7 @@ impl FixtureDone {
                         .as_ref()
                         .map_or(String::new(), |p| format!("certificate {}", p.display())),
                 };
-                let n: usize = u.steps.iter().map(|s| s.gyro_dps.len()).sum();
+                let n: u64 = u.steps.iter().map(|s| s.samples()).sum();
                 println!(
                     "{:<10} {:<14} {:<22} {:<10} {:>9}  {details}",
                     u.name, u.serial, mount, status, n

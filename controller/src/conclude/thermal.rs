@@ -380,8 +380,9 @@ pub fn verify_recording(
     let mut models = BTreeMap::new();
     for s in steps {
         let first = rec.imu.partition_point(|x| x.counter < s.first_sample);
-        let dwell = &rec.imu[first..(first + s.gyro_dps.len()).min(rec.imu.len())];
-        if dwell.len() != s.gyro_dps.len() {
+        let n = s.samples() as usize;
+        let dwell = &rec.imu[first..(first + n).min(rec.imu.len())];
+        if dwell.len() != n {
             anyhow::bail!("step {}: its dwell's samples are not all in the recording", s.index);
         }
         let temp_c = dwell.iter().map(|x| x.temp_c).sum::<f64>() / dwell.len() as f64;

@@ -11,6 +11,7 @@
 
 use anyhow::{bail, Result};
 use ratectl_drivers::bridge::ImuSample;
+use ratectl_procedures::estimate::dwell::DwellStats;
 use ratectl_procedures::procedure::StepKind;
 use ratectl_recordings::{EventKind, ProcedureEvent, Recording};
 use std::collections::HashMap;
@@ -143,6 +144,13 @@ pub fn dwells<'a>(rec: &'a Recording, name: &str) -> Result<Vec<Dwell<'a>>> {
         .collect()
 }
 
+/// The fit's statistics of a dwell's samples.
+pub fn dwell_stats(samples: &[ImuSample]) -> DwellStats {
+    let mut stats = DwellStats::new(samples.len() as u64);
+    samples.iter().for_each(|s| stats.push(s.gyro_dps, s.accel_g));
+    stats
+}
+
 /// Recordings for the tests of what reads them back (here and in `resume`).
 #[cfg(test)]
 pub(crate) mod fixture {
@@ -221,9 +229,8 @@ mod tests {
         assert_eq!((d[0].first_sample, d[0].samples.len()), (70, 5));
         assert_eq!((d[1].first_sample, d[1].samples.len()), (30, 10));
         let steps = crate::engine::resume::steps_from_parts(&[("test".into(), &rec)]).unwrap();
-        assert_eq!(
-            steps[0].gyro_dps.iter().map(|g| g[0]).collect::<Vec<_>>(),
-            [70.0, 71.0, 72.0, 73.0, 74.0]
-        );
+        // The samples 70 to 74, by their mean and spread.
+        assert_eq!((steps[0].samples(), steps[0].mean_gyro_dps()[0]), (5, 72.0));
+        assert_eq!(steps[0].stats.variance(0), 2.5);
     }
 }

@@ -29,6 +29,8 @@ enum Msg {
     Table(u64, [AxisState; 3]),
     Event(u64, ProcedureEvent),
     Json(String, serde_json::Value),
+    /// Close the current chunk and flush the file, then say so (and how it went).
+    Flush(mpsc::Sender<Result<(), String>>),
 }
 
 /// A cheap, clonable handle; sending never blocks.
@@ -64,6 +66,11 @@ impl RecorderThread {
                         Ok(Msg::Table(t, st)) => rec.write_table_state(t, &st),
                         Ok(Msg::Event(t, e)) => rec.write_event(t, &e),
                         Ok(Msg::Json(name, v)) => rec.attach_json(&name, &v),
+                        Ok(Msg::Flush(done)) => {
+                            let r = rec.flush();
+                            let _ = done.send(r.as_ref().map(|_| ()).map_err(|e| e.to_string()));
+                            r
+                        }
                         Err(mpsc::RecvTimeoutError::Timeout) => {
                             next_flush = Instant::now() + FLUSH_INTERVAL;
                             rec.flush()
@@ -109,6 +116,19 @@ impl RecorderThread {
 }
 
 impl RecorderHandle {
+    /// Waits until everything sent so far is in the file, readable by
+    /// [`ratectl_recordings::read_unfinished`]. Blocks the calling thread (the recorder has its own).
+    pub fn flush(&self) -> Result<()> {
+        let (tx, rx) = mpsc::channel();
+        self.tx
+            .send(Msg::Flush(tx))
+            .map_err(|_| anyhow!("the recorder has stopped"))?;
+        match rx.recv() {
+            Ok(r) => r.map_err(|e| anyhow!("cannot flush the recording: {e}")),
+            Err(_) => Err(anyhow!("the recorder has stopped")),
+        }
+    }
+
     // A send fails only after the recorder thread has ended, which `finish` then reports.
     pub fn imu(&self, v: Vec<ImuSample>) {
         let _ = self.tx.send(Msg::Imu(v));

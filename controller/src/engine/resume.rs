@@ -80,8 +80,7 @@ pub fn steps_from_parts(parts: &[(String, &Recording)]) -> Result<Vec<StepData>>
                 specific_force_g: d.specific_force_g.into(),
                 angular_rate_dps: d.angular_rate_dps.into(),
                 first_sample: d.first_sample + offset,
-                gyro_dps: d.samples.iter().map(|s| s.gyro_dps).collect(),
-                accel_g: d.samples.iter().map(|s| s.accel_g).collect(),
+                stats: dataset::dwell_stats(d.samples),
             };
             match out.iter().position(|o| o.index == s.index) {
                 Some(i) => out[i] = s,
@@ -208,12 +207,12 @@ pub fn prepare(path: &Path, procedure: &mut Procedure) -> Result<Resume> {
             .find(|d| d.index == s.index)
             .cloned()
             .context("internal: a step before the resume point without data")?;
-        if d.gyro_dps.len() as u64 != s.dwell_samples {
+        if d.samples() != s.dwell_samples {
             bail!(
                 "--resume {name}: step {} dwelt {} samples in that run, the procedure asks {} (was it run with \
                  another --dwell-s?)",
                 s.index,
-                d.gyro_dps.len(),
+                d.samples(),
                 s.dwell_samples
             );
         }
@@ -264,8 +263,8 @@ mod tests {
         let b = part(200, 100, &[(2, 210, 214), (3, 230, 239)]);
         let s = steps_from_parts(&[("a".into(), &a), ("b".into(), &b)]).unwrap();
         assert_eq!(s.iter().map(|s| s.index).collect::<Vec<_>>(), [1, 2, 3]);
-        assert_eq!((s[1].first_sample, s[1].gyro_dps.len()), (210, 5));
-        assert_eq!(s[1].gyro_dps[0][0], 210.0);
+        assert_eq!((s[1].first_sample, s[1].samples()), (210, 5));
+        assert_eq!(s[1].mean_gyro_dps()[0], 212.0);
         assert_eq!(s[2].first_sample, 230);
     }
 
@@ -277,7 +276,7 @@ mod tests {
         assert_eq!(s[0].first_sample, 10);
         assert_eq!(s[1].first_sample, 100 + PART_GAP_SAMPLES + 30);
         // The samples are the part's own.
-        assert_eq!(s[1].gyro_dps[0][0], 30.0);
+        assert_eq!(s[1].mean_gyro_dps()[0], 34.5);
     }
 
     #[test]

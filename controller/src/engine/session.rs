@@ -96,6 +96,8 @@ pub struct Session {
     ctx: Context,
     /// The dwells of a run resumed, which are not measured again.
     done: Option<Vec<StepData>>,
+    /// A resumed run's earlier parts, oldest first: where its noise analysis reads those dwells back.
+    earlier_parts: Vec<PathBuf>,
     table: safety::Supervised,
     imus: Vec<Box<dyn ratectl_drivers::ImuSource>>,
     units: Vec<OpenUnit>,
@@ -232,6 +234,7 @@ pub async fn connect(req: &Request<'_>, prepared: Prepared, out: &mut RunOutput)
         procedure,
         cfg,
         ctx,
+        earlier_parts: resume.as_ref().map(|r| r.parts.clone()).unwrap_or_default(),
         done: resume.map(|r| r.done),
         table,
         imus,
@@ -497,6 +500,7 @@ impl Session {
             truth,
             fit_opts,
             record_path,
+            earlier_parts,
             recorder,
             rec,
             ..
@@ -507,12 +511,14 @@ impl Session {
             step_mag_ut,
             ..
         } = outcome;
+        // The run kept each dwell's statistics; the noise analyses need its samples, from the recording.
+        let series = || {
+            rec.flush()?;
+            noise::read_dwells(&earlier_parts, &record_path, &steps, &procedure.name)
+        };
         let mut thermal_cal = None;
         let (name, report) = match procedure.analysis {
-            Analysis::Noise => (
-                "noise",
-                noise::noise_report(steps, procedure.sample_rate_hz, &procedure.name),
-            ),
+            Analysis::Noise => ("noise", series().and_then(|d| noise::noise_report(d, &procedure.name))),
             Analysis::Thermal => {
                 let opts = fit_opts
                     .as_ref()
@@ -539,7 +545,7 @@ impl Session {
             }
             _ => (
                 "modulation",
-                noise::modulation_report(steps, procedure.sample_rate_hz, &procedure.name),
+                series().and_then(|d| noise::modulation_report(d, &procedure.name)),
             ),
         };
         let mut report = report;

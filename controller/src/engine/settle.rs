@@ -17,6 +17,7 @@
 //! With (3) the data that follow are the new step's, and the step's settle count (0 by default) starts.
 
 use ratectl_drivers::bridge::ImuSample;
+use ratectl_procedures::estimate::dwell::DwellStats;
 
 /// Relative scale-factor error the prediction tolerates on the changed channel.
 const SCALE_TOL: f64 = 0.03;
@@ -65,17 +66,20 @@ pub struct Baseline {
 impl Baseline {
     /// Mean and sample standard deviation of `samples` (at least one).
     pub fn from_samples(samples: impl Iterator<Item = Channels>, reference: Channels) -> Baseline {
-        let (mut n, mut mean, mut m2) = (0.0, [0.0; 6], [0.0; 6]);
+        let mut stats = DwellStats::new(0);
         for x in samples {
-            n += 1.0;
-            for k in 0..6 {
-                let d = x[k] - mean[k];
-                mean[k] += d / n;
-                m2[k] += d * (x[k] - mean[k]);
-            }
+            stats.push([x[0], x[1], x[2]], [x[3], x[4], x[5]]);
         }
-        let sigma = m2.map(|v| if n > 1.0 { (v / (n - 1.0)).sqrt() } else { 0.0 });
-        Baseline { mean, sigma, reference }
+        Baseline::from_stats(&stats, reference)
+    }
+
+    /// Mean and sample standard deviation of a dwell (whose channels are in the same order).
+    pub fn from_stats(stats: &DwellStats, reference: Channels) -> Baseline {
+        Baseline {
+            mean: stats.mean().into(),
+            sigma: stats.sigma().into(),
+            reference,
+        }
     }
 }
 

@@ -960,12 +960,15 @@ mod tests {
                     specific_force_g: s.specific_force_g,
                     angular_rate_dps: s.angular_rate_dps,
                     first_sample: (i * 2 * n) as u64,
-                    gyro_dps: (0..n)
-                        .map(|_| (w + 0.01 * nalgebra::Vector3::from_fn(|_, _| normal())).into())
-                        .collect(),
-                    accel_g: (0..n)
-                        .map(|_| (f + 1e-4 * nalgebra::Vector3::from_fn(|_, _| normal())).into())
-                        .collect(),
+                    stats: {
+                        let gyro: Vec<[f64; 3]> = (0..n)
+                            .map(|_| (w + 0.01 * nalgebra::Vector3::from_fn(|_, _| normal())).into())
+                            .collect();
+                        let accel: Vec<[f64; 3]> = (0..n)
+                            .map(|_| (f + 1e-4 * nalgebra::Vector3::from_fn(|_, _| normal())).into())
+                            .collect();
+                        ratectl_procedures::estimate::dwell::DwellStats::from_samples(&gyro, &accel)
+                    },
                 }
             })
             .collect();

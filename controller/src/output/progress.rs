@@ -431,7 +431,7 @@ async fn observe(
                     k: pos + 1,
                     n,
                     index: at(*pos).0,
-                    dwell_samples: data.gyro_dps.len() as u64,
+                    dwell_samples: data.samples(),
                     first_sample: data.first_sample,
                 });
             }
@@ -1006,8 +1006,7 @@ mod tests {
             specific_force_g: Default::default(),
             angular_rate_dps: Default::default(),
             first_sample: 0,
-            gyro_dps: vec![],
-            accel_g: vec![],
+            stats: ratectl_procedures::estimate::dwell::DwellStats::new(0),
         };
         // The first dwell ends at 20 s of table time after 4 s: the pace stays 5×.
         eta.observe(&SeqEvent::StepDone(0, data), at(4.0));

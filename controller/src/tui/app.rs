@@ -1442,8 +1442,7 @@ pub(crate) mod tests {
             specific_force_g: s.specific_force_g,
             angular_rate_dps: s.angular_rate_dps,
             first_sample: 1000 * i as u64,
-            gyro_dps: vec![w.into(); 10],
-            accel_g: vec![f.into(); 10],
+            stats: ratectl_procedures::estimate::dwell::DwellStats::constant(w.into(), f.into(), 10),
         }
     }
 

@@ -23,6 +23,7 @@
 //! is then checked by the residuals' χ²; without one it is estimated from the residuals. The result says
 //! which.
 
+use crate::estimate::dwell::{DwellStats, DWELL_BLOCKS};
 use crate::estimate::uncertainty::{assess, estimator, ChannelNoise, NoiseModel, Solution};
 use crate::geometry::site::{Site, EARTH_RATE_RADPS};
 use crate::model::{ErrorModel, Sigma};
@@ -32,7 +33,7 @@ use nalgebra::{DMatrix, DVector, Matrix3, RowVector3, Vector3};
 use serde::Serialize;
 use statrs::distribution::{ChiSquared, ContinuousCDF, FisherSnedecor};
 
-/// The samples of one step's dwell with its reference inputs.
+/// One step's dwell, as the statistics of its samples, with its reference inputs.
 #[derive(Debug, Clone, PartialEq)]
 pub struct StepData {
     pub index: u32,
@@ -42,8 +43,8 @@ pub struct StepData {
     /// Sample index of the dwell's first sample since the start of the run: the timing that correlates the
     /// step means.
     pub first_sample: u64,
-    pub gyro_dps: Vec<[f64; 3]>,
-    pub accel_g: Vec<[f64; 3]>,
+    /// What the dwell's samples leave for the fit, its diagnostics and the verification.
+    pub stats: DwellStats,
 }
 
 /// A step as the estimator sees it before its data: references and timing.
@@ -59,10 +60,14 @@ pub struct StepRef {
 
 impl StepData {
     pub fn mean_gyro_dps(&self) -> Vector3<f64> {
-        mean(&self.gyro_dps)
+        self.stats.mean_gyro_dps()
     }
     pub fn mean_accel_g(&self) -> Vector3<f64> {
-        mean(&self.accel_g)
+        self.stats.mean_accel_g()
+    }
+    /// Samples in the dwell.
+    pub fn samples(&self) -> u64 {
+        self.stats.len()
     }
     pub fn reference(&self) -> StepRef {
         StepRef {
@@ -71,11 +76,8 @@ impl StepData {
             specific_force_g: self.specific_force_g,
             angular_rate_dps: self.angular_rate_dps,
             first_sample: self.first_sample,
-            samples: self.gyro_dps.len() as u64,
+            samples: self.samples(),
         }
-    }
-    fn block(&self) -> (u64, u64) {
-        (self.first_sample, self.first_sample + self.gyro_dps.len() as u64)
     }
 }
 
@@ -83,11 +85,6 @@ impl StepRef {
     fn block(&self) -> (u64, u64) {
         (self.first_sample, self.first_sample + self.samples)
     }
-}
-
-fn mean(v: &[[f64; 3]]) -> Vector3<f64> {
-    let s = v.iter().fold(Vector3::zeros(), |acc, x| acc + Vector3::from(*x));
-    s / v.len().max(1) as f64
 }
 
 /// Which estimator.
@@ -724,11 +721,7 @@ fn chi2_per_dof(row: &Row, chi2: f64, noise: bool) -> f64 {
 
 /// Fits the error model to the step data.
 pub fn fit(steps: &[StepData], opts: &FitOptions) -> Result<FitResult> {
-    let empty: Vec<_> = steps
-        .iter()
-        .filter(|s| s.gyro_dps.is_empty())
-        .map(|s| s.index)
-        .collect();
+    let empty: Vec<_> = steps.iter().filter(|s| s.stats.is_empty()).map(|s| s.index).collect();
     if !empty.is_empty() {
         return Err(Error::Fit(format!("steps {empty:?} have no samples")));
     }
@@ -1033,23 +1026,28 @@ fn diagnose(
     let in_dwell = opts.noise.is_some();
     if let Some(noise) = &opts.noise {
         for (i, s) in steps.iter().enumerate() {
-            for ch in 0..6 {
+            for (ch, name) in CHANNELS.iter().enumerate() {
                 let model = if ch < 3 {
                     &noise.accel_g[ch]
                 } else {
                     &noise.gyro_dps[ch - 3]
                 };
-                let series: Vec<f64> = if ch < 3 {
-                    s.accel_g.iter().map(|v| v[ch]).collect()
-                } else {
-                    s.gyro_dps.iter().map(|v| v[ch - 3]).collect()
-                };
+                // The fit's channels are accelerometers first; the dwell statistics', gyros first.
+                let col = if ch < 3 { ch + 3 } else { ch - 3 };
                 let turning = if ch < 3 {
                     turn[i].force_g[ch] > TURNING_FORCE_LIMIT_G
                 } else {
                     turn[i].earth_dps[ch - 3] > 0.0
                 };
-                flags[i].extend(in_dwell_flags(&series, s.block(), noise, model, turning, CHANNELS[ch]));
+                flags[i].extend(in_dwell_flags(
+                    &s.stats,
+                    col,
+                    s.first_sample,
+                    noise,
+                    model,
+                    turning,
+                    name,
+                ));
             }
         }
     }
@@ -1074,24 +1072,22 @@ fn diagnose(
     }
 }
 
-/// Number of blocks the in-dwell mean test splits a dwell into.
-const DWELL_BLOCKS: u64 = 6;
-
+/// The in-dwell tests of channel `col` of a dwell whose first sample is `first`.
 fn in_dwell_flags(
-    x: &[f64],
-    block: (u64, u64),
+    stats: &DwellStats,
+    col: usize,
+    first: u64,
     noise: &NoiseModel,
     model: &ChannelNoise,
     turning: bool,
     name: &str,
 ) -> Vec<String> {
     let mut out = Vec::new();
-    let n = x.len() as u64;
-    if n < 10 * DWELL_BLOCKS {
+    let n = stats.len();
+    if n < 10 * DWELL_BLOCKS as u64 {
         return out;
     }
-    let mean = x.iter().sum::<f64>() / n as f64;
-    let var = x.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / (n - 1) as f64;
+    let var = stats.variance(col);
     let expect = model.in_block_variance(noise.sample_rate_hz, n);
     let z_var = (var / expect - 1.0) / (2.0 / (n - 1) as f64).sqrt();
     if z_var > RESIDUAL_FLAG_SIGMA {
@@ -1104,17 +1100,13 @@ fn in_dwell_flags(
         // What turns with the table moves the block means by design.
         return out;
     }
-    let len = n / DWELL_BLOCKS;
-    let blocks: Vec<(u64, u64)> = (0..DWELL_BLOCKS)
-        .map(|b| (block.0 + b * len, block.0 + (b + 1) * len))
+    let Some((means, len)) = stats.block_means(col) else {
+        return out;
+    };
+    let blocks: Vec<(u64, u64)> = (0..DWELL_BLOCKS as u64)
+        .map(|b| (first + b * len, first + (b + 1) * len))
         .collect();
-    let m = DVector::from_iterator(
-        blocks.len(),
-        (0..DWELL_BLOCKS as usize).map(|b| {
-            let seg = &x[b * len as usize..(b + 1) * len as usize];
-            seg.iter().sum::<f64>() / seg.len() as f64
-        }),
-    );
+    let m = DVector::from_row_slice(&means);
     let c = noise.covariance(model, &blocks);
     let ones = DMatrix::from_element(blocks.len(), 1, 1.0);
     let Ok(est) = estimator(&ones, Some(&c), &["mean".to_string()]) else {
@@ -1185,8 +1177,11 @@ mod tests {
                 specific_force_g: s.specific_force_g,
                 angular_rate_dps: s.angular_rate_dps,
                 first_sample: 5000 * i as u64,
-                gyro_dps: vec![model.gyro_output_dps(&s.angular_rate_dps, &s.specific_force_g).into(); n],
-                accel_g: vec![model.accel_output_g(&s.specific_force_g).into(); n],
+                stats: DwellStats::constant(
+                    model.gyro_output_dps(&s.angular_rate_dps, &s.specific_force_g).into(),
+                    model.accel_output_g(&s.specific_force_g).into(),
+                    n as u64,
+                ),
             })
             .collect()
     }
@@ -1245,7 +1240,7 @@ mod tests {
     #[test]
     fn empty_steps_are_named() {
         let mut data = synthetic(&Calibration::thesis_table6().model(), 1);
-        data[4].gyro_dps.clear();
+        data[4].stats.clear();
         assert!(fit(&data, &FitOptions::default())
             .unwrap_err()
             .to_string()

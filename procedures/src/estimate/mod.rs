@@ -1,6 +1,7 @@
 //! Estimation from step data: the calibration fit and its uncertainty, compensation and verification, the
 //! thermal models of a thermal run, and the magnetometer calibration.
 
+pub mod dwell;
 pub mod fit;
 pub mod mag;
 pub mod thermal;

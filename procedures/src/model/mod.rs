@@ -21,7 +21,7 @@
 
 pub mod profile;
 
-use nalgebra::{Matrix3, Vector3};
+use nalgebra::{Matrix3, Matrix6, Vector3};
 use serde::{Deserialize, Serialize};
 
 /// The six off-diagonal terms of a misalignment matrix, named row-then-column.
@@ -377,6 +377,27 @@ impl ErrorModel {
             }
         }
         w
+    }
+
+    /// The derivative of the compensation (eqs. 5.17, 5.18) with respect to the raw outputs, at the raw
+    /// outputs `raw_dps`, `raw_g`: rows and columns in the order gyro x, y, z then accelerometer x, y, z.
+    /// Constant for the linear model; with the optional rate terms, taken at the compensated rate by the
+    /// implicit function theorem on `K ω + r(ω) = ω̃ − b − G f`.
+    pub fn compensation_jacobian(&self, raw_dps: &Vector3<f64>, raw_g: &Vector3<f64>) -> Matrix6<f64> {
+        let inv = |k: &Matrix3<f64>| k.try_inverse().unwrap_or_else(Matrix3::identity);
+        let d_accel = inv(&self.accel_k);
+        let w = self.compensate_gyro_dps(raw_dps, &self.compensate_accel_g(raw_g));
+        let rate_terms = Matrix3::from_diagonal(
+            &(self.gyro_sf_asymmetry.component_mul(&w.map(f64::signum)) * 0.5
+                + self.gyro_nonlinearity_per_dps.component_mul(&w) * 2.0),
+        );
+        let d_gyro = inv(&(self.gyro_k + rate_terms));
+        let mut j = Matrix6::zeros();
+        j.fixed_view_mut::<3, 3>(0, 0).copy_from(&d_gyro);
+        j.fixed_view_mut::<3, 3>(0, 3)
+            .copy_from(&(-d_gyro * Matrix3::from_diagonal(&self.gyro_g_sens_dps_per_g) * d_accel));
+        j.fixed_view_mut::<3, 3>(3, 3).copy_from(&d_accel);
+        j
     }
 }
 

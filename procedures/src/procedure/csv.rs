@@ -3,6 +3,7 @@
 //! outside any dwell, which are skipped. The noise analyses read the same file as one series ([`read_series`]),
 //! ignoring `step`.
 
+use crate::estimate::dwell::DwellStats;
 use crate::estimate::fit::StepData;
 use crate::procedure::Procedure;
 use crate::{Error, Result};
@@ -18,7 +19,9 @@ pub fn read(path: &Path, procedure: &Procedure) -> Result<Vec<StepData>> {
 }
 
 pub fn parse(input: impl std::io::Read, name: &str, procedure: &Procedure) -> Result<Vec<StepData>> {
-    let mut steps: Vec<Option<StepData>> = vec![None; procedure.steps.len()];
+    // The dwell's samples are collected first: its blocks (see [`DwellStats`]) are cut from its length.
+    type Rows = (StepData, Vec<[f64; 3]>, Vec<[f64; 3]>);
+    let mut steps: Vec<Option<Rows>> = vec![None; procedure.steps.len()];
     for_each_row(input, name, |row| {
         if row.step == 0 {
             return Ok(());
@@ -35,20 +38,29 @@ pub fn parse(input: impl std::io::Read, name: &str, procedure: &Procedure) -> Re
                 ),
             ));
         };
-        let slot = steps[row.step as usize - 1].get_or_insert_with(|| StepData {
-            index: s.index,
-            kind: s.kind,
-            specific_force_g: s.specific_force_g,
-            angular_rate_dps: s.angular_rate_dps,
-            first_sample: (row.t_s * procedure.sample_rate_hz).round().max(0.0) as u64,
-            gyro_dps: Vec::new(),
-            accel_g: Vec::new(),
+        let slot = steps[row.step as usize - 1].get_or_insert_with(|| {
+            let data = StepData {
+                index: s.index,
+                kind: s.kind,
+                specific_force_g: s.specific_force_g,
+                angular_rate_dps: s.angular_rate_dps,
+                first_sample: (row.t_s * procedure.sample_rate_hz).round().max(0.0) as u64,
+                stats: DwellStats::new(0),
+            };
+            (data, Vec::new(), Vec::new())
         });
-        slot.gyro_dps.push(row.gyro_dps);
-        slot.accel_g.push(row.accel_g);
+        slot.1.push(row.gyro_dps);
+        slot.2.push(row.accel_g);
         Ok(())
     })?;
-    Ok(steps.into_iter().flatten().collect())
+    Ok(steps
+        .into_iter()
+        .flatten()
+        .map(|(data, gyro, accel)| StepData {
+            stats: DwellStats::from_samples(&gyro, &accel),
+            ..data
+        })
+        .collect())
 }
 
 /// Every row of a CSV as one uniformly sampled series, for the noise analyses: the `step` column is
@@ -185,10 +197,10 @@ mod tests {
         let text = "t_s,step,gx_dps,gy_dps,gz_dps,ax_g,ay_g,az_g\n0,0,9,9,9,9,9,9\n0.001,2,1,2,3,0.1,0.2,1.0\n0.002,2,1,2,3,0.1,0.2,1.0\n0.003,1,0,0,0,0,0,1\n";
         let d = parse(text.as_bytes(), "x.csv", &p()).unwrap();
         assert_eq!(
-            d.iter().map(|s| (s.index, s.gyro_dps.len())).collect::<Vec<_>>(),
+            d.iter().map(|s| (s.index, s.samples())).collect::<Vec<_>>(),
             [(1, 1), (2, 2)]
         );
-        assert_eq!(d[1].accel_g[0], [0.1, 0.2, 1.0]);
+        assert_eq!(d[1].mean_accel_g(), nalgebra::Vector3::new(0.1, 0.2, 1.0));
     }
 
     #[test]

@@ -14,6 +14,7 @@ use anyhow::{Context as _, Result};
 use clap::Args;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
+use ratectl_procedures::estimate::dwell::DwellStats;
 use ratectl_procedures::estimate::fit::{fit, Estimator, FitOptions, StepData, Term};
 use ratectl_procedures::model::profile::ImuProfile;
 use ratectl_procedures::procedure::plan::{self, step_refs};
@@ -85,7 +86,7 @@ fn simulate(p: &Procedure, schedule: &Schedule, profile: &ImuProfile, cfg: &Conf
                 }
             }
             let n = t.dwell_end_sample - t.dwell_start_sample;
-            let (mut gyro, mut accel) = (Vec::with_capacity(n as usize), Vec::with_capacity(n as usize));
+            let mut stats = DwellStats::new(n);
             for k in 0..n {
                 for ax in 0..3 {
                     if rates[ax] != 0.0 {
@@ -93,8 +94,7 @@ fn simulate(p: &Procedure, schedule: &Schedule, profile: &ImuProfile, cfg: &Conf
                     }
                 }
                 let s = imu.sample(&angles, &rates);
-                gyro.push(s.gyro_dps.into());
-                accel.push(s.accel_g.into());
+                stats.push(s.gyro_dps.into(), s.accel_g.into());
             }
             pose = angles;
             StepData {
@@ -103,8 +103,7 @@ fn simulate(p: &Procedure, schedule: &Schedule, profile: &ImuProfile, cfg: &Conf
                 specific_force_g: step.specific_force_g,
                 angular_rate_dps: step.angular_rate_dps,
                 first_sample: t.dwell_start_sample,
-                gyro_dps: gyro,
-                accel_g: accel,
+                stats,
             }
         })
         .collect()

@@ -31,6 +31,7 @@ use anyhow::{anyhow, Result};
 use ratectl_drivers::bridge::ImuSample;
 use ratectl_drivers::chamber::Chamber;
 use ratectl_drivers::table::{AxisSel, AxisState, Mode, Table};
+use ratectl_procedures::estimate::dwell::DwellStats;
 use ratectl_procedures::estimate::fit::StepData;
 use ratectl_procedures::geometry::frames::wrap_deg;
 use ratectl_procedures::monitor::health::{dwell_variation, Alarm, ChannelSpec, HealthConfig, HealthMonitor};
@@ -421,7 +422,7 @@ impl<'a> Sequencer<'a> {
         self.event(EventKind::RunStart, None, Some(self.procedure.name.clone()));
         self.report(SeqEvent::Started);
         let mut out = Vec::with_capacity(self.procedure.steps.len());
-        let done_end = self.done.iter().map(|d| d.first_sample + d.gyro_dps.len() as u64).max();
+        let done_end = self.done.iter().map(|d| d.first_sample + d.samples()).max();
         if let Some(end) = done_end.filter(|&end| self.last < end) {
             self.sample_offset = end + crate::engine::resume::PART_GAP_SAMPLES;
         }
@@ -581,8 +582,7 @@ impl<'a> Sequencer<'a> {
             specific_force_g: step.specific_force_g,
             angular_rate_dps: step.angular_rate_dps,
             first_sample: 0,
-            gyro_dps: Vec::with_capacity(step.dwell_samples as usize),
-            accel_g: Vec::with_capacity(step.dwell_samples as usize),
+            stats: DwellStats::new(step.dwell_samples),
         };
         // Sums over the dwell: IMU temperature, and magnetometer (with its sample count).
         let mut temp_sum = 0.0;
@@ -623,8 +623,7 @@ impl<'a> Sequencer<'a> {
                     Phase::Settling { .. } | Phase::Dwelling { .. } if !at => {
                         let why = format!("the table left the target: {}", describe(&st));
                         self.flag(step, why);
-                        data.gyro_dps.clear();
-                        data.accel_g.clear();
+                        data.stats.clear();
                         (temp_sum, mag_sum) = (0.0, ([0.0; 3], 0));
                         phase = new_moving(self, &st, true);
                         self.start_unit_settles(true);
@@ -688,7 +687,7 @@ impl<'a> Sequencer<'a> {
                     }
                 }
                 Phase::Dwelling { first, restarts } => {
-                    let expected = *first + data.gyro_dps.len() as u64;
+                    let expected = *first + data.samples();
                     if s.counter != expected {
                         *restarts += 1;
                         let why = format!(
@@ -704,16 +703,14 @@ impl<'a> Sequencer<'a> {
                             .into());
                         }
                         self.flag(step, why);
-                        data.gyro_dps.clear();
-                        data.accel_g.clear();
+                        data.stats.clear();
                         (temp_sum, mag_sum) = (0.0, ([0.0; 3], 0));
                         *first = s.counter + 1;
                         self.event_at(EventKind::DwellStart, Some(step), None, s.counter + 1);
                         self.health.start_dwell(dwell_variation(&self.context(), &step.demand));
                         continue;
                     }
-                    data.gyro_dps.push(s.gyro_dps);
-                    data.accel_g.push(s.accel_g);
+                    data.stats.push(s.gyro_dps, s.accel_g);
                     temp_sum += s.temp_c;
                     if let Some(m) = s.mag_ut {
                         (0..3).for_each(|k| mag_sum.0[k] += m[k]);
@@ -722,12 +719,12 @@ impl<'a> Sequencer<'a> {
                     for alarm in self.health.push(s.counter, channels(&s)) {
                         self.health_alarm(step, alarm);
                     }
-                    if data.gyro_dps.len() as u64 == step.dwell_samples {
+                    if data.samples() == step.dwell_samples {
                         data.first_sample = *first + self.sample_offset;
-                        let n = data.gyro_dps.len() as f64;
+                        let n = data.samples() as f64;
                         self.step_temp_c.insert(step.index, temp_sum / n);
                         // Only a dwell whose every sample has a magnetometer reading has a mean of it.
-                        if mag_sum.1 == data.gyro_dps.len() as u64 {
+                        if mag_sum.1 == data.samples() {
                             self.step_mag_ut.insert(step.index, mag_sum.0.map(|v| v / n));
                         }
                         self.event(EventKind::DwellEnd, Some(step), None);

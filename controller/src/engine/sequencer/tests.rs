@@ -8,6 +8,7 @@ use async_trait::async_trait;
 use ratectl_drivers::bridge::BridgeStats;
 use ratectl_drivers::table::{Interlock, LimitMode};
 use ratectl_drivers::{Error as DriverError, ImuSource, Result as DriverResult};
+use ratectl_procedures::estimate::dwell::DwellStats;
 use ratectl_procedures::geometry::frames::Mount;
 use ratectl_procedures::procedure::Context;
 use ratectl_recordings::RunMeta;
@@ -323,27 +324,33 @@ impl Rig {
     }
 }
 
-/// The counters of a dwell's samples, read back from their tags.
-fn counters(step: &Step, d: &StepData) -> Vec<u64> {
-    d.gyro_dps
-        .iter()
-        .map(|g| ((g[2] - step.angular_rate_dps[2]) / TAG_DPS).round() as u64)
-        .collect()
-}
-
 /// Exactly the step's dwell, of contiguous counters from its first sample, every sample taken at rest at the
-/// step's own position (none of the move).
+/// step's own position (none of the move): the dwell's statistics are those of exactly the samples the rig
+/// sent at rest with those counters. A dwell one sample off moves the tags' mean by `TAG_DPS`; a sample of
+/// the move moves gyro x or y by degrees per second.
 fn assert_clean_dwell(step: &Step, d: &StepData) {
     assert_eq!(d.index, step.index);
-    assert_eq!(d.gyro_dps.len() as u64, step.dwell_samples, "step {}", step.index);
-    assert_eq!(d.accel_g.len() as u64, step.dwell_samples, "step {}", step.index);
-    let want: Vec<u64> = (d.first_sample..d.first_sample + step.dwell_samples).collect();
-    assert_eq!(counters(step, d), want, "step {}: the dwell's counters", step.index);
-    for (g, f) in d.gyro_dps.iter().zip(&d.accel_g) {
-        let moving = (0..2).any(|k| (g[k] - step.angular_rate_dps[k]).abs() > 1e-9);
-        assert!(!moving, "step {}: a sample of the move", step.index);
-        let elsewhere = (0..3).any(|k| (f[k] - step.specific_force_g[k]).abs() > 1e-9);
-        assert!(!elsewhere, "step {}: a sample elsewhere", step.index);
+    assert_eq!(d.samples(), step.dwell_samples, "step {}", step.index);
+    let (w, f) = (step.angular_rate_dps, step.specific_force_g);
+    let counters = d.first_sample..d.first_sample + step.dwell_samples;
+    let gyro: Vec<[f64; 3]> = counters
+        .map(|c| [w[0], w[1], w[2] + (c % TAG_PERIOD) as f64 * TAG_DPS])
+        .collect();
+    let accel = vec![f.into(); gyro.len()];
+    let want = DwellStats::from_samples(&gyro, &accel);
+    let (m, c) = (d.stats.mean(), d.stats.comoment());
+    for k in 0..6 {
+        assert!(
+            (m[k] - want.mean()[k]).abs() < 1e-2 * TAG_DPS,
+            "step {}: channel {k}'s mean",
+            step.index
+        );
+        let (got, w) = (c[(k, k)], want.comoment()[(k, k)]);
+        assert!(
+            (got - w).abs() <= 1e-6 * w + 1e-20,
+            "step {}: channel {k}'s spread",
+            step.index
+        );
     }
 }
 
@@ -484,13 +491,7 @@ async fn a_failing_follower_is_given_up_and_the_others_complete() {
         assert_eq!(u.failed, None, "unit {}", u.name);
         assert_eq!(u.steps.len(), 3, "unit {}", u.name);
         for (s, d) in steps.iter().zip(&u.steps) {
-            assert_eq!(
-                d.gyro_dps.len() as u64,
-                s.dwell_samples,
-                "unit {} step {}",
-                u.name,
-                s.index
-            );
+            assert_eq!(d.samples(), s.dwell_samples, "unit {} step {}", u.name, s.index);
         }
     }
     assert_eq!(out.steps.len(), 3);

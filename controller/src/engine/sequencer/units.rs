@@ -8,6 +8,7 @@ use super::{
 };
 use anyhow::anyhow;
 use ratectl_drivers::bridge::ImuSample;
+use ratectl_procedures::estimate::dwell::DwellStats;
 use ratectl_procedures::estimate::fit::StepData;
 use ratectl_procedures::procedure::{AxisDemand, Procedure, Step};
 use ratectl_recordings::EventKind;
@@ -87,13 +88,8 @@ impl UnitState {
 
 /// The baseline of a dwell: its mean and spread, with its reference inputs.
 pub(super) fn dwell_baseline(d: &StepData) -> Baseline {
-    let xs = d
-        .gyro_dps
-        .iter()
-        .zip(&d.accel_g)
-        .map(|(w, f)| [w[0], w[1], w[2], f[0], f[1], f[2]]);
     let (w, f) = (d.angular_rate_dps, d.specific_force_g);
-    Baseline::from_samples(xs, [w[0], w[1], w[2], f[0], f[1], f[2]])
+    Baseline::from_stats(&d.stats, [w[0], w[1], w[2], f[0], f[1], f[2]])
 }
 
 /// The units of a fixture: the followers' settles and dwells, and units lost.
@@ -191,8 +187,7 @@ impl<'a> Sequencer<'a> {
                                 specific_force_g: own.specific_force_g,
                                 angular_rate_dps: own.angular_rate_dps,
                                 first_sample: 0,
-                                gyro_dps: Vec::with_capacity(own.dwell_samples as usize),
-                                accel_g: Vec::with_capacity(own.dwell_samples as usize),
+                                stats: DwellStats::new(own.dwell_samples),
                             },
                             want: own.dwell_samples,
                             expected: None,
@@ -206,7 +201,7 @@ impl<'a> Sequencer<'a> {
                     expected,
                     restarts,
                 } => {
-                    if data.gyro_dps.len() as u64 >= *want {
+                    if data.samples() >= *want {
                         continue;
                     }
                     if expected.is_some_and(|e| e != s.counter) {
@@ -222,14 +217,12 @@ impl<'a> Sequencer<'a> {
                             broken = Some(format!("{why}; gave up after {MAX_DWELL_RESTARTS} re-measurements"));
                             break;
                         }
-                        data.gyro_dps.clear();
-                        data.accel_g.clear();
+                        data.stats.clear();
                     }
-                    if data.gyro_dps.is_empty() {
+                    if data.stats.is_empty() {
                         data.first_sample = s.counter;
                     }
-                    data.gyro_dps.push(s.gyro_dps);
-                    data.accel_g.push(s.accel_g);
+                    data.stats.push(s.gyro_dps, s.accel_g);
                     *expected = Some(s.counter + 1);
                 }
             }
@@ -312,7 +305,7 @@ impl<'a> Sequencer<'a> {
         let mut next_poll = tokio::time::Instant::now();
         loop {
             let done = |u: &UnitState| match &u.phase {
-                UnitPhase::Dwelling { data, want, .. } => data.gyro_dps.len() as u64 >= *want,
+                UnitPhase::Dwelling { data, want, .. } => data.samples() >= *want,
                 _ => false,
             };
             let waiting: Vec<usize> = (0..self.units.len())
