@@ -168,17 +168,13 @@ impl DwellStats {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use rand::{Rng, SeedableRng};
 
     /// A dwell with a large offset, a slow drift and noise: what the accumulator must get right to the
     /// digits of a two-pass computation over the samples.
     fn samples(n: usize) -> (Vec<[f64; 3]>, Vec<[f64; 3]>) {
-        let mut state = 0x2545_f491_4f6c_dd1du64;
-        let mut u = move || {
-            state ^= state << 13;
-            state ^= state >> 7;
-            state ^= state << 17;
-            (state >> 11) as f64 / (1u64 << 53) as f64 - 0.5
-        };
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(1);
+        let mut u = move || rng.random::<f64>() - 0.5;
         let gyro = (0..n)
             .map(|i| [200.0 + 0.01 * u(), -0.003 + 0.01 * u() + 1e-7 * i as f64, 0.01 * u()])
             .collect();

@@ -155,6 +155,7 @@ mod tests {
     use super::*;
     use crate::model::Calibration;
     use crate::procedure::{thesis, Context, StepKind};
+    use rand::{Rng, SeedableRng};
 
     fn step(f: Vector3<f64>, w: Vector3<f64>, gyro: &[[f64; 3]], accel: &[[f64; 3]]) -> StepData {
         StepData {
@@ -213,13 +214,8 @@ mod tests {
 
     /// Noisy dwells of the thesis procedure, as the model outputs them.
     fn noisy_thesis(model: &ErrorModel, n: usize) -> Vec<Sampled> {
-        let mut state = 0x9e37_79b9_7f4a_7c15u64;
-        let mut u = move || {
-            state ^= state << 13;
-            state ^= state >> 7;
-            state ^= state << 17;
-            (state >> 11) as f64 / (1u64 << 53) as f64 - 0.5
-        };
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(2);
+        let mut u = move || rng.random::<f64>() - 0.5;
         thesis(&Context::default())
             .steps
             .iter()
