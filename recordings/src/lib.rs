@@ -1004,6 +1004,13 @@ fn imu_sample(sequence: u32, m: &ros2::Imu, sample_rate_hz: f64) -> ImuSample {
     }
 }
 
+/// Uncompressed bytes per chunk. The writer keeps every chunk's index (some 650 bytes) for the summary until
+/// the file is finished: the one part of a run's memory that grows with its length. An 8-unit fixture at
+/// time scale 20 writes 56 MB/s, and the default 1 MiB chunks would add 8 MB an hour of table time; chunks
+/// of 4 MiB take a quarter of that, for 3 MiB more of buffer. (The recorder's flush every second closes a
+/// chunk too, so at real time a chunk a second is the floor: 56 MB a day.)
+const CHUNK_BYTES: u64 = 4 << 20;
+
 /// A new MCAP file at `path`: zstd chunks, the ros2 profile.
 fn create_writer(path: &Path) -> Result<mcap::Writer<BufWriter<File>>> {
     let file = File::create(path).map_err(|source| Error::Create {
@@ -1012,6 +1019,7 @@ fn create_writer(path: &Path) -> Result<mcap::Writer<BufWriter<File>>> {
     })?;
     mcap::WriteOptions::new()
         .compression(Some(mcap::Compression::Zstd))
+        .chunk_size(Some(CHUNK_BYTES))
         .profile("ros2")
         .library(concat!("ratectl-recordings ", env!("CARGO_PKG_VERSION")))
         .create(BufWriter::new(file))
