@@ -13,7 +13,7 @@
 //! asymmetry times the noise, so the figures by less than half the asymmetry (1e-4 for 200 ppm) of
 //! themselves.
 
-use crate::estimate::dwell::{DwellStats, ACCEL, GYRO};
+use crate::estimate::dwell::{ACCEL, GYRO};
 use crate::estimate::fit::StepData;
 use crate::model::ErrorModel;
 use nalgebra::{Matrix6, Vector3, Vector6};
@@ -85,13 +85,8 @@ pub fn verify(steps: &[StepData], model: &ErrorModel) -> Verification {
 
 /// The residuals of a dwell under an affine map with value `at_mean` at the dwell's mean and derivative
 /// `j`: (mean, per-axis co-moment) of the gyro rows in deg/h and of the accelerometer rows in mg.
-fn residuals(
-    s: &StepData,
-    stats: &DwellStats,
-    at_mean: Vector6<f64>,
-    j: &Matrix6<f64>,
-) -> [(Vector3<f64>, Vector3<f64>); 2] {
-    let c = j * stats.comoment() * j.transpose();
+fn residuals(s: &StepData, at_mean: Vector6<f64>, j: &Matrix6<f64>) -> [(Vector3<f64>, Vector3<f64>); 2] {
+    let c = j * s.stats.comoment() * j.transpose();
     let m2 = Vector6::from_fn(|k, _| c[(k, k)].max(0.0));
     let part = |rows: std::ops::Range<usize>, reference: &Vector3<f64>, unit: f64| {
         let mean: Vector3<f64> = at_mean.fixed_rows::<3>(rows.start).into();
@@ -112,7 +107,7 @@ pub fn verify_each<'m>(steps: &[StepData], model_of: impl Fn(&StepData) -> &'m E
         let stats = &s.stats;
         let n = stats.len();
         let raw = stats.mean();
-        let [(gm, gv), (am, av)] = residuals(s, stats, raw, &Matrix6::identity());
+        let [(gm, gv), (am, av)] = residuals(s, raw, &Matrix6::identity());
         g0.add(n, gm, gv);
         a0.add(n, am, av);
         let (w, f) = (stats.mean_gyro_dps(), stats.mean_accel_g());
@@ -120,7 +115,7 @@ pub fn verify_each<'m>(steps: &[StepData], model_of: impl Fn(&StepData) -> &'m E
         let wc = model.compensate_gyro_dps(&w, &fc);
         let compensated = Vector6::new(wc[0], wc[1], wc[2], fc[0], fc[1], fc[2]);
         let j = model.compensation_jacobian(&w, &f);
-        let [(gm, gv), (am, av)] = residuals(s, stats, compensated, &j);
+        let [(gm, gv), (am, av)] = residuals(s, compensated, &j);
         g1.add(n, gm, gv);
         a1.add(n, am, av);
     }
@@ -153,6 +148,7 @@ pub fn verify_each<'m>(steps: &[StepData], model_of: impl Fn(&StepData) -> &'m E
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::estimate::dwell::DwellStats;
     use crate::model::Calibration;
     use crate::procedure::{thesis, Context, StepKind};
     use rand::{Rng, SeedableRng};
