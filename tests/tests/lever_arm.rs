@@ -17,10 +17,8 @@ fn an_imu_50_mm_off_centre_is_run_offered_and_recovered() {
         "--sim",
         "--seed",
         "3",
-        // 50, not 100: at 100× a half-second stall of the 2-core machine outruns the move budget's pipeline
-        // allowance (60 s of table time), a known limit of high time scales that this test is not about.
         "--time-scale",
-        "50",
+        "100",
         "--sim-profile",
         profile.to_str().unwrap(),
         "--terms",
