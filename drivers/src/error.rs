@@ -9,12 +9,12 @@ use std::sync::Arc;
 /// What went wrong talking to the table or the IMU bridge.
 #[derive(Debug, thiserror::Error)]
 pub enum Error {
-    /// The table answered `ERR <code>,"<text>"`.
-    #[error("ACL command `{command}` rejected: ERR {code},\"{text}\"")]
-    Acl { code: u16, text: String, command: String },
-    /// No complete reply line arrived within the reply timeout.
-    #[error("no reply to ACL command `{command}` within the reply timeout")]
-    Timeout { command: String },
+    /// The table answered with a non-zero error code in the reply header.
+    #[error("ACL command `{command}` rejected: error {code}: {text}")]
+    Acl { code: u32, text: String, command: String },
+    /// No whole reply arrived within the reply timeout; `arrived` says what did.
+    #[error("no whole reply to ACL command `{command}` within the reply timeout ({arrived})")]
+    Timeout { command: String, arrived: String },
     /// The peer closed the connection (EOF, or a hung-up pseudo-terminal).
     #[error("connection closed by the peer")]
     Disconnected,

@@ -208,7 +208,7 @@ pub trait Table: Send {
     /// are from the same instant.
     async fn read_state(&mut self) -> Result<[AxisState; 3]>;
     /// Pops the oldest entry of the table's error queue; `None` when it is empty.
-    async fn pop_error(&mut self) -> Result<Option<(u16, String)>>;
+    async fn pop_error(&mut self) -> Result<Option<(u32, String)>>;
 }
 
 /// The chained query behind [`Table::read_state`].
@@ -233,10 +233,10 @@ impl<T: AsyncRead + AsyncWrite + Unpin + Send> AclTable<T> {
         self.acl
     }
 
-    /// Sends a command whose only good answer is `OK`.
+    /// Sends a command whose only good answer is a success without data: an empty text (CR/LF), or `OK`.
     async fn command(&mut self, line: &str) -> Result<()> {
         let reply = self.acl.request(line).await?;
-        if reply.trim().eq_ignore_ascii_case("ok") {
+        if reply.is_empty() || reply.eq_ignore_ascii_case("ok") {
             Ok(())
         } else {
             Err(protocol(line, &reply, "expected OK"))
@@ -328,7 +328,7 @@ impl<T: AsyncRead + AsyncWrite + Unpin + Send> Table for AclTable<T> {
         parse_state_reply(&reply)
     }
 
-    async fn pop_error(&mut self) -> Result<Option<(u16, String)>> {
+    async fn pop_error(&mut self) -> Result<Option<(u32, String)>> {
         const CMD: &str = ":Query:Error?";
         let reply = self.acl.request(CMD).await?;
         let (code, text) =
@@ -343,7 +343,8 @@ mod tests {
     use std::time::Duration;
     use tokio::io::{AsyncBufReadExt, AsyncWriteExt, BufReader, DuplexStream};
 
-    /// Scripted server: checks each request line exactly and answers with the scripted reply.
+    /// Scripted server: checks each request line exactly and answers with the scripted reply's text, framed
+    /// as a success.
     fn serve(server: DuplexStream, script: Vec<(String, &'static str)>) -> tokio::task::JoinHandle<()> {
         tokio::spawn(async move {
             let mut server = BufReader::new(server);
@@ -351,7 +352,8 @@ mod tests {
                 let mut got = String::new();
                 server.read_line(&mut got).await.unwrap();
                 assert_eq!(got, format!("{want}\n"));
-                server.get_mut().write_all(reply.as_bytes()).await.unwrap();
+                let reply = crate::acl::frame::encode(0, reply.as_bytes());
+                server.get_mut().write_all(&reply).await.unwrap();
             }
         })
     }
@@ -364,7 +366,7 @@ mod tests {
     #[tokio::test]
     async fn commands_send_exact_lines() {
         let (mut t, s) = table();
-        let ok = "OK\r\n";
+        let ok = "\r\n";
         let server = serve(
             s,
             vec![

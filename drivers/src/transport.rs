@@ -3,8 +3,8 @@
 //!
 //! | URI | meaning |
 //! | --- | --- |
-//! | `acl+serial:///dev/ttyUSB0?baud=115200` | ACL on a serial port (default baud 115200) |
-//! | `acl+tcp://HOST:PORT` | ACL on a TCP connection |
+//! | `acl+serial:///dev/ttyUSB0?baud=9600` | an ACUTROL3000 through an RS-232/Ethernet converter (default 9600 8N1, no flow control) |
+//! | `acl+tcp://HOST[:PORT]` | an ACUTROL3000 on TCP (default port 9878) |
 //! | `spibridge+serial:///dev/ttyACM0?baud=921600` | SPI-bridge IMU frames on a serial port (default baud 921600) |
 //! | `spibridge+tcp://HOST:PORT` | SPI-bridge IMU frames on a TCP connection |
 //! | `cia402+can://can0?nodes=1,2,3` | the table as three CiA 402 drives on a SocketCAN interface (Linux) |
@@ -32,7 +32,9 @@ use crate::error::{Error, Result};
 use crate::imu::{BridgeImu, ImuSource};
 use crate::table::{AclTable, Table};
 
-pub const ACL_DEFAULT_BAUD: u32 = 115_200;
+/// TM-9411 sets the ACUTROL3000's RS-232/Ethernet converter to 9600 8N1, no flow control: the serial
+/// line carries the TCP byte stream, binary reply headers and all.
+pub const ACL_DEFAULT_BAUD: u32 = 9600;
 pub const SPIBRIDGE_DEFAULT_BAUD: u32 = 921_600;
 /// How long a TCP connect may take before the host counts as unreachable.
 pub const CONNECT_TIMEOUT: Duration = Duration::from_secs(5);
@@ -172,7 +174,10 @@ pub fn parse_uri(uri: &str) -> Result<Target> {
                 Some(Host::Ipv4(a)) => a.to_string(),
                 Some(Host::Ipv6(a)) => a.to_string(),
             };
-            let port = url.port().ok_or_else(|| bad("missing port: write HOST:PORT".into()))?;
+            let port = match service {
+                Service::Acl => url.port().unwrap_or(crate::acl::DEFAULT_TCP_PORT),
+                _ => url.port().ok_or_else(|| bad("missing port: write HOST:PORT".into()))?,
+            };
             if !matches!(url.path(), "" | "/") {
                 return Err(bad(format!("unexpected path `{}` after HOST:PORT", url.path())));
             }
@@ -433,7 +438,7 @@ mod tests {
                 service: Service::Acl,
                 endpoint: Endpoint::Serial {
                     path: "/dev/ttyUSB0".into(),
-                    baud: 115_200
+                    baud: 9600
                 },
                 params: vec![],
             }
@@ -446,10 +451,17 @@ mod tests {
             }
         );
         assert_eq!(
-            parse_uri("acl+serial:///dev/pts/7?baud=9600").unwrap().endpoint,
+            parse_uri("acl+serial:///dev/pts/7?baud=115200").unwrap().endpoint,
             Endpoint::Serial {
                 path: "/dev/pts/7".into(),
-                baud: 9600
+                baud: 115_200
+            }
+        );
+        assert_eq!(
+            parse_uri("acl+tcp://192.168.53.1").unwrap().endpoint,
+            Endpoint::Tcp {
+                host: "192.168.53.1".into(),
+                port: 9878
             }
         );
         assert_eq!(
@@ -539,7 +551,7 @@ mod tests {
         );
         assert!(uri_err("acl+udp://h:1").contains("unknown scheme `acl+udp`"));
         assert!(uri_err("imu+tcp://h:1").contains("unknown scheme"));
-        assert!(uri_err("acl+tcp://localhost").contains("missing port"));
+        assert!(uri_err("spibridge+tcp://localhost").contains("missing port"));
         assert!(
             uri_err("acl+tcp://:5025").contains("not a URI") || uri_err("acl+tcp://:5025").contains("missing host")
         );
@@ -586,7 +598,10 @@ mod tests {
             let mut line = String::new();
             sock.read_line(&mut line).await.unwrap();
             assert_eq!(line, "*IDN?\n");
-            sock.get_mut().write_all(b"SIM\r\n").await.unwrap();
+            sock.get_mut()
+                .write_all(&crate::acl::frame::encode(0, b"SIM\r\n"))
+                .await
+                .unwrap();
             // Second connection: the IMU stream.
             let (mut imu, _) = listener.accept().await.unwrap();
             for c in [65535u16, 0] {
@@ -641,7 +656,10 @@ mod tests {
         let (mut master, slave) = SerialStream::pair().expect("pty pair");
         let path = slave.name().expect("pty slave has a path");
         // Noise queued before the client opens the port must not be taken as a reply.
-        master.write_all(b"ERR 301,\"stale\"\r\n").await.unwrap();
+        master
+            .write_all(&crate::acl::frame::encode(301, b"stale\r\n"))
+            .await
+            .unwrap();
         tokio::time::sleep(Duration::from_millis(50)).await;
         let mut table = open_table(&format!("acl+serial://{path}?baud=115200"), Duration::from_secs(5))
             .await
@@ -654,7 +672,7 @@ mod tests {
                 got.push(b[0]);
             }
             assert_eq!(got, b":Mode ALL,Off\n");
-            master.write_all(b"OK\r\n").await.unwrap();
+            master.write_all(&crate::acl::frame::encode(0, b"\r\n")).await.unwrap();
             master
         });
         table

@@ -1,46 +1,45 @@
-//! The controller's side of ACL: one reply line, as `AclClient::read_line` hands it on (bytes up to LF,
-//! lossy UTF-8, trailing CR/LF cut), through every parser the driver applies to replies.
+//! The controller's side of ACL: a byte stream of reply frames (u32 LE error code, u32 LE length, text), as
+//! `AclClient` takes it apart with `frame::check` and `frame::parse`, and each frame's text through every
+//! parser the driver applies to replies.
 //!
-//! Invariants beyond "no panic": an `ERR` reply that parses re-formats to the same code and text; a
-//! `<code>,"<text>"` pair and a `:R:V?...` state reply re-format to text that parses back to the same
-//! values; the reply words (mode, interlock, axis) round-trip through their `Display`.
+//! Invariants beyond "no panic": `check` finds a frame exactly when its header and announced text are in,
+//! refuses a length over `MAX_TEXT_LEN` from the header alone, and a parsed frame encodes back to its
+//! bytes; a `<code>,"<text>"` pair and a `:R:V?...` state reply re-format to text that parses back to the
+//! same values; the reply words (mode, interlock, axis) round-trip through their `Display`.
 #![no_main]
 
 use libfuzzer_sys::fuzz_target;
-use ratectl_drivers::acl::{parse_code_text, parse_err};
+use ratectl_drivers::acl::frame::{self, FrameError, HEADER_LEN, MAX_TEXT_LEN};
+use ratectl_drivers::acl::parse_code_text;
 use ratectl_drivers::table::{parse_state_reply, AxisSel, Interlock, Mode};
-use ratectl_drivers::Error;
-
-const CMD: &str = ":R:P? 1";
 
 fuzz_target!(|data: &[u8]| {
-    let line = data.split(|&b| b == b'\n').next().unwrap_or_default();
-    let reply = String::from_utf8_lossy(line);
-    let reply = reply.trim_end_matches(['\r', '\n']);
-
-    match parse_err(CMD, reply) {
-        Ok(Some(Error::Acl { code, text, command })) => {
-            assert_eq!(command, CMD);
-            let again = format!("ERR {code},\"{text}\"");
-            match parse_err(CMD, &again) {
-                Ok(Some(Error::Acl { code: c2, text: t2, .. })) => {
-                    assert_eq!((c2, &t2), (code, &text), "{reply:?} re-formatted as {again:?}")
-                }
-                other => panic!("{reply:?} re-formatted as {again:?} parses as {other:?}"),
+    let mut rest = data;
+    loop {
+        match frame::check(rest) {
+            Ok(None) => {
+                let whole = rest.len() >= HEADER_LEN
+                    && rest.len() >= HEADER_LEN + u32::from_le_bytes(rest[4..8].try_into().unwrap()) as usize;
+                assert!(!whole, "a whole frame reported incomplete");
+                break;
+            }
+            Err(FrameError::TooLong { length, .. }) => {
+                assert!(length as usize > MAX_TEXT_LEN);
+                break;
+            }
+            Ok(Some(n)) => {
+                let f = frame::parse(&rest[..n]);
+                assert_eq!(n, HEADER_LEN + f.raw.len());
+                assert_eq!(frame::encode(f.code, f.raw), rest[..n]);
+                let reply = String::from_utf8_lossy(f.text()).trim().to_string();
+                texts(&reply);
+                rest = &rest[n..];
             }
         }
-        Ok(Some(other)) => panic!("parse_err returned a non-ACL error {other:?}"),
-        // Only a reply that does not start with `ERR` counts as a value.
-        Ok(None) => assert!(
-            !reply.get(..3).is_some_and(|p| p.eq_ignore_ascii_case("ERR")) || reply.as_bytes().get(3) != Some(&b' '),
-            "{reply:?} looks like ERR but was taken as a value"
-        ),
-        Err(Error::Protocol { reply: r, command, .. }) => {
-            assert_eq!((r.as_str(), command.as_str()), (reply, CMD));
-        }
-        Err(other) => panic!("parse_err failed with a non-protocol error {other:?}"),
     }
+});
 
+fn texts(reply: &str) {
     if let Some((code, text)) = parse_code_text(reply) {
         let again = format!("{code},\"{text}\"");
         assert_eq!(parse_code_text(&again), Some((code, text)), "{reply:?} vs {again:?}");
@@ -68,4 +67,4 @@ fuzz_target!(|data: &[u8]| {
     if let Ok(a) = reply.parse::<AxisSel>() {
         assert_eq!(a.to_string().parse::<AxisSel>().ok(), Some(a));
     }
-});
+}

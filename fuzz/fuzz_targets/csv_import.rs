@@ -38,9 +38,8 @@ fuzz_target!(|data: &[u8]| {
                     (s.kind, s.specific_force_g, s.angular_rate_dps),
                     (want.kind, want.specific_force_g, want.angular_rate_dps)
                 );
-                assert!(!s.gyro_dps.is_empty());
-                assert_eq!(s.gyro_dps.len(), s.accel_g.len());
-                assert!(s.gyro_dps.iter().chain(&s.accel_g).flatten().all(|v| v.is_finite()));
+                assert!(!s.stats.is_empty());
+                assert!(s.stats.mean().iter().all(|v| v.is_finite()));
             }
         }
         Err(e) => check_error(&e),

@@ -2,17 +2,16 @@
 //! split it: lines at CR, LF or CRLF, empty lines skipped, lossy UTF-8, overlong lines cut to
 //! `MAX_LINE_LEN + 1` bytes. The table is stepped 10 ms between lines, and the host watchdog checked.
 //!
-//! Invariants beyond "no panic": every reply is one non-empty ASCII line; an `ERR` reply is one the
-//! controller's parser reads back as that ACL error, and any other reply is not taken for one; the error
-//! queue stays bounded; and whatever the commands, every axis stays finite, wrapped to (-180, 180] and
+//! Invariants beyond "no panic": every reply is one frame the controller's `frame::check` reads back whole,
+//! with the same code and a text of one ASCII line ended by CR/LF; an error's code is one of ours (100 and
+//! up) and its text is not empty; the error queue stays bounded; and whatever the commands, every axis stays finite, wrapped to (-180, 180] and
 //! within the table's absolute rate and acceleration limits.
 #![no_main]
 
 use std::time::{Duration, Instant};
 
 use libfuzzer_sys::fuzz_target;
-use ratectl_drivers::acl::parse_err;
-use ratectl_drivers::Error;
+use ratectl_drivers::acl::frame;
 use sim_table::acl::{AclServer, ERROR_QUEUE_LEN, MAX_LINE_LEN};
 use sim_table::table::Table;
 use sim_table::TableConfig;
@@ -40,18 +39,17 @@ fuzz_target!(|data: &[u8]| {
     for raw in lines {
         let line = String::from_utf8_lossy(&raw);
         let reply = acl.handle_line(&mut table, &line, now);
-        assert!(!reply.is_empty(), "{line:?}: empty reply");
+        let bytes = reply.encode();
+        assert_eq!(frame::check(&bytes), Ok(Some(bytes.len())), "{line:?}: {reply:?}");
+        let f = frame::parse(&bytes);
+        assert_eq!(f.code, reply.code);
+        assert!(f.raw.ends_with(b"\r\n"), "{line:?}: {reply:?}");
         assert!(
-            reply.is_ascii() && !reply.contains(['\r', '\n']),
+            f.text().is_ascii() && !f.text().contains(&b'\r') && !f.text().contains(&b'\n'),
             "{line:?}: reply {reply:?}"
         );
-        match parse_err(&line, &reply) {
-            Ok(Some(Error::Acl { code, .. })) => {
-                assert!(reply.starts_with("ERR "), "{line:?}: {reply:?} read as ERR {code}");
-                assert!(code >= 100, "{line:?}: {reply:?}");
-            }
-            Ok(None) => assert!(!reply.starts_with("ERR"), "{line:?}: {reply:?} not read as an error"),
-            other => panic!("{line:?}: the controller cannot read the reply {reply:?}: {other:?}"),
+        if reply.code != 0 {
+            assert!(reply.code >= 100 && !reply.text.is_empty(), "{line:?}: {reply:?}");
         }
         assert!(acl.error_queue_len() <= ERROR_QUEUE_LEN);
         now += Duration::from_millis(10);

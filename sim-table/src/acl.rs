@@ -1,9 +1,11 @@
 //! The ACL (ACUTROL Command Language) subset the simulated table speaks: parser and executor on lines of
 //! text, so it is testable without I/O. [`crate::serve`] puts it on a pseudo-terminal and on TCP.
 //!
-//! Every message line gets exactly one reply line: `OK` when it held no query, otherwise the values of its
-//! queries joined by `;`. The first failing command stops the line; the reply is then `ERR <code>,"<text>"`
-//! and the error is also pushed on the (bounded) error queue.
+//! Every message line gets exactly one reply ([`Reply`]), framed as the ACUTROL3000 frames it (error code and
+//! length, little-endian, then the text: [`ratectl_drivers::acl::frame`]): error 0 and CR/LF when the line
+//! held no query, otherwise the values of its queries joined by `;` and CR/LF. The first failing command
+//! stops the line; the reply then carries its code and a short text, and the error is also pushed on the
+//! (bounded) error queue. The terminator is counted in the length.
 //!
 //! Headers are case-insensitive and every keyword may be cut to any unambiguous prefix (`:D:P` =
 //! `:Demand:Position`); so may mode words (`P`, `rate`, `off`) and limit sets (`P`, `R`). Commands:
@@ -33,15 +35,35 @@ pub const ERROR_QUEUE_LEN: usize = 16;
 /// Longest line accepted; a longer one is answered with a syntax error instead of growing memory.
 pub const MAX_LINE_LEN: usize = 4096;
 
+/// The reply to one message: the error code of its header (0 for success) and its text, without the
+/// terminator (empty for a success without data).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Reply {
+    pub code: u32,
+    pub text: String,
+}
+
+impl Reply {
+    /// The reply's text as sent, terminator included.
+    pub fn wire_text(&self) -> Vec<u8> {
+        format!("{}\r\n", self.text).into_bytes()
+    }
+
+    /// The whole frame, header and text.
+    pub fn encode(&self) -> Vec<u8> {
+        ratectl_drivers::acl::frame::encode(self.code, &self.wire_text())
+    }
+}
+
 /// One ACL error: code and text.
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
 #[error("{code},\"{text}\"")]
 pub struct AclError {
-    pub code: u16,
+    pub code: u32,
     pub text: String,
 }
 
-fn err(code: u16, text: impl Into<String>) -> AclError {
+fn err(code: u32, text: impl Into<String>) -> AclError {
     // Quotes inside the text would break `<code>,"<text>"` parsing on the host.
     AclError {
         code,
@@ -170,15 +192,19 @@ impl AclServer {
         self.errors.push_back(e);
     }
 
-    /// Executes one message line (without its line end) at wall-clock `now` and returns the reply line
-    /// (without CRLF).
-    pub fn handle_line(&mut self, table: &mut Table, line: &str, now: Instant) -> String {
+    /// Executes one message line (without its line end) at wall-clock `now` and returns its reply.
+    pub fn handle_line(&mut self, table: &mut Table, line: &str, now: Instant) -> Reply {
         match self.execute(table, line, now) {
-            Ok(values) if values.is_empty() => "OK".to_string(),
-            Ok(values) => values.join(";"),
+            Ok(values) => Reply {
+                code: 0,
+                text: values.join(";"),
+            },
             Err(e) => {
                 tracing::debug!(line, code = e.code, text = %e.text, "ACL error");
-                let reply = format!("ERR {e}");
+                let reply = Reply {
+                    code: e.code,
+                    text: e.text.clone(),
+                };
                 self.push(e);
                 reply
             }
@@ -489,10 +515,23 @@ mod tests {
     use super::*;
     use crate::table::TableConfig;
 
+    /// A reply as these tests compare it: `OK` for a success without data, the text of one with data, and
+    /// `ERR <code>,"<text>"` for an error.
+    fn show(r: Reply) -> String {
+        match r.code {
+            0 if r.text.is_empty() => "OK".into(),
+            0 => r.text,
+            c => format!("ERR {c},\"{}\"", r.text),
+        }
+    }
+
     fn run(lines: &[&str]) -> Vec<String> {
         let mut t = Table::new(&TableConfig::default());
         let mut s = AclServer::new();
-        lines.iter().map(|l| s.handle_line(&mut t, l, Instant::now())).collect()
+        lines
+            .iter()
+            .map(|l| show(s.handle_line(&mut t, l, Instant::now())))
+            .collect()
     }
 
     #[test]
@@ -560,14 +599,17 @@ mod tests {
         let mut t = Table::new(&TableConfig::default());
         let mut s = AclServer::new();
         let t0 = Instant::now();
-        assert_eq!(s.handle_line(&mut t, ":C:W 50;:I:C 1;:M:R 1;:D:R 1,10", t0), "OK");
+        assert_eq!(show(s.handle_line(&mut t, ":C:W 50;:I:C 1;:M:R 1;:D:R 1,10", t0)), "OK");
         assert!(!s.check_watchdog(&mut t, t0 + Duration::from_millis(40)));
-        assert_eq!(s.handle_line(&mut t, "*STB?", t0 + Duration::from_millis(40)), "0");
+        assert_eq!(
+            show(s.handle_line(&mut t, "*STB?", t0 + Duration::from_millis(40))),
+            "0"
+        );
         assert!(!s.check_watchdog(&mut t, t0 + Duration::from_millis(80)));
         assert!(s.check_watchdog(&mut t, t0 + Duration::from_millis(100)));
         let now = t0 + Duration::from_millis(100);
-        assert!(s.handle_line(&mut t, ":D:R 1,5", now).starts_with("ERR 301,"));
-        assert_eq!(s.handle_line(&mut t, ":I:R;:D:R 1,5", now), "OK");
+        assert!(show(s.handle_line(&mut t, ":D:R 1,5", now)).starts_with("ERR 301,"));
+        assert_eq!(show(s.handle_line(&mut t, ":I:R;:D:R 1,5", now)), "OK");
     }
 
     #[test]
@@ -576,7 +618,7 @@ mod tests {
         let mut s = AclServer::new();
         let t0 = Instant::now();
         let ms = |m: u64| t0 + Duration::from_millis(m);
-        assert_eq!(s.handle_line(&mut t, ":C:W 50;:I:C 1;:M:R 1;:D:R 1,10", t0), "OK");
+        assert_eq!(show(s.handle_line(&mut t, ":C:W 50;:I:C 1;:M:R 1;:D:R 1,10", t0)), "OK");
         assert!(!s.check_watchdog(&mut t, ms(10)));
         // The simulator did not run for 300 ms: that does not expire the host's watchdog...
         assert!(!s.check_watchdog(&mut t, ms(310)));

@@ -1497,7 +1497,7 @@ mod tests {
         .await;
         let mut texts = Vec::new();
         while let Some((code, text)) = t.pop_error().await.unwrap() {
-            assert_eq!(code, emcy::HEARTBEAT, "{text}");
+            assert_eq!(code, u32::from(emcy::HEARTBEAT), "{text}");
             texts.push(text);
         }
         assert_eq!(texts.len(), 3, "{texts:?}");
@@ -1520,7 +1520,7 @@ mod tests {
         assert!(e.contains("bus-off") && e.contains("controller went bus-off"), "{e}");
         assert_eq!(t.counters().error_frames, 1);
         let (code, text) = t.pop_error().await.unwrap().unwrap();
-        assert_eq!(code, emcy::BUS_OFF);
+        assert_eq!(code, u32::from(emcy::BUS_OFF));
         assert!(text.contains("bus-off"), "{text}");
     }
 }

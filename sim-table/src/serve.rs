@@ -819,7 +819,7 @@ impl LineBuf {
     }
 }
 
-/// Runs every complete line in `bytes` and collects the replies (each with CRLF).
+/// Runs every complete line in `bytes` and collects the replies, each one frame.
 fn handle_bytes(shared: &Shared, lines: &mut LineBuf, bytes: &[u8]) -> Vec<u8> {
     let mut out = Vec::new();
     let index = shared.samples.load(Ordering::Relaxed);
@@ -829,11 +829,13 @@ fn handle_bytes(shared: &Shared, lines: &mut LineBuf, bytes: &[u8]) -> Vec<u8> {
         let mut cmd = l.as_bytes().to_vec();
         st.faults.corrupt_acl(index, Dir::Command, &mut cmd);
         let l = String::from_utf8_lossy(&cmd);
-        let mut reply = st.acl.handle_line(&mut st.table, &l, Instant::now()).into_bytes();
-        st.faults.corrupt_acl(index, Dir::Reply, &mut reply);
-        tracing::trace!(line = %l, reply = %String::from_utf8_lossy(&reply), "ACL");
-        out.extend_from_slice(&reply);
-        out.extend_from_slice(b"\r\n");
+        let reply = st.acl.handle_line(&mut st.table, &l, Instant::now());
+        // A corrupted byte lands in the text: one in the header would put the stream out of step, which the
+        // driver's tests cover with bytes of their own.
+        let mut text = reply.wire_text();
+        st.faults.corrupt_acl(index, Dir::Reply, &mut text);
+        tracing::trace!(line = %l, code = reply.code, reply = %String::from_utf8_lossy(&text), "ACL");
+        out.extend_from_slice(&ratectl_drivers::acl::frame::encode(reply.code, &text));
     });
     out
 }

@@ -114,7 +114,7 @@ pub enum TableError {
 
 impl TableError {
     /// The ACL error code.
-    pub fn code(&self) -> u16 {
+    pub fn code(&self) -> u32 {
         match self {
             TableError::NotReady(..) => 201,
             TableError::FaultLatched(_) => 202,

@@ -7,7 +7,7 @@ use ratectl_drivers::bridge::{Burst, FRAME_LEN};
 use ratectl_procedures::geometry::frames::{imu_inputs, Mount};
 use ratectl_procedures::geometry::site::Site;
 use sim_table::{start, ImuProfile, Interlock, Mode, ServeOptions, SimConfig, SimHandle, TableConfig};
-use std::io::{BufRead, BufReader, Read, Write};
+use std::io::{BufReader, Read, Write};
 use std::net::{SocketAddr, TcpStream};
 use std::time::{Duration, Instant};
 
@@ -54,18 +54,31 @@ impl Client {
         self.read_reply()
     }
 
+    /// Reads one reply frame (u32 LE error code, u32 LE length, text), decoded here from the manual's
+    /// description rather than with the driver's code, and shows it as these tests compare it: `OK` for a
+    /// success without data, the values of one with data, `ERR <code>,"<text>"` for an error.
     fn read_reply(&mut self) -> String {
-        let mut s = String::new();
-        self.r.read_line(&mut s).unwrap();
-        assert!(s.ends_with("\r\n"), "reply {s:?} must end in CRLF");
-        s.trim_end().to_string()
+        let mut header = [0u8; 8];
+        self.r.read_exact(&mut header).unwrap();
+        let code = u32::from_le_bytes(header[..4].try_into().unwrap());
+        let len = u32::from_le_bytes(header[4..].try_into().unwrap()) as usize;
+        let mut text = vec![0u8; len];
+        self.r.read_exact(&mut text).unwrap();
+        let text = String::from_utf8(text).unwrap();
+        assert!(text.ends_with("\r\n"), "reply text {text:?} must end in CR/LF");
+        let text = text.trim_end().to_string();
+        match code {
+            0 if text.is_empty() => "OK".into(),
+            0 => text,
+            c => format!("ERR {c},\"{text}\""),
+        }
     }
 
     fn ask(&mut self, line: &str) -> String {
         self.ask_with(line, "\r\n")
     }
 
-    fn code(&mut self, line: &str) -> u16 {
+    fn code(&mut self, line: &str) -> u32 {
         let r = self.ask(line);
         let rest = r
             .strip_prefix("ERR ")
@@ -316,10 +329,9 @@ fn ptys_serve_acl_and_imu_and_survive_reconnects() {
     for _ in 0..2 {
         let mut f = std::fs::OpenOptions::new().read(true).write(true).open(&path).unwrap();
         f.write_all(b":I:C 1;:M? 1\r").unwrap();
-        let mut r = BufReader::new(f);
-        let mut line = String::new();
-        r.read_line(&mut line).unwrap();
-        assert_eq!(line, "Position\r\n");
+        let mut reply = [0u8; 18];
+        f.read_exact(&mut reply).unwrap();
+        assert_eq!(&reply, b"\0\0\0\0\x0a\0\0\0Position\r\n");
     }
     let mut imu = std::fs::File::open(sim.imu_pty().unwrap()).unwrap();
     // Resynchronise on the sync bytes: the pty may hold part of a frame from before we opened it.

@@ -4,7 +4,7 @@
 pub mod html;
 pub mod schema_check;
 
-use std::io::{BufRead, BufReader, Write};
+use std::io::{BufRead, BufReader, Read, Write};
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Output, Stdio};
 use std::time::{Duration, Instant};
@@ -461,14 +461,29 @@ impl Running {
     }
 }
 
-/// One ACL exchange on a fresh TCP connection to the simulator.
+/// One ACL exchange on a fresh TCP connection to the simulator: the reply's text without its terminator, or
+/// `ERR <code>,"<text>"` for a non-zero error code. The frame (u32 LE error code, u32 LE length, text) is
+/// decoded here from TM-8004's description, not with the driver's code.
+pub fn try_acl(addr: &str, line: &str) -> std::io::Result<String> {
+    let mut s = std::net::TcpStream::connect(addr)?;
+    s.set_read_timeout(Some(Duration::from_secs(5)))?;
+    s.write_all(format!("{line}\r\n").as_bytes())?;
+    let mut header = [0u8; 8];
+    s.read_exact(&mut header)?;
+    let code = u32::from_le_bytes(header[..4].try_into().expect("4 bytes"));
+    let len = u32::from_le_bytes(header[4..].try_into().expect("4 bytes")) as usize;
+    let mut text = vec![0u8; len];
+    s.read_exact(&mut text)?;
+    let text = String::from_utf8_lossy(&text).trim_end().to_string();
+    Ok(match code {
+        0 => text,
+        c => format!("ERR {c},\"{text}\""),
+    })
+}
+
+/// [`try_acl`], failing the test if the exchange fails.
 pub fn acl(addr: &str, line: &str) -> String {
-    let mut s = std::net::TcpStream::connect(addr).unwrap();
-    s.set_read_timeout(Some(Duration::from_secs(5))).unwrap();
-    s.write_all(format!("{line}\r\n").as_bytes()).unwrap();
-    let mut reply = String::new();
-    BufReader::new(s).read_line(&mut reply).unwrap();
-    reply.trim_end().to_string()
+    try_acl(addr, line).unwrap_or_else(|e| panic!("ACL `{line}` to {addr}: {e}"))
 }
 
 /// The three axis rates, deg/s, as the simulator reports them over ACL.

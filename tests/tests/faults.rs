@@ -10,7 +10,6 @@
 
 use ratectl_recordings::Recording;
 use ratectl_tests::{assert_at_rest_and_open, read_mcap_py, table_rates, Sim};
-use std::io::{BufRead, BufReader, Write};
 use std::path::{Path, PathBuf};
 use std::process::{Command, ExitStatus};
 use std::time::{Duration, Instant};
@@ -112,12 +111,7 @@ fn aborted(r: &Recording) -> String {
 
 /// One ACL exchange on a fresh connection, or `None` while the simulator refuses connections (an ACL drop).
 fn try_acl(addr: &str, line: &str) -> Option<String> {
-    let mut s = std::net::TcpStream::connect(addr).ok()?;
-    s.set_read_timeout(Some(Duration::from_secs(2))).ok()?;
-    s.write_all(format!("{line}\r\n").as_bytes()).ok()?;
-    let mut reply = String::new();
-    BufReader::new(s).read_line(&mut reply).ok()?;
-    (!reply.is_empty()).then(|| reply.trim_end().to_string())
+    ratectl_tests::try_acl(addr, line).ok()
 }
 
 /// The rate of axis 3 in the last table state recorded, deg/s.

@@ -188,7 +188,7 @@ impl Table for Supervised {
     async fn read_state(&mut self) -> DriverResult<[AxisState; 3]> {
         self.inner.read_state().await
     }
-    async fn pop_error(&mut self) -> DriverResult<Option<(u16, String)>> {
+    async fn pop_error(&mut self) -> DriverResult<Option<(u32, String)>> {
         self.inner.pop_error().await
     }
 }
@@ -287,7 +287,7 @@ mod tests {
             };
             Ok([a; 3])
         }
-        async fn pop_error(&mut self) -> DriverResult<Option<(u16, String)>> {
+        async fn pop_error(&mut self) -> DriverResult<Option<(u32, String)>> {
             Ok(None)
         }
     }

@@ -108,7 +108,7 @@ pub enum TableEvent {
     LinkError(String),
     /// An entry popped from the table's error queue.
     TableError {
-        code: u16,
+        code: u32,
         text: String,
     },
     /// The E-stop reached the driver `latency_ms` after the key press (interlocks opened).

@@ -138,7 +138,7 @@ impl Table for Observed {
         }
         r
     }
-    async fn pop_error(&mut self) -> DResult<Option<(u16, String)>> {
+    async fn pop_error(&mut self) -> DResult<Option<(u32, String)>> {
         self.inner.pop_error().await
     }
 }
@@ -427,7 +427,7 @@ pub(crate) mod tests {
         async fn read_state(&mut self) -> DResult<[AxisState; 3]> {
             Ok(self.state)
         }
-        async fn pop_error(&mut self) -> DResult<Option<(u16, String)>> {
+        async fn pop_error(&mut self) -> DResult<Option<(u32, String)>> {
             Ok(None)
         }
     }

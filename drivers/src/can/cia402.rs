@@ -1660,8 +1660,8 @@ impl Table for Cia402Table {
         Ok(out)
     }
 
-    async fn pop_error(&mut self) -> Result<Option<(u16, String)>> {
-        Ok(lock(&self.shared).errors.pop_front())
+    async fn pop_error(&mut self) -> Result<Option<(u32, String)>> {
+        Ok(lock(&self.shared).errors.pop_front().map(|(c, t)| (u32::from(c), t)))
     }
 }
 

@@ -191,6 +191,32 @@ const DEPARTURE_WAIT_S: f64 = 2.0;
 /// that starts from a table event gets this on top: over a pseudo-terminal, at a high simulator time scale
 /// on a loaded machine, the stream can hold ten thousand samples and more.
 const PIPELINE_ALLOWANCE_S: f64 = 60.0;
+/// The least wall time a sample-counted deadline gives before it gives up. A simulator far above real time
+/// that stalls for half a second (a loaded machine) runs the stream on for a minute of table time and more
+/// before it reads the command that came meanwhile: counted in samples alone, such a move would be over
+/// budget before it began. At real time every budget is longer than this, so it changes nothing there.
+const DEADLINE_WALL_FLOOR: Duration = Duration::from_secs(10);
+
+/// A timeout counted in samples, from a table event, that has also lasted [`DEADLINE_WALL_FLOOR`] of wall
+/// time: a table that never gets there is caught by the sample count, a stalled host is not mistaken for it.
+#[derive(Debug, Clone, Copy)]
+struct Deadline {
+    sample: u64,
+    not_before: tokio::time::Instant,
+}
+
+impl Deadline {
+    fn after(sample: u64) -> Self {
+        Deadline {
+            sample,
+            not_before: tokio::time::Instant::now() + DEADLINE_WALL_FLOOR,
+        }
+    }
+
+    fn passed(&self, counter: u64) -> bool {
+        counter > self.sample && tokio::time::Instant::now() >= self.not_before
+    }
+}
 
 fn step_channels(step: &Step) -> Channels {
     let (w, f) = (step.angular_rate_dps, step.specific_force_g);
@@ -199,7 +225,7 @@ fn step_channels(step: &Step) -> Channels {
 
 enum Phase {
     Moving {
-        deadline: u64,
+        deadline: Deadline,
         settle: Box<SettleDetector>,
         at_target_since: Option<u64>,
     },
@@ -569,7 +595,7 @@ impl<'a> Sequencer<'a> {
             .ok_or_else(|| anyhow!("internal: no baseline before step {}", step.index))?;
         let allowance = (PIPELINE_ALLOWANCE_S * self.procedure.sample_rate_hz) as u64;
         let new_moving = |this: &Self, st: &[AxisState; 3], departure: bool| Phase::Moving {
-            deadline: this.last + this.move_budget_samples(step, st) + allowance,
+            deadline: Deadline::after(this.last + this.move_budget_samples(step, st) + allowance),
             settle: Box::new(SettleDetector::new(&baseline, step_channels(step), departure)),
             at_target_since: None,
         };
@@ -662,7 +688,7 @@ impl<'a> Sequencer<'a> {
                         self.report(SeqEvent::Phase(self.current, StepPhase::Settling));
                         continue;
                     }
-                    if s.counter > *deadline {
+                    if deadline.passed(s.counter) {
                         let st = self.table.read_state().await?;
                         return Err(anyhow!(
                             "step {} ({}): {} within the move budget: {}",

@@ -171,7 +171,7 @@ impl Table for MemTable {
     async fn read_state(&mut self) -> DriverResult<[AxisState; 3]> {
         Ok(self.0.lock().unwrap().state)
     }
-    async fn pop_error(&mut self) -> DriverResult<Option<(u16, String)>> {
+    async fn pop_error(&mut self) -> DriverResult<Option<(u32, String)>> {
         Ok(None)
     }
 }
@@ -521,4 +521,14 @@ async fn a_cancelled_run_is_interrupted_and_the_table_brought_to_rest() {
     assert!(w.arrivals.is_empty(), "the move went on: {:?}", w.arrivals);
     drop(w);
     rig.assert_at_rest();
+}
+
+#[tokio::test(start_paused = true)]
+async fn a_deadline_needs_its_samples_and_the_wall_floor_both() {
+    let d = Deadline::after(100);
+    // A burst of samples past the count in no wall time (a stalled simulator catching up) is not the end.
+    assert!(!d.passed(10_000));
+    tokio::time::advance(DEADLINE_WALL_FLOOR).await;
+    assert!(!d.passed(100), "the count is not yet past");
+    assert!(d.passed(101));
 }

@@ -3,8 +3,9 @@
 
 use super::at_target;
 use super::{
-    channels, describe, interlock_lost, step_channels, Baseline, Channels, SeqEvent, Sequencer, SettleDetector, Stop,
-    BASELINE_SAMPLES, DEPARTURE_WAIT_S, IMU_STALL, MAX_DWELL_RESTARTS, PIPELINE_ALLOWANCE_S, POLL_HOLDING,
+    channels, describe, interlock_lost, step_channels, Baseline, Channels, Deadline, SeqEvent, Sequencer,
+    SettleDetector, Stop, BASELINE_SAMPLES, DEPARTURE_WAIT_S, IMU_STALL, MAX_DWELL_RESTARTS, PIPELINE_ALLOWANCE_S,
+    POLL_HOLDING,
 };
 use anyhow::anyhow;
 use ratectl_drivers::bridge::ImuSample;
@@ -301,7 +302,7 @@ impl<'a> Sequencer<'a> {
             return Ok(());
         }
         let allowance = (PIPELINE_ALLOWANCE_S * self.procedure.sample_rate_hz) as u64;
-        let deadline = self.last + allowance + step.settle_samples + step.dwell_samples;
+        let deadline = Deadline::after(self.last + allowance + step.settle_samples + step.dwell_samples);
         let mut next_poll = tokio::time::Instant::now();
         loop {
             let done = |u: &UnitState| match &u.phase {
@@ -314,7 +315,7 @@ impl<'a> Sequencer<'a> {
             if waiting.is_empty() {
                 break;
             }
-            if self.last > deadline {
+            if deadline.passed(self.last) {
                 for k in waiting {
                     let why = format!(
                         "its stream did not settle and dwell on step {} ({})",
