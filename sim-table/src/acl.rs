@@ -7,13 +7,17 @@
 //! stops the line; the reply then carries its code and a short text, and the error is also pushed on the
 //! (bounded) error queue. The terminator is counted in the length.
 //!
-//! Headers are case-insensitive and every keyword may be cut to any unambiguous prefix (`:D:P` =
-//! `:Demand:Position`); so may mode words (`P`, `rate`, `off`) and limit sets (`P`, `R`). Commands:
-//! `*IDN?`, `*STB?`, `:Interlock:{Close,Open} <ax|ALL>`, `:Interlock:Reset`, `:Interlock? <ax>`,
-//! `:Mode <ax|ALL>,<mode>`, `:Mode:{Position,Rate,Off} <ax|ALL>`, `:Mode? <ax>`,
-//! `:Demand:{Position,Rate} <ax|ALL>,<value>`, `:Limit:{Rate,Acceleration} <P|R>,<ax|ALL>,<value>` and their
-//! `? <P|R>,<ax>` queries, `:Read:{Position,Rate,Acceleration,Vector}? <ax>`, `:Query:Error?`,
-//! `:Configure:Watchdog <ms>`.
+//! The syntax is TM-8004 §2's: headers are case-insensitive and every keyword may be cut to any unambiguous
+//! prefix (`:D:P` = `:Demand:Position`), as may mode words (`P`, `rate`, `off`) and limit sets (`P`, `R`);
+//! `;` stays in the current subsystem (`:Mode:Position 1;Rate 2`) and `;:` goes back to the root; the first
+//! colon is optional; spaces may follow commas; the `?` is optional on `:Read:` queries. Commands:
+//! `*IDN?`, `*STB?`, `:Interlock:{Close,Open} <ax|ALL>`, `:Interlock:Reset [<ax>]` (all axes),
+//! `:Interlock? <ax>`, `:Mode <ax|ALL>,<mode>`, `:Mode:{Position,Rate,Off} <ax|ALL>`, `:Mode? <ax>`,
+//! `:Demand:{Position,Rate} <ax|ALL>,<value>`, `:Demand:DeltaPosition[?] <ax>[,<deg>]` (at most 180°),
+//! `:Limit:{Rate,Acceleration} <P|R>,<ax|ALL>,<value>` and their `? <P|R>,<ax>` queries,
+//! `:Limit:Absolute? <ax>` (rate and acceleration; the set form is refused), `:Query:System?`,
+//! `:Utility:Lockout ON|OFF[?]`, `:Read:{Position,Rate,Acceleration,Vector}[?] <ax>`; and, not ACUTROL's,
+//! `:Query:Error?` (pops the simulator's error queue) and `:Configure:Watchdog <ms>` (its host watchdog).
 //!
 //! `*STB?` bits: 0 error queue not empty, 1 fault latched, 2 watchdog expired, 3 any axis moving, 4 every
 //! servoed axis at its target (also set when no axis is servoed). Numbers are printed with `{}` of f64: the
@@ -75,12 +79,16 @@ fn err(code: u32, text: impl Into<String>) -> AclError {
 const ROOTS: &[(&str, &[&str])] = &[
     ("INTERLOCK", &["CLOSE", "OPEN", "RESET"]),
     ("MODE", &["POSITION", "RATE", "OFF"]),
-    ("DEMAND", &["POSITION", "RATE"]),
-    ("LIMIT", &["RATE", "ACCELERATION"]),
+    ("DEMAND", &["POSITION", "RATE", "DELTAPOSITION"]),
+    ("LIMIT", &["RATE", "ACCELERATION", "ABSOLUTE"]),
     ("READ", &["POSITION", "RATE", "ACCELERATION", "VECTOR"]),
-    ("QUERY", &["ERROR"]),
+    ("QUERY", &["ERROR", "SYSTEM"]),
+    ("UTILITY", &["LOCKOUT"]),
     ("CONFIGURE", &["WATCHDOG"]),
 ];
+
+/// Largest `:Demand:DeltaPosition` step, degrees.
+pub const MAX_DELTA_DEG: f64 = 180.0;
 
 /// Resolves an abbreviation to the one keyword it is a prefix of (case-insensitive).
 fn resolve<'a>(word: &str, choices: impl IntoIterator<Item = &'a str>) -> Option<&'a str> {
@@ -127,6 +135,10 @@ pub struct AclServer {
     last_feed: Instant,
     /// When the watchdog was last checked: a longer silence of the simulator's own is not the host's.
     last_check: Option<Instant>,
+    /// `:Utility:Lockout`: the operator panel is locked out (the simulator has none; the state is kept).
+    lockout: bool,
+    /// The last `:Demand:DeltaPosition` step of each axis, degrees.
+    last_delta_deg: [f64; 3],
 }
 
 /// A gap between two watchdog checks longer than this is the simulator itself not running (a starved
@@ -155,6 +167,8 @@ impl AclServer {
             watchdog: None,
             last_feed: Instant::now(),
             last_check: None,
+            lockout: false,
+            last_delta_deg: [0.0; 3],
         }
     }
 
@@ -220,9 +234,13 @@ impl AclServer {
             return Err(err(codes::SYNTAX, "line not ASCII (a corrupted byte?)"));
         }
         let mut values = Vec::new();
+        // The subsystem the parser is in: after `:Mode:Position 1`, `;Rate 2` is `:Mode:Rate 2` (TM-8004
+        // §2.3); a leading colon goes back to the root.
+        let mut subsystem = None;
         // Commands run in order; the first failure stops the rest (those before it stay done).
         for text in line.split(';') {
-            let c = parse(text.trim())?;
+            let c = parse(text.trim(), subsystem)?;
+            subsystem = (c.path.len() == 2).then(|| c.path[0]);
             // A well-formed command proves the host is alive, even if the table refuses it.
             self.last_feed = now;
             if let Some(v) = self.run(table, &c, now)? {
@@ -274,7 +292,12 @@ impl AclServer {
                 Ok(None)
             }
             (["INTERLOCK", "RESET"], false) => {
-                args_n::<0>(c)?;
+                // With no axis it resets all (TM-8004); host programs also send one, which resets all too:
+                // the simulator's reset is global, as the manual describes the real one's.
+                if !c.args.is_empty() {
+                    let [ax] = args_n(c)?;
+                    axes(t, ax, true)?;
+                }
                 table.reset();
                 self.last_feed = now;
                 Ok(None)
@@ -317,6 +340,54 @@ impl AclServer {
                 }
                 Ok(None)
             }
+            (["DEMAND", "DELTAPOSITION"], false) => {
+                let [ax, v] = args_n(c)?;
+                let a = query_axis(t, ax)?;
+                let v = number(t, v)?;
+                if v.abs() > MAX_DELTA_DEG {
+                    return Err(err(
+                        codes::OUT_OF_RANGE,
+                        format!("{t}: a step of {v} deg is more than {MAX_DELTA_DEG}"),
+                    ));
+                }
+                table.demand_delta(a, v).map_err(table_err)?;
+                self.last_delta_deg[usize::from(a - 1)] = v;
+                Ok(None)
+            }
+            (["DEMAND", "DELTAPOSITION"], true) => {
+                let a = one_axis(c)?;
+                Ok(Some(num(self.last_delta_deg[usize::from(a - 1)])))
+            }
+            (["LIMIT", "ABSOLUTE"], true) => {
+                let a = one_axis(c)?;
+                let l = table
+                    .absolute_limits(a)
+                    .ok_or_else(|| err(codes::BAD_AXIS, format!("{t}: bad axis")))?;
+                // The real reply goes on with jerk, position and trip limits, which the simulator has not.
+                Ok(Some(format!("{},{}", num(l.rate_dps), num(l.accel_dps2))))
+            }
+            (["LIMIT", "ABSOLUTE"], false) => Err(err(
+                codes::BEYOND_ABSOLUTE_LIMIT,
+                format!("{t}: the factory limits cannot be changed from this interface"),
+            )),
+            (["QUERY", "SYSTEM"], true) => {
+                args_n::<0>(c)?;
+                Ok(Some("3,1,3".to_string()))
+            }
+            (["UTILITY", "LOCKOUT"], false) => {
+                let [on] = args_n(c)?;
+                self.lockout = match on.to_ascii_uppercase().as_str() {
+                    "ON" | "1" => true,
+                    "OFF" | "0" => false,
+                    _ => return Err(err(codes::SYNTAX, format!("{t}: `{on}` is not ON or OFF"))),
+                };
+                tracing::info!(lockout = self.lockout, "panel lockout");
+                Ok(None)
+            }
+            (["UTILITY", "LOCKOUT"], true) => {
+                args_n::<0>(c)?;
+                Ok(Some(if self.lockout { "ON" } else { "OFF" }.to_string()))
+            }
             (["LIMIT", kind @ ("RATE" | "ACCELERATION")], query) => {
                 let kind = if *kind == "RATE" {
                     LimitKind::Rate
@@ -342,7 +413,8 @@ impl AclServer {
                     Ok(None)
                 }
             }
-            (["READ", what], true) => {
+            // For Act2000 compatibility the `?` is optional on the Read queries (TM-8004).
+            (["READ", what], _) => {
                 let a = one_axis(c)?;
                 let s = snapshot(table, a)?;
                 Ok(Some(match *what {
@@ -378,8 +450,10 @@ impl AclServer {
     }
 }
 
-/// Splits a command into header path, query flag and arguments; resolves abbreviations.
-fn parse(text: &str) -> Result<Command<'_>, AclError> {
+/// Splits a command into header path, query flag and arguments; resolves abbreviations. `subsystem` is the
+/// root keyword the parser stays in after a command of the same message (none at its start): a header
+/// without a leading colon is then one of its sub-keywords.
+fn parse<'a>(text: &'a str, subsystem: Option<&'static str>) -> Result<Command<'a>, AclError> {
     if text.is_empty() {
         return Err(err(codes::SYNTAX, "empty command"));
     }
@@ -397,15 +471,33 @@ fn parse(text: &str) -> Result<Command<'_>, AclError> {
         let name = resolve(common, ["IDN", "STB"]).ok_or_else(unknown)?;
         path.push(if name == "IDN" { "*IDN" } else { "*STB" });
     } else {
-        let words: Vec<&str> = header.strip_prefix(':').unwrap_or(header).split(':').collect();
-        if words.len() > 2 {
-            return Err(unknown());
-        }
-        let root = resolve(words[0], ROOTS.iter().map(|r| r.0)).ok_or_else(unknown)?;
-        path.push(root);
-        if let Some(sub) = words.get(1) {
-            let subs = ROOTS.iter().find(|r| r.0 == root).map(|r| r.1).unwrap_or(&[]);
-            path.push(resolve(sub, subs.iter().copied()).ok_or_else(unknown)?);
+        let subs_of = |root: &str| ROOTS.iter().find(|r| r.0 == root).map(|r| r.1).unwrap_or(&[]);
+        match (header.strip_prefix(':'), subsystem) {
+            (None, Some(root)) => {
+                // In a subsystem: one sub-keyword of it; anything else is not in it (a parsing error).
+                if header.contains(':') {
+                    return Err(unknown());
+                }
+                path.push(root);
+                path.push(resolve(header, subs_of(root).iter().copied()).ok_or_else(|| {
+                    err(
+                        codes::UNKNOWN_COMMAND,
+                        format!("unknown command {text} in :{root} (a leading `:` goes back to the root)"),
+                    )
+                })?);
+            }
+            (absolute, _) => {
+                // From the root; the first colon is optional.
+                let words: Vec<&str> = absolute.unwrap_or(header).split(':').collect();
+                if words.len() > 2 {
+                    return Err(unknown());
+                }
+                let root = resolve(words[0], ROOTS.iter().map(|r| r.0)).ok_or_else(unknown)?;
+                path.push(root);
+                if let Some(sub) = words.get(1) {
+                    path.push(resolve(sub, subs_of(root).iter().copied()).ok_or_else(unknown)?);
+                }
+            }
         }
     }
     let args = if rest.is_empty() {
@@ -544,7 +636,7 @@ mod tests {
             ":Demand:Position 2,10",
             ":dem:pos 2,10.5",
             ":L:R? P,1",
-            ":LIMIT:ACCELERATION R,ALL,50;:l:a? rate,3",
+            ":LIMIT:ACCELERATION R,ALL,50;:l:acc? rate,3",
             ":R:V? 1;:M? 2",
             "*idn?",
         ]);
@@ -581,6 +673,42 @@ mod tests {
         assert!(r[7].starts_with("ERR 101,"));
         // Error queue not empty (bit 0), axis 1 at its target (bit 4).
         assert_eq!(r[8], "17");
+    }
+
+    #[test]
+    fn a_chain_stays_in_its_subsystem_and_delta_steps_add_up() {
+        let r = run(&[
+            "Interlock:Close 1;Close 2",
+            ":Mode:Position 1;Rate 2;:Read:Position? 1;Rate 2",
+            ":dem:delta 1, 100;delta 1,100;:Demand:DeltaPosition? 1",
+            ":R:P? 1;Mode? 1",
+            ":D:D 1,-180.5",
+            ":U:L ON;:U:L?;:Q:S?;:L:Abs? 2",
+        ]);
+        assert_eq!(r[0], "OK");
+        assert_eq!(r[1], "0;0");
+        // Two steps of 100° from 0: the demand is 200°, wrapped to -160°, and the last step is kept.
+        assert_eq!(r[2], "100");
+        assert!(r[3].starts_with("ERR 100,") && r[3].contains("in :READ"), "{}", r[3]);
+        assert!(r[4].starts_with("ERR 103,"), "{}", r[4]);
+        let abs = TableConfig::default().absolute[1];
+        assert_eq!(r[5], format!("ON;3,1,3;{},{}", num(abs.rate_dps), num(abs.accel_dps2)));
+    }
+
+    #[test]
+    fn a_delta_moves_the_demand_not_the_position() {
+        let mut t = Table::new(&TableConfig::default());
+        let mut s = AclServer::new();
+        let now = Instant::now();
+        assert_eq!(
+            show(s.handle_line(&mut t, ":I:C 1;:M:P 1;:D:D 1,100;D 1,100", now)),
+            "OK"
+        );
+        for _ in 0..20_000 {
+            t.step(0.001);
+        }
+        let p = t.axis(1).unwrap().position_deg;
+        assert!((p - -160.0).abs() < 1e-9, "{p}");
     }
 
     #[test]

@@ -568,6 +568,19 @@ impl Table {
         Ok(())
     }
 
+    /// Moves the position demand by `delta_deg` (TM-8004's DeltaPosition): the new demand is the old one
+    /// plus the step, wrapped, so repeated steps add up even while the axis is still on its way.
+    pub fn demand_delta(&mut self, axis: u8, delta_deg: f64) -> Result<(), TableError> {
+        let i = Self::index(axis)?;
+        if !delta_deg.is_finite() {
+            return Err(TableError::OutOfRange(format!("position step {delta_deg}")));
+        }
+        self.demand_ready(axis, i, Mode::Position)?;
+        let a = &mut self.axes[i];
+        a.target_deg = wrap_exact(a.target_deg + delta_deg);
+        Ok(())
+    }
+
     pub fn demand_rate(&mut self, axis: u8, rate_dps: f64) -> Result<(), TableError> {
         let i = Self::index(axis)?;
         if !rate_dps.is_finite() {
