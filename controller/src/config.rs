@@ -51,6 +51,9 @@ pub struct TableConfig {
     pub position_tolerance_deg: f64,
     /// A rate axis is at its demanded rate within this.
     pub rate_tolerance_dps: f64,
+    /// Start the guardian (`engine/guardian.rs`) beside `run` and `tui` on an ACL link: it stops the table
+    /// if ratectl dies or hangs, which ACL's lack of a host timeout leaves to the host.
+    pub guardian: bool,
 }
 
 impl Default for TableConfig {
@@ -60,6 +63,7 @@ impl Default for TableConfig {
             watchdog_ms: 500,
             position_tolerance_deg: 1e-3,
             rate_tolerance_dps: 1e-3,
+            guardian: true,
         }
     }
 }

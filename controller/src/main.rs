@@ -75,6 +75,24 @@ enum Command {
     /// Hidden: it is for the docs, not for operators.
     #[command(name = "command-reference", hide = true)]
     Reference,
+    /// The guardian `run` and `tui` start beside themselves (engine/guardian.rs). Hidden: not for operators.
+    #[command(hide = true)]
+    Guardian(GuardianArgs),
+}
+
+#[derive(clap::Args)]
+struct GuardianArgs {
+    #[arg(long)]
+    controller_pid: u32,
+    /// `tcp` (the connection is stdout) or `serial`.
+    #[arg(long)]
+    link: String,
+    #[arg(long)]
+    serial: Option<String>,
+    #[arg(long, default_value_t = 9600)]
+    baud: u32,
+    #[arg(long, default_value_t = 1000)]
+    reply_timeout_ms: u64,
 }
 
 #[derive(Subcommand)]
@@ -88,7 +106,7 @@ enum ProcedureCommand {
 
 fn main() -> ExitCode {
     let cli = Cli::parse();
-    if !matches!(cli.command, Command::Run(_) | Command::Tui(_)) {
+    if !matches!(cli.command, Command::Run(_) | Command::Tui(_) | Command::Guardian(_)) {
         // Output piped into `head` ends quietly, as other Unix tools do, instead of a panic on the closed
         // pipe. Not for `run` and `tui`: they own the table's link, and must see every write error.
         sigpipe::reset();
@@ -154,6 +172,17 @@ fn dispatch(cli: Cli) -> Result<ExitCode> {
         Command::Procedure {
             command: ProcedureCommand::Show(args),
         } => cli::procedure::show_cmd(args, &cfg).map(|_| ExitCode::SUCCESS),
+        Command::Guardian(a) => {
+            let rt = tokio::runtime::Runtime::new()?;
+            let serial = a.serial.map(|p| (p, a.baud));
+            rt.block_on(engine::guardian::run(
+                a.controller_pid,
+                &a.link,
+                serial,
+                std::time::Duration::from_millis(a.reply_timeout_ms),
+            ))
+            .map(|()| ExitCode::SUCCESS)
+        }
         Command::Reference => {
             print!("{}", command_reference());
             Ok(ExitCode::SUCCESS)

@@ -189,6 +189,14 @@ fn check_finite(what: &str, v: f64) -> Result<()> {
     }
 }
 
+/// A table's own limits for one axis, which no limit set on it may exceed: an ACUTROL's factory limits
+/// (`:Limit:Absolute?`).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct FactoryLimits {
+    pub rate_dps: f64,
+    pub accel_dps2: f64,
+}
+
 /// The table, whatever is behind it. Object safe: the controller holds a `Box<dyn Table>`.
 #[async_trait]
 pub trait Table: Send {
@@ -209,6 +217,11 @@ pub trait Table: Send {
     async fn read_state(&mut self) -> Result<[AxisState; 3]>;
     /// Pops the oldest entry of the table's error queue; `None` when it is empty.
     async fn pop_error(&mut self) -> Result<Option<(u32, String)>>;
+    /// The table's factory limits per axis, where it reports them (`None`: it does not).
+    async fn factory_limits(&mut self) -> Result<Option<[FactoryLimits; 3]>>;
+    /// Keeps the table's other interfaces (its operator panel) from commanding it while on
+    /// (`:Utility:Lockout`); a table without such interfaces takes it as done.
+    async fn set_lockout(&mut self, on: bool) -> Result<()>;
 }
 
 /// The chained query behind [`Table::read_state`].
@@ -319,13 +332,69 @@ impl<T: AsyncRead + AsyncWrite + Unpin + Send> Table for AclTable<T> {
             .await
     }
 
+    /// `:Configure:Watchdog` is the simulator's: ACL has no host timeout, and a real ACUTROL refuses the
+    /// command. A refusal is therefore a table without a host watchdog, said in a warning, not a failure.
     async fn set_watchdog_ms(&mut self, ms: u32) -> Result<()> {
-        self.command(&format!(":Configure:Watchdog {ms}")).await
+        match self.command(&format!(":Configure:Watchdog {ms}")).await {
+            Err(e @ Error::Acl { .. }) => {
+                tracing::warn!(
+                    "the table has no host watchdog ({e}): a host that dies leaves it doing what it was last told"
+                );
+                Ok(())
+            }
+            r => r,
+        }
     }
 
     async fn read_state(&mut self) -> Result<[AxisState; 3]> {
         let reply = self.acl.request(READ_STATE_COMMAND).await?;
         parse_state_reply(&reply)
+    }
+
+    async fn factory_limits(&mut self) -> Result<Option<[FactoryLimits; 3]>> {
+        const SYSTEM: &str = ":Query:System?";
+        let reply = self.acl.request(SYSTEM).await?;
+        let axes: Vec<&str> = reply.split(',').map(str::trim).collect();
+        let count: Option<u32> = axes.first().and_then(|n| n.parse().ok());
+        if count != Some(3) || axes.get(1..) != Some(&["1", "3"][..]) {
+            return Err(protocol(
+                SYSTEM,
+                &reply,
+                "ratectl drives a table of three axes numbered 1 to 3 (<count>,<first>,<last> = 3,1,3)",
+            ));
+        }
+        let mut out = [FactoryLimits {
+            rate_dps: 0.0,
+            accel_dps2: 0.0,
+        }; 3];
+        for (i, l) in out.iter_mut().enumerate() {
+            let cmd = format!(":Limit:Absolute? {}", i + 1);
+            let reply = self.acl.request(&cmd).await?;
+            // Rate and acceleration first; a real controller goes on with jerk, position and trip limits.
+            let v: Vec<Option<f64>> = reply.split(',').take(2).map(|f| f.trim().parse().ok()).collect();
+            match v[..] {
+                [Some(rate_dps), Some(accel_dps2)] if rate_dps > 0.0 && accel_dps2 > 0.0 => {
+                    *l = FactoryLimits { rate_dps, accel_dps2 }
+                }
+                _ => {
+                    return Err(protocol(
+                        &cmd,
+                        &reply,
+                        "expected <rate limit>,<acceleration limit>,… (positive numbers)",
+                    ))
+                }
+            }
+        }
+        Ok(Some(out))
+    }
+
+    async fn set_lockout(&mut self, on: bool) -> Result<()> {
+        self.command(if on {
+            ":Utility:Lockout ON"
+        } else {
+            ":Utility:Lockout OFF"
+        })
+        .await
     }
 
     async fn pop_error(&mut self) -> Result<Option<(u32, String)>> {
@@ -427,6 +496,47 @@ mod tests {
             [st[0].interlock, st[1].interlock, st[2].interlock],
             [Interlock::Close, Interlock::Close, Interlock::Open]
         );
+        server.await.unwrap();
+    }
+
+    #[tokio::test]
+    async fn factory_limits_lockout_and_a_refused_watchdog() {
+        let (mut t, s) = table();
+        let (c2, s2) = tokio::io::duplex(4096);
+        let server = serve(
+            s,
+            vec![
+                (":Query:System?".into(), "3,1,3\r\n"),
+                (":Limit:Absolute? 1".into(), "1000,8300,50000,-1e6,1e6,1100,10\r\n"),
+                (":Limit:Absolute? 2".into(), "500,1000\r\n"),
+                (":Limit:Absolute? 3".into(), " 250.5, 400\r\n"),
+                (":Utility:Lockout ON".into(), "\r\n"),
+                (":Utility:Lockout OFF".into(), "\r\n"),
+            ],
+        );
+        let f = t.factory_limits().await.unwrap().unwrap();
+        let l = |rate_dps, accel_dps2| FactoryLimits { rate_dps, accel_dps2 };
+        assert_eq!(f, [l(1000.0, 8300.0), l(500.0, 1000.0), l(250.5, 400.0)]);
+        t.set_lockout(true).await.unwrap();
+        t.set_lockout(false).await.unwrap();
+        server.await.unwrap();
+
+        // A two-axis table, and a watchdog the controller refuses (as a real ACUTROL does).
+        let mut t2 = AclTable::new(AclClient::new(c2, Duration::from_secs(1)));
+        let server = tokio::spawn(async move {
+            let mut server = BufReader::new(s2);
+            for reply in [
+                crate::acl::frame::encode(0, b"2,1,2\r\n"),
+                crate::acl::frame::encode(100, b"unknown command\r\n"),
+            ] {
+                let mut got = String::new();
+                server.read_line(&mut got).await.unwrap();
+                server.get_mut().write_all(&reply).await.unwrap();
+            }
+        });
+        let e = t2.factory_limits().await.unwrap_err().to_string();
+        assert!(e.contains("three axes") && e.contains("2,1,2"), "{e}");
+        t2.set_watchdog_ms(500).await.unwrap();
         server.await.unwrap();
     }
 

@@ -252,6 +252,60 @@ async fn connect_tcp(uri: &str, host: &str, port: u16) -> Result<TcpStream> {
     Ok(stream)
 }
 
+/// What a guardian process (the controller's, which stops the table if the controller dies) holds of the
+/// link of a table opened by [`open_table_guardable`].
+#[derive(Debug)]
+pub enum GuardHold {
+    /// A duplicate of the TCP connection.
+    Tcp(std::os::fd::OwnedFd),
+    /// The serial port, which the guardian opens too ([`open_serial_shared`]).
+    Serial { path: String, baud: u32 },
+    /// Nothing: a CAN table, whose drives have their own heartbeat.
+    None,
+}
+
+/// Opens a serial port with a shared lock: the table's port as the controller and its guardian both hold
+/// it. A program that asks for the port exclusively (as ratectl does without a guardian) is still kept out.
+#[cfg(feature = "serial")]
+pub fn open_serial_shared(uri: &str, path: &str, baud: u32) -> Result<SerialStream> {
+    let port = tokio_serial::new(path, baud)
+        .exclusive(false)
+        .open_native_async()
+        .map_err(|e| open_err(uri)(e.into()))?;
+    tracing::info!(uri, path, baud, "opened serial port (shared with the guardian)");
+    Ok(port)
+}
+
+/// [`open_table`], and what a guardian needs to hold the same link: for TCP a duplicate of the connection;
+/// for serial the port's path, the port being opened shared ([`open_serial_shared`]).
+pub async fn open_table_guardable(uri: &str, reply_timeout: Duration) -> Result<(Box<dyn Table>, GuardHold)> {
+    let target = parse_for(uri, &[Service::Acl, Service::Cia402])?;
+    match target.endpoint {
+        Endpoint::Tcp { host, port } => {
+            let stream = connect_tcp(uri, &host, port).await?;
+            let dup = std::os::fd::AsFd::as_fd(&stream)
+                .try_clone_to_owned()
+                .map_err(open_err(uri))?;
+            Ok((
+                Box::new(AclTable::new(AclClient::new(stream, reply_timeout))),
+                GuardHold::Tcp(dup),
+            ))
+        }
+        #[cfg(feature = "serial")]
+        Endpoint::Serial { path, baud } => {
+            let port = open_serial_shared(uri, &path, baud)?;
+            if let Err(e) = port.clear(tokio_serial::ClearBuffer::Input) {
+                tracing::warn!(uri, error = %e, "could not flush serial input");
+            }
+            Ok((
+                Box::new(AclTable::new(AclClient::new(port, reply_timeout))),
+                GuardHold::Serial { path, baud },
+            ))
+        }
+        _ => Ok((open_table(uri, reply_timeout).await?, GuardHold::None)),
+    }
+}
+
 /// Opens the rate table at `uri` (`acl+serial://...` or `acl+tcp://...`).
 pub async fn open_table(uri: &str, reply_timeout: Duration) -> Result<Box<dyn Table>> {
     let target = parse_for(uri, &[Service::Acl, Service::Cia402])?;

@@ -380,6 +380,10 @@ impl SimHandle {
     pub fn axes(&self) -> [AxisSnapshot; 3] {
         self.shared.lock().table.snapshot()
     }
+    /// The rate limit of `axis` in the mode of `set`, deg/s, as the table has it now.
+    pub fn rate_limit_dps(&self, axis: u8, set: crate::table::LimitSet) -> Option<f64> {
+        self.shared.lock().table.limit(axis, set, crate::table::LimitKind::Rate)
+    }
     /// The true Gauss-Markov bias states of the samples `from..=to` (every [`BIAS_TRUTH_EVERY`]th one); with
     /// a fixture of units, those of the first unit.
     pub fn bias_truth(&self, from: u64, to: u64) -> Vec<BiasTruthRow> {

@@ -493,12 +493,14 @@ pub fn table_rates(addr: &str) -> Vec<f64> {
         .collect()
 }
 
-/// Asserts, through the simulator's own ACL on TCP, that every axis is at rest with its interlock open.
+/// Asserts, through the simulator's own ACL on TCP, that every axis is at rest with its interlock open, and
+/// that the operator panel is not locked out (the controller releases its lockout on every way out).
 pub fn assert_at_rest_and_open(addr: &str) {
     assert_eq!(table_rates(addr), vec![0.0, 0.0, 0.0]);
     for a in 1..=3 {
         assert_eq!(acl(addr, &format!(":Interlock? {a}")), "Open", "axis {a}");
     }
+    assert_eq!(acl(addr, ":Utility:Lockout?"), "OFF", "the panel lockout was left on");
 }
 
 /// The fit of a run against the simulator's truth: within 5 σ parameter by parameter, and the RMS per group

@@ -535,7 +535,10 @@ fn a_failed_run_writes_its_report_and_run_end() {
     assert_eq!(end["status"], 1);
     assert_eq!(end["result"], "failed");
     let message = end["message"].as_str().unwrap();
-    assert!(message.contains("run aborted") && message.contains("no reply"), "{end}");
+    assert!(
+        message.contains("run aborted") && message.contains("no whole reply"),
+        "{end}"
+    );
     let done = named(&ev, "step_done").len() as u64;
     assert!(done >= 1, "the link went silent before the first step: {end}");
     let report: Value = serde_json::from_slice(&std::fs::read(dir.path().join("failed.report.json")).unwrap()).unwrap();

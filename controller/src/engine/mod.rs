@@ -5,6 +5,7 @@
 
 pub mod dataset;
 pub mod fixture;
+pub mod guardian;
 pub mod links;
 pub mod recorder;
 pub mod resume;

@@ -7,7 +7,7 @@
 
 use crate::config::Limits;
 use async_trait::async_trait;
-use ratectl_drivers::table::{AxisSel, AxisState, LimitMode, Mode, Table};
+use ratectl_drivers::table::{AxisSel, AxisState, FactoryLimits, LimitMode, Mode, Table};
 use ratectl_drivers::{Error as DriverError, Result as DriverResult};
 use ratectl_procedures::procedure::{AxisDemand, Procedure};
 use std::time::Duration;
@@ -191,10 +191,21 @@ impl Table for Supervised {
     async fn pop_error(&mut self) -> DriverResult<Option<(u32, String)>> {
         self.inner.pop_error().await
     }
+    async fn factory_limits(&mut self) -> DriverResult<Option<[ratectl_drivers::table::FactoryLimits; 3]>> {
+        self.inner.factory_limits().await
+    }
+    async fn set_lockout(&mut self, on: bool) -> DriverResult<()> {
+        self.inner.set_lockout(on).await
+    }
 }
 
-/// Sets the configured limits on the table, for both modes and every axis.
+/// Sets the configured limits on the table, for both modes and every axis, after checking them against the
+/// table's factory limits where it reports them: a limit beyond them is refused before anything is set,
+/// naming the axis, the value and the table's limit.
 pub async fn apply_limits(table: &mut dyn Table, limits: &Limits) -> DriverResult<()> {
+    if let Some(factory) = table.factory_limits().await? {
+        check_factory(limits, &factory)?;
+    }
     for i in 0..3u8 {
         let ax = AxisSel::One(i + 1);
         let k = usize::from(i);
@@ -210,6 +221,69 @@ pub async fn apply_limits(table: &mut dyn Table, limits: &Limits) -> DriverResul
             .await?;
     }
     Ok(())
+}
+
+/// Every station limit against the table's factory limits.
+fn check_factory(limits: &Limits, factory: &[FactoryLimits; 3]) -> DriverResult<()> {
+    for (i, f) in factory.iter().enumerate() {
+        let rates = [
+            ("position_rate_dps", limits.position_rate_dps[i]),
+            ("rate_dps", limits.rate_dps[i]),
+        ];
+        let accels = [
+            ("position_accel_dps2", limits.position_accel_dps2[i]),
+            ("rate_accel_dps2", limits.rate_accel_dps2[i]),
+        ];
+        let beyond = rates
+            .iter()
+            .map(|&(k, v)| (k, v, f.rate_dps, "deg/s"))
+            .chain(accels.iter().map(|&(k, v)| (k, v, f.accel_dps2, "deg/s²")))
+            .find(|&(_, v, max, _)| v > max);
+        if let Some((key, v, max, unit)) = beyond {
+            return Err(DriverError::InvalidArgument(format!(
+                "[limits] {key} of axis {} is {v} {unit}, beyond the table's factory limit of {max} {unit} \
+                 (:Limit:Absolute? {}): lower it in the station configuration",
+                i + 1,
+                i + 1
+            )));
+        }
+    }
+    Ok(())
+}
+
+/// The stop sequence of a controller taking over a table it did not command (the guardian): every axis in
+/// Rate mode to zero rate, at its rate-mode acceleration limit, and held in Position mode once at rest;
+/// then every interlock open ([`bring_to_rest`]). Returns the last state read.
+pub async fn stop_sequence(table: &mut dyn Table, timeout: Duration) -> anyhow::Result<[AxisState; 3]> {
+    let st = table.read_state().await?;
+    let rate_axes: Vec<u8> = (1..=3u8)
+        .filter(|&a| st[usize::from(a - 1)].mode == Mode::Rate)
+        .collect();
+    for &a in &rate_axes {
+        table.demand_rate(a, 0.0).await?;
+    }
+    let start = tokio::time::Instant::now();
+    loop {
+        let st = table.read_state().await?;
+        if rate_axes.iter().all(|&a| st[usize::from(a - 1)].rate_dps == 0.0) {
+            break;
+        }
+        if start.elapsed() > timeout {
+            tracing::warn!("the rate axes did not reach zero rate in {timeout:?}: opening the interlocks");
+            break;
+        }
+        tokio::time::sleep(Duration::from_millis(10)).await;
+    }
+    for &a in &rate_axes {
+        if let Err(e) = table.set_mode(AxisSel::One(a), Mode::Position).await {
+            tracing::warn!("axis {a} not held: {}", ratectl_drivers::chain(&e));
+        }
+    }
+    let st = bring_to_rest(table, timeout).await?;
+    if let Err(e) = table.set_lockout(false).await {
+        tracing::warn!("the panel lockout not released: {}", ratectl_drivers::chain(&e));
+    }
+    Ok(st)
 }
 
 /// Opens every interlock and waits (polling every 10 ms, up to `timeout`) until every axis is at rest.
@@ -236,6 +310,69 @@ pub async fn bring_to_rest(table: &mut dyn Table, timeout: Duration) -> anyhow::
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// Against the simulator's ACUTROL over TCP: a station limit beyond the factory limits is refused before
+    /// any limit reaches the table (the position-mode limits, sent first, stay as they were).
+    #[cfg(feature = "sim")]
+    #[tokio::test]
+    async fn a_station_limit_beyond_the_factory_limits_is_refused_before_any_is_set() {
+        use sim_table::{table::Limits as SimLimits, ServeOptions, SimConfig, TableConfig};
+        let table = TableConfig {
+            absolute: [SimLimits {
+                rate_dps: 250.0,
+                accel_dps2: 400.0,
+            }; 3],
+            position_mode: [SimLimits {
+                rate_dps: 90.0,
+                accel_dps2: 90.0,
+            }; 3],
+            rate_mode: [SimLimits {
+                rate_dps: 200.0,
+                accel_dps2: 90.0,
+            }; 3],
+            ..TableConfig::default()
+        };
+        let serve = ServeOptions {
+            ptys: false,
+            acl_tcp: Some("127.0.0.1:0".parse().unwrap()),
+            ..ServeOptions::default()
+        };
+        let sim = sim_table::start(
+            SimConfig {
+                table,
+                ..SimConfig::default()
+            },
+            serve,
+        )
+        .unwrap();
+        let uri = format!("acl+tcp://{}", sim.acl_tcp().unwrap());
+        let mut t = ratectl_drivers::open_table(&uri, Duration::from_secs(2)).await.unwrap();
+        let mut limits = Limits {
+            position_rate_dps: [80.0; 3],
+            rate_dps: [200.0, 300.0, 200.0],
+            ..Limits::default()
+        };
+        let e = apply_limits(t.as_mut(), &limits).await.unwrap_err().to_string();
+        assert!(
+            e.contains("rate_dps of axis 2 is 300 deg/s") && e.contains("factory limit of 250 deg/s"),
+            "{e}"
+        );
+        let limit = t.factory_limits().await.unwrap().unwrap();
+        assert_eq!(
+            limit[1],
+            FactoryLimits {
+                rate_dps: 250.0,
+                accel_dps2: 400.0
+            }
+        );
+        // Nothing was set: the simulator still has its own position-mode rate limit.
+        for a in 1..=3 {
+            assert_eq!(sim.rate_limit_dps(a, sim_table::table::LimitSet::Position), Some(90.0));
+        }
+        limits.rate_dps[1] = 250.0;
+        apply_limits(t.as_mut(), &limits).await.unwrap();
+        assert_eq!(sim.rate_limit_dps(1, sim_table::table::LimitSet::Position), Some(80.0));
+    }
     use ratectl_drivers::table::Interlock;
     use ratectl_procedures::procedure::{thesis, Context};
     use std::sync::{Arc, Mutex};
@@ -289,6 +426,12 @@ mod tests {
         }
         async fn pop_error(&mut self) -> DriverResult<Option<(u32, String)>> {
             Ok(None)
+        }
+        async fn factory_limits(&mut self) -> DriverResult<Option<[ratectl_drivers::table::FactoryLimits; 3]>> {
+            Ok(None)
+        }
+        async fn set_lockout(&mut self, _: bool) -> DriverResult<()> {
+            Ok(())
         }
     }
 

@@ -10,8 +10,8 @@ use crate::conclude::production::{self, OpenUnit, ProductionArgs};
 use crate::config::Config;
 use crate::engine::links::LinkArgs;
 use crate::engine::recorder::{RecorderHandle, RecorderThread};
-use crate::engine::safety;
 use crate::engine::sequencer::{run_safely, ImuMsg, RunOutcome, SeqUnit, Sequencer, Stop};
+use crate::engine::{guardian, safety};
 use crate::output::progress::RunOutput;
 use crate::output::report;
 use anyhow::{Context as _, Result};
@@ -99,6 +99,8 @@ pub struct Session {
     /// A resumed run's earlier parts, oldest first: where its noise analysis reads those dwells back.
     earlier_parts: Vec<PathBuf>,
     table: safety::Supervised,
+    /// Stops the table if ratectl dies or hangs; dismissed once the table is at rest.
+    guardian: Option<guardian::Guardian>,
     imus: Vec<Box<dyn ratectl_drivers::ImuSource>>,
     units: Vec<OpenUnit>,
     chamber: Option<Box<dyn ratectl_drivers::chamber::Chamber>>,
@@ -164,7 +166,9 @@ pub async fn connect(req: &Request<'_>, prepared: Prepared, out: &mut RunOutput)
     }
 
     let reply_timeout = Duration::from_millis(cfg.table.reply_timeout_ms);
-    let table = ratectl_drivers::open_table(&table_uri, reply_timeout).await?;
+    // The in-process simulator dies with ratectl: only a table of its own gets a guardian.
+    let guarded = cfg.table.guardian && sim.is_none();
+    let (table, guardian) = guardian::open_guarded(&table_uri, reply_timeout, guarded).await?;
     let mut imus = Vec::new();
     if units.is_empty() {
         imus.push(ratectl_drivers::open_imu(&imu_uri).await?);
@@ -237,6 +241,7 @@ pub async fn connect(req: &Request<'_>, prepared: Prepared, out: &mut RunOutput)
         earlier_parts: resume.as_ref().map(|r| r.parts.clone()).unwrap_or_default(),
         done: resume.map(|r| r.done),
         table,
+        guardian,
         imus,
         units,
         chamber,
@@ -339,6 +344,12 @@ impl Session {
         }
         let (outcome, rest) = run_safely(&mut seq).await;
         drop(seq);
+        // At rest: the guardian has nothing left to guard. Not at rest: it stays, and acts when ratectl exits.
+        if rest.is_ok() {
+            if let Some(g) = self.guardian.take() {
+                g.dismiss();
+            }
+        }
         imu_stop.cancel();
         let mut all_stats = Vec::new();
         for t in imu_tasks {

@@ -242,9 +242,11 @@ pub async fn run(args: TuiArgs, cfg: Config) -> Result<ExitCode> {
         ..Default::default()
     };
     let reply_timeout = Duration::from_millis(cfg.table.reply_timeout_ms);
-    let table = ratectl_drivers::open_table(&table_uri, reply_timeout)
-        .await
-        .with_context(|| format!("cannot open the table {table_uri}"))?;
+    // The in-process simulator dies with ratectl: only a table of its own gets a guardian.
+    let (table, guardian) =
+        crate::engine::guardian::open_guarded(&table_uri, reply_timeout, cfg.table.guardian && sim.is_none())
+            .await
+            .with_context(|| format!("cannot open the table {table_uri}"))?;
     let mut imu = ratectl_drivers::open_imu(&imu_uri)
         .await
         .with_context(|| format!("cannot open the IMU {imu_uri}"))?;
@@ -259,6 +261,10 @@ pub async fn run(args: TuiArgs, cfg: Config) -> Result<ExitCode> {
     ratectl_drivers::Table::set_watchdog_ms(&mut table, cfg.table.watchdog_ms)
         .await
         .context("cannot arm the table's watchdog")?;
+    // Last before the worker takes the table, so every way out from here releases it.
+    ratectl_drivers::Table::set_lockout(&mut table, true)
+        .await
+        .context("cannot lock the table's operator panel out")?;
 
     let (ev_tx, mut ev_rx) = mpsc::unbounded_channel::<TableEvent>();
     let (handle, task) = worker::spawn(Box::new(table), ev_tx);
@@ -447,12 +453,18 @@ pub async fn run(args: TuiArgs, cfg: Config) -> Result<ExitCode> {
     let mut table = task.await.context("the table task failed")?;
     eprintln!("ratectl tui: bringing the table to rest…");
     let rest = worker::stop_on_exit(table.as_mut()).await;
+    if let Err(e) = table.set_lockout(false).await {
+        tracing::warn!("cannot release the panel lockout: {}", ratectl_drivers::chain(&e));
+    }
     match &rest {
         Ok(()) => {
             if let Err(e) = table.set_watchdog_ms(0).await {
                 tracing::warn!("cannot disarm the watchdog: {}", ratectl_drivers::chain(&e));
             }
             eprintln!("ratectl tui: the table is at rest with its interlocks open");
+            if let Some(g) = guardian {
+                g.dismiss();
+            }
         }
         Err(e) => eprintln!(
             "ratectl tui: the table could NOT be brought to rest ({e:#}); its host watchdog ({} ms) stops it",

@@ -141,6 +141,12 @@ impl Table for Observed {
     async fn pop_error(&mut self) -> DResult<Option<(u32, String)>> {
         self.inner.pop_error().await
     }
+    async fn factory_limits(&mut self) -> DResult<Option<[ratectl_drivers::table::FactoryLimits; 3]>> {
+        self.inner.factory_limits().await
+    }
+    async fn set_lockout(&mut self, on: bool) -> DResult<()> {
+        self.inner.set_lockout(on).await
+    }
 }
 
 impl TableHandle {
@@ -429,6 +435,12 @@ pub(crate) mod tests {
         }
         async fn pop_error(&mut self) -> DResult<Option<(u32, String)>> {
             Ok(None)
+        }
+        async fn factory_limits(&mut self) -> DResult<Option<[ratectl_drivers::table::FactoryLimits; 3]>> {
+            Ok(None)
+        }
+        async fn set_lockout(&mut self, _: bool) -> DResult<()> {
+            Ok(())
         }
     }
 

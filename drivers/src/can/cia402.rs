@@ -1663,6 +1663,16 @@ impl Table for Cia402Table {
     async fn pop_error(&mut self) -> Result<Option<(u32, String)>> {
         Ok(lock(&self.shared).errors.pop_front().map(|(c, t)| (u32::from(c), t)))
     }
+
+    /// CiA 402 has no factory limits object that every drive carries: the station's limits are the limits.
+    async fn factory_limits(&mut self) -> Result<Option<[crate::table::FactoryLimits; 3]>> {
+        Ok(None)
+    }
+
+    /// Drives on CAN have no other interface to lock out.
+    async fn set_lockout(&mut self, _on: bool) -> Result<()> {
+        Ok(())
+    }
 }
 
 #[cfg(test)]

@@ -502,6 +502,8 @@ impl<'a> Sequencer<'a> {
     async fn prepare(&mut self) -> Result<(), Stop> {
         let idn = self.table.identify().await?;
         tracing::info!("table: {idn}");
+        // The operator panel stays out of the run; `run_safely` releases it on every way out.
+        self.table.set_lockout(true).await?;
         self.table.reset_faults().await?;
         crate::engine::safety::apply_limits(self.table, &self.config.limits).await?;
         if self.config.table.watchdog_ms > 0 {
@@ -810,6 +812,12 @@ pub async fn run_safely(seq: &mut Sequencer<'_>) -> (Result<RunOutcome, Stop>, a
             }
         }
         Err(e) => tracing::error!("could not bring the table to rest: {e:#}"),
+    }
+    if let Err(e) = seq.table.set_lockout(false).await {
+        tracing::warn!(
+            "could not release the table's panel lockout: {}",
+            ratectl_drivers::chain(&e)
+        );
     }
     if let Err(e) = &result {
         seq.event(EventKind::Aborted, None, Some(e.to_string()));

@@ -174,6 +174,12 @@ impl Table for MemTable {
     async fn pop_error(&mut self) -> DriverResult<Option<(u32, String)>> {
         Ok(None)
     }
+    async fn factory_limits(&mut self) -> DriverResult<Option<[ratectl_drivers::table::FactoryLimits; 3]>> {
+        Ok(None)
+    }
+    async fn set_lockout(&mut self, _: bool) -> DriverResult<()> {
+        Ok(())
+    }
 }
 
 /// An IMU on the in-memory table: `BATCH` samples a millisecond. The lead's samples are the world's time;
