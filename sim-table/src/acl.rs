@@ -16,8 +16,9 @@
 //! `:Demand:{Position,Rate} <ax|ALL>,<value>`, `:Demand:DeltaPosition[?] <ax>[,<deg>]` (at most 180°),
 //! `:Limit:{Rate,Acceleration} <P|R>,<ax|ALL>,<value>` and their `? <P|R>,<ax>` queries,
 //! `:Limit:Absolute? <ax>` (rate and acceleration; the set form is refused), `:Query:System?`,
-//! `:Utility:Lockout ON|OFF[?]`, `:Read:{Position,Rate,Acceleration,Vector}[?] <ax>`; and, not ACUTROL's,
-//! `:Query:Error?` (pops the simulator's error queue) and `:Configure:Watchdog <ms>` (its host watchdog).
+//! `:Utility:Lockout ON|OFF[?]`, `:Read:{Position,Rate,Acceleration,Vector}[?] <ax>`, `:Query:Error? <code>`
+//! (the code's text); and, not ACUTROL's, `:Query:Error?` without a code (pops the simulator's error queue)
+//! and `:Configure:Watchdog <ms>` (its host watchdog, off until armed).
 //!
 //! `*STB?` bits: 0 error queue not empty, 1 fault latched, 2 watchdog expired, 3 any axis moving, 4 every
 //! servoed axis at its target (also set when no axis is servoed). Numbers are printed with `{}` of f64: the
@@ -424,8 +425,18 @@ impl AclServer {
                     _ => format!("{};{};{}", num(s.position_deg), num(s.rate_dps), num(s.accel_dps2)),
                 }))
             }
+            (["QUERY", "ERROR"], true) if !c.args.is_empty() => {
+                // TM-8004: the text of an error code; the queue is untouched.
+                let [code] = args_n(c)?;
+                let code: u32 = code
+                    .parse()
+                    .map_err(|_| err(codes::SYNTAX, format!("{t}: error code `{code}` is not a number")))?;
+                let text = error_text(code)
+                    .ok_or_else(|| err(codes::OUT_OF_RANGE, format!("{t}: no error has code {code}")))?;
+                Ok(Some(text.to_string()))
+            }
             (["QUERY", "ERROR"], true) => {
-                args_n::<0>(c)?;
+                // Without a code, the simulator's own: pops its error queue.
                 Ok(Some(match self.errors.pop_front() {
                     Some(e) => e.to_string(),
                     None => "0,\"No error\"".to_string(),
@@ -448,6 +459,22 @@ impl AclServer {
             _ => Err(err(codes::UNKNOWN_COMMAND, format!("unknown command {t}"))),
         }
     }
+}
+
+/// The description of an error code, as `:Query:Error? <code>` gives it.
+pub fn error_text(code: u32) -> Option<&'static str> {
+    Some(match code {
+        0 => "No error",
+        codes::UNKNOWN_COMMAND => "Unknown command",
+        codes::SYNTAX => "Syntax error",
+        codes::BAD_AXIS => "Bad axis",
+        codes::OUT_OF_RANGE => "Parameter out of range",
+        codes::BEYOND_ABSOLUTE_LIMIT => "Beyond the absolute limit",
+        codes::NOT_READY => "Axis not ready (not servoed, interlock open or wrong mode)",
+        codes::FAULT_LATCHED => "Fault latched",
+        codes::WATCHDOG_EXPIRED => "Host watchdog expired (the simulator's)",
+        _ => return None,
+    })
 }
 
 /// Splits a command into header path, query flag and arguments; resolves abbreviations. `subsystem` is the
@@ -693,6 +720,15 @@ mod tests {
         assert!(r[4].starts_with("ERR 103,"), "{}", r[4]);
         let abs = TableConfig::default().absolute[1];
         assert_eq!(r[5], format!("ON;3,1,3;{},{}", num(abs.rate_dps), num(abs.accel_dps2)));
+    }
+
+    #[test]
+    fn the_text_of_a_code_leaves_the_queue_alone() {
+        let r = run(&[":M? 4", ":Q:E? 102", ":Q:E? 102;:Q:E?", ":Q:E?", ":Q:E? 999"]);
+        assert_eq!(r[1], "Bad axis");
+        assert!(r[2].starts_with("Bad axis;102,"), "{}", r[2]);
+        assert_eq!(r[3], "0,\"No error\"");
+        assert!(r[4].starts_with("ERR 103,"), "{}", r[4]);
     }
 
     #[test]

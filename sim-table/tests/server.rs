@@ -153,9 +153,9 @@ fn acl_every_error_code() {
     assert_eq!(c.code(":M? ALL"), 102);
     assert_eq!(c.code(":I:C 0"), 102);
     assert_eq!(c.code(":L:R P,1,-5"), 103);
-    assert_eq!(c.code(":L:A R,1,NaN"), 103);
+    assert_eq!(c.code(":L:Acc R,1,NaN"), 103);
     assert_eq!(c.code(":L:R P,1,600"), 104);
-    assert_eq!(c.code(":L:A P,ALL,1000.5"), 104);
+    assert_eq!(c.code(":L:Acc P,ALL,1000.5"), 104);
     // Interlock open: not servoed.
     assert_eq!(c.code(":M 1,Rate"), 201);
     assert_eq!(c.ask(":I:C 1"), "OK");

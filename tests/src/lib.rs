@@ -493,13 +493,18 @@ pub fn table_rates(addr: &str) -> Vec<f64> {
         .collect()
 }
 
-/// Asserts, through the simulator's own ACL on TCP, that every axis is at rest with its interlock open, and
-/// that the operator panel is not locked out (the controller releases its lockout on every way out).
+/// Asserts, through the simulator's own ACL on TCP, that every axis is at rest with its interlock open.
 pub fn assert_at_rest_and_open(addr: &str) {
     assert_eq!(table_rates(addr), vec![0.0, 0.0, 0.0]);
     for a in 1..=3 {
         assert_eq!(acl(addr, &format!(":Interlock? {a}")), "Open", "axis {a}");
     }
+}
+
+/// After ratectl exited: [`assert_at_rest_and_open`], and the operator panel no longer locked out (ratectl
+/// releases its lockout on every way out it lives through).
+pub fn assert_left_at_rest(addr: &str) {
+    assert_at_rest_and_open(addr);
     assert_eq!(acl(addr, ":Utility:Lockout?"), "OFF", "the panel lockout was left on");
 }
 

@@ -9,7 +9,7 @@
 //! is still inside after 13000 samples (650 ms at time scale 20) of delay.
 
 use ratectl_recordings::Recording;
-use ratectl_tests::{assert_at_rest_and_open, read_mcap_py, table_rates, Sim};
+use ratectl_tests::{assert_left_at_rest, read_mcap_py, table_rates, Sim};
 use std::path::{Path, PathBuf};
 use std::process::{Command, ExitStatus};
 use std::time::{Duration, Instant};
@@ -237,7 +237,7 @@ fn table_link_stall_shorter_than_the_reply_timeout_is_ridden_out() {
     assert!(o.status.success(), "{}", o.stderr);
     let r = read(&o.rec);
     assert!(r.events.iter().any(|(_, e)| e.event == "run_end"));
-    assert_at_rest_and_open(sim.acl_tcp.as_ref().unwrap());
+    assert_left_at_rest(sim.acl_tcp.as_ref().unwrap());
 }
 
 #[test]
@@ -269,7 +269,7 @@ fn acl_corruption_both_ways_is_sent_again_and_nothing_corrupted_runs() {
         queued.iter().all(|e| e.starts_with("101,") && e.contains("not ASCII")),
         "{queued:?}"
     );
-    assert_at_rest_and_open(&tcp);
+    assert_left_at_rest(&tcp);
 }
 
 /// A fault that must end the run at once (exit status 1): the fault spec without its `at` (placed at [`AT`]), what the operator must be
@@ -321,7 +321,7 @@ abort_tests! {
         fault: "acl-flip:dir=reply,count=3",
         told: &["not ASCII", "the table is at rest with its interlocks open"],
         aborted: "not ASCII",
-    }, then |sim, _, _| assert_at_rest_and_open(sim.acl_tcp.as_ref().unwrap());
+    }, then |sim, _, _| assert_left_at_rest(sim.acl_tcp.as_ref().unwrap());
 
     tracking_error_trip_aborts_naming_the_axis_with_the_table_at_rest => Abort {
         fault: "axis-trip:axis=3",
@@ -347,7 +347,7 @@ abort_tests! {
         fault: "interlock",
         told: &["axis 1 interlock opened by the table", "axis 3 interlock opened"],
         aborted: "interlock opened by the table",
-    }, then |sim, _, _| assert_at_rest_and_open(sim.acl_tcp.as_ref().unwrap());
+    }, then |sim, _, _| assert_left_at_rest(sim.acl_tcp.as_ref().unwrap());
 
     // Axis 2 seizes during step 1 (where it holds 0 deg); step 2 needs it at -90 deg.
     stuck_axis_aborts_naming_the_axis_with_the_table_at_rest => Abort {
@@ -362,7 +362,7 @@ abort_tests! {
             .map(|(_, e)| e.step)
             .collect();
         assert_eq!(complete, [1], "step 1 measured, step 2 never reached");
-        assert_at_rest_and_open(sim.acl_tcp.as_ref().unwrap());
+        assert_left_at_rest(sim.acl_tcp.as_ref().unwrap());
     };
 }
 

@@ -74,10 +74,12 @@ fn rest_within(addr: &str, from: Instant, within: Duration) -> Duration {
     }
 }
 
+/// Every interlock open and the panel lockout released, as the guardian leaves the table.
 fn assert_open(addr: &str) {
     for a in 1..=3 {
         assert_eq!(try_acl(addr, &format!(":Interlock? {a}")).unwrap(), "Open", "axis {a}");
     }
+    assert_eq!(try_acl(addr, ":Utility:Lockout?").unwrap(), "OFF");
 }
 
 #[test]

@@ -5,7 +5,7 @@
 
 use ratectl_recordings::Recording;
 use ratectl_tests::{
-    assert_at_rest_and_open, flatten, group_rms_vs_thesis, json_stdout, ratectl, rms, Running, Sim, MAGNITUDE,
+    assert_left_at_rest, flatten, group_rms_vs_thesis, json_stdout, ratectl, rms, Running, Sim, MAGNITUDE,
 };
 use serde_json::Value;
 use std::path::Path;
@@ -295,7 +295,7 @@ fn ctrl_c_during_a_re_measure_brings_the_table_to_rest() {
     run.signal("-INT");
     let (status, _) = run.finish();
     assert_eq!(status.code(), Some(130));
-    assert_at_rest_and_open(sim.acl_tcp.as_ref().unwrap());
+    assert_left_at_rest(sim.acl_tcp.as_ref().unwrap());
     let r = ratectl_tests::read_recording(&rec).expect("the interrupted recording is readable");
     let events: Vec<&str> = r.events.iter().map(|(_, e)| e.event.as_str()).collect();
     let re = events

@@ -1,7 +1,7 @@
 //! Every path that can leave the table moving ends with the table at rest: Ctrl-C (SIGINT), SIGTERM, and a
 //! controller that dies outright (the table's own host watchdog, armed by ratectl, stops it).
 
-use ratectl_tests::{acl, assert_at_rest_and_open, table_rates, Running, Sim};
+use ratectl_tests::{acl, assert_left_at_rest, table_rates, Running, Sim};
 use std::time::Duration;
 
 /// Starts `ratectl run thesis` on the simulator and returns once it is in a rate step (50 deg/s, step 34).
@@ -37,7 +37,7 @@ fn assert_stopped_by_ratectl(sig: &str) {
         "ratectl took {took:?} to stop after {sig}"
     );
     // ratectl waited for rest before exiting: no delay needed here.
-    assert_at_rest_and_open(&tcp);
+    assert_left_at_rest(&tcp);
     let r = ratectl_tests::read_recording(&rec).expect("the interrupted recording is readable");
     assert!(r.events.iter().any(|(_, e)| e.event == "aborted"));
     assert!(!r.imu.is_empty());

@@ -5,7 +5,7 @@
 //! A chamber alarm and a lost chamber link each stop the run with the table at rest; set points beyond the
 //! chamber's limits are refused before anything starts.
 
-use ratectl_tests::{assert_at_rest_and_open, fails_with, json_stdout, ratectl, Running, Sim};
+use ratectl_tests::{assert_left_at_rest, fails_with, json_stdout, ratectl, Running, Sim};
 
 const SOAK: &str = r#"
 name = "soak-test"
@@ -249,7 +249,7 @@ fn stopped_by(fault: &str, needle: &str) {
     let (status, stderr) = run.finish();
     assert!(!status.success(), "the run went on after {fault}");
     assert!(stderr.contains(needle), "stderr lacks {needle:?}:\n{stderr}");
-    assert_at_rest_and_open(sim.acl_tcp.as_ref().unwrap());
+    assert_left_at_rest(sim.acl_tcp.as_ref().unwrap());
     let r = ratectl_tests::read_recording(&rec).expect("the recording is closed and readable");
     let aborted = r
         .events
