@@ -227,12 +227,15 @@ fn parse_for(uri: &str, want: &[Service]) -> Result<Target> {
     Ok(target)
 }
 
+/// Opens a serial port: `exclusive` as ratectl opens the table's port alone, shared (a shared lock) as it
+/// and its guardian both hold it.
 #[cfg(feature = "serial")]
-fn open_serial(uri: &str, path: &str, baud: u32) -> Result<SerialStream> {
+fn open_serial(uri: &str, path: &str, baud: u32, exclusive: bool) -> Result<SerialStream> {
     let port = tokio_serial::new(path, baud)
+        .exclusive(exclusive)
         .open_native_async()
         .map_err(|e| open_err(uri)(e.into()))?;
-    tracing::info!(uri, path, baud, "opened serial port");
+    tracing::info!(uri, path, baud, exclusive, "opened serial port");
     Ok(port)
 }
 
@@ -268,46 +271,22 @@ pub enum GuardHold {
 /// it. A program that asks for the port exclusively (as ratectl does without a guardian) is still kept out.
 #[cfg(feature = "serial")]
 pub fn open_serial_shared(uri: &str, path: &str, baud: u32) -> Result<SerialStream> {
-    let port = tokio_serial::new(path, baud)
-        .exclusive(false)
-        .open_native_async()
-        .map_err(|e| open_err(uri)(e.into()))?;
-    tracing::info!(uri, path, baud, "opened serial port (shared with the guardian)");
-    Ok(port)
+    open_serial(uri, path, baud, false)
 }
 
 /// [`open_table`], and what a guardian needs to hold the same link: for TCP a duplicate of the connection;
 /// for serial the port's path, the port being opened shared ([`open_serial_shared`]).
 pub async fn open_table_guardable(uri: &str, reply_timeout: Duration) -> Result<(Box<dyn Table>, GuardHold)> {
-    let target = parse_for(uri, &[Service::Acl, Service::Cia402])?;
-    match target.endpoint {
-        Endpoint::Tcp { host, port } => {
-            let stream = connect_tcp(uri, &host, port).await?;
-            let dup = std::os::fd::AsFd::as_fd(&stream)
-                .try_clone_to_owned()
-                .map_err(open_err(uri))?;
-            Ok((
-                Box::new(AclTable::new(AclClient::new(stream, reply_timeout))),
-                GuardHold::Tcp(dup),
-            ))
-        }
-        #[cfg(feature = "serial")]
-        Endpoint::Serial { path, baud } => {
-            let port = open_serial_shared(uri, &path, baud)?;
-            if let Err(e) = port.clear(tokio_serial::ClearBuffer::Input) {
-                tracing::warn!(uri, error = %e, "could not flush serial input");
-            }
-            Ok((
-                Box::new(AclTable::new(AclClient::new(port, reply_timeout))),
-                GuardHold::Serial { path, baud },
-            ))
-        }
-        _ => Ok((open_table(uri, reply_timeout).await?, GuardHold::None)),
-    }
+    open_table_with(uri, reply_timeout, true).await
 }
 
 /// Opens the rate table at `uri` (`acl+serial://...` or `acl+tcp://...`).
 pub async fn open_table(uri: &str, reply_timeout: Duration) -> Result<Box<dyn Table>> {
+    Ok(open_table_with(uri, reply_timeout, false).await?.0)
+}
+
+/// The one way a table is opened; `guardable` shares a serial port and duplicates a TCP connection.
+async fn open_table_with(uri: &str, reply_timeout: Duration, guardable: bool) -> Result<(Box<dyn Table>, GuardHold)> {
     let target = parse_for(uri, &[Service::Acl, Service::Cia402])?;
     if let Endpoint::Can { iface } = &target.endpoint {
         let mut config = Cia402Config::default();
@@ -318,23 +297,37 @@ pub async fn open_table(uri: &str, reply_timeout: Duration) -> Result<Box<dyn Ta
             })?;
         }
         let bus = open_can(uri, iface, &cia402::host_filters(&config))?;
-        return Ok(Box::new(Cia402Table::open(bus, config).await?));
+        return Ok((Box::new(Cia402Table::open(bus, config).await?), GuardHold::None));
     }
     match target.endpoint {
         #[cfg(not(feature = "serial"))]
         Endpoint::Serial { .. } => Err(crate::error::not_built(uri, "serial")),
         #[cfg(feature = "serial")]
         Endpoint::Serial { path, baud } => {
-            let port = open_serial(uri, &path, baud)?;
+            let port = open_serial(uri, &path, baud, !guardable)?;
             // Drop whatever the table sent before we were listening, so the first reply is ours.
             if let Err(e) = port.clear(tokio_serial::ClearBuffer::Input) {
                 tracing::warn!(uri, error = %e, "could not flush serial input");
             }
-            Ok(Box::new(AclTable::new(AclClient::new(port, reply_timeout))))
+            let hold = if guardable {
+                GuardHold::Serial { path, baud }
+            } else {
+                GuardHold::None
+            };
+            Ok((Box::new(AclTable::new(AclClient::new(port, reply_timeout))), hold))
         }
         Endpoint::Tcp { host, port } => {
             let stream = connect_tcp(uri, &host, port).await?;
-            Ok(Box::new(AclTable::new(AclClient::new(stream, reply_timeout))))
+            let hold = if guardable {
+                GuardHold::Tcp(
+                    std::os::fd::AsFd::as_fd(&stream)
+                        .try_clone_to_owned()
+                        .map_err(open_err(uri))?,
+                )
+            } else {
+                GuardHold::None
+            };
+            Ok((Box::new(AclTable::new(AclClient::new(stream, reply_timeout))), hold))
         }
         Endpoint::Can { .. } => unreachable!("handled above"),
     }
@@ -354,7 +347,7 @@ pub async fn open_imu(uri: &str) -> Result<Box<dyn ImuSource>> {
         Endpoint::Serial { .. } => Err(crate::error::not_built(uri, "serial")),
         #[cfg(feature = "serial")]
         Endpoint::Serial { path, baud } => {
-            let port = open_serial(uri, &path, baud)?;
+            let port = open_serial(uri, &path, baud, true)?;
             // Drop what the bridge sent while nobody listened (a controller that was killed, say): those
             // samples are of another time, and a run that took them for now would baseline the table at
             // rest on a table that was still braking.

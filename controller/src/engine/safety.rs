@@ -262,17 +262,12 @@ pub async fn stop_sequence(table: &mut dyn Table, timeout: Duration) -> anyhow::
     for &a in &rate_axes {
         table.demand_rate(a, 0.0).await?;
     }
-    let start = tokio::time::Instant::now();
-    loop {
-        let st = table.read_state().await?;
-        if rate_axes.iter().all(|&a| st[usize::from(a - 1)].rate_dps == 0.0) {
-            break;
-        }
-        if start.elapsed() > timeout {
-            tracing::warn!("the rate axes did not reach zero rate in {timeout:?}: opening the interlocks");
-            break;
-        }
-        tokio::time::sleep(Duration::from_millis(10)).await;
+    let stopped = |st: &[AxisState; 3]| rate_axes.iter().all(|&a| st[usize::from(a - 1)].rate_dps == 0.0);
+    if let Err(st) = poll_until(table, timeout, stopped).await? {
+        tracing::warn!(
+            "the rate axes did not reach zero rate in {timeout:?} (rates {:?} deg/s): opening the interlocks",
+            st.map(|a| a.rate_dps)
+        );
     }
     for &a in &rate_axes {
         if let Err(e) = table.set_mode(AxisSel::One(a), Mode::Position).await {
@@ -290,18 +285,32 @@ pub async fn stop_sequence(table: &mut dyn Table, timeout: Duration) -> anyhow::
 /// Returns the last state read.
 pub async fn bring_to_rest(table: &mut dyn Table, timeout: Duration) -> anyhow::Result<[AxisState; 3]> {
     table.set_interlock(AxisSel::All, false).await?;
-    let start = tokio::time::Instant::now();
-    loop {
-        let st = table.read_state().await?;
-        if st.iter().all(|a| a.rate_dps == 0.0) {
-            return Ok(st);
-        }
-        if start.elapsed() > timeout {
-            anyhow::bail!(
+    poll_until(table, timeout, |st| st.iter().all(|a| a.rate_dps == 0.0))
+        .await?
+        .map_err(|st| {
+            anyhow::anyhow!(
                 "the table still moves {} s after the interlocks opened (rates {:?} deg/s)",
                 timeout.as_secs_f64(),
                 st.map(|a| a.rate_dps)
-            );
+            )
+        })
+}
+
+/// Reads the table every 10 ms until `done` holds for its state (`Ok`) or `timeout` has passed (`Err`), and
+/// returns the last state read.
+async fn poll_until(
+    table: &mut dyn Table,
+    timeout: Duration,
+    done: impl Fn(&[AxisState; 3]) -> bool,
+) -> DriverResult<Result<[AxisState; 3], [AxisState; 3]>> {
+    let start = tokio::time::Instant::now();
+    loop {
+        let st = table.read_state().await?;
+        if done(&st) {
+            return Ok(Ok(st));
+        }
+        if start.elapsed() > timeout {
+            return Ok(Err(st));
         }
         tokio::time::sleep(Duration::from_millis(10)).await;
     }

@@ -67,6 +67,12 @@ fn header(buf: &[u8]) -> Option<(u32, u32)> {
     Some((code, length))
 }
 
+/// The length of the whole frame the header at the front of `buf` announces, header included; `None`
+/// before the header is in.
+pub fn announced_len(buf: &[u8]) -> Option<usize> {
+    header(buf).map(|(_, length)| HEADER_LEN + length as usize)
+}
+
 /// The length of the whole frame at the front of `buf`, header included; `None` while it is incomplete.
 /// An absurd length is an error as soon as the header is in: waiting for it would hang.
 pub fn check(buf: &[u8]) -> Result<Option<usize>, FrameError> {

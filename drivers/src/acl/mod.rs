@@ -97,7 +97,8 @@ enum Pending {
 struct Reply {
     code: u32,
     text: String,
-    raw: Vec<u8>,
+    /// Whether every byte of the counted text was ASCII.
+    ascii: bool,
 }
 
 impl<T: AsyncRead + AsyncWrite + Unpin + Send> AclClient<T> {
@@ -185,10 +186,10 @@ impl<T: AsyncRead + AsyncWrite + Unpin + Send> AclClient<T> {
             }
         };
         tracing::trace!(command = line, code = reply.code, reply = %reply.text, "ACL");
-        if !reply.raw.is_ascii() {
+        if !reply.ascii {
             return Err(Error::NotAscii {
                 command: line.to_string(),
-                reply: String::from_utf8_lossy(&reply.raw).into_owned(),
+                reply: reply.text,
             });
         }
         if reply.code != 0 {
@@ -229,13 +230,7 @@ impl<T: AsyncRead + AsyncWrite + Unpin + Send> AclClient<T> {
         if b.is_empty() {
             return "nothing arrived".into();
         }
-        let of = match frame::check(b) {
-            Ok(_) if b.len() >= frame::HEADER_LEN => {
-                let length = u32::from_le_bytes(b[4..8].try_into().expect("4 bytes"));
-                format!(" of {}", frame::HEADER_LEN + length as usize)
-            }
-            _ => String::new(),
-        };
+        let of = frame::announced_len(b).map(|n| format!(" of {n}")).unwrap_or_default();
         let shown: String = b[..b.len().min(SHOWN)]
             .iter()
             .map(|&c| std::ascii::escape_default(c).to_string())
@@ -257,8 +252,7 @@ impl<T: AsyncRead + AsyncWrite + Unpin + Send> AclClient<T> {
                 Ok(Some(n)) => break n,
                 Ok(None) => self.fill(command).await?,
                 Err(e) => {
-                    let seen =
-                        String::from_utf8_lossy(&self.buf[..self.buf.len().min(frame::HEADER_LEN + 40)]).into_owned();
+                    let seen = self.describe_partial();
                     // Out of step: nothing in the buffer can be trusted any more.
                     self.buf.clear();
                     return Err(protocol(command, &seen, &e.to_string()));
@@ -269,7 +263,7 @@ impl<T: AsyncRead + AsyncWrite + Unpin + Send> AclClient<T> {
         let reply = Reply {
             code: f.code,
             text: String::from_utf8_lossy(f.text()).trim().to_string(),
-            raw: f.raw.to_vec(),
+            ascii: f.raw.is_ascii(),
         };
         self.pending = match (&self.trailer, f.terminated()) {
             (_, true) => Pending::None,
