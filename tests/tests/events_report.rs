@@ -381,8 +381,11 @@ fn the_report_counts_the_imu_link_faults_the_recording_shows() {
         "4",
         "--time-scale",
         "50",
+        // Each burst is one gap: a dwell it falls in is measured again once, far below the three restarts
+        // after which a step fails. (Forty samples dropped at random made a dozen gaps, and failed the run
+        // whenever table-poll timing put them inside a dwell.)
         "--fault",
-        "imu-drop:at=3000,samples=40,prob=0.5",
+        "imu-drop:at=3000,samples=40",
         "--fault",
         "imu-crc:at=20000,samples=30",
     ]);
