@@ -84,11 +84,14 @@ enum Command {
 struct GuardianArgs {
     #[arg(long)]
     controller_pid: u32,
-    /// `tcp` (the connection is stdout) or `serial`.
+    /// `tcp` (the connection is stdout), `serial` or `can`.
     #[arg(long)]
     link: String,
     #[arg(long)]
     serial: Option<String>,
+    /// The table's URI, for `can`.
+    #[arg(long)]
+    uri: Option<String>,
     #[arg(long, default_value_t = 9600)]
     baud: u32,
     #[arg(long, default_value_t = 1000)]
@@ -179,6 +182,7 @@ fn dispatch(cli: Cli) -> Result<ExitCode> {
                 a.controller_pid,
                 &a.link,
                 serial,
+                a.uri,
                 std::time::Duration::from_millis(a.reply_timeout_ms),
             ))
             .map(|()| ExitCode::SUCCESS)

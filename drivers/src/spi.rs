@@ -625,7 +625,8 @@ mod tests {
     fn raw(c: u16) -> ([i32; 3], [i32; 3]) {
         let c = i32::from(c);
         (
-            [c * 1000 + 7, -c * 65536, 40 << 16],
+            // Wraps past i32 near the counter's wrap, as the device's 32-bit registers would.
+            [c * 1000 + 7, c.wrapping_mul(-65536), 40 << 16],
             [4000 << 16, c - 500, -(4000 << 16)],
         )
     }

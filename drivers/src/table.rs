@@ -23,6 +23,9 @@ pub enum Mode {
     Off,
     Position,
     Rate,
+    /// A sinusoid about the position demand (ACL's `:Mode:Synthesis`). ratectl reads it from a table
+    /// that is in it, and stops it, but never commands it: the safety layer refuses it.
+    Synthesis,
 }
 
 /// Interlock state of one axis: closed means the servo may drive it.
@@ -74,20 +77,22 @@ impl fmt::Display for Mode {
             Mode::Off => "Off",
             Mode::Position => "Position",
             Mode::Rate => "Rate",
+            Mode::Synthesis => "Synthesis",
         })
     }
 }
 
 impl FromStr for Mode {
     type Err = Error;
-    /// Accepts the ACL words in any case, and their one-letter short forms.
+    /// Accepts the ACL words in any case, and the one-letter forms a real `:Mode?` answers (TM-8004 §4.7).
     fn from_str(s: &str) -> Result<Self> {
         match s.trim().to_ascii_lowercase().as_str() {
             "off" | "o" => Ok(Mode::Off),
             "position" | "p" | "pos" => Ok(Mode::Position),
             "rate" | "r" => Ok(Mode::Rate),
+            "synthesis" | "s" | "synt" => Ok(Mode::Synthesis),
             _ => Err(Error::InvalidArgument(format!(
-                "unknown mode `{s}`, expected Off, Position or Rate"
+                "unknown mode `{s}`, expected Off, Position, Rate or Synthesis"
             ))),
         }
     }

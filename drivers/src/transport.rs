@@ -263,7 +263,10 @@ pub enum GuardHold {
     Tcp(std::os::fd::OwnedFd),
     /// The serial port, which the guardian opens too ([`open_serial_shared`]).
     Serial { path: String, baud: u32 },
-    /// Nothing: a CAN table, whose drives have their own heartbeat.
+    /// A CAN table: a bus any process can reach, so the guardian opens the table itself from its URI when it
+    /// has to act (the drives' own heartbeat applies too).
+    Can { uri: String },
+    /// Nothing: the table was opened without a guardian in mind.
     None,
 }
 
@@ -297,7 +300,12 @@ async fn open_table_with(uri: &str, reply_timeout: Duration, guardable: bool) ->
             })?;
         }
         let bus = open_can(uri, iface, &cia402::host_filters(&config))?;
-        return Ok((Box::new(Cia402Table::open(bus, config).await?), GuardHold::None));
+        let hold = if guardable {
+            GuardHold::Can { uri: uri.to_string() }
+        } else {
+            GuardHold::None
+        };
+        return Ok((Box::new(Cia402Table::open(bus, config).await?), hold));
     }
     match target.endpoint {
         #[cfg(not(feature = "serial"))]

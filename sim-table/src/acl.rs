@@ -8,25 +8,28 @@
 //! (bounded) error queue. The terminator is counted in the length.
 //!
 //! The syntax is TM-8004 §2's: headers are case-insensitive and every keyword may be cut to any unambiguous
-//! prefix (`:D:P` = `:Demand:Position`), as may mode words (`P`, `rate`, `off`) and limit sets (`P`, `R`);
+//! prefix (`:D:P` = `:Demand:Position`), as may mode words (`P`, `rate`, `synt`) and limit sets (`P`, `S`);
 //! `;` stays in the current subsystem (`:Mode:Position 1;Rate 2`) and `;:` goes back to the root; the first
 //! colon is optional; spaces may follow commas; the `?` is optional on `:Read:` queries. Commands:
-//! `*IDN?`, `*STB?`, `:Interlock:{Close,Open} <ax|ALL>`, `:Interlock:Reset [<ax>]` (all axes),
-//! `:Interlock? <ax>`, `:Mode <ax|ALL>,<mode>`, `:Mode:{Position,Rate,Off} <ax|ALL>`, `:Mode? <ax>`,
-//! `:Demand:{Position,Rate} <ax|ALL>,<value>`, `:Demand:DeltaPosition[?] <ax>[,<deg>]` (at most 180°),
-//! `:Limit:{Rate,Acceleration} <P|R>,<ax|ALL>,<value>` and their `? <P|R>,<ax>` queries,
-//! `:Limit:Absolute? <ax>` (rate and acceleration; the set form is refused), `:Query:System?`,
-//! `:Utility:Lockout ON|OFF[?]`, `:Read:{Position,Rate,Acceleration,Vector}[?] <ax>`, `:Query:Error? <code>`
-//! (the code's text); and, not ACUTROL's, `:Query:Error?` without a code (pops the simulator's error queue)
-//! and `:Configure:Watchdog <ms>` (its host watchdog, off until armed).
+//! `*IDN?` (TM-8004 §3.4's four fields), `*STB?` ([`stb`]), `:Interlock:{Close,Open} <ax|ALL>`,
+//! `:Interlock:Reset [<ax>]` (all axes), `:Interlock? <ax>`, `:Mode <ax|ALL>,<mode>`,
+//! `:Mode:{Position,Rate,Synthesis,Off} <ax|ALL>` (Position or Rate before the interlock closes is the mode
+//! the axis takes when it does), `:Mode? <ax>`, `:Demand:{Position,Rate} <ax|ALL>,<value>`,
+//! `:Demand:DeltaPosition[?] <ax>[,<deg>]` (at most 180°), `:Demand:Oscillator[?] <ax>[,<amp>,<Hz>,<phase>]`,
+//! `:Configure:Oscillator[?] <ax>[,Disable,<amp_slew>,<freq_slew>,Pos,<Lin|Log>]` (see
+//! [`crate::oscillator`]), `:Limit:{Rate,Acceleration} <P|R|S>,<ax|ALL>,<value>` and their
+//! `? <P|R|S>,<ax>` queries, `:Limit:Absolute? <ax>` (rate and acceleration; the set form is refused),
+//! `:Query:System?`, `:Utility:Lockout ON|OFF[?]`, `:Read:{Position,Rate,Acceleration,Vector}[?] <ax>`,
+//! `:Query:Error? <code>` (the code's text); and, not ACUTROL's, `:Query:Error?` without a code (pops the
+//! simulator's error queue) and `:Configure:Watchdog <ms>` (its host watchdog, off until armed).
 //!
-//! `*STB?` bits: 0 error queue not empty, 1 fault latched, 2 watchdog expired, 3 any axis moving, 4 every
-//! servoed axis at its target (also set when no axis is servoed). Numbers are printed with `{}` of f64: the
-//! shortest text that parses back to the same value, so static positions read back exactly.
+//! Numbers are printed with `{}` of f64: the shortest text that parses back to the same value, so static
+//! positions read back exactly.
 //!
 //! Any command with a known header feeds the host watchdog (wall clock), even one that is refused; a line
 //! whose first command is unknown (100) does not.
 
+use crate::oscillator::{FreqSlew, OscConfig, OscDemand};
 use crate::table::{LimitKind, LimitSet, Mode, Table, TableError};
 use std::collections::VecDeque;
 use std::time::{Duration, Instant};
@@ -79,13 +82,13 @@ fn err(code: u32, text: impl Into<String>) -> AclError {
 /// The header tree: root keywords and their sub-keywords, in canonical spelling.
 const ROOTS: &[(&str, &[&str])] = &[
     ("INTERLOCK", &["CLOSE", "OPEN", "RESET"]),
-    ("MODE", &["POSITION", "RATE", "OFF"]),
-    ("DEMAND", &["POSITION", "RATE", "DELTAPOSITION"]),
+    ("MODE", &["POSITION", "RATE", "OFF", "SYNTHESIS"]),
+    ("DEMAND", &["POSITION", "RATE", "DELTAPOSITION", "OSCILLATOR"]),
     ("LIMIT", &["RATE", "ACCELERATION", "ABSOLUTE"]),
     ("READ", &["POSITION", "RATE", "ACCELERATION", "VECTOR"]),
     ("QUERY", &["ERROR", "SYSTEM"]),
     ("UTILITY", &["LOCKOUT"]),
-    ("CONFIGURE", &["WATCHDOG"]),
+    ("CONFIGURE", &["WATCHDOG", "OSCILLATOR"]),
 ];
 
 /// Largest `:Demand:DeltaPosition` step, degrees.
@@ -258,27 +261,11 @@ impl AclServer {
         match (p.as_slice(), c.query) {
             (["*IDN"], true) => {
                 args_n::<0>(c)?;
-                Ok(Some(format!("ratectl,sim-table,SIM0001,{}", env!("CARGO_PKG_VERSION"))))
+                Ok(Some(identification()))
             }
             (["*STB"], true) => {
                 args_n::<0>(c)?;
-                let mut stb = 0u8;
-                if !self.errors.is_empty() {
-                    stb |= 1;
-                }
-                if table.fault_latched() {
-                    stb |= 2;
-                }
-                if table.watchdog_latched() {
-                    stb |= 4;
-                }
-                if table.any_moving() {
-                    stb |= 8;
-                }
-                if table.all_at_target() {
-                    stb |= 16;
-                }
-                Ok(Some(stb.to_string()))
+                Ok(Some(status_byte(table, !self.errors.is_empty()).to_string()))
             }
             (["INTERLOCK", verb @ ("CLOSE" | "OPEN")], false) => {
                 let [ax] = args_n(c)?;
@@ -354,6 +341,81 @@ impl AclServer {
                 table.demand_delta(a, v).map_err(table_err)?;
                 self.last_delta_deg[usize::from(a - 1)] = v;
                 Ok(None)
+            }
+            (["DEMAND", "OSCILLATOR"], false) => {
+                let [ax, amp, freq, phase] = args_n(c)?;
+                let sel = axes(t, ax, true)?;
+                let demand = OscDemand {
+                    amplitude_deg: number(t, amp)?,
+                    frequency_hz: number(t, freq)?,
+                    phase_deg: number(t, phase)?,
+                };
+                for a in sel.list() {
+                    table.demand_oscillator(a, demand).map_err(table_err)?;
+                }
+                Ok(None)
+            }
+            (["DEMAND", "OSCILLATOR"], true) => {
+                let a = one_axis(c)?;
+                let d = oscillator(table, a)?.demand;
+                // TM-8004 §4.3.4's example separates the three with `;`.
+                Ok(Some(format!(
+                    "{};{};{}",
+                    num(d.amplitude_deg),
+                    num(d.frequency_hz),
+                    num(d.phase_deg)
+                )))
+            }
+            (["CONFIGURE", "OSCILLATOR"], false) => {
+                let [ax, enable, amp_slew, freq_slew, amp_mode, freq_mode] = args_n(c)?;
+                let sel = axes(t, ax, true)?;
+                match resolve(enable, ["ENABLE", "DISABLE"]) {
+                    Some("DISABLE") => {}
+                    Some(_) => {
+                        return Err(err(
+                            codes::OUT_OF_RANGE,
+                            format!("{t}: the simulator does not sum the oscillator into other modes (use Disable)"),
+                        ))
+                    }
+                    None => return Err(err(codes::SYNTAX, format!("{t}: `{enable}` is not Enable or Disable"))),
+                }
+                match resolve(amp_mode, ["POSITION", "RATE", "ACCELERATION"]) {
+                    Some("POSITION") => {}
+                    Some(_) => {
+                        return Err(err(
+                            codes::OUT_OF_RANGE,
+                            format!("{t}: the simulator's oscillator regulates position amplitudes only"),
+                        ))
+                    }
+                    None => return Err(err(codes::SYNTAX, format!("{t}: `{amp_mode}` is not Pos, Rate or Accel"))),
+                }
+                let freq_mode = match resolve(freq_mode, ["LINEAR", "LOGARITHMIC"]) {
+                    Some("LINEAR") => FreqSlew::Linear,
+                    Some(_) => FreqSlew::Log,
+                    None => return Err(err(codes::SYNTAX, format!("{t}: `{freq_mode}` is not Lin or Log"))),
+                };
+                let config = OscConfig {
+                    amp_slew_dps: number(t, amp_slew)?,
+                    freq_slew: number(t, freq_slew)?,
+                    freq_mode,
+                };
+                for a in sel.list() {
+                    table.configure_oscillator(a, config).map_err(table_err)?;
+                }
+                Ok(None)
+            }
+            (["CONFIGURE", "OSCILLATOR"], true) => {
+                let a = one_axis(c)?;
+                let k = oscillator(table, a)?.config;
+                let mode = match k.freq_mode {
+                    FreqSlew::Linear => "Linear",
+                    FreqSlew::Log => "Logarithmic",
+                };
+                Ok(Some(format!(
+                    "Disable,{},{},Position,{mode}",
+                    num(k.amp_slew_dps),
+                    num(k.freq_slew)
+                )))
             }
             (["DEMAND", "DELTAPOSITION"], true) => {
                 let a = one_axis(c)?;
@@ -599,23 +661,71 @@ fn number(t: &str, s: &str) -> Result<f64, AclError> {
 }
 
 fn mode_word(t: &str, s: &str) -> Result<Mode, AclError> {
-    match resolve(s, ["POSITION", "RATE", "OFF"]) {
+    match resolve(s, ["POSITION", "RATE", "OFF", "SYNTHESIS"]) {
         Some("POSITION") => Ok(Mode::Position),
         Some("RATE") => Ok(Mode::Rate),
+        Some("SYNTHESIS") => Ok(Mode::Synthesis),
         Some(_) => Ok(Mode::Off),
         None => Err(err(
             codes::SYNTAX,
-            format!("{t}: mode `{s}` is not Position, Rate or Off"),
+            format!("{t}: mode `{s}` is not Position, Rate, Synthesis or Off"),
         )),
     }
 }
 
+/// A limit set by its mode word (TM-8004 §4.6's letters: those of the modes the simulator has limits for).
 fn limit_set(t: &str, s: &str) -> Result<LimitSet, AclError> {
-    match resolve(s, ["POSITION", "RATE"]) {
+    match resolve(s, ["POSITION", "RATE", "SYNTHESIS"]) {
         Some("POSITION") => Ok(LimitSet::Position),
-        Some(_) => Ok(LimitSet::Rate),
-        None => Err(err(codes::SYNTAX, format!("{t}: limit set `{s}` is not P or R"))),
+        Some("RATE") => Ok(LimitSet::Rate),
+        Some(_) => Ok(LimitSet::Synthesis),
+        None => Err(err(codes::SYNTAX, format!("{t}: limit set `{s}` is not P, R or S"))),
     }
+}
+
+fn oscillator(table: &Table, a: u8) -> Result<&crate::oscillator::Oscillator, AclError> {
+    table
+        .oscillator(a)
+        .ok_or_else(|| err(codes::BAD_AXIS, format!("bad axis {a}")))
+}
+
+/// `*IDN?`: TM-8004 §3.4's four fields, manufacturer, model, serial number and software level, in at most
+/// 72 characters. The model is the controller's, so host programs that check it accept the simulator.
+pub fn identification() -> String {
+    format!("ratectl,Acutrol3000 (simulated),0,sim-table {}", env!("CARGO_PKG_VERSION"))
+}
+
+/// `*STB?` bits (TM-8004 §3.10).
+pub mod stb {
+    /// System interlocks: an axis's fault is latched (or the simulator's own watchdog expired).
+    pub const SI: u8 = 1 << 0;
+    /// ACP processes: an axis completed a motion profile since the last read.
+    pub const ACP: u8 = 1 << 1;
+    /// Master summary status: any other bit is set.
+    pub const MSS: u8 = 1 << 6;
+    /// Error queue: it holds an error.
+    pub const EQ: u8 = 1 << 7;
+}
+
+/// The status byte as `*STB?` reads it, and clears its events: SI and EQ summarise conditions and stay set
+/// while they hold; ACP is the event of a profile completing and is cleared by the read. The simulator has
+/// no supervisory processes (bit 2), remote-interface events (bit 3), output queue (bit 4, MAV: every reply
+/// is sent at once) or standard events (bit 5).
+fn status_byte(table: &mut Table, errors_queued: bool) -> u8 {
+    let mut b = 0;
+    if table.fault_latched() || table.watchdog_latched() {
+        b |= stb::SI;
+    }
+    if table.take_profile_completed() {
+        b |= stb::ACP;
+    }
+    if errors_queued {
+        b |= stb::EQ;
+    }
+    if b != 0 {
+        b |= stb::MSS;
+    }
+    b
 }
 
 /// Full precision: `{}` of f64 is the shortest text that parses back to the same value (never an
@@ -674,7 +784,7 @@ mod tests {
         assert_eq!(r[6], "100");
         assert_eq!(r[7], "50");
         assert_eq!(r[8], "0;0;0;Position");
-        assert!(r[9].starts_with("ratectl,sim-table,SIM0001,"));
+        assert_eq!(r[9], identification());
     }
 
     #[test]
@@ -698,8 +808,139 @@ mod tests {
         assert!(r[5].starts_with("ERR 102,"));
         assert!(r[6].starts_with("ERR 101,"));
         assert!(r[7].starts_with("ERR 101,"));
-        // Error queue not empty (bit 0), axis 1 at its target (bit 4).
-        assert_eq!(r[8], "17");
+        // Errors queued (EQ) and the master summary.
+        assert_eq!(r[8], (stb::EQ | stb::MSS).to_string());
+    }
+
+    /// TM-8004 §3.4: four comma-separated fields, at most 72 characters, the model the controller's.
+    #[test]
+    fn identification_has_the_manuals_form() {
+        let idn = identification();
+        let fields: Vec<&str> = idn.split(',').collect();
+        assert_eq!(fields.len(), 4, "{idn}");
+        assert!(idn.len() <= 72 && fields.iter().all(|f| !f.trim().is_empty()), "{idn}");
+        assert!(fields[1].starts_with("Acutrol3000"), "{idn}");
+    }
+
+    /// The manual's example: a latched interlock fault reads 65 (MSS and SI). SI lasts as long as the fault;
+    /// a completed profile (ACP) is an event that one read clears.
+    #[test]
+    fn the_status_byte_has_the_manuals_bits() {
+        let mut t = Table::new(&TableConfig::default());
+        let mut s = AclServer::new();
+        let now = Instant::now();
+        let mut ask = |t: &mut Table, l: &str| show(s.handle_line(t, l, now));
+        assert_eq!(ask(&mut t, "*STB?"), "0");
+        assert_eq!(ask(&mut t, ":I:C 1;:D:P 1,1"), "OK");
+        for _ in 0..5000 {
+            t.step(0.001);
+        }
+        assert_eq!(ask(&mut t, "*STB?"), (stb::ACP | stb::MSS).to_string());
+        assert_eq!(ask(&mut t, "*STB?"), "0");
+        t.inject_fault(2).unwrap();
+        assert_eq!(ask(&mut t, "*stb?"), "65");
+        assert_eq!(ask(&mut t, "*stb?"), "65");
+        assert_eq!(ask(&mut t, ":I:R;*STB?"), "0");
+    }
+
+    /// `:Mode:Position ALL` before the interlocks close is taken: each axis is in that mode once closed.
+    #[test]
+    fn a_mode_chosen_before_the_interlock_closes_is_taken_on_closing() {
+        let r = run(&[
+            ":m:p ALL;:m:r 2",
+            ":M? 1;:M? 2",
+            ":m:synt 3",
+            ":I:C ALL",
+            ":M? 1;:M? 2;:M? 3",
+            ":D:R 2,5",
+        ]);
+        assert_eq!(r[0], "OK");
+        assert_eq!(r[1], "Off;Off");
+        assert!(r[2].starts_with("ERR 201,"), "{}", r[2]);
+        assert_eq!(r[4], "Position;Rate;Position");
+        assert_eq!(r[5], "OK");
+    }
+
+    /// Synthesis over ACL: the demand loaded first, the mode entered from rest, the sinusoid about the held
+    /// position checked against its formula once the amplitude slew is done, and left by Position mode.
+    #[test]
+    fn synthesis_runs_the_demanded_sinusoid_about_the_held_position() {
+        let mut t = Table::new(&TableConfig::default());
+        let mut s = AclServer::new();
+        let now = Instant::now();
+        let mut ask = |t: &mut Table, l: &str| show(s.handle_line(t, l, now));
+        let dt = 0.001;
+        assert_eq!(ask(&mut t, ":I:C 1;:D:P 1,30"), "OK");
+        for _ in 0..10_000 {
+            t.step(dt);
+        }
+        assert_eq!(t.axis(1).unwrap().position_deg, 30.0);
+        // Over the Synthesis limits (100 deg/s²): 10 deg at 1.5 Hz peaks at 888 deg/s².
+        assert!(ask(&mut t, ":D:O 1,10,1.5,0").starts_with("ERR 103,"));
+        // Beyond the absolute rate limit (500 deg/s).
+        assert!(ask(&mut t, ":D:O 1,50,2,0").starts_with("ERR 104,"));
+        assert_eq!(ask(&mut t, ":L:R S,1,200;:L:Acc S,1,900;:L:R? synt,1"), "200");
+        assert_eq!(ask(&mut t, ":Con:Osc 1,Disab,5,0.1,Pos,Lin;:Con:Osc? 1"), "Disable,5,0.1,Position,Linear");
+        assert_eq!(ask(&mut t, ":dem:osc 1, 2.0, 2.50, 90;:D:O? 1"), "2;2.5;90");
+        assert_eq!(ask(&mut t, ":mode:synt 1;:M? 1"), "Synthesis");
+        // 2 deg at 5 deg/s: 0.4 s of amplitude slew, then the sinusoid from where its phase has come to.
+        let w = std::f64::consts::TAU * 2.5;
+        for k in 1..=4000 {
+            t.step(dt);
+            if k <= 400 {
+                continue;
+            }
+            let theta = 90f64.to_radians() + w * k as f64 * dt;
+            let a = t.axis(1).unwrap();
+            assert!((a.position_deg - (30.0 + 2.0 * theta.sin())).abs() < 1e-9, "{k}: {a:?}");
+            assert!((a.rate_dps - 2.0 * w * theta.cos()).abs() < 1e-9, "{k}: {a:?}");
+            assert!((a.accel_dps2 + 2.0 * w * w * theta.sin()).abs() < 1e-7, "{k}: {a:?}");
+        }
+        assert!(t.axis_at_target(1));
+        // Demands are refused in Synthesis; Position mode brakes and holds.
+        assert!(ask(&mut t, ":D:P 1,0").starts_with("ERR 201,"));
+        assert_eq!(ask(&mut t, ":M:P 1"), "OK");
+        for _ in 0..10_000 {
+            t.step(dt);
+        }
+        let a = t.axis(1).unwrap();
+        assert_eq!((a.rate_dps, a.mode), (0.0, Mode::Position));
+        // The oscillator does not sum into other modes here, and regulates position amplitudes only.
+        assert!(ask(&mut t, ":con:osc 1,Enable,2.0,0.1,Pos,Lin").starts_with("ERR 103,"));
+        assert!(ask(&mut t, ":con:osc 1,Disable,2.0,0.1,Rate,Lin").starts_with("ERR 103,"));
+        assert!(ask(&mut t, ":con:osc 1,Disable,2.0,0.1,Pos,L").starts_with("ERR 101,"));
+    }
+
+    /// Synthesis starts only from rest, and a running sinusoid slews to a new demand without a jump.
+    #[test]
+    fn synthesis_starts_from_rest_and_slews_to_new_demands() {
+        let mut t = Table::new(&TableConfig::default());
+        let mut s = AclServer::new();
+        let now = Instant::now();
+        let mut ask = |t: &mut Table, l: &str| show(s.handle_line(t, l, now));
+        assert_eq!(ask(&mut t, ":I:C 1;:D:P 1,90"), "OK");
+        t.step(0.001);
+        assert!(ask(&mut t, ":M:S 1").starts_with("ERR 201,"));
+        for _ in 0..10_000 {
+            t.step(0.001);
+        }
+        // The IEAv-EFO program's stop(): Synthesis at zero amplitude changes nothing.
+        assert_eq!(ask(&mut t, ":mode:synt 1;:dem:osc 1,0,0,0"), "OK");
+        t.step(0.001);
+        assert_eq!(t.axis(1).unwrap().position_deg, 90.0);
+        assert_eq!(ask(&mut t, ":D:O 1,1,1,0"), "OK");
+        let mut prev = t.axis(1).unwrap();
+        for k in 0..8000 {
+            if k == 3000 {
+                assert_eq!(ask(&mut t, ":D:O 1,0.5,1.2,0"), "OK");
+            }
+            t.step(0.001);
+            let a = t.axis(1).unwrap();
+            assert!((a.position_deg - prev.position_deg).abs() <= 0.02, "{k}: {prev:?} -> {a:?}");
+            assert!(a.rate_dps.abs() <= 100.0 && a.accel_dps2.abs() <= 100.0, "{k}: {a:?}");
+            prev = a;
+        }
+        assert!(t.axis_at_target(1));
     }
 
     #[test]

@@ -20,6 +20,7 @@ pub mod chamber;
 pub mod cia402;
 pub mod fault;
 pub mod imu;
+pub mod oscillator;
 pub mod pty;
 pub mod serve;
 pub mod table;

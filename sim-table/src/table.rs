@@ -6,19 +6,22 @@
 //! Position moves take the least path and a time-optimal-ish profile within the position-mode limits, and
 //! they END EXACTLY on the target with rate and acceleration exactly 0: the calibration fit relies on exact
 //! static positions. Rate mode slews the rate to the demand within the rate-mode acceleration limit and ends
-//! exactly on the demand.
+//! exactly on the demand. Synthesis mode adds the sinusoid of [`crate::oscillator`] to the position the axis
+//! held when it entered the mode.
 
+use crate::oscillator::{OscConfig, OscDemand, Oscillator};
 use ratectl_procedures::geometry::frames::{wrap_deg, AxisTriple};
 use serde::{Deserialize, Serialize};
 
 // The same words as the controller's driver reads them, so both ends of the link share one definition.
 pub use ratectl_drivers::table::{Interlock, Mode};
 
-/// Which mode's limit set a `:Limit` command addresses (`P` or `R`).
+/// Which mode's limit set a `:Limit` command addresses (`P`, `R` or `S`).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum LimitSet {
     Position,
     Rate,
+    Synthesis,
 }
 
 /// Which quantity a limit bounds.
@@ -45,6 +48,8 @@ pub struct TableConfig {
     pub position_mode: [Limits; 3],
     /// Initial rate-mode limits, per axis.
     pub rate_mode: [Limits; 3],
+    /// Initial Synthesis-mode limits, per axis: what the oscillator's peaks are checked against.
+    pub synthesis_mode: [Limits; 3],
     /// Where the axes start, degrees.
     pub initial_position_deg: AxisTriple,
 }
@@ -64,6 +69,10 @@ impl Default for TableConfig {
                 rate_dps: 300.0,
                 accel_dps2: 100.0,
             }; 3],
+            synthesis_mode: [Limits {
+                rate_dps: 100.0,
+                accel_dps2: 100.0,
+            }; 3],
             initial_position_deg: [0.0; 3],
         }
     }
@@ -81,6 +90,7 @@ impl TableConfig {
             for (name, l) in [
                 ("position-mode", self.position_mode[ax]),
                 ("rate-mode", self.rate_mode[ax]),
+                ("synthesis-mode", self.synthesis_mode[ax]),
             ] {
                 if !ok(l.rate_dps) || !ok(l.accel_dps2) || l.rate_dps > abs.rate_dps || l.accel_dps2 > abs.accel_dps2 {
                     return Err(format!(
@@ -152,8 +162,13 @@ struct Axis {
     quick_decel_dps2: Option<f64>,
     target_deg: f64,
     rate_demand_dps: f64,
-    /// Index by [`LimitSet`]: 0 position mode, 1 rate mode.
-    limits: [Limits; 2],
+    /// A mode chosen while the interlock was open, taken when it closes (TM-8004 lets `:Mode` come first).
+    mode_on_close: Option<Mode>,
+    /// Synthesis mode's generator, and the position it oscillates about.
+    osc: Oscillator,
+    synth_center_deg: f64,
+    /// Index by [`LimitSet`]: 0 position mode, 1 rate mode, 2 Synthesis mode.
+    limits: [Limits; 3],
     absolute: Limits,
 }
 
@@ -174,6 +189,7 @@ impl Axis {
             Mode::Position => self.pos_deg == self.target_deg && self.rate_dps == 0.0,
             Mode::Rate => self.rate_dps == self.rate_demand_dps,
             Mode::Off => self.rate_dps == 0.0,
+            Mode::Synthesis => self.osc.at_demand(),
         }
     }
 
@@ -190,6 +206,7 @@ impl Axis {
     fn active_limits(&self) -> Limits {
         match self.mode {
             Mode::Rate => self.limits[1],
+            Mode::Synthesis => self.limits[2],
             _ => self.limits[0],
         }
     }
@@ -264,6 +281,12 @@ impl Axis {
                 self.slew_to(self.rate_demand_dps, l.accel_dps2, dt);
             }
             Mode::Position => self.step_position(dt),
+            Mode::Synthesis => {
+                let s = self.osc.step(dt);
+                self.pos_deg = wrap_exact(self.synth_center_deg + s.offset_deg);
+                self.rate_dps = s.rate_dps;
+                self.accel_dps2 = s.accel_dps2;
+            }
         }
     }
 
@@ -315,6 +338,29 @@ impl Axis {
 pub struct Table {
     axes: [Axis; 3],
     watchdog_latched: bool,
+    /// See [`Table::take_profile_completed`].
+    profile_completed: bool,
+}
+
+/// Refuses an oscillator whose peaks could exceed the Synthesis limits (103) or the absolute limits (104).
+fn check_oscillator(axis: u8, osc: &Oscillator, limits: Limits, absolute: Limits) -> Result<(), TableError> {
+    let (rate, accel) = osc.peak_bounds();
+    let what = |q: &str, v: f64, unit: &str, lim: f64| {
+        format!("axis {axis}: oscillator peak {q} {v:.6} {unit} (slews included) vs limit {lim}")
+    };
+    if rate > absolute.rate_dps {
+        return Err(TableError::BeyondAbsolute(what("rate", rate, "deg/s", absolute.rate_dps)));
+    }
+    if accel > absolute.accel_dps2 {
+        return Err(TableError::BeyondAbsolute(what("acceleration", accel, "deg/s²", absolute.accel_dps2)));
+    }
+    if rate > limits.rate_dps {
+        return Err(TableError::OutOfRange(what("rate", rate, "deg/s", limits.rate_dps)));
+    }
+    if accel > limits.accel_dps2 {
+        return Err(TableError::OutOfRange(what("acceleration", accel, "deg/s²", limits.accel_dps2)));
+    }
+    Ok(())
 }
 
 /// Checks an ACL axis number (1..=3) and returns its index.
@@ -336,20 +382,34 @@ impl Table {
             quick_decel_dps2: None,
             target_deg: wrap_exact(config.initial_position_deg[i]),
             rate_demand_dps: 0.0,
-            limits: [config.position_mode[i], config.rate_mode[i]],
+            mode_on_close: None,
+            osc: Oscillator::default(),
+            synth_center_deg: 0.0,
+            limits: [config.position_mode[i], config.rate_mode[i], config.synthesis_mode[i]],
             absolute: config.absolute[i],
         };
         Table {
             axes: [axis(0), axis(1), axis(2)],
             watchdog_latched: false,
+            profile_completed: false,
         }
     }
 
     /// Advances every axis by `dt_s`.
     pub fn step(&mut self, dt_s: f64) {
         for a in &mut self.axes {
+            let before = a.at_target();
             a.step(dt_s);
+            if a.servo && !before && a.at_target() {
+                self.profile_completed = true;
+            }
         }
+    }
+
+    /// Whether a servoed axis completed a profile (reached its position or rate demand, or the oscillator's)
+    /// since the last call: the event behind `*STB?`'s ACP bit.
+    pub fn take_profile_completed(&mut self) -> bool {
+        std::mem::take(&mut self.profile_completed)
     }
 
     /// Gimbal angles (deg, wrapped) and rates (deg/s), index 0 = inner: the input of `frames::imu_inputs`.
@@ -453,7 +513,12 @@ impl Table {
         let a = &mut self.axes[i];
         if a.stopping || a.mode == Mode::Off {
             a.brake_and_hold();
+            if a.mode_on_close == Some(Mode::Rate) {
+                a.rate_demand_dps = 0.0;
+                a.mode = Mode::Rate;
+            }
         }
+        a.mode_on_close = None;
         a.servo = true;
         Ok(())
     }
@@ -503,7 +568,7 @@ impl Table {
         self.watchdog_latched = true;
         for a in self.axes.iter_mut().filter(|a| a.servo && !a.stopping) {
             match a.mode {
-                Mode::Position => a.brake_and_hold(),
+                Mode::Position | Mode::Synthesis => a.brake_and_hold(),
                 Mode::Rate => a.rate_demand_dps = 0.0,
                 Mode::Off => {}
             }
@@ -515,6 +580,7 @@ impl Table {
         if mode == Mode::Off {
             // Going to Off is always safe: brake, then Off.
             let a = &mut self.axes[i];
+            a.mode_on_close = None;
             if a.mode != Mode::Off {
                 a.stopping = true;
             }
@@ -523,7 +589,13 @@ impl Table {
         self.motion_allowed(i)?;
         let a = &mut self.axes[i];
         if !a.servo {
-            return Err(TableError::NotReady(axis, "interlock open"));
+            // Chosen before the interlock closes (`:Mode:Position ALL` first): the axis takes it on closing.
+            // It holds still either way; Synthesis needs a servoed axis at rest to start from.
+            if mode == Mode::Synthesis {
+                return Err(TableError::NotReady(axis, "interlock open"));
+            }
+            a.mode_on_close = Some(mode);
+            return Ok(());
         }
         match mode {
             Mode::Position if a.mode != Mode::Position || a.stopping => a.brake_and_hold(),
@@ -533,9 +605,76 @@ impl Table {
                 a.mode = Mode::Rate;
                 a.stopping = false;
             }
+            Mode::Synthesis if a.mode != Mode::Synthesis => {
+                // The centre is where the axis holds: it must be at rest there (TM-8004: best entered from
+                // Position mode, whose demand is the centre).
+                let at_rest = a.at_target() && a.rate_dps == 0.0;
+                if !at_rest {
+                    return Err(TableError::NotReady(
+                        axis,
+                        "Synthesis starts from rest (Position mode at its demand)",
+                    ));
+                }
+                let mut osc = a.osc.clone();
+                osc.start();
+                check_oscillator(axis, &osc, a.limits[2], a.absolute)?;
+                a.osc = osc;
+                a.synth_center_deg = a.pos_deg;
+                a.mode = Mode::Synthesis;
+            }
             _ => {}
         }
         Ok(())
+    }
+
+    /// `:Demand:Oscillator`: the sinusoid Synthesis mode runs, or slews to if it runs already. Refused when its
+    /// peak rate or acceleration, slews included, could exceed the Synthesis limits.
+    pub fn demand_oscillator(&mut self, axis: u8, demand: OscDemand) -> Result<(), TableError> {
+        let i = Self::index(axis)?;
+        let OscDemand {
+            amplitude_deg,
+            frequency_hz,
+            phase_deg,
+        } = demand;
+        if !(amplitude_deg.is_finite() && phase_deg.is_finite() && frequency_hz.is_finite() && frequency_hz >= 0.0) {
+            return Err(TableError::OutOfRange(format!(
+                "oscillator {amplitude_deg} deg, {frequency_hz} Hz, {phase_deg} deg"
+            )));
+        }
+        let a = &self.axes[i];
+        if a.mode == Mode::Synthesis {
+            self.motion_allowed(i)?;
+        }
+        let a = &mut self.axes[i];
+        let mut osc = a.osc.clone();
+        osc.demand = demand;
+        check_oscillator(axis, &osc, a.limits[2], a.absolute)?;
+        a.osc = osc;
+        Ok(())
+    }
+
+    /// `:Configure:Oscillator`'s slews; checked as [`Table::demand_oscillator`] is.
+    pub fn configure_oscillator(&mut self, axis: u8, config: OscConfig) -> Result<(), TableError> {
+        let i = Self::index(axis)?;
+        if !(config.amp_slew_dps.is_finite() && config.amp_slew_dps > 0.0)
+            || !(config.freq_slew.is_finite() && config.freq_slew > 0.0)
+        {
+            return Err(TableError::OutOfRange(format!(
+                "oscillator slews {} deg/s, {}",
+                config.amp_slew_dps, config.freq_slew
+            )));
+        }
+        let a = &mut self.axes[i];
+        let mut osc = a.osc.clone();
+        osc.config = config;
+        check_oscillator(axis, &osc, a.limits[2], a.absolute)?;
+        a.osc = osc;
+        Ok(())
+    }
+
+    /// The oscillator of one axis (1..=3): its demand and slews.
+    pub fn oscillator(&self, axis: u8) -> Option<&Oscillator> {
+        idx(axis).map(|i| &self.axes[i].osc)
     }
 
     fn demand_ready(&self, axis: u8, i: usize, mode: Mode) -> Result<(), TableError> {
@@ -895,6 +1034,51 @@ mod tests {
         assert!(t.reset_axis(4).is_err());
         assert!(t.axis_at_target(3) && !t.axis_at_target(0));
         assert_eq!(t.absolute_limits(3).unwrap().accel_dps2, 1000.0);
+    }
+
+    /// Every way out of Synthesis brings the axis to rest within the limits: Position mode, Rate mode, Off
+    /// mode, the interlock opening, a fault, and the watchdog.
+    #[test]
+    fn every_way_out_of_synthesis_comes_to_rest() {
+        type Exit = fn(&mut Table);
+        let exits: [(&str, Exit); 6] = [
+            ("position", |t| t.set_mode(1, Mode::Position).unwrap()),
+            ("rate", |t| {
+                t.set_mode(1, Mode::Rate).unwrap();
+                t.demand_rate(1, 0.0).unwrap()
+            }),
+            ("off", |t| t.set_mode(1, Mode::Off).unwrap()),
+            ("interlock", |t| t.interlock_open(1).unwrap()),
+            ("fault", |t| t.inject_fault(1).unwrap()),
+            ("watchdog", |t| t.watchdog_expire()),
+        ];
+        for (name, exit) in exits {
+            let mut t = servoed();
+            t.demand_oscillator(
+                1,
+                OscDemand {
+                    amplitude_deg: 1.5,
+                    frequency_hz: 1.0,
+                    phase_deg: 0.0,
+                },
+            )
+            .unwrap();
+            t.set_mode(1, Mode::Synthesis).unwrap();
+            for _ in 0..3000 {
+                t.step(DT);
+            }
+            assert!(t.axis(1).unwrap().rate_dps.abs() > 1.0, "{name}: not moving");
+            exit(&mut t);
+            let mut n = 0;
+            while t.axis(1).unwrap().rate_dps != 0.0 || !t.axis_at_target(1) {
+                t.step(DT);
+                let a = t.axis(1).unwrap();
+                assert!(a.accel_dps2.abs() <= 100.0 * (1.0 + 1e-9), "{name}: {a:?}");
+                n += 1;
+                assert!(n < 5000, "{name}: still moving {a:?}");
+            }
+            assert_ne!(t.axis(1).unwrap().mode, Mode::Synthesis, "{name}");
+        }
     }
 
     #[test]

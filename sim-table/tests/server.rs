@@ -88,14 +88,15 @@ impl Client {
         code.parse().unwrap()
     }
 
-    fn wait_stb(&mut self, bit: u8, timeout: Duration) {
+    /// Asks `query` until it answers `want`.
+    fn wait_for(&mut self, query: &str, want: &str, timeout: Duration) {
         let t0 = Instant::now();
         loop {
-            let stb: u8 = self.ask("*STB?").parse().unwrap();
-            if stb & bit != 0 {
+            let got = self.ask(query);
+            if got == want {
                 return;
             }
-            assert!(t0.elapsed() < timeout, "STB bit {bit} never set (STB {stb})");
+            assert!(t0.elapsed() < timeout, "{query} never answered {want} (last {got})");
             std::thread::sleep(Duration::from_millis(5));
         }
     }
@@ -105,7 +106,7 @@ impl Client {
 fn acl_short_forms_chaining_case_and_line_ends() {
     let sim = sim(20.0);
     let mut c = Client::connect(sim.acl_tcp().unwrap());
-    assert!(c.ask("*IDN?").starts_with("ratectl,sim-table,SIM0001,"));
+    assert_eq!(c.ask("*IDN?"), sim_table::acl::identification());
     assert_eq!(c.ask_with(":interlock:close ALL", "\r"), "OK");
     assert_eq!(c.ask_with(":I? 1;:i? 2;:INTERLOCK? 3", "\n"), "Close;Close;Close");
     assert_eq!(c.ask(":R:V? 1;:M? 2"), "0;0;0;Position");
@@ -116,7 +117,7 @@ fn acl_short_forms_chaining_case_and_line_ends() {
         assert_eq!(c.ask(cmd), "OK");
     }
     assert_eq!(c.ask(":d:p 1,-12.345678901234"), "OK");
-    c.wait_stb(16, Duration::from_secs(10));
+    c.wait_for(":R:P? 1", "-12.345678901234", Duration::from_secs(10));
     // Exact static position with full precision.
     assert_eq!(c.ask(":Read:Position? 1;:R:R? 1;:R:A? 1"), "-12.345678901234;0;0");
     assert_eq!(sim.axes()[0].position_deg, -12.345678901234);
@@ -125,7 +126,7 @@ fn acl_short_forms_chaining_case_and_line_ends() {
     assert_eq!(c.ask(":M? 1;:M? 2;:M? 3"), "Rate;Rate;Position");
     assert_eq!(c.ask(":L:R R,ALL,200;:L:R? R,2;:Limit:Acceleration? p,3"), "200;100");
     assert_eq!(c.ask(":D:R 2,-25.5"), "OK");
-    c.wait_stb(16, Duration::from_secs(10));
+    c.wait_for(":R:R? 2", "-25.5", Duration::from_secs(10));
     assert_eq!(c.ask(":R:R? 2"), "-25.5");
     assert_eq!(c.ask(":M:O 2;:M:O ALL"), "OK");
     // Several lines in one packet, mixed endings: one reply each, in order.
@@ -156,8 +157,8 @@ fn acl_every_error_code() {
     assert_eq!(c.code(":L:Acc R,1,NaN"), 103);
     assert_eq!(c.code(":L:R P,1,600"), 104);
     assert_eq!(c.code(":L:Acc P,ALL,1000.5"), 104);
-    // Interlock open: not servoed.
-    assert_eq!(c.code(":M 1,Rate"), 201);
+    // Interlock open: not servoed (Position or Rate may be chosen first; Synthesis needs the servo).
+    assert_eq!(c.code(":M 1,Synthesis"), 201);
     assert_eq!(c.ask(":I:C 1"), "OK");
     // Servoed, but in Position mode: a rate demand needs Rate mode.
     assert_eq!(c.code(":D:R 1,10"), 201);
@@ -176,14 +177,15 @@ fn acl_every_error_code() {
     assert_eq!(c.ask(":I? 2"), "Fault");
     assert_eq!(c.code(":I:C 2"), 202);
     let stb: u8 = c.ask("*STB?").parse().unwrap();
-    assert_eq!(stb & 3, 3, "error queue and fault bits in {stb}");
+    let (si, eq) = (sim_table::acl::stb::SI, sim_table::acl::stb::EQ);
+    assert_eq!(stb & (si | eq), si | eq, "error queue and interlock bits in {stb}");
     assert_eq!(c.ask(":I:R;:I? 2;:I:C 2;:I? 2"), "Open;Close");
     // Watchdog, in wall time.
     assert_eq!(c.ask(":C:W 100"), "OK");
     std::thread::sleep(Duration::from_millis(400));
     assert_eq!(c.code(":D:R 1,5"), 301);
     let stb: u8 = c.ask("*STB?").parse().unwrap();
-    assert_eq!(stb & 4, 4);
+    assert_eq!(stb & si, si, "the watchdog's latch in {stb}");
     assert_eq!(c.ask(":C:W 0;:I:R"), "OK");
     assert_eq!(c.ask(":D:R 1,5"), "OK");
 }
@@ -365,7 +367,7 @@ fn binary_prints_its_endpoints_and_rejects_bad_arguments() {
         serde_json::from_str(lines[2].strip_prefix("truth ").unwrap()).unwrap();
     assert_eq!(truth, ratectl_procedures::model::Calibration::thesis_table6());
     let mut c = Client::connect(acl);
-    assert!(c.ask("*IDN?").starts_with("ratectl,sim-table"));
+    assert_eq!(c.ask("*IDN?"), sim_table::acl::identification());
     child.kill().unwrap();
     child.wait().unwrap();
 
@@ -421,7 +423,7 @@ async fn real_drivers_over_the_ptys_inside_tokio() {
     let mut table = ratectl_drivers::open_table(&acl_uri, Duration::from_secs(2))
         .await
         .unwrap();
-    assert!(table.identify().await.unwrap().starts_with("ratectl,sim-table"));
+    assert_eq!(table.identify().await.unwrap(), sim_table::acl::identification());
     table.set_interlock(AxisSel::All, true).await.unwrap();
     table.set_mode(AxisSel::One(2), DMode::Position).await.unwrap();
     table.demand_position(2, 45.125).await.unwrap();

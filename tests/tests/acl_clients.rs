@@ -3,9 +3,11 @@
 //! and AcutronicRobotics/acutrol (`acutrol.py`, `ac117.json`), in the order the programs send them, and the
 //! chained forms of TM-8004 §2's examples. The frame is decoded here from the manual's description.
 //!
-//! The figure it prints: "N of N accepted". The Synthesis-mode commands (`:mode:synt`, `:dem:osc`,
-//! `:con:osc`, the `synt` limits) are not served yet; they are listed apart and must be refused with a
-//! clear error, so that the day they are served this test is updated, not silently passed.
+//! The figure it prints: "N of N accepted". One command the programs send is refused by design and listed
+//! apart: `:con:osc 1,Enable,…` asks the oscillator to be summed into the other modes, which the simulator
+//! does not do (its own Synthesis mode runs without it; the IEAv-EFO program notes the command did not work
+//! on its real controller either). It must stay refused with a clear error, so that the day it is served
+//! this test is updated, not silently passed.
 
 use ratectl_tests::Sim;
 use std::io::{Read, Write};
@@ -19,6 +21,8 @@ enum Want {
     Done,
     /// Values, `;`-separated, each this many `,`-separated numbers.
     Numbers(&'static [usize]),
+    /// Not a command: the host program waits (it sleeps) until axis 1 is at rest.
+    AtRest,
     /// This text exactly (case-insensitive).
     Word(&'static str),
     /// Any non-empty text.
@@ -29,6 +33,23 @@ struct Conn(TcpStream);
 
 impl Conn {
     /// One message and its reply frame: (error code, text as sent).
+    /// Polls `:R:V? 1` until axis 1 is at rest (zero rate, the same position twice, 20 ms apart): the
+    /// program's sleeps, without guessing their length.
+    fn wait_at_rest(&mut self) -> Result<(), String> {
+        let t0 = std::time::Instant::now();
+        let mut last = String::new();
+        while t0.elapsed() < Duration::from_secs(20) {
+            let (code, text) = self.ask(":R:V? 1");
+            let v: Vec<&str> = text.trim().split(';').collect();
+            if code == 0 && v.len() == 3 && v[1].parse::<f64>() == Ok(0.0) && text == last {
+                return Ok(());
+            }
+            last = text;
+            std::thread::sleep(Duration::from_millis(20));
+        }
+        Err("axis 1 never came to rest".into())
+    }
+
     fn ask(&mut self, line: &str) -> (u32, String) {
         self.0.write_all(format!("{line}\r\n").as_bytes()).unwrap();
         let mut header = [0u8; 8];
@@ -56,6 +77,7 @@ fn check(line: &str, code: u32, text: &str, want: Want) -> Result<(), String> {
         Want::Done => t.is_empty(),
         Want::Word(w) => t.eq_ignore_ascii_case(w),
         Want::Text => !t.is_empty(),
+        Want::AtRest => unreachable!("not a command"),
         Want::Numbers(shape) => {
             let parts: Vec<&str> = t.split(';').collect();
             parts.len() == shape.len()
@@ -74,24 +96,32 @@ fn check(line: &str, code: u32, text: &str, want: Want) -> Result<(), String> {
 
 const ONE: &[usize] = &[1];
 
-/// IEAv-EFO/acutrol3000: `initialize()`, `limits()`, `set_limits()`, `send_rate()`, `status()`,
-/// `check_error()`, `send_position()`, `send_delta_position()`, `terminate()`.
+/// IEAv-EFO/acutrol3000: `initialize()` (whose `stop()` passes through Synthesis), `limits()`,
+/// `set_limits()`, `send_rate()`, `status()`, `check_error()`, `send_position()`, `send_delta_position()`,
+/// `set_oscillation()`'s query, `send_oscillation()`, `terminate()`.
 const IEAV: &[(&str, Want)] = &[
     ("*idn?", Want::Text),
     (":Interlock:Reset", Want::Done),
     (":mode:off 1", Want::Done),
     (":int:close 1", Want::Done),
+    (":mode:synt 1", Want::Done),
+    (":dem:osc 1,0,0,0", Want::Done),
+    (":mode:rate 1", Want::Done),
+    (":dem:rate 1,0", Want::Done),
     (":limit:absolute? 1", Want::Numbers(&[2])),
     (":limit:acc? pos,1", Want::Numbers(ONE)),
     (":limit:acc? rate,1", Want::Numbers(ONE)),
+    (":limit:acc? synt,1", Want::Numbers(ONE)),
     (":limit:rate? pos,1", Want::Numbers(ONE)),
     (":limit:rate? rate,1", Want::Numbers(ONE)),
+    (":limit:rate? synt,1", Want::Numbers(ONE)),
     (":lim:acc pos,1,100", Want::Done),
     (":lim:acc rate,1,100", Want::Done),
+    (":lim:acc synt,1,100", Want::Done),
     (":lim:rate pos,1,200", Want::Done),
     (":lim:rate rate,1,200", Want::Done),
-    // The simulator's axis holds its position once its interlock closes.
-    (":mode? 1", Want::Word("Position")),
+    (":lim:rate synt,1,200", Want::Done),
+    (":mode? 1", Want::Word("Rate")),
     (":mode 1,rate", Want::Done),
     (":dem:rate 1,10", Want::Done),
     (":read:pos? 1;rate? 1;acc? 1", Want::Numbers(&[1, 1, 1])),
@@ -106,6 +136,16 @@ const IEAV: &[(&str, Want)] = &[
     (":mode? 1", Want::Word("Position")),
     (":dem:pos 1,45", Want::Done),
     (":dem:delta 1,10", Want::Done),
+    ("", Want::AtRest),
+    (":con:osc? 1", Want::Text),
+    (":mode:synt 1", Want::Done),
+    (":dem:osc 1,1,0.5,0", Want::Done),
+    (":mode? 1", Want::Word("Synthesis")),
+    (":dem:osc? 1", Want::Numbers(&[1, 1, 1])),
+    (":mode:synt 1", Want::Done),
+    (":dem:osc 1,0,0,0", Want::Done),
+    (":mode:rate 1", Want::Done),
+    (":dem:rate 1,0", Want::Done),
     (":int:open 1", Want::Done),
 ];
 
@@ -143,14 +183,8 @@ const MANUAL: &[(&str, Want)] = &[
     (":Mode:Off ALL;:Interlock:Open ALL", Want::Done),
 ];
 
-/// Synthesis mode, which host programs use and the simulator does not serve yet.
-const NOT_SERVED: &[&str] = &[
-    ":lim:acc synt,1,100",
-    ":limit:rate? synt,1",
-    ":con:osc 1,Enable,2.0,0.1,Pos,Lin",
-    ":mode:synt 1",
-    ":dem:osc 1,0,0,0",
-];
+/// Sent by a host program, refused by design (see the top of this file).
+const REFUSED_BY_DESIGN: &[&str] = &[":con:osc 1,Enable,2.0,0.1,Pos,Lin"];
 
 #[test]
 fn the_public_host_programs_commands_are_accepted_with_the_real_framing() {
@@ -167,6 +201,12 @@ fn the_public_host_programs_commands_are_accepted_with_the_real_framing() {
         ("TM-8004", MANUAL),
     ] {
         for &(line, want) in seq {
+            if let Want::AtRest = want {
+                if let Err(e) = c.wait_at_rest() {
+                    failures.push(format!("{program}: {e}"));
+                }
+                continue;
+            }
             n += 1;
             let (code, text) = c.ask(line);
             if let Err(e) = check(line, code, &text, want) {
@@ -175,16 +215,16 @@ fn the_public_host_programs_commands_are_accepted_with_the_real_framing() {
         }
     }
     let mut refused = 0;
-    for line in NOT_SERVED {
+    for line in REFUSED_BY_DESIGN {
         let (code, text) = c.ask(line);
         assert!(
-            code != 0 && !text.trim().is_empty(),
+            code != 0 && text.contains("does not sum the oscillator"),
             "{line}: served now ({code}, {text:?}): move it up"
         );
         refused += 1;
     }
     eprintln!(
-        "{} of {n} accepted; {refused} Synthesis-mode command(s) not served yet",
+        "{} of {n} accepted; {refused} refused by design (the oscillator summed into other modes)",
         n - failures.len()
     );
     assert!(failures.is_empty(), "refused or wrong:\n{}", failures.join("\n"));

@@ -272,11 +272,13 @@ label = "x up"
 imu_up = [1, 0, 0]
 "#;
 
-/// Starts the long rate step with the table on CiA 402 and the IMU on the simulator's TCP server, and
-/// returns once the table turns at 60 deg/s.
-fn turning(dir: &std::path::Path) -> (Sim, Running, String) {
+/// Starts the long rate step with the table on CiA 402 and the IMU on the simulator's TCP server, under the
+/// station configuration's `[table]` section `table`, and returns once the table turns at 60 deg/s.
+fn turning(dir: &std::path::Path, table: &str) -> (Sim, Running, String) {
     let script = dir.join("long-rate.toml");
     std::fs::write(&script, LONG_RATE).unwrap();
+    let config = dir.join("station.toml");
+    std::fs::write(&config, format!("[table]\n{table}\n")).unwrap();
     let sim = Sim::start(&[
         "--no-pty",
         "--can",
@@ -289,6 +291,8 @@ fn turning(dir: &std::path::Path) -> (Sim, Running, String) {
     let tcp = sim.acl_tcp.clone().unwrap();
     let imu = format!("spibridge+tcp://{}", sim.imu_tcp.as_ref().unwrap());
     let run = Running::spawn(&[
+        "--config",
+        config.to_str().unwrap(),
         "run",
         script.to_str().unwrap(),
         "--record",
@@ -311,39 +315,75 @@ fn turning(dir: &std::path::Path) -> (Sim, Running, String) {
     (sim, run, tcp)
 }
 
+/// Waits until every axis reads rest over the simulator's ACL port, or fails after `bound`; returns how long
+/// it took.
+fn at_rest_within(tcp: &str, from: Instant, bound: Duration) -> Duration {
+    loop {
+        let rates = table_rates(tcp);
+        if rates == [0.0, 0.0, 0.0] {
+            return from.elapsed();
+        }
+        assert!(
+            from.elapsed() < bound,
+            "still turning {:?} after {:?}: {rates:?}",
+            bound,
+            from.elapsed()
+        );
+        std::thread::sleep(Duration::from_millis(20));
+    }
+}
+
+/// The drives' own heartbeat consumer, with no guardian: they quick-stop when the controller's heartbeat
+/// ends.
 #[test]
 #[ignore = "needs vcan: scripts/vcan-test.sh"]
 fn killing_the_controller_mid_rate_quick_stops_every_node() {
     let dir = tempfile::tempdir().unwrap();
-    let (_sim, run, tcp) = turning(dir.path());
+    let (_sim, run, tcp) = turning(dir.path(), "guardian = false");
     run.signal("-KILL");
     let killed = Instant::now();
     run.finish();
     // The nodes' consumer heartbeat time, then 60 deg/s at the quick-stop deceleration.
-    let bound = Duration::from_secs(3);
-    loop {
-        let rates = table_rates(&tcp);
-        if rates == [0.0, 0.0, 0.0] {
-            break;
-        }
-        assert!(
-            killed.elapsed() < bound,
-            "still turning {:?} after {:?}: {rates:?}",
-            bound,
-            killed.elapsed()
-        );
-        std::thread::sleep(Duration::from_millis(20));
-    }
-    eprintln!("every node at rest {:?} after the kill", killed.elapsed());
+    let took = at_rest_within(&tcp, killed, Duration::from_secs(3));
+    eprintln!("every node at rest {took:?} after the kill");
     let err = acl(&tcp, ":Query:Error?");
     eprintln!("simulator error queue: {err}");
+}
+
+/// The guardian on CAN, with the drives' heartbeat consumer off (`watchdog_ms = 0`): it opens the bus when
+/// ratectl dies and stops the table itself. Without it the table still turns when the guardian would long
+/// have stopped it, which shows the test can fail.
+#[test]
+#[ignore = "needs vcan: scripts/vcan-test.sh"]
+fn the_guardian_stops_a_can_table_whose_drives_would_not() {
+    // The VM's emulated CPU: the guardian starts, opens the bus and sets the three drives up over SDO.
+    let bound = Duration::from_secs(8);
+    for guardian in [true, false] {
+        let dir = tempfile::tempdir().unwrap();
+        let (_sim, run, tcp) = turning(dir.path(), &format!("watchdog_ms = 0\nguardian = {guardian}"));
+        run.signal("-KILL");
+        let killed = Instant::now();
+        run.finish();
+        if guardian {
+            let took = at_rest_within(&tcp, killed, bound);
+            eprintln!("guardian: every node at rest {took:?} after the kill");
+            ratectl_tests::assert_at_rest_and_open(&tcp);
+        } else {
+            std::thread::sleep(bound);
+            let rates = table_rates(&tcp);
+            assert!(
+                rates.iter().any(|r| (r.abs() - 60.0).abs() < 0.1),
+                "without the guardian the table stopped anyway: {rates:?}"
+            );
+        }
+    }
 }
 
 #[test]
 #[ignore = "needs vcan: scripts/vcan-test.sh"]
 fn sigint_over_can_brings_the_table_to_rest_and_opens_the_interlocks() {
     let dir = tempfile::tempdir().unwrap();
-    let (_sim, run, tcp) = turning(dir.path());
+    let (_sim, run, tcp) = turning(dir.path(), "");
     run.signal("-INT");
     let (status, _) = run.finish();
     assert_eq!(status.code(), Some(130));

@@ -8,6 +8,9 @@
 //!   go to stderr). Both processes then share one connection, which outlives the controller.
 //! - Serial: the guardian opens the same port too; both hold it with a shared lock (without a guardian the
 //!   controller's lock is exclusive), so a program that asks for the port exclusively is still kept out.
+//! - CAN (CiA 402): a bus any process may send on; the guardian opens the table from its URI when it acts.
+//!   The drives' own heartbeat consumer still stops them when the controller's heartbeat ends; the guardian
+//!   adds the stop sequence for drives whose consumer time is long, or off.
 //!
 //! The controller writes a heartbeat byte to the guardian's stdin every [`BEAT`]. If the pipe closes without
 //! the dismissal byte (the controller died: `kill -9`, a panic, an exit with the table not known at rest),
@@ -18,7 +21,7 @@
 //!
 //! What it does not cover: a power cut or a cut cable (the table's own interlocks do), and a guardian killed
 //! together with the controller (it runs in its own process group, so a Ctrl-C of the terminal does not
-//! reach it). CiA 402 tables have the drives' own heartbeat, and no guardian yet.
+//! reach it).
 
 use std::io::{Read, Write};
 use std::os::fd::OwnedFd;
@@ -44,6 +47,8 @@ pub enum Link {
     Tcp(OwnedFd),
     /// A serial port, which the guardian opens too (both with a shared lock).
     Serial { path: String, baud: u32 },
+    /// A CAN table's URI, which the guardian opens when it acts.
+    Can { uri: String },
 }
 
 /// The controller's side: the running guardian and the heartbeat that keeps it quiet.
@@ -81,6 +86,9 @@ impl Guardian {
                     .arg("--baud")
                     .arg(baud.to_string())
                     .stdout(Stdio::piped());
+            }
+            Link::Can { uri } => {
+                cmd.arg("--link").arg("can").arg("--uri").arg(uri).stdout(Stdio::null());
             }
         }
         let mut child = cmd.spawn().context("cannot start the guardian")?;
@@ -134,7 +142,7 @@ impl Drop for Guardian {
     }
 }
 
-/// Opens the table at `uri` and, where `guarded` and the link is ACL (TCP or serial), its guardian.
+/// Opens the table at `uri` and, where `guarded`, its guardian.
 pub async fn open_guarded(
     uri: &str,
     reply_timeout: Duration,
@@ -148,6 +156,7 @@ pub async fn open_guarded(
     let link = match hold {
         GuardHold::Tcp(fd) => Link::Tcp(fd),
         GuardHold::Serial { path, baud } => Link::Serial { path, baud },
+        GuardHold::Can { uri } => Link::Can { uri },
         GuardHold::None => return Ok((table, None)),
     };
     Ok((table, Some(Guardian::spawn(link, reply_timeout)?)))
@@ -210,30 +219,34 @@ pub async fn run(
     controller_pid: u32,
     link: &str,
     serial: Option<(String, u32)>,
+    uri: Option<String>,
     reply_timeout: Duration,
 ) -> Result<()> {
-    let table: Box<dyn ratectl_drivers::Table> = match (link, serial) {
-        ("tcp", _) => {
+    // A CAN table is opened only when the guardian acts: opening it runs the drives' set-up over SDO, which
+    // is the controller's business while it lives.
+    let table: Option<Box<dyn ratectl_drivers::Table>> = match (link, serial, &uri) {
+        ("can", _, Some(_)) => None,
+        ("tcp", _, _) => {
             let fd = std::os::fd::AsFd::as_fd(&std::io::stdout())
                 .try_clone_to_owned()
                 .context("the guardian's stdout is not the table's connection")?;
             let std_stream = std::net::TcpStream::from(fd);
             std_stream.set_nonblocking(true)?;
             let stream = tokio::net::TcpStream::from_std(std_stream)?;
-            Box::new(ratectl_drivers::table::AclTable::new(
+            Some(Box::new(ratectl_drivers::table::AclTable::new(
                 ratectl_drivers::acl::AclClient::new(stream, reply_timeout),
-            ))
+            )))
         }
-        ("serial", Some((path, baud))) => {
+        ("serial", Some((path, baud)), _) => {
             let t = ratectl_drivers::transport::open_serial_shared(&format!("acl+serial://{path}"), &path, baud)?;
             let mut out = std::io::stdout();
             out.write_all(b"ready\n")?;
             out.flush()?;
-            Box::new(ratectl_drivers::table::AclTable::new(
+            Some(Box::new(ratectl_drivers::table::AclTable::new(
                 ratectl_drivers::acl::AclClient::new(t, reply_timeout),
-            ))
+            )))
         }
-        _ => anyhow::bail!("guardian: --link tcp, or --link serial with --serial PATH --baud N"),
+        _ => anyhow::bail!("guardian: --link tcp, --link serial with --serial PATH --baud N, or --link can with --uri URI"),
     };
     let trigger = tokio::task::spawn_blocking(|| watch(std::io::stdin())).await?;
     if trigger == Trigger::Dismissed {
@@ -247,15 +260,24 @@ pub async fn run(
         }
         _ => tracing::error!("guardian: ratectl (pid {controller_pid}) exited without dismissing its guardian"),
     }
-    take_over_and_stop(table).await
+    let table = match (table, uri) {
+        (Some(mut table), _) => {
+            // A message the controller left half-written is ended here, and a reply it was owed is let
+            // through and dropped, before the first command of the guardian's own.
+            let _ = tokio::time::timeout(Duration::from_millis(300), table.identify()).await;
+            tokio::time::sleep(Duration::from_millis(200)).await;
+            table
+        }
+        (None, Some(uri)) => ratectl_drivers::open_table(&uri, reply_timeout)
+            .await
+            .with_context(|| format!("guardian: cannot open the table at {uri} to stop it"))?,
+        (None, None) => unreachable!("checked above"),
+    };
+    stop(table).await
 }
 
-/// Takes the link over from a controller that is gone and stops the table.
-async fn take_over_and_stop(mut table: Box<dyn ratectl_drivers::Table>) -> Result<()> {
-    // A message the controller left half-written is ended here, and a reply it was owed is let through
-    // and dropped, before the first command of the guardian's own.
-    let _ = tokio::time::timeout(Duration::from_millis(300), table.identify()).await;
-    tokio::time::sleep(Duration::from_millis(200)).await;
+/// Stops the table of a controller that is gone.
+async fn stop(mut table: Box<dyn ratectl_drivers::Table>) -> Result<()> {
     tracing::warn!("guardian: stopping the table: rate axes to zero rate and held, then the interlocks open");
     let st = crate::engine::safety::stop_sequence(table.as_mut(), Duration::from_secs(60)).await?;
     tracing::warn!(

@@ -138,6 +138,10 @@ impl Table for Supervised {
         self.inner.set_interlock(axis, closed).await
     }
     async fn set_mode(&mut self, axis: AxisSel, mode: Mode) -> DriverResult<()> {
+        // The oscillator's motion is not checked against the configured limits here, so it is not commanded.
+        if mode == Mode::Synthesis {
+            return Err(Self::refuse(format!("Synthesis mode on axis {axis}: ratectl does not command it")));
+        }
         self.inner.set_mode(axis, mode).await
     }
     async fn demand_position(&mut self, axis: u8, position_deg: f64) -> DriverResult<()> {
@@ -256,13 +260,24 @@ fn check_factory(limits: &Limits, factory: &[FactoryLimits; 3]) -> DriverResult<
 /// then every interlock open ([`bring_to_rest`]). Returns the last state read.
 pub async fn stop_sequence(table: &mut dyn Table, timeout: Duration) -> anyhow::Result<[AxisState; 3]> {
     let st = table.read_state().await?;
-    let rate_axes: Vec<u8> = (1..=3u8)
-        .filter(|&a| st[usize::from(a - 1)].mode == Mode::Rate)
-        .collect();
+    let in_mode = |m: Mode| -> Vec<u8> { (1..=3u8).filter(|&a| st[usize::from(a - 1)].mode == m).collect() };
+    let rate_axes = in_mode(Mode::Rate);
     for &a in &rate_axes {
         table.demand_rate(a, 0.0).await?;
     }
-    let stopped = |st: &[AxisState; 3]| rate_axes.iter().all(|&a| st[usize::from(a - 1)].rate_dps == 0.0);
+    // An oscillating axis (left so by another program) stops by leaving Synthesis: Position brakes and holds.
+    let synthesis_axes = in_mode(Mode::Synthesis);
+    for &a in &synthesis_axes {
+        if let Err(e) = table.set_mode(AxisSel::One(a), Mode::Position).await {
+            tracing::warn!("axis {a} left in Synthesis: {}", ratectl_drivers::chain(&e));
+        }
+    }
+    let stopped = |st: &[AxisState; 3]| {
+        rate_axes
+            .iter()
+            .chain(&synthesis_axes)
+            .all(|&a| st[usize::from(a - 1)].rate_dps == 0.0)
+    };
     if let Err(st) = poll_until(table, timeout, stopped).await? {
         tracing::warn!(
             "the rate axes did not reach zero rate in {timeout:?} (rates {:?} deg/s): opening the interlocks",
@@ -382,6 +397,39 @@ mod tests {
         apply_limits(t.as_mut(), &limits).await.unwrap();
         assert_eq!(sim.rate_limit_dps(1, sim_table::table::LimitSet::Position), Some(80.0));
     }
+    /// A table another program left oscillating in Synthesis (axis 2) and turning (axis 3): the stop sequence
+    /// brings both to rest, interlocks open. (The driver once could not read a Synthesis axis's mode at all.)
+    #[cfg(feature = "sim")]
+    #[tokio::test]
+    async fn the_stop_sequence_stops_an_oscillating_axis() {
+        use ratectl_drivers::table::Interlock;
+        use sim_table::{ServeOptions, SimConfig};
+        let serve = ServeOptions {
+            ptys: false,
+            acl_tcp: Some("127.0.0.1:0".parse().unwrap()),
+            ..ServeOptions::default()
+        };
+        let sim = sim_table::start(SimConfig::default(), serve).unwrap();
+        let uri = format!("acl+tcp://{}", sim.acl_tcp().unwrap());
+        // Raw ACL, as another host program would send it; the simulator serves one client at a time.
+        let mut raw = ratectl_drivers::acl::AclClient::new(
+            tokio::net::TcpStream::connect(sim.acl_tcp().unwrap()).await.unwrap(),
+            Duration::from_secs(2),
+        );
+        raw.request(":I:C ALL;:D:O 2,1,1,0;:M:S 2;:M:R 3;:D:R 3,20").await.unwrap();
+        drop(raw);
+        tokio::time::sleep(Duration::from_millis(300)).await;
+        let mut t = ratectl_drivers::open_table(&uri, Duration::from_secs(2)).await.unwrap();
+        let st = t.read_state().await.unwrap();
+        assert_eq!((st[1].mode, st[2].mode), (Mode::Synthesis, Mode::Rate));
+        assert!(st[1].rate_dps != 0.0 && st[2].rate_dps != 0.0, "{st:?}");
+        let st = stop_sequence(t.as_mut(), Duration::from_secs(10)).await.unwrap();
+        for a in st {
+            // At rest, unservoed; the mode reads Off once the simulator has stepped past the opening.
+            assert_eq!((a.rate_dps, a.interlock), (0.0, Interlock::Open), "{st:?}");
+            assert!(matches!(a.mode, Mode::Position | Mode::Off), "{st:?}");
+        }
+    }
     use ratectl_drivers::table::Interlock;
     use ratectl_procedures::procedure::{thesis, Context};
     use std::sync::{Arc, Mutex};
@@ -401,7 +449,8 @@ mod tests {
             self.0.lock().unwrap().push(format!("interlock {axis} {closed}"));
             Ok(())
         }
-        async fn set_mode(&mut self, _: AxisSel, _: Mode) -> DriverResult<()> {
+        async fn set_mode(&mut self, axis: AxisSel, mode: Mode) -> DriverResult<()> {
+            self.0.lock().unwrap().push(format!("mode {axis} {mode}"));
             Ok(())
         }
         async fn demand_position(&mut self, axis: u8, p: f64) -> DriverResult<()> {
@@ -465,6 +514,8 @@ mod tests {
             .set_accel_limit(LimitMode::Position, AxisSel::One(2), 0.0)
             .await
             .is_err());
+        let e = t.set_mode(AxisSel::One(1), Mode::Synthesis).await.unwrap_err().to_string();
+        assert!(e.contains("Synthesis mode on axis 1"), "{e}");
         assert!(
             log.lock().unwrap().is_empty(),
             "refused demands were sent: {:?}",
@@ -473,7 +524,11 @@ mod tests {
         t.demand_rate(3, -150.0).await.unwrap();
         t.demand_rate(1, 299.0).await.unwrap();
         t.set_rate_limit(LimitMode::Rate, AxisSel::One(3), 120.0).await.unwrap();
-        assert_eq!(*log.lock().unwrap(), ["rate 3 -150", "rate 1 299", "rate limit 3 120"]);
+        t.set_mode(AxisSel::All, Mode::Position).await.unwrap();
+        assert_eq!(
+            *log.lock().unwrap(),
+            ["rate 3 -150", "rate 1 299", "rate limit 3 120", "mode ALL Position"]
+        );
     }
 
     #[tokio::test]

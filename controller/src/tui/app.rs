@@ -891,6 +891,8 @@ impl App {
             Mode::Off => Mode::Position,
             Mode::Position => Mode::Rate,
             Mode::Rate => Mode::Off,
+            // A table left oscillating (by another program): Position brakes and holds.
+            Mode::Synthesis => Mode::Position,
         };
         self.send(vec![TableCmd::SetMode { axis, mode }])
     }
@@ -913,7 +915,7 @@ impl App {
         let (kind, value) = match st.mode {
             Mode::Rate => (FormKind::Rate, st.rate_dps + step),
             Mode::Position => (FormKind::Position, st.position_deg + step),
-            Mode::Off => {
+            Mode::Off | Mode::Synthesis => {
                 self.status = Some(format!("refused: jog needs axis {axis} in Position or Rate mode (m)"));
                 return Vec::new();
             }

@@ -1522,6 +1522,11 @@ impl Table for Cia402Table {
                         self.write_controlword(i, cw::DISABLE_OPERATION).await?;
                     }
                 }
+                Mode::Synthesis => {
+                    return Err(Error::InvalidArgument(
+                        "CiA 402 drives have no Synthesis mode (it is an ACUTROL profile)".into(),
+                    ))
+                }
                 Mode::Position | Mode::Rate => {
                     self.check_alive(i)?;
                     if !matches!(state, DriveState::OperationEnabled | DriveState::SwitchedOn) {
