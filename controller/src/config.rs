@@ -51,8 +51,8 @@ pub struct TableConfig {
     pub position_tolerance_deg: f64,
     /// A rate axis is at its demanded rate within this.
     pub rate_tolerance_dps: f64,
-    /// Start the guardian (`engine/guardian.rs`) beside `run` and `tui` on an ACL link: it stops the table
-    /// if ratectl dies or hangs, which ACL's lack of a host timeout leaves to the host.
+    /// Start the guardian (`engine/guardian.rs`) beside `run` and `tui`: it stops the table if ratectl dies or
+    /// hangs, which ACL's lack of a host timeout leaves to the host (on CAN it adds to the drives' heartbeat).
     pub guardian: bool,
 }
 

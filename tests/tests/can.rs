@@ -272,9 +272,10 @@ label = "x up"
 imu_up = [1, 0, 0]
 "#;
 
-/// Starts the long rate step with the table on CiA 402 and the IMU on the simulator's TCP server, under the
-/// station configuration's `[table]` section `table`, and returns once the table turns at 60 deg/s.
-fn turning(dir: &std::path::Path, table: &str) -> (Sim, Running, String) {
+/// Starts the long rate step with the table on CiA 402 (`uri_params` added to its URI) and the IMU on the
+/// simulator's TCP server, under the station configuration's `[table]` section `table`, and returns once the
+/// table turns at 60 deg/s.
+fn turning(dir: &std::path::Path, table: &str, uri_params: &str) -> (Sim, Running, String) {
     let script = dir.join("long-rate.toml");
     std::fs::write(&script, LONG_RATE).unwrap();
     let config = dir.join("station.toml");
@@ -299,7 +300,7 @@ fn turning(dir: &std::path::Path, table: &str) -> (Sim, Running, String) {
         dir.join("r.mcap").to_str().unwrap(),
         "--no-progress",
         "--table",
-        &table_uri(),
+        &format!("{}{uri_params}", table_uri()),
         "--imu",
         &imu,
     ]);
@@ -339,7 +340,7 @@ fn at_rest_within(tcp: &str, from: Instant, bound: Duration) -> Duration {
 #[ignore = "needs vcan: scripts/vcan-test.sh"]
 fn killing_the_controller_mid_rate_quick_stops_every_node() {
     let dir = tempfile::tempdir().unwrap();
-    let (_sim, run, tcp) = turning(dir.path(), "guardian = false");
+    let (_sim, run, tcp) = turning(dir.path(), "guardian = false", "");
     run.signal("-KILL");
     let killed = Instant::now();
     run.finish();
@@ -350,9 +351,10 @@ fn killing_the_controller_mid_rate_quick_stops_every_node() {
     eprintln!("simulator error queue: {err}");
 }
 
-/// The guardian on CAN, with the drives' heartbeat consumer off (`watchdog_ms = 0`): it opens the bus when
-/// ratectl dies and stops the table itself. Without it the table still turns when the guardian would long
-/// have stopped it, which shows the test can fail.
+/// The guardian on CAN, with drives whose heartbeat consumer waits a minute (`heartbeat_timeout_ms=60000`,
+/// which `watchdog_ms = 0` leaves in place for the run): it opens the bus when ratectl dies and stops the
+/// table itself. Without it the table still turns when the guardian would long have stopped it, which
+/// shows the test can fail.
 #[test]
 #[ignore = "needs vcan: scripts/vcan-test.sh"]
 fn the_guardian_stops_a_can_table_whose_drives_would_not() {
@@ -360,7 +362,11 @@ fn the_guardian_stops_a_can_table_whose_drives_would_not() {
     let bound = Duration::from_secs(8);
     for guardian in [true, false] {
         let dir = tempfile::tempdir().unwrap();
-        let (_sim, run, tcp) = turning(dir.path(), &format!("watchdog_ms = 0\nguardian = {guardian}"));
+        let (_sim, run, tcp) = turning(
+            dir.path(),
+            &format!("watchdog_ms = 0\nguardian = {guardian}"),
+            "&heartbeat_timeout_ms=60000",
+        );
         run.signal("-KILL");
         let killed = Instant::now();
         run.finish();
@@ -383,7 +389,7 @@ fn the_guardian_stops_a_can_table_whose_drives_would_not() {
 #[ignore = "needs vcan: scripts/vcan-test.sh"]
 fn sigint_over_can_brings_the_table_to_rest_and_opens_the_interlocks() {
     let dir = tempfile::tempdir().unwrap();
-    let (_sim, run, tcp) = turning(dir.path(), "");
+    let (_sim, run, tcp) = turning(dir.path(), "", "");
     run.signal("-INT");
     let (status, _) = run.finish();
     assert_eq!(status.code(), Some(130));

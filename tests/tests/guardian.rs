@@ -185,3 +185,35 @@ fn a_normal_end_dismisses_the_guardian() {
         "the guardian acted on a normal end:\n{stderr}"
     );
 }
+
+/// A run refused at set-up (here: the IMU cannot be opened) starts no guardian, so none stops a table at rest
+/// and reports a death that was an error message. Once, the guardian started with the table link and acted
+/// on every such exit.
+#[test]
+fn a_run_refused_at_set_up_starts_no_guardian() {
+    let dir = tempfile::tempdir().unwrap();
+    let sim = Sim::start(&["--seed", "3", "--acl-tcp", "127.0.0.1:0"]);
+    let cfg = config(dir.path(), true);
+    let links = sim.pty_links();
+    let rec = dir.path().join("r.mcap");
+    let out = ratectl_tests::ratectl(&[
+        "--config",
+        cfg.to_str().unwrap(),
+        "run",
+        "six-position",
+        "--record",
+        rec.to_str().unwrap(),
+        "--table",
+        &links[1],
+        "--imu",
+        "spibridge+tcp://127.0.0.1:1",
+    ]);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success(), "{stderr}");
+    assert!(stderr.contains("127.0.0.1:1"), "the error names the IMU link:\n{stderr}");
+    // A guardian shares ratectl's stderr, so its words would be in what was read to the end here.
+    assert!(
+        !stderr.contains("guardian"),
+        "a guardian was started for a run that never began:\n{stderr}"
+    );
+}

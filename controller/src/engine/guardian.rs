@@ -142,12 +142,27 @@ impl Drop for Guardian {
     }
 }
 
-/// Opens the table at `uri` and, where `guarded`, its guardian.
+/// A guardian ready to start on a table link that is open: started once the set-up that cannot fail with
+/// the table moving is done, so that a run refused at set-up does not leave a guardian to stop a table at
+/// rest and report a death that was an error message.
+pub struct PendingGuardian {
+    link: Link,
+    reply_timeout: Duration,
+}
+
+impl PendingGuardian {
+    pub fn spawn(self) -> Result<Guardian> {
+        Guardian::spawn(self.link, self.reply_timeout)
+    }
+}
+
+/// Opens the table at `uri` and, where `guarded`, readies its guardian ([`PendingGuardian::spawn`] starts it:
+/// before the first command that can move the table or lock its panel out).
 pub async fn open_guarded(
     uri: &str,
     reply_timeout: Duration,
     guarded: bool,
-) -> Result<(Box<dyn ratectl_drivers::Table>, Option<Guardian>)> {
+) -> Result<(Box<dyn ratectl_drivers::Table>, Option<PendingGuardian>)> {
     use ratectl_drivers::transport::{open_table_guardable, GuardHold};
     if !guarded {
         return Ok((ratectl_drivers::open_table(uri, reply_timeout).await?, None));
@@ -159,7 +174,7 @@ pub async fn open_guarded(
         GuardHold::Can { uri } => Link::Can { uri },
         GuardHold::None => return Ok((table, None)),
     };
-    Ok((table, Some(Guardian::spawn(link, reply_timeout)?)))
+    Ok((table, Some(PendingGuardian { link, reply_timeout })))
 }
 
 /// Why the guardian acts.

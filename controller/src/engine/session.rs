@@ -168,7 +168,7 @@ pub async fn connect(req: &Request<'_>, prepared: Prepared, out: &mut RunOutput)
     let reply_timeout = Duration::from_millis(cfg.table.reply_timeout_ms);
     // The in-process simulator dies with ratectl: only a table of its own gets a guardian.
     let guarded = cfg.table.guardian && sim.is_none();
-    let (table, guardian) = guardian::open_guarded(&table_uri, reply_timeout, guarded).await?;
+    let (table, pending_guardian) = guardian::open_guarded(&table_uri, reply_timeout, guarded).await?;
     let mut imus = Vec::new();
     if units.is_empty() {
         imus.push(ratectl_drivers::open_imu(&imu_uri).await?);
@@ -233,6 +233,8 @@ pub async fn connect(req: &Request<'_>, prepared: Prepared, out: &mut RunOutput)
     };
     let recorder = RecorderThread::start(&record_path, meta)?;
     let rec = recorder.handle();
+    // Last: nothing has moved the table or locked its panel out before this (the sequencer's prepare does).
+    let guardian = pending_guardian.map(guardian::PendingGuardian::spawn).transpose()?;
     out.opened(&procedure, &table_uri, &imu_uri, &record_path, &cfg);
     Ok(Session {
         procedure,

@@ -243,7 +243,7 @@ pub async fn run(args: TuiArgs, cfg: Config) -> Result<ExitCode> {
     };
     let reply_timeout = Duration::from_millis(cfg.table.reply_timeout_ms);
     // The in-process simulator dies with ratectl: only a table of its own gets a guardian.
-    let (table, guardian) =
+    let (table, pending_guardian) =
         crate::engine::guardian::open_guarded(&table_uri, reply_timeout, cfg.table.guardian && sim.is_none())
             .await
             .with_context(|| format!("cannot open the table {table_uri}"))?;
@@ -261,6 +261,10 @@ pub async fn run(args: TuiArgs, cfg: Config) -> Result<ExitCode> {
     ratectl_drivers::Table::set_watchdog_ms(&mut table, cfg.table.watchdog_ms)
         .await
         .context("cannot arm the table's watchdog")?;
+    // Before the lockout, the first command the guardian must undo after a crash.
+    let guardian = pending_guardian
+        .map(crate::engine::guardian::PendingGuardian::spawn)
+        .transpose()?;
     // Last before the worker takes the table, so every way out from here releases it.
     ratectl_drivers::Table::set_lockout(&mut table, true)
         .await
