@@ -369,30 +369,21 @@ impl AclServer {
             (["CONFIGURE", "OSCILLATOR"], false) => {
                 let [ax, enable, amp_slew, freq_slew, amp_mode, freq_mode] = args_n(c)?;
                 let sel = axes(t, ax, true)?;
-                match resolve(enable, ["ENABLE", "DISABLE"]) {
-                    Some("DISABLE") => {}
-                    Some(_) => {
-                        return Err(err(
-                            codes::OUT_OF_RANGE,
-                            format!("{t}: the simulator does not sum the oscillator into other modes (use Disable)"),
-                        ))
-                    }
-                    None => return Err(err(codes::SYNTAX, format!("{t}: `{enable}` is not Enable or Disable"))),
+                if word(t, enable, &["ENABLE", "DISABLE"])? != "DISABLE" {
+                    return Err(err(
+                        codes::OUT_OF_RANGE,
+                        format!("{t}: the simulator does not sum the oscillator into other modes (use Disable)"),
+                    ));
                 }
-                match resolve(amp_mode, ["POSITION", "RATE", "ACCELERATION"]) {
-                    Some("POSITION") => {}
-                    Some(_) => {
-                        return Err(err(
-                            codes::OUT_OF_RANGE,
-                            format!("{t}: the simulator's oscillator regulates position amplitudes only"),
-                        ))
-                    }
-                    None => return Err(err(codes::SYNTAX, format!("{t}: `{amp_mode}` is not Pos, Rate or Accel"))),
+                if word(t, amp_mode, &["POSITION", "RATE", "ACCELERATION"])? != "POSITION" {
+                    return Err(err(
+                        codes::OUT_OF_RANGE,
+                        format!("{t}: the simulator's oscillator regulates position amplitudes only"),
+                    ));
                 }
-                let freq_mode = match resolve(freq_mode, ["LINEAR", "LOGARITHMIC"]) {
-                    Some("LINEAR") => FreqSlew::Linear,
-                    Some(_) => FreqSlew::Log,
-                    None => return Err(err(codes::SYNTAX, format!("{t}: `{freq_mode}` is not Lin or Log"))),
+                let freq_mode = match word(t, freq_mode, &["LINEAR", "LOGARITHMIC"])? {
+                    "LINEAR" => FreqSlew::Linear,
+                    _ => FreqSlew::Log,
                 };
                 let config = OscConfig {
                     amp_slew_dps: number(t, amp_slew)?,
@@ -660,27 +651,33 @@ fn number(t: &str, s: &str) -> Result<f64, AclError> {
     Ok(v)
 }
 
-fn mode_word(t: &str, s: &str) -> Result<Mode, AclError> {
-    match resolve(s, ["POSITION", "RATE", "OFF", "SYNTHESIS"]) {
-        Some("POSITION") => Ok(Mode::Position),
-        Some("RATE") => Ok(Mode::Rate),
-        Some("SYNTHESIS") => Ok(Mode::Synthesis),
-        Some(_) => Ok(Mode::Off),
-        None => Err(err(
+/// An argument that is one of `choices` (canonical spellings, upper case), abbreviated as keywords are; any
+/// other word is a syntax error naming the choices.
+fn word(t: &str, s: &str, choices: &[&'static str]) -> Result<&'static str, AclError> {
+    resolve(s, choices.iter().copied()).ok_or_else(|| {
+        err(
             codes::SYNTAX,
-            format!("{t}: mode `{s}` is not Position, Rate, Synthesis or Off"),
-        )),
-    }
+            format!("{t}: `{s}` is not one of {}", choices.join(", ")),
+        )
+    })
+}
+
+fn mode_word(t: &str, s: &str) -> Result<Mode, AclError> {
+    Ok(match word(t, s, &["POSITION", "RATE", "OFF", "SYNTHESIS"])? {
+        "POSITION" => Mode::Position,
+        "RATE" => Mode::Rate,
+        "SYNTHESIS" => Mode::Synthesis,
+        _ => Mode::Off,
+    })
 }
 
 /// A limit set by its mode word (TM-8004 §4.6's letters: those of the modes the simulator has limits for).
 fn limit_set(t: &str, s: &str) -> Result<LimitSet, AclError> {
-    match resolve(s, ["POSITION", "RATE", "SYNTHESIS"]) {
-        Some("POSITION") => Ok(LimitSet::Position),
-        Some("RATE") => Ok(LimitSet::Rate),
-        Some(_) => Ok(LimitSet::Synthesis),
-        None => Err(err(codes::SYNTAX, format!("{t}: limit set `{s}` is not P, R or S"))),
-    }
+    Ok(match word(t, s, &["POSITION", "RATE", "SYNTHESIS"])? {
+        "POSITION" => LimitSet::Position,
+        "RATE" => LimitSet::Rate,
+        _ => LimitSet::Synthesis,
+    })
 }
 
 fn oscillator(table: &Table, a: u8) -> Result<&crate::oscillator::Oscillator, AclError> {
