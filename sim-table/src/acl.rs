@@ -689,7 +689,10 @@ fn oscillator(table: &Table, a: u8) -> Result<&crate::oscillator::Oscillator, Ac
 /// `*IDN?`: TM-8004 §3.4's four fields, manufacturer, model, serial number and software level, in at most
 /// 72 characters. The model is the controller's, so host programs that check it accept the simulator.
 pub fn identification() -> String {
-    format!("ratectl,Acutrol3000 (simulated),0,sim-table {}", env!("CARGO_PKG_VERSION"))
+    format!(
+        "ratectl,Acutrol3000 (simulated),0,sim-table {}",
+        env!("CARGO_PKG_VERSION")
+    )
 }
 
 /// `*STB?` bits (TM-8004 §3.10).
@@ -877,7 +880,10 @@ mod tests {
         // Beyond the absolute rate limit (500 deg/s).
         assert!(ask(&mut t, ":D:O 1,50,2,0").starts_with("ERR 104,"));
         assert_eq!(ask(&mut t, ":L:R S,1,200;:L:Acc S,1,900;:L:R? synt,1"), "200");
-        assert_eq!(ask(&mut t, ":Con:Osc 1,Disab,5,0.1,Pos,Lin;:Con:Osc? 1"), "Disable,5,0.1,Position,Linear");
+        assert_eq!(
+            ask(&mut t, ":Con:Osc 1,Disab,5,0.1,Pos,Lin;:Con:Osc? 1"),
+            "Disable,5,0.1,Position,Linear"
+        );
         assert_eq!(ask(&mut t, ":dem:osc 1, 2.0, 2.50, 90;:D:O? 1"), "2;2.5;90");
         assert_eq!(ask(&mut t, ":mode:synt 1;:M? 1"), "Synthesis");
         // 2 deg at 5 deg/s: 0.4 s of amplitude slew, then the sinusoid from where its phase has come to.
@@ -933,7 +939,10 @@ mod tests {
             }
             t.step(0.001);
             let a = t.axis(1).unwrap();
-            assert!((a.position_deg - prev.position_deg).abs() <= 0.02, "{k}: {prev:?} -> {a:?}");
+            assert!(
+                (a.position_deg - prev.position_deg).abs() <= 0.02,
+                "{k}: {prev:?} -> {a:?}"
+            );
             assert!(a.rate_dps.abs() <= 100.0 && a.accel_dps2.abs() <= 100.0, "{k}: {a:?}");
             prev = a;
         }

@@ -232,7 +232,10 @@ mod tests {
             let theta = phase.to_radians() + w * (n_slew + k) as f64 * DT;
             assert!((s.offset_deg - amp * theta.sin()).abs() < 1e-9, "step {k}: {s:?}");
             assert!((s.rate_dps - amp * w * theta.cos()).abs() < 1e-9, "step {k}: {s:?}");
-            assert!((s.accel_dps2 + amp * w * w * theta.sin()).abs() < 1e-9, "step {k}: {s:?}");
+            assert!(
+                (s.accel_dps2 + amp * w * w * theta.sin()).abs() < 1e-9,
+                "step {k}: {s:?}"
+            );
         }
     }
 
@@ -269,15 +272,24 @@ mod tests {
                 }
                 assert!((s.offset_deg - prev.offset_deg).abs() < 0.05, "{mode:?} step {k}: jump");
                 worst = worst.max((pos - s.offset_deg).abs());
-                assert!(s.rate_dps.abs() <= bound_v.max(o.peak_bounds().0), "{mode:?} {k}: {s:?}");
-                assert!(s.accel_dps2.abs() <= bound_a.max(o.peak_bounds().1) + 1e-9, "{mode:?} {k}");
+                assert!(
+                    s.rate_dps.abs() <= bound_v.max(o.peak_bounds().0),
+                    "{mode:?} {k}: {s:?}"
+                );
+                assert!(
+                    s.accel_dps2.abs() <= bound_a.max(o.peak_bounds().1) + 1e-9,
+                    "{mode:?} {k}"
+                );
                 prev = s;
             }
             // The integral drifts by the rate corners (≤ amp_slew·dt each) and O(dt²) per step.
             assert!(worst < 0.02, "{mode:?}: position and integrated rate differ by {worst}");
             // Seven slew ends and starts in the loop, each breaking the slope on a step or two; no other
             // step does.
-            assert!(corners <= 14, "{mode:?}: {corners} steps where the rate's slope is not the acceleration");
+            assert!(
+                corners <= 14,
+                "{mode:?}: {corners} steps where the rate's slope is not the acceleration"
+            );
             assert!(o.at_demand(), "{mode:?}: {:?}", o.current());
         }
     }

@@ -349,16 +349,31 @@ fn check_oscillator(axis: u8, osc: &Oscillator, limits: Limits, absolute: Limits
         format!("axis {axis}: oscillator peak {q} {v:.6} {unit} (slews included) vs limit {lim}")
     };
     if rate > absolute.rate_dps {
-        return Err(TableError::BeyondAbsolute(what("rate", rate, "deg/s", absolute.rate_dps)));
+        return Err(TableError::BeyondAbsolute(what(
+            "rate",
+            rate,
+            "deg/s",
+            absolute.rate_dps,
+        )));
     }
     if accel > absolute.accel_dps2 {
-        return Err(TableError::BeyondAbsolute(what("acceleration", accel, "deg/s²", absolute.accel_dps2)));
+        return Err(TableError::BeyondAbsolute(what(
+            "acceleration",
+            accel,
+            "deg/s²",
+            absolute.accel_dps2,
+        )));
     }
     if rate > limits.rate_dps {
         return Err(TableError::OutOfRange(what("rate", rate, "deg/s", limits.rate_dps)));
     }
     if accel > limits.accel_dps2 {
-        return Err(TableError::OutOfRange(what("acceleration", accel, "deg/s²", limits.accel_dps2)));
+        return Err(TableError::OutOfRange(what(
+            "acceleration",
+            accel,
+            "deg/s²",
+            limits.accel_dps2,
+        )));
     }
     Ok(())
 }
@@ -656,9 +671,8 @@ impl Table {
     /// `:Configure:Oscillator`'s slews; checked as [`Table::demand_oscillator`] is.
     pub fn configure_oscillator(&mut self, axis: u8, config: OscConfig) -> Result<(), TableError> {
         let i = Self::index(axis)?;
-        if !(config.amp_slew_dps.is_finite() && config.amp_slew_dps > 0.0)
-            || !(config.freq_slew.is_finite() && config.freq_slew > 0.0)
-        {
+        let positive = |v: f64| v.is_finite() && v > 0.0;
+        if !(positive(config.amp_slew_dps) && positive(config.freq_slew)) {
             return Err(TableError::OutOfRange(format!(
                 "oscillator slews {} deg/s, {}",
                 config.amp_slew_dps, config.freq_slew

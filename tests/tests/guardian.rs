@@ -210,7 +210,10 @@ fn a_run_refused_at_set_up_starts_no_guardian() {
     ]);
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert!(!out.status.success(), "{stderr}");
-    assert!(stderr.contains("127.0.0.1:1"), "the error names the IMU link:\n{stderr}");
+    assert!(
+        stderr.contains("127.0.0.1:1"),
+        "the error names the IMU link:\n{stderr}"
+    );
     // A guardian shares ratectl's stderr, so its words would be in what was read to the end here.
     assert!(
         !stderr.contains("guardian"),

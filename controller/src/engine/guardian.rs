@@ -261,7 +261,9 @@ pub async fn run(
                 ratectl_drivers::acl::AclClient::new(t, reply_timeout),
             )))
         }
-        _ => anyhow::bail!("guardian: --link tcp, --link serial with --serial PATH --baud N, or --link can with --uri URI"),
+        _ => anyhow::bail!(
+            "guardian: --link tcp, --link serial with --serial PATH --baud N, or --link can with --uri URI"
+        ),
     };
     let trigger = tokio::task::spawn_blocking(|| watch(std::io::stdin())).await?;
     if trigger == Trigger::Dismissed {

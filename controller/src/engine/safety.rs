@@ -140,7 +140,9 @@ impl Table for Supervised {
     async fn set_mode(&mut self, axis: AxisSel, mode: Mode) -> DriverResult<()> {
         // The oscillator's motion is not checked against the configured limits here, so it is not commanded.
         if mode == Mode::Synthesis {
-            return Err(Self::refuse(format!("Synthesis mode on axis {axis}: ratectl does not command it")));
+            return Err(Self::refuse(format!(
+                "Synthesis mode on axis {axis}: ratectl does not command it"
+            )));
         }
         self.inner.set_mode(axis, mode).await
     }
@@ -416,7 +418,9 @@ mod tests {
             tokio::net::TcpStream::connect(sim.acl_tcp().unwrap()).await.unwrap(),
             Duration::from_secs(2),
         );
-        raw.request(":I:C ALL;:D:O 2,1,1,0;:M:S 2;:M:R 3;:D:R 3,20").await.unwrap();
+        raw.request(":I:C ALL;:D:O 2,1,1,0;:M:S 2;:M:R 3;:D:R 3,20")
+            .await
+            .unwrap();
         drop(raw);
         tokio::time::sleep(Duration::from_millis(300)).await;
         let mut t = ratectl_drivers::open_table(&uri, Duration::from_secs(2)).await.unwrap();
@@ -514,7 +518,11 @@ mod tests {
             .set_accel_limit(LimitMode::Position, AxisSel::One(2), 0.0)
             .await
             .is_err());
-        let e = t.set_mode(AxisSel::One(1), Mode::Synthesis).await.unwrap_err().to_string();
+        let e = t
+            .set_mode(AxisSel::One(1), Mode::Synthesis)
+            .await
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("Synthesis mode on axis 1"), "{e}");
         assert!(
             log.lock().unwrap().is_empty(),
