@@ -163,3 +163,32 @@ fn thesis_over_ptys_recovers_the_truth_within_the_thesis_errors_and_records_it()
     }
     assert_eq!(pyv["last"]["stamp_ns"].as_u64().unwrap(), last.counter * 1_000_000);
 }
+
+/// The same procedure over TCP: the ACUTROL3000's framing on `acl+tcp://` and the bridge on
+/// `spibridge+tcp://`, with the recording written; the fit recovers the truth as over the ptys. The seed is
+/// the pty test's, so that the two differ in the transport alone. (Other seeds can miss a gyro bias by 6–8 σ
+/// on either transport: with no noise model the fit is OLS with σ from the residuals, which the
+/// Gauss-Markov bias makes too small. Issue 23 is that.)
+#[test]
+fn thesis_over_tcp_recovers_the_truth() {
+    let dir = tempfile::tempdir().unwrap();
+    let sim = Sim::start(&[
+        "--no-pty",
+        "--seed",
+        "11",
+        "--time-scale",
+        "100",
+        "--acl-tcp",
+        "127.0.0.1:0",
+        "--imu-tcp",
+        "127.0.0.1:0",
+    ]);
+    let rec = dir.path().join("thesis.mcap");
+    let links = sim.tcp_links();
+    let out = ratectl(&with_links(
+        &["run", "thesis", "--record", rec.to_str().unwrap(), "--json"],
+        &links,
+    ));
+    ratectl_tests::assert_recovers_truth(&json_stdout(&out), &sim.truth);
+    assert!(rec.metadata().unwrap().len() > 0);
+}
