@@ -168,9 +168,12 @@ const ACUTRONIC_ROBOTICS: &[(&str, Want)] = &[
     (":interlock:open 1", Want::Done),
 ];
 
-/// TM-8004 §2's own examples of chaining, and the lockout's query.
+/// TM-8004 §2's own examples of chaining, and the lockout's query; first a mode chosen before the servo
+/// (every interlock is open here), as a new user tries it.
 const MANUAL: &[(&str, Want)] = &[
+    (":m:p ALL", Want::Done),
     (":Interlock:Close ALL", Want::Done),
+    (":M? 3", Want::Word("Position")),
     (":Mode:Position 1;Rate 2", Want::Done),
     (":Dem:Pos 1,10.5;:Mode:Pos 2;Rate 3", Want::Done),
     ("Demand:Position 1,10.5", Want::Done),
