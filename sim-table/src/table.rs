@@ -31,6 +31,10 @@ pub enum LimitKind {
     Acceleration,
 }
 
+/// The smallest rate (deg/s) or acceleration (deg/s²) limit taken. Below it a move would not end in the
+/// table's life anyway, and braking distances (`v²/2a`) overflow: a limit of 5e-324 made a position NaN.
+pub const MIN_LIMIT: f64 = 1e-6;
+
 /// A rate and an acceleration limit.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct Limits {
@@ -83,9 +87,12 @@ impl TableConfig {
     pub fn validate(&self) -> Result<(), String> {
         for ax in 0..3 {
             let abs = self.absolute[ax];
-            let ok = |v: f64| v.is_finite() && v > 0.0;
+            let ok = |v: f64| v.is_finite() && v >= MIN_LIMIT;
             if !ok(abs.rate_dps) || !ok(abs.accel_dps2) {
-                return Err(format!("axis {}: absolute limits must be positive and finite", ax + 1));
+                return Err(format!(
+                    "axis {}: absolute limits must be finite and at least {MIN_LIMIT}",
+                    ax + 1
+                ));
             }
             for (name, l) in [
                 ("position-mode", self.position_mode[ax]),
@@ -94,7 +101,7 @@ impl TableConfig {
             ] {
                 if !ok(l.rate_dps) || !ok(l.accel_dps2) || l.rate_dps > abs.rate_dps || l.accel_dps2 > abs.accel_dps2 {
                     return Err(format!(
-                        "axis {}: {name} limits must be positive and within the absolute limits",
+                        "axis {}: {name} limits must be at least {MIN_LIMIT} and within the absolute limits",
                         ax + 1
                     ));
                 }
@@ -757,7 +764,8 @@ impl Table {
         Ok(())
     }
 
-    /// Sets a rate (deg/s) or acceleration (deg/s²) limit: positive, finite, within the absolute limit.
+    /// Sets a rate (deg/s) or acceleration (deg/s²) limit: finite, at least [`MIN_LIMIT`], within the
+    /// absolute limit.
     pub fn set_limit(&mut self, axis: u8, set: LimitSet, kind: LimitKind, value: f64) -> Result<(), TableError> {
         let i = Self::index(axis)?;
         let a = &mut self.axes[i];
@@ -766,7 +774,7 @@ impl Table {
             LimitKind::Acceleration => (a.absolute.accel_dps2, "acceleration limit"),
         };
         // A zero limit would leave a move that can never end (and a zero acceleration divides by zero).
-        if !(value.is_finite() && value > 0.0) {
+        if !(value.is_finite() && value >= MIN_LIMIT) {
             return Err(TableError::OutOfRange(format!("{what} {value}")));
         }
         if value > abs {
@@ -985,6 +993,28 @@ mod tests {
                 .code(),
             103
         );
+        // Found by the fuzzer: a subnormal acceleration limit, then braking from 1 deg/s, made the braking
+        // distance infinite and the position NaN.
+        assert_eq!(
+            t.set_limit(1, LimitSet::Position, LimitKind::Acceleration, 5e-324)
+                .unwrap_err()
+                .code(),
+            103
+        );
+        t.set_limit(1, LimitSet::Position, LimitKind::Acceleration, MIN_LIMIT)
+            .unwrap();
+        t.set_mode(1, Mode::Rate).unwrap();
+        t.demand_rate(1, 1.0).unwrap();
+        for _ in 0..100 {
+            t.step(DT);
+        }
+        t.set_mode(1, Mode::Position).unwrap();
+        t.step(DT);
+        assert!(t.axis(1).unwrap().position_deg.is_finite());
+        t.set_limit(1, LimitSet::Position, LimitKind::Acceleration, 100.0)
+            .unwrap();
+        t.interlock_open(1).unwrap();
+        t.interlock_close(1).unwrap();
         t.set_limit(1, LimitSet::Position, LimitKind::Acceleration, 1000.0)
             .unwrap();
         assert_eq!(t.limit(1, LimitSet::Position, LimitKind::Acceleration), Some(1000.0));
