@@ -251,21 +251,9 @@ fn parse_stream_in(input: impl std::io::Read, name: &str, check: &Check<'_>, siz
     let mut buf: Vec<u8> = Vec::new();
     let mut eof = false;
     while !eof {
-        let start = buf.len();
-        buf.resize(start + sizes.block, 0);
-        let mut filled = start;
-        while filled < buf.len() {
-            match input.read(&mut buf[filled..]) {
-                Ok(0) => {
-                    eof = true;
-                    break;
-                }
-                Ok(n) => filled += n,
-                Err(e) if e.kind() == std::io::ErrorKind::Interrupted => {}
-                Err(e) => return Err(io(e)),
-            }
-        }
-        buf.truncate(filled);
+        // Appended as read: a small file costs its size, not a block.
+        let want = sizes.block as u64;
+        eof = (&mut input).take(want).read_to_end(&mut buf).map_err(io)? < sizes.block;
         // Whole lines; the last line of the input, without its line end, once it is all in.
         let cut = memchr::memrchr(b'\n', &buf).map_or(0, |i| i + 1);
         let (rows, n) = parse_block(&buf[..cut], name, lines, out.last(), check, sizes.piece)?;
