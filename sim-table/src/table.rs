@@ -352,35 +352,18 @@ pub struct Table {
 /// Refuses an oscillator whose peaks could exceed the Synthesis limits (103) or the absolute limits (104).
 fn check_oscillator(axis: u8, osc: &Oscillator, limits: Limits, absolute: Limits) -> Result<(), TableError> {
     let (rate, accel) = osc.peak_bounds();
-    let what = |q: &str, v: f64, unit: &str, lim: f64| {
-        format!("axis {axis}: oscillator peak {q} {v:.6} {unit} (slews included) vs limit {lim}")
-    };
-    if rate > absolute.rate_dps {
-        return Err(TableError::BeyondAbsolute(what(
-            "rate",
-            rate,
-            "deg/s",
-            absolute.rate_dps,
-        )));
-    }
-    if accel > absolute.accel_dps2 {
-        return Err(TableError::BeyondAbsolute(what(
-            "acceleration",
-            accel,
-            "deg/s²",
-            absolute.accel_dps2,
-        )));
-    }
-    if rate > limits.rate_dps {
-        return Err(TableError::OutOfRange(what("rate", rate, "deg/s", limits.rate_dps)));
-    }
-    if accel > limits.accel_dps2 {
-        return Err(TableError::OutOfRange(what(
-            "acceleration",
-            accel,
-            "deg/s²",
-            limits.accel_dps2,
-        )));
+    let error_of: [fn(String) -> TableError; 2] = [TableError::BeyondAbsolute, TableError::OutOfRange];
+    for (lim, error) in [absolute, limits].into_iter().zip(error_of) {
+        for (q, v, unit, max) in [
+            ("rate", rate, "deg/s", lim.rate_dps),
+            ("acceleration", accel, "deg/s²", lim.accel_dps2),
+        ] {
+            if v > max {
+                return Err(error(format!(
+                    "axis {axis}: oscillator peak {q} {v:.6} {unit} (slews included) vs limit {max}"
+                )));
+            }
+        }
     }
     Ok(())
 }

@@ -493,6 +493,26 @@ pub fn table_rates(addr: &str) -> Vec<f64> {
         .collect()
 }
 
+/// Polls a fresh ACL client until every axis reads rest; returns how long that took since `from`, or fails
+/// once `within` has passed.
+pub fn at_rest_within(addr: &str, from: Instant, within: Duration) -> Duration {
+    loop {
+        // A connection the simulator cannot serve yet (another client holds it) waits in its backlog.
+        let reply = try_acl(addr, ":Read:Rate? 1;Rate? 2;Rate? 3");
+        if let Ok(r) = &reply {
+            if r.split(';').all(|v| v.trim().parse::<f64>() == Ok(0.0)) {
+                return from.elapsed();
+            }
+        }
+        assert!(
+            from.elapsed() < within,
+            "the table still turns {:?} after (rates: {reply:?})",
+            from.elapsed()
+        );
+        std::thread::sleep(Duration::from_millis(10));
+    }
+}
+
 /// Asserts, through the simulator's own ACL on TCP, that every axis is at rest with its interlock open.
 pub fn assert_at_rest_and_open(addr: &str) {
     assert_eq!(table_rates(addr), vec![0.0, 0.0, 0.0]);

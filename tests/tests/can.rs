@@ -316,24 +316,6 @@ fn turning(dir: &std::path::Path, table: &str, uri_params: &str) -> (Sim, Runnin
     (sim, run, tcp)
 }
 
-/// Waits until every axis reads rest over the simulator's ACL port, or fails after `bound`; returns how long
-/// it took.
-fn at_rest_within(tcp: &str, from: Instant, bound: Duration) -> Duration {
-    loop {
-        let rates = table_rates(tcp);
-        if rates == [0.0, 0.0, 0.0] {
-            return from.elapsed();
-        }
-        assert!(
-            from.elapsed() < bound,
-            "still turning {:?} after {:?}: {rates:?}",
-            bound,
-            from.elapsed()
-        );
-        std::thread::sleep(Duration::from_millis(20));
-    }
-}
-
 /// The drives' own heartbeat consumer, with no guardian: they quick-stop when the controller's heartbeat
 /// ends.
 #[test]
@@ -345,7 +327,7 @@ fn killing_the_controller_mid_rate_quick_stops_every_node() {
     let killed = Instant::now();
     run.finish();
     // The nodes' consumer heartbeat time, then 60 deg/s at the quick-stop deceleration.
-    let took = at_rest_within(&tcp, killed, Duration::from_secs(3));
+    let took = ratectl_tests::at_rest_within(&tcp, killed, Duration::from_secs(3));
     eprintln!("every node at rest {took:?} after the kill");
     let err = acl(&tcp, ":Query:Error?");
     eprintln!("simulator error queue: {err}");
@@ -371,7 +353,7 @@ fn the_guardian_stops_a_can_table_whose_drives_would_not() {
         let killed = Instant::now();
         run.finish();
         if guardian {
-            let took = at_rest_within(&tcp, killed, bound);
+            let took = ratectl_tests::at_rest_within(&tcp, killed, bound);
             eprintln!("guardian: every node at rest {took:?} after the kill");
             ratectl_tests::assert_at_rest_and_open(&tcp);
         } else {

@@ -3,7 +3,7 @@
 //! its own process, ratectl drives it through the +200 deg/s step of the thesis, and a fresh client reads
 //! the table. Without the guardian the table is still turning, which shows these tests can fail.
 
-use ratectl_tests::{table_rates, try_acl, Running, Sim};
+use ratectl_tests::{table_rates, Running, Sim};
 use std::time::{Duration, Instant};
 
 /// Step 37 of the thesis: +200 deg/s about x. At time scale 20, braking from 200 deg/s at 100 deg/s² is 2 s
@@ -16,6 +16,13 @@ fn config(dir: &std::path::Path, guardian: bool) -> std::path::PathBuf {
     let p = dir.join("station.toml");
     std::fs::write(&p, format!("[table]\nwatchdog_ms = 0\nguardian = {guardian}\n")).unwrap();
     p
+}
+
+/// The simulator these tests run, as its own process, and its ACL address on TCP.
+fn turning_sim() -> (Sim, String) {
+    let sim = Sim::start(&["--seed", "3", "--time-scale", TIME_SCALE, "--acl-tcp", "127.0.0.1:0"]);
+    let tcp = sim.acl_tcp.clone().expect("the simulator serves ACL on TCP");
+    (sim, tcp)
 }
 
 /// ratectl on the simulator, `table` the table link (`pty` or `tcp`), in the 200 deg/s step.
@@ -56,59 +63,31 @@ fn wait_turning(addr: &str) {
     }
 }
 
-/// Polls a fresh client until every axis reads rest; returns how long that took, or fails after `within`.
-fn rest_within(addr: &str, from: Instant, within: Duration) -> Duration {
-    loop {
-        // A connection the simulator cannot serve yet (another client holds it) waits in its backlog.
-        if let Ok(r) = try_acl(addr, ":Read:Rate? 1;Rate? 2;Rate? 3") {
-            if r.split(';').all(|v| v.trim().parse::<f64>() == Ok(0.0)) {
-                return from.elapsed();
-            }
-        }
-        assert!(
-            from.elapsed() < within,
-            "the table still turns {:?} after",
-            from.elapsed()
-        );
-        std::thread::sleep(Duration::from_millis(10));
-    }
-}
-
-/// Every interlock open and the panel lockout released, as the guardian leaves the table.
-fn assert_open(addr: &str) {
-    for a in 1..=3 {
-        assert_eq!(try_acl(addr, &format!(":Interlock? {a}")).unwrap(), "Open", "axis {a}");
-    }
-    assert_eq!(try_acl(addr, ":Utility:Lockout?").unwrap(), "OFF");
-}
-
 #[test]
 fn a_killed_controller_is_stopped_by_its_guardian() {
     let dir = tempfile::tempdir().unwrap();
-    let sim = Sim::start(&["--seed", "3", "--time-scale", TIME_SCALE, "--acl-tcp", "127.0.0.1:0"]);
-    let tcp = sim.acl_tcp.clone().unwrap();
+    let (sim, tcp) = turning_sim();
     let run = start(&sim, dir.path(), true, "pty");
     wait_turning(&tcp);
     let killed = Instant::now();
     run.signal("-KILL");
-    let took = rest_within(&tcp, killed, BRAKING + Duration::from_secs(1));
+    let took = ratectl_tests::at_rest_within(&tcp, killed, BRAKING + Duration::from_secs(1));
     eprintln!("kill -9: at rest {took:?} after");
     let (_, stderr) = run.finish();
     assert!(stderr.contains("exited without dismissing its guardian"), "{stderr}");
-    assert_open(&tcp);
+    ratectl_tests::assert_left_at_rest(&tcp);
 }
 
 #[test]
 fn a_stopped_controller_is_killed_and_the_table_stopped_by_its_guardian() {
     let dir = tempfile::tempdir().unwrap();
-    let sim = Sim::start(&["--seed", "3", "--time-scale", TIME_SCALE, "--acl-tcp", "127.0.0.1:0"]);
-    let tcp = sim.acl_tcp.clone().unwrap();
+    let (sim, tcp) = turning_sim();
     let mut run = start(&sim, dir.path(), true, "pty");
     wait_turning(&tcp);
     let stopped = Instant::now();
     run.signal("-STOP");
     // 500 ms of silence, then the guardian kills ratectl and stops the table.
-    let took = rest_within(
+    let took = ratectl_tests::at_rest_within(
         &tcp,
         stopped,
         Duration::from_millis(500) + BRAKING + Duration::from_secs(1),
@@ -122,7 +101,7 @@ fn a_stopped_controller_is_killed_and_the_table_stopped_by_its_guardian() {
     );
     let (_, stderr) = run.finish();
     assert!(stderr.contains("fell silent"), "{stderr}");
-    assert_open(&tcp);
+    ratectl_tests::assert_left_at_rest(&tcp);
 }
 
 /// Over TCP the guardian holds the connection itself: the fresh client gets the simulator (which serves one
@@ -130,25 +109,23 @@ fn a_stopped_controller_is_killed_and_the_table_stopped_by_its_guardian() {
 #[test]
 fn a_killed_controller_on_tcp_is_stopped_by_its_guardian() {
     let dir = tempfile::tempdir().unwrap();
-    let sim = Sim::start(&["--seed", "3", "--time-scale", TIME_SCALE, "--acl-tcp", "127.0.0.1:0"]);
-    let tcp = sim.acl_tcp.clone().unwrap();
+    let (sim, tcp) = turning_sim();
     let run = start(&sim, dir.path(), true, "tcp");
     // The table's rate cannot be read while ratectl holds the connection: wait out the acceleration.
     std::thread::sleep(Duration::from_millis(300));
     let killed = Instant::now();
     run.signal("-KILL");
-    let took = rest_within(&tcp, killed, BRAKING + Duration::from_secs(1));
+    let took = ratectl_tests::at_rest_within(&tcp, killed, BRAKING + Duration::from_secs(1));
     eprintln!("kill -9 on TCP: at rest {took:?} after");
     let (_, stderr) = run.finish();
     assert!(stderr.contains("exited without dismissing its guardian"), "{stderr}");
-    assert_open(&tcp);
+    ratectl_tests::assert_left_at_rest(&tcp);
 }
 
 #[test]
 fn without_the_guardian_a_killed_controller_leaves_the_table_turning() {
     let dir = tempfile::tempdir().unwrap();
-    let sim = Sim::start(&["--seed", "3", "--time-scale", TIME_SCALE, "--acl-tcp", "127.0.0.1:0"]);
-    let tcp = sim.acl_tcp.clone().unwrap();
+    let (sim, tcp) = turning_sim();
     let run = start(&sim, dir.path(), false, "pty");
     wait_turning(&tcp);
     run.signal("-KILL");

@@ -269,11 +269,7 @@ pub async fn stop_sequence(table: &mut dyn Table, timeout: Duration) -> anyhow::
     }
     // An oscillating axis (left so by another program) stops by leaving Synthesis: Position brakes and holds.
     let synthesis_axes = in_mode(Mode::Synthesis);
-    for &a in &synthesis_axes {
-        if let Err(e) = table.set_mode(AxisSel::One(a), Mode::Position).await {
-            tracing::warn!("axis {a} left in Synthesis: {}", ratectl_drivers::chain(&e));
-        }
-    }
+    hold(table, &synthesis_axes, "left in Synthesis").await;
     let stopped = |st: &[AxisState; 3]| {
         rate_axes
             .iter()
@@ -286,16 +282,22 @@ pub async fn stop_sequence(table: &mut dyn Table, timeout: Duration) -> anyhow::
             st.map(|a| a.rate_dps)
         );
     }
-    for &a in &rate_axes {
-        if let Err(e) = table.set_mode(AxisSel::One(a), Mode::Position).await {
-            tracing::warn!("axis {a} not held: {}", ratectl_drivers::chain(&e));
-        }
-    }
+    hold(table, &rate_axes, "not held").await;
     let st = bring_to_rest(table, timeout).await?;
     if let Err(e) = table.set_lockout(false).await {
         tracing::warn!("the panel lockout not released: {}", ratectl_drivers::chain(&e));
     }
     Ok(st)
+}
+
+/// Puts `axes` in Position mode, which brakes and holds; a refusal is logged (`failed` says what it leaves)
+/// and the stop sequence goes on.
+async fn hold(table: &mut dyn Table, axes: &[u8], failed: &str) {
+    for &a in axes {
+        if let Err(e) = table.set_mode(AxisSel::One(a), Mode::Position).await {
+            tracing::warn!("axis {a} {failed}: {}", ratectl_drivers::chain(&e));
+        }
+    }
 }
 
 /// Opens every interlock and waits (polling every 10 ms, up to `timeout`) until every axis is at rest.

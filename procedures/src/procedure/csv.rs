@@ -141,7 +141,7 @@ fn csv_error(name: &str, line: usize, message: String) -> Error {
 }
 
 /// One parsed row, as the per-row checks see it.
-pub struct RowRef {
+struct RowRef {
     t_s: f64,
     step: u32,
 }
@@ -256,16 +256,13 @@ fn parse_stream_in(input: impl std::io::Read, name: &str, check: &Check<'_>, siz
         eof = (&mut input).take(want).read_to_end(&mut buf).map_err(io)? < sizes.block;
         // Whole lines; the last line of the input, without its line end, once it is all in.
         let cut = memchr::memrchr(b'\n', &buf).map_or(0, |i| i + 1);
-        let (rows, n) = parse_block(&buf[..cut], name, lines, out.last(), check, sizes.piece)?;
-        lines += n;
-        out.append(rows);
+        lines += parse_block(&buf[..cut], name, lines, &mut out, check, sizes.piece)?;
         buf.drain(..cut);
         if buf.len() > MAX_LINE {
             return Err(too_long(lines + 1));
         }
         if eof && !buf.is_empty() {
-            let (rows, _) = parse_block(&buf, name, lines, out.last(), check, sizes.piece)?;
-            out.append(rows);
+            parse_block(&buf, name, lines, &mut out, check, sizes.piece)?;
         }
     }
     Ok(out)
@@ -298,15 +295,15 @@ fn reader(data: &[u8]) -> csv::Reader<&[u8]> {
 }
 
 /// Parses whole lines (`block` ends at a line end or the input's end), `lines_before` lines into the file,
-/// `prev` the last row before them. Returns the rows and the lines they took.
+/// onto the rows in `out` (whose last is the row before them). Returns the lines they took.
 fn parse_block(
     block: &[u8],
     name: &str,
     lines_before: usize,
-    prev: Option<RowRef>,
+    out: &mut Columns,
     check: &Check<'_>,
     piece_min: usize,
-) -> Result<(Columns, usize)> {
+) -> Result<usize> {
     let parts = std::thread::available_parallelism().map_or(1, |n| n.get());
     // Cut into `parts` pieces at line ends; small blocks stay whole.
     let mut pieces = Vec::with_capacity(parts);
@@ -332,30 +329,24 @@ fn parse_block(
                 .collect()
         })
     };
-    let rows = results.iter().map(|r| r.as_ref().map_or(0, |p| p.rows.t_s.len())).sum();
-    let mut out = Columns::with_capacity(rows);
     let mut lines = lines_before;
-    let mut prev = prev;
     for r in results {
         // The first error in the file's order is the one reported: every piece before it parsed whole.
         let p = r.map_err(|(line, msg)| csv_error(name, lines + line, msg))?;
-        if let (Some(before), Some(first)) = (&prev, p.first) {
+        if let (Some(before), Some(first)) = (out.last(), p.first) {
             // The piece's first row against the previous piece's last.
             let row = RowRef {
                 t_s: p.rows.t_s[0],
                 step: p.rows.step[0],
             };
-            if let Some(msg) = check(&row, Some(before)) {
+            if let Some(msg) = check(&row, Some(&before)) {
                 return Err(csv_error(name, lines + first, msg));
             }
-        }
-        if let Some(last) = p.rows.last() {
-            prev = Some(last);
         }
         lines += p.lines;
         out.append(p.rows);
     }
-    Ok((out, lines - lines_before))
+    Ok(lines - lines_before)
 }
 
 /// The line (1-based) of a byte of a text, for bytes asked in increasing order. Line numbers come from the
