@@ -13,8 +13,11 @@ pub enum Error {
     #[error("ACL command `{command}` rejected: error {code}: {text}")]
     Acl { code: u32, text: String, command: String },
     /// No whole reply arrived within the reply timeout; `arrived` says what did.
-    #[error("no whole reply to ACL command `{command}` within the reply timeout ({arrived})")]
+    #[error("no whole reply to `{command}` within the reply timeout ({arrived})")]
     Timeout { command: String, arrived: String },
+    /// The table answered a command with a refusal (an Ideal Aerosmith `?` reply).
+    #[error("the table refused `{command}`: `{reply}`")]
+    Refused { command: String, reply: String },
     /// The peer closed the connection (EOF, or a hung-up pseudo-terminal).
     #[error("connection closed by the peer")]
     Disconnected,

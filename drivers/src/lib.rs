@@ -3,6 +3,8 @@
 //!
 //! - [`bridge`]: SPI-bridge frame codec and the streaming [`bridge::Decoder`].
 //! - [`acl`]: line-level ACL client on any `AsyncRead + AsyncWrite`.
+//! - [`actidyn`], [`aerosmith`]: the Actidyn and Ideal Aerosmith controllers' protocols as [`table::Table`]s,
+//!   on the text-line link of [`line`].
 //! - [`table`]: the object-safe [`table::Table`] trait and its ACL implementation.
 //! - [`imu`]: the object-safe [`imu::ImuSource`] trait and its SPI-bridge implementation.
 //! - [`chamber`]: the temperature chamber over Modbus TCP/RTU ([`chamber::open_chamber`], `modbus+tcp://…`).
@@ -16,11 +18,14 @@
 //! [`Error::Uri`] saying so.
 
 pub mod acl;
+pub mod actidyn;
+pub mod aerosmith;
 pub mod bridge;
 pub mod can;
 pub mod chamber;
 mod error;
 pub mod imu;
+pub mod line;
 pub mod spi;
 pub mod table;
 pub mod transport;

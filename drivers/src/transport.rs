@@ -5,6 +5,10 @@
 //! | --- | --- |
 //! | `acl+serial:///dev/ttyUSB0?baud=9600` | an ACUTROL3000 through an RS-232/Ethernet converter (default 9600 8N1, no flow control) |
 //! | `acl+tcp://HOST[:PORT]` | an ACUTROL3000 on TCP (default port 9878) |
+//! | `actidyn+tcp://HOST[:PORT]?user=1&code=1234` | an Actidyn controller on TCP (default port 62000; the login of `USR`) |
+//! | `actidyn+serial:///dev/ttyUSB0?baud=9600` | the same bytes on a serial line (default 9600) |
+//! | `aerosmith+serial:///dev/ttyUSB0?baud=9600` | an Ideal Aerosmith single-axis controller (default 9600 8N1) |
+//! | `aerosmith+tcp://HOST:PORT` | the same bytes through a serial-to-Ethernet converter |
 //! | `spibridge+serial:///dev/ttyACM0?baud=921600` | SPI-bridge IMU frames on a serial port (default baud 921600) |
 //! | `spibridge+tcp://HOST:PORT` | SPI-bridge IMU frames on a TCP connection |
 //! | `cia402+can://can0?nodes=1,2,3` | the table as three CiA 402 drives on a SocketCAN interface (Linux) |
@@ -23,6 +27,8 @@ use tokio_serial::{SerialPort, SerialPortBuilderExt, SerialStream};
 use url::{Host, Url};
 
 use crate::acl::AclClient;
+use crate::actidyn::{ActidynConfig, ActidynTable};
+use crate::aerosmith::AerosmithTable;
 use crate::can::cia402::{self, Cia402Config, Cia402Table};
 #[cfg(feature = "dbc")]
 use crate::can::dbc::DbcDecoder;
@@ -36,6 +42,10 @@ use crate::table::{AclTable, Table};
 /// line carries the TCP byte stream, binary reply headers and all.
 pub const ACL_DEFAULT_BAUD: u32 = 9600;
 pub const SPIBRIDGE_DEFAULT_BAUD: u32 = 921_600;
+/// No public source gives an Actidyn controller's serial settings: 9600, as the other tables.
+pub const ACTIDYN_DEFAULT_BAUD: u32 = 9600;
+/// The rate-table services: what [`open_table`] opens.
+pub const TABLE_SERVICES: [Service; 4] = [Service::Acl, Service::Actidyn, Service::Aerosmith, Service::Cia402];
 /// How long a TCP connect may take before the host counts as unreachable.
 pub const CONNECT_TIMEOUT: Duration = Duration::from_secs(5);
 
@@ -44,6 +54,10 @@ pub const CONNECT_TIMEOUT: Duration = Duration::from_secs(5);
 pub enum Service {
     /// ACUTROL Command Language: the rate table.
     Acl,
+    /// The Actidyn controller's protocol: the rate table.
+    Actidyn,
+    /// The Ideal Aerosmith controller's protocol: a single-axis rate table.
+    Aerosmith,
     /// SPI-bridge frames: the IMU.
     SpiBridge,
     /// CiA 402 drives on CAN: the table.
@@ -57,7 +71,7 @@ pub enum Service {
 impl Service {
     fn transports(self) -> &'static str {
         match self {
-            Service::Acl | Service::SpiBridge => "serial or tcp",
+            Service::Acl | Service::Actidyn | Service::Aerosmith | Service::SpiBridge => "serial or tcp",
             Service::Cia402 | Service::J1939 | Service::Dbc => "can",
         }
     }
@@ -93,6 +107,8 @@ impl fmt::Display for Service {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         f.write_str(match self {
             Service::Acl => "acl",
+            Service::Actidyn => "actidyn",
+            Service::Aerosmith => "aerosmith",
             Service::SpiBridge => "spibridge",
             Service::Cia402 => "cia402",
             Service::J1939 => "j1939",
@@ -114,6 +130,8 @@ pub fn parse_uri(uri: &str) -> Result<Target> {
         .ok_or_else(|| bad(format!("unknown scheme `{}`, expected {SCHEMES}", url.scheme())))?;
     let service = match service {
         "acl" => Service::Acl,
+        "actidyn" => Service::Actidyn,
+        "aerosmith" => Service::Aerosmith,
         "spibridge" => Service::SpiBridge,
         "cia402" => Service::Cia402,
         "j1939" => Service::J1939,
@@ -144,6 +162,10 @@ pub fn parse_uri(uri: &str) -> Result<Target> {
                 baud = Some(b);
             }
             ("baud", _) => return Err(bad("`baud` applies only to serial ports".into())),
+            // The driver checks its own parameters.
+            ("user" | "code", _) if service == Service::Actidyn => {
+                params.push((key.into_owned(), value.into_owned()))
+            }
             _ => return Err(bad(format!("unknown parameter `{key}`"))),
         }
     }
@@ -160,6 +182,8 @@ pub fn parse_uri(uri: &str) -> Result<Target> {
             }
             let default = match service {
                 Service::Acl => ACL_DEFAULT_BAUD,
+                Service::Actidyn => ACTIDYN_DEFAULT_BAUD,
+                Service::Aerosmith => crate::aerosmith::DEFAULT_BAUD,
                 _ => SPIBRIDGE_DEFAULT_BAUD,
             };
             Endpoint::Serial {
@@ -176,6 +200,7 @@ pub fn parse_uri(uri: &str) -> Result<Target> {
             };
             let port = match service {
                 Service::Acl => url.port().unwrap_or(crate::acl::DEFAULT_TCP_PORT),
+                Service::Actidyn => url.port().unwrap_or(crate::actidyn::DEFAULT_TCP_PORT),
                 _ => url.port().ok_or_else(|| bad("missing port: write HOST:PORT".into()))?,
             };
             if !matches!(url.path(), "" | "/") {
@@ -206,7 +231,7 @@ pub fn parse_uri(uri: &str) -> Result<Target> {
     })
 }
 
-const SCHEMES: &str = "acl+serial, acl+tcp, spibridge+serial, spibridge+tcp, cia402+can, j1939+can, dbc+can or spidev";
+const SCHEMES: &str = "acl+serial, acl+tcp, actidyn+tcp, actidyn+serial, aerosmith+serial, aerosmith+tcp, spibridge+serial, spibridge+tcp, cia402+can, j1939+can, dbc+can or spidev";
 
 fn open_err(uri: &str) -> impl FnOnce(std::io::Error) -> Error + '_ {
     move |source| Error::Open {
@@ -283,14 +308,37 @@ pub async fn open_table_guardable(uri: &str, reply_timeout: Duration) -> Result<
     open_table_with(uri, reply_timeout, true).await
 }
 
-/// Opens the rate table at `uri` (`acl+serial://...` or `acl+tcp://...`).
+/// The table driver of `uri`'s protocol on a link that is already open: the factory's last step, and how
+/// the guardian drives the link it shares with the controller.
+pub async fn table_on<S>(uri: &str, io: S, reply_timeout: Duration) -> Result<Box<dyn Table>>
+where
+    S: tokio::io::AsyncRead + tokio::io::AsyncWrite + Unpin + Send + 'static,
+{
+    let target = parse_for(uri, &TABLE_SERVICES[..3])?;
+    Ok(match target.service {
+        Service::Actidyn => {
+            let mut config = ActidynConfig::default();
+            for (k, v) in &target.params {
+                config.set(k, v).map_err(|reason| Error::Uri {
+                    uri: uri.to_string(),
+                    reason,
+                })?;
+            }
+            Box::new(ActidynTable::open(io, reply_timeout, &config).await?)
+        }
+        Service::Aerosmith => Box::new(AerosmithTable::open(io, reply_timeout).await?),
+        _ => Box::new(AclTable::new(AclClient::new(io, reply_timeout))),
+    })
+}
+
+/// Opens the rate table at `uri` (any of [`TABLE_SERVICES`], see the module's table).
 pub async fn open_table(uri: &str, reply_timeout: Duration) -> Result<Box<dyn Table>> {
     Ok(open_table_with(uri, reply_timeout, false).await?.0)
 }
 
 /// The one way a table is opened; `guardable` shares a serial port and duplicates a TCP connection.
 async fn open_table_with(uri: &str, reply_timeout: Duration, guardable: bool) -> Result<(Box<dyn Table>, GuardHold)> {
-    let target = parse_for(uri, &[Service::Acl, Service::Cia402])?;
+    let target = parse_for(uri, &TABLE_SERVICES)?;
     if let Endpoint::Can { iface } = &target.endpoint {
         let mut config = Cia402Config::default();
         for (k, v) in &target.params {
@@ -322,7 +370,7 @@ async fn open_table_with(uri: &str, reply_timeout: Duration, guardable: bool) ->
             } else {
                 GuardHold::None
             };
-            Ok((Box::new(AclTable::new(AclClient::new(port, reply_timeout))), hold))
+            Ok((table_on(uri, port, reply_timeout).await?, hold))
         }
         Endpoint::Tcp { host, port } => {
             let stream = connect_tcp(uri, &host, port).await?;
@@ -335,7 +383,7 @@ async fn open_table_with(uri: &str, reply_timeout: Duration, guardable: bool) ->
             } else {
                 GuardHold::None
             };
-            Ok((Box::new(AclTable::new(AclClient::new(stream, reply_timeout))), hold))
+            Ok((table_on(uri, stream, reply_timeout).await?, hold))
         }
         Endpoint::Can { .. } => unreachable!("handled above"),
     }

@@ -123,10 +123,11 @@ enum Axes {
 }
 
 impl Axes {
-    fn list(self) -> std::ops::RangeInclusive<u8> {
+    /// The axes addressed on a table of `count` axes.
+    fn list(self, count: u8) -> std::ops::RangeInclusive<u8> {
         match self {
             Axes::One(a) => a..=a,
-            Axes::All => 1..=3,
+            Axes::All => 1..=count,
         }
     }
 }
@@ -269,7 +270,7 @@ impl AclServer {
             }
             (["INTERLOCK", verb @ ("CLOSE" | "OPEN")], false) => {
                 let [ax] = args_n(c)?;
-                for a in axes(t, ax, true)?.list() {
+                for a in axes(t, ax, true)?.list(table.axis_count()) {
                     let r = if *verb == "CLOSE" {
                         table.interlock_close(a)
                     } else {
@@ -297,7 +298,7 @@ impl AclServer {
             (["MODE"], false) => {
                 let [ax, m] = args_n(c)?;
                 let mode = mode_word(t, m)?;
-                for a in axes(t, ax, true)?.list() {
+                for a in axes(t, ax, true)?.list(table.axis_count()) {
                     table.set_mode(a, mode).map_err(table_err)?;
                 }
                 Ok(None)
@@ -305,7 +306,7 @@ impl AclServer {
             (["MODE", m], false) => {
                 let [ax] = args_n(c)?;
                 let mode = mode_word(t, m)?;
-                for a in axes(t, ax, true)?.list() {
+                for a in axes(t, ax, true)?.list(table.axis_count()) {
                     table.set_mode(a, mode).map_err(table_err)?;
                 }
                 Ok(None)
@@ -318,7 +319,7 @@ impl AclServer {
                 let [ax, v] = args_n(c)?;
                 let sel = axes(t, ax, true)?;
                 let v = number(t, v)?;
-                for a in sel.list() {
+                for a in sel.list(table.axis_count()) {
                     let r = if *what == "POSITION" {
                         table.demand_position(a, v)
                     } else {
@@ -350,7 +351,7 @@ impl AclServer {
                     frequency_hz: number(t, freq)?,
                     phase_deg: number(t, phase)?,
                 };
-                for a in sel.list() {
+                for a in sel.list(table.axis_count()) {
                     table.demand_oscillator(a, demand).map_err(table_err)?;
                 }
                 Ok(None)
@@ -390,7 +391,7 @@ impl AclServer {
                     freq_slew: number(t, freq_slew)?,
                     freq_mode,
                 };
-                for a in sel.list() {
+                for a in sel.list(table.axis_count()) {
                     table.configure_oscillator(a, config).map_err(table_err)?;
                 }
                 Ok(None)
@@ -426,7 +427,8 @@ impl AclServer {
             )),
             (["QUERY", "SYSTEM"], true) => {
                 args_n::<0>(c)?;
-                Ok(Some("3,1,3".to_string()))
+                let n = table.axis_count();
+                Ok(Some(format!("{n},1,{n}")))
             }
             (["UTILITY", "LOCKOUT"], false) => {
                 let [on] = args_n(c)?;
@@ -461,7 +463,7 @@ impl AclServer {
                     let set = limit_set(t, set)?;
                     let sel = axes(t, ax, true)?;
                     let v = number(t, v)?;
-                    for a in sel.list() {
+                    for a in sel.list(table.axis_count()) {
                         table.set_limit(a, set, kind, v).map_err(table_err)?;
                     }
                     Ok(None)

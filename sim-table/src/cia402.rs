@@ -112,6 +112,7 @@ struct Node {
 fn table_abort(e: TableError) -> u32 {
     match e {
         TableError::OutOfRange(_) => abort::VALUE_RANGE,
+        TableError::NoSuchAxis(_) => abort::GENERAL,
         TableError::BeyondAbsolute(_) => abort::VALUE_TOO_HIGH,
         TableError::NotReady(..) | TableError::FaultLatched(_) | TableError::WatchdogExpired => abort::DEVICE_STATE,
     }

@@ -5,6 +5,8 @@
 //! - [`imu`]: the IMU model (exact kinematics, thesis error model, Gauss-Markov bias, white noise) and its
 //!   SPI-bridge frames.
 //! - [`acl`]: the ACL command parser and executor, on lines of text.
+//! - [`actidyn`], [`aerosmith`]: the Actidyn and Ideal Aerosmith controllers' protocols, on lines of text;
+//!   [`protocol`] picks the one the table link speaks (`--table-protocol`).
 //! - [`can_imu`]: the IMU's CAN frames per sample (J1939 ARI/ACCS or the shipped DBC message set).
 //! - [`chamber`]: the simulated temperature chamber (first-order thermal model, fault switches) served on
 //!   Modbus TCP with the register map of ratectl's chamber driver.
@@ -15,12 +17,15 @@
 //! - [`serve`]: [`start`] runs the physics thread and serves ACL and the IMU stream on ptys and TCP.
 
 pub mod acl;
+pub mod actidyn;
+pub mod aerosmith;
 pub mod can_imu;
 pub mod chamber;
 pub mod cia402;
 pub mod fault;
 pub mod imu;
 pub mod oscillator;
+pub mod protocol;
 pub mod pty;
 pub mod serve;
 pub mod table;
@@ -31,6 +36,7 @@ pub use serve::{
     default_unit_mounts, start, BiasTruthRow, CanServe, ServeOptions, SimConfig, SimHandle, SimUnit, UnitHandle,
     UnitLink, BIAS_TRUTH_EVERY,
 };
+pub use protocol::TableProtocol;
 pub use table::{AxisSnapshot, Interlock, Mode, TableConfig};
 
 /// Errors of the simulator library.

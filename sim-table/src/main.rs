@@ -29,9 +29,16 @@ struct Args {
     /// Physics and the sample stream run K times faster than wall time.
     #[arg(long, value_name = "K", default_value_t = 1.0, allow_negative_numbers = true)]
     time_scale: f64,
-    /// Serve ACL on TCP (port 0 picks a free port).
+    /// Serve the table link on TCP (port 0 picks a free port), in the protocol of --table-protocol.
     #[arg(long, value_name = "ADDR")]
     acl_tcp: Option<SocketAddr>,
+    /// The controller the table link speaks, on its pty and at --acl-tcp: acutrol3000 (ACL), actidyn or
+    /// aerosmith. The printed `acl-pty` and `acl-tcp` lines keep their names whichever it is.
+    #[arg(long, value_name = "PROTOCOL", default_value = "acutrol3000")]
+    table_protocol: sim_table::TableProtocol,
+    /// How many axes the table has: 1, 2 or 3 (axis 1 is the inner one). Default: 3, and 1 for aerosmith.
+    #[arg(long, value_name = "N", value_parser = clap::value_parser!(u8).range(1..=3))]
+    axes: Option<u8>,
     /// Serve the IMU frame stream on TCP.
     #[arg(long, value_name = "ADDR")]
     imu_tcp: Option<SocketAddr>,
@@ -295,6 +302,10 @@ fn config(args: &Args) -> anyhow::Result<SimConfig> {
             Some(n) => units(args, &profile, n)?,
             None => Vec::new(),
         },
+        table: sim_table::TableConfig {
+            axes: args.axes.unwrap_or(args.table_protocol.default_axes()),
+            ..Default::default()
+        },
         ..SimConfig::default()
     };
     c.validate()?;
@@ -309,6 +320,7 @@ fn run(args: Args) -> anyhow::Result<()> {
         config(&args)?,
         ServeOptions {
             ptys: !args.no_pty,
+            table_protocol: args.table_protocol,
             acl_tcp: args.acl_tcp,
             imu_tcp: args.imu_tcp,
             can: can_serve(&args)?,

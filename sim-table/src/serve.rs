@@ -11,7 +11,8 @@
 //! the table's kinematics once per sample and samples every unit through its own mount, each unit's frames
 //! go to its own outputs only (its pty or its TCP listener), and a unit's link can go down at a sample.
 
-use crate::acl::{AclServer, MAX_LINE_LEN};
+use crate::acl::MAX_LINE_LEN;
+use crate::protocol::{Server, TableProtocol};
 use crate::fault::{AclLink, Dir, Fault, Faults};
 use crate::imu::{Bump, Imu, ImuProfile, Platform};
 use crate::pty::Pty;
@@ -172,8 +173,10 @@ impl SimConfig {
 /// Where to serve.
 #[derive(Debug, Clone, PartialEq, Default)]
 pub struct ServeOptions {
-    /// Serve ACL and the IMU stream on two pseudo-terminals.
+    /// Serve the table link and the IMU stream on two pseudo-terminals.
     pub ptys: bool,
+    /// The protocol of the table link, on its pty and at `acl_tcp`.
+    pub table_protocol: TableProtocol,
     pub acl_tcp: Option<SocketAddr>,
     pub imu_tcp: Option<SocketAddr>,
     /// Serve on a SocketCAN interface too (Linux).
@@ -206,7 +209,8 @@ const POLL: Duration = Duration::from_millis(2);
 
 struct State {
     table: Table,
-    acl: AclServer,
+    /// The table link's protocol state.
+    server: Server,
     imu: Imu,
     bias_truth: Vec<BiasTruthRow>,
     faults: Faults,
@@ -459,6 +463,7 @@ fn spawn(name: &str, f: impl FnOnce() + Send + 'static) -> Result<JoinHandle<()>
 /// Starts the simulator: the physics thread and the requested transports.
 pub fn start(config: SimConfig, serve: ServeOptions) -> Result<SimHandle> {
     config.validate()?;
+    serve.table_protocol.check_axes(config.table.axes).map_err(Error::Config)?;
     if let Some(c) = &serve.chamber {
         c.validate()?;
     }
@@ -510,7 +515,7 @@ pub fn start(config: SimConfig, serve: ServeOptions) -> Result<SimHandle> {
     let shared = Arc::new(Shared {
         state: Mutex::new(State {
             table: Table::new(&config.table),
-            acl: AclServer::new(),
+            server: Server::new(serve.table_protocol),
             imu,
             bias_truth: Vec::new(),
             faults,
@@ -658,7 +663,7 @@ fn physics(shared: Arc<Shared>, rate_hz: f64, time_scale: f64) {
         {
             let mut st = shared.lock();
             let st = &mut *st;
-            st.acl.check_watchdog(&mut st.table, now);
+            st.server.check_watchdog(&mut st.table, now);
             if st.units.is_empty() {
                 single_imu_batch(st, n, dt, &mut buf);
                 shared.samples.store(st.imu.index(), Ordering::Relaxed);
@@ -823,7 +828,7 @@ impl LineBuf {
     }
 }
 
-/// Runs every complete line in `bytes` and collects the replies, each one frame.
+/// Runs every complete line in `bytes` and collects the replies, in the table protocol's framing.
 fn handle_bytes(shared: &Shared, lines: &mut LineBuf, bytes: &[u8]) -> Vec<u8> {
     let mut out = Vec::new();
     let index = shared.samples.load(Ordering::Relaxed);
@@ -833,13 +838,12 @@ fn handle_bytes(shared: &Shared, lines: &mut LineBuf, bytes: &[u8]) -> Vec<u8> {
         let mut cmd = l.as_bytes().to_vec();
         st.faults.corrupt_acl(index, Dir::Command, &mut cmd);
         let l = String::from_utf8_lossy(&cmd);
-        let reply = st.acl.handle_line(&mut st.table, &l, Instant::now());
-        // A corrupted byte lands in the text: one in the header would put the stream out of step, which the
-        // driver's tests cover with bytes of their own.
-        let mut text = reply.wire_text();
-        st.faults.corrupt_acl(index, Dir::Reply, &mut text);
-        tracing::trace!(line = %l, code = reply.code, reply = %String::from_utf8_lossy(&text), "ACL");
-        out.extend_from_slice(&ratectl_drivers::acl::frame::encode(reply.code, &text));
+        let faults = &mut st.faults;
+        let reply = st
+            .server
+            .handle_line(&mut st.table, &l, Instant::now(), |text| faults.corrupt_acl(index, Dir::Reply, text));
+        tracing::trace!(line = %l, reply = %String::from_utf8_lossy(&reply).escape_debug(), "table link");
+        out.extend_from_slice(&reply);
     });
     out
 }

@@ -56,6 +56,9 @@ pub struct TableConfig {
     pub synthesis_mode: [Limits; 3],
     /// Where the axes start, degrees.
     pub initial_position_deg: AxisTriple,
+    /// How many axes the table has, 1 to 3: axis 1 is the inner one. An axis the table has not stays where
+    /// it starts, and every command to it is refused.
+    pub axes: u8,
 }
 
 impl Default for TableConfig {
@@ -78,6 +81,7 @@ impl Default for TableConfig {
                 accel_dps2: 100.0,
             }; 3],
             initial_position_deg: [0.0; 3],
+            axes: 3,
         }
     }
 }
@@ -85,6 +89,9 @@ impl Default for TableConfig {
 impl TableConfig {
     /// Checks every limit is positive, finite and within the absolute limits.
     pub fn validate(&self) -> Result<(), String> {
+        if !(1..=3).contains(&self.axes) {
+            return Err(format!("axes {}: a table has 1, 2 or 3 axes", self.axes));
+        }
         for ax in 0..3 {
             let abs = self.absolute[ax];
             let ok = |v: f64| v.is_finite() && v >= MIN_LIMIT;
@@ -127,6 +134,8 @@ pub enum TableError {
     OutOfRange(String),
     #[error("{0} beyond absolute limit")]
     BeyondAbsolute(String),
+    #[error("axis {0}: the table has no such axis")]
+    NoSuchAxis(u8),
 }
 
 impl TableError {
@@ -138,6 +147,7 @@ impl TableError {
             TableError::WatchdogExpired => 301,
             TableError::OutOfRange(_) => 103,
             TableError::BeyondAbsolute(_) => 104,
+            TableError::NoSuchAxis(_) => 102,
         }
     }
 }
@@ -344,6 +354,8 @@ impl Axis {
 #[derive(Debug, Clone)]
 pub struct Table {
     axes: [Axis; 3],
+    /// How many of them the table has (see [`TableConfig::axes`]).
+    fitted: u8,
     watchdog_latched: bool,
     /// See [`Table::take_profile_completed`].
     profile_completed: bool,
@@ -395,6 +407,7 @@ impl Table {
         };
         Table {
             axes: [axis(0), axis(1), axis(2)],
+            fitted: config.axes.clamp(1, 3),
             watchdog_latched: false,
             profile_completed: false,
         }
@@ -475,7 +488,7 @@ impl Table {
     /// Quick stop of one axis (1..=3), as a CiA 402 drive does it: servo off, brake to rest at
     /// `decel_dps2` (clamped to the absolute acceleration limit; `None` brakes at that limit), then Off.
     pub fn quick_stop(&mut self, axis: u8, decel_dps2: Option<f64>) -> Result<(), TableError> {
-        let i = Self::index(axis)?;
+        let i = self.index(axis)?;
         let a = &mut self.axes[i];
         let abs = a.absolute.accel_dps2;
         let d = decel_dps2
@@ -491,7 +504,7 @@ impl Table {
 
     /// Clears the latched fault of one axis (1..=3) only; it stays servo-off until closed again.
     pub fn reset_axis(&mut self, axis: u8) -> Result<(), TableError> {
-        let i = Self::index(axis)?;
+        let i = self.index(axis)?;
         self.axes[i].fault = false;
         Ok(())
     }
@@ -506,14 +519,24 @@ impl Table {
         Ok(())
     }
 
-    fn index(axis: u8) -> Result<usize, TableError> {
-        // The ACL layer checks axis numbers; this keeps the library API panic-free on its own.
-        idx(axis).ok_or_else(|| TableError::OutOfRange(format!("axis {axis}")))
+    /// The index of an axis the table has. The protocol layers check axis numbers too; this keeps the
+    /// library API panic-free on its own, and refuses the axes a table with fewer has not.
+    fn index(&self, axis: u8) -> Result<usize, TableError> {
+        match idx(axis) {
+            Some(i) if axis <= self.fitted => Ok(i),
+            Some(_) => Err(TableError::NoSuchAxis(axis)),
+            None => Err(TableError::OutOfRange(format!("axis {axis}"))),
+        }
+    }
+
+    /// How many axes the table has.
+    pub fn axis_count(&self) -> u8 {
+        self.fitted
     }
 
     /// Servo on. An axis in Off becomes Position holding its position.
     pub fn interlock_close(&mut self, axis: u8) -> Result<(), TableError> {
-        let i = Self::index(axis)?;
+        let i = self.index(axis)?;
         self.motion_allowed(i)?;
         let a = &mut self.axes[i];
         if a.stopping || a.mode == Mode::Off {
@@ -530,7 +553,7 @@ impl Table {
 
     /// Servo off: brake to rest within the acceleration limit, then mode Off. Always allowed.
     pub fn interlock_open(&mut self, axis: u8) -> Result<(), TableError> {
-        let i = Self::index(axis)?;
+        let i = self.index(axis)?;
         let a = &mut self.axes[i];
         a.servo = false;
         if a.mode != Mode::Off {
@@ -549,7 +572,7 @@ impl Table {
 
     /// Latches a fault on an axis (1..=3): it brakes to rest and goes servo-off.
     pub fn inject_fault(&mut self, axis: u8) -> Result<(), TableError> {
-        let i = Self::index(axis)?;
+        let i = self.index(axis)?;
         let a = &mut self.axes[i];
         a.fault = true;
         a.servo = false;
@@ -562,7 +585,7 @@ impl Table {
     /// Seizes an axis (1..=3), for good: it stops where it is and no longer follows demands, while it
     /// accepts them and reports no fault, like a jammed bearing the drive does not notice.
     pub fn seize(&mut self, axis: u8) -> Result<(), TableError> {
-        let i = Self::index(axis)?;
+        let i = self.index(axis)?;
         self.axes[i].stuck = true;
         Ok(())
     }
@@ -581,7 +604,7 @@ impl Table {
     }
 
     pub fn set_mode(&mut self, axis: u8, mode: Mode) -> Result<(), TableError> {
-        let i = Self::index(axis)?;
+        let i = self.index(axis)?;
         if mode == Mode::Off {
             // Going to Off is always safe: brake, then Off.
             let a = &mut self.axes[i];
@@ -632,10 +655,21 @@ impl Table {
         Ok(())
     }
 
+    /// Stop: a servoed axis brakes to rest at its position-mode acceleration and holds there in Position
+    /// mode, whatever mode it was in (an Ideal Aerosmith `STO`, an Actidyn `MOD <ax>,STP`).
+    pub fn stop_and_hold(&mut self, axis: u8) -> Result<(), TableError> {
+        let i = self.index(axis)?;
+        let a = &mut self.axes[i];
+        if a.servo {
+            a.brake_and_hold();
+        }
+        Ok(())
+    }
+
     /// `:Demand:Oscillator`: the sinusoid Synthesis mode runs, or slews to if it runs already. Refused when its
     /// peak rate or acceleration, slews included, could exceed the Synthesis limits.
     pub fn demand_oscillator(&mut self, axis: u8, demand: OscDemand) -> Result<(), TableError> {
-        let i = Self::index(axis)?;
+        let i = self.index(axis)?;
         let OscDemand {
             amplitude_deg,
             frequency_hz,
@@ -660,7 +694,7 @@ impl Table {
 
     /// `:Configure:Oscillator`'s slews; checked as [`Table::demand_oscillator`] is.
     pub fn configure_oscillator(&mut self, axis: u8, config: OscConfig) -> Result<(), TableError> {
-        let i = Self::index(axis)?;
+        let i = self.index(axis)?;
         let positive = |v: f64| v.is_finite() && v > 0.0;
         if !(positive(config.amp_slew_dps) && positive(config.freq_slew)) {
             return Err(TableError::OutOfRange(format!(
@@ -702,7 +736,7 @@ impl Table {
 
     /// Moves to `position_deg` by the least path.
     pub fn demand_position(&mut self, axis: u8, position_deg: f64) -> Result<(), TableError> {
-        let i = Self::index(axis)?;
+        let i = self.index(axis)?;
         if !position_deg.is_finite() {
             return Err(TableError::OutOfRange(format!("position {position_deg}")));
         }
@@ -714,7 +748,7 @@ impl Table {
     /// Moves the position demand by `delta_deg` (TM-8004's DeltaPosition): the new demand is the old one
     /// plus the step, wrapped, so repeated steps add up even while the axis is still on its way.
     pub fn demand_delta(&mut self, axis: u8, delta_deg: f64) -> Result<(), TableError> {
-        let i = Self::index(axis)?;
+        let i = self.index(axis)?;
         if !delta_deg.is_finite() {
             return Err(TableError::OutOfRange(format!("position step {delta_deg}")));
         }
@@ -725,7 +759,7 @@ impl Table {
     }
 
     pub fn demand_rate(&mut self, axis: u8, rate_dps: f64) -> Result<(), TableError> {
-        let i = Self::index(axis)?;
+        let i = self.index(axis)?;
         if !rate_dps.is_finite() {
             return Err(TableError::OutOfRange(format!("rate {rate_dps}")));
         }
@@ -750,7 +784,7 @@ impl Table {
     /// Sets a rate (deg/s) or acceleration (deg/s²) limit: finite, at least [`MIN_LIMIT`], within the
     /// absolute limit.
     pub fn set_limit(&mut self, axis: u8, set: LimitSet, kind: LimitKind, value: f64) -> Result<(), TableError> {
-        let i = Self::index(axis)?;
+        let i = self.index(axis)?;
         let a = &mut self.axes[i];
         let (abs, what) = match kind {
             LimitKind::Rate => (a.absolute.rate_dps, "rate limit"),

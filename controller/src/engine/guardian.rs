@@ -47,8 +47,8 @@ pub enum Link {
     Tcp(OwnedFd),
     /// A serial port, which the guardian opens too (both with a shared lock).
     Serial { path: String, baud: u32 },
-    /// A CAN table's URI, which the guardian opens when it acts.
-    Can { uri: String },
+    /// A CAN table, which the guardian opens from its URI when it acts.
+    Can,
 }
 
 /// The controller's side: the running guardian and the heartbeat that keeps it quiet.
@@ -61,7 +61,7 @@ pub struct Guardian {
 impl Guardian {
     /// Starts `ratectl guardian` for `link` (a serial one: and waits until it holds the port). Beats from a
     /// tokio task, so that a hung runtime falls silent too.
-    pub fn spawn(link: Link, reply_timeout: Duration) -> Result<Guardian> {
+    pub fn spawn(link: Link, uri: &str, reply_timeout: Duration) -> Result<Guardian> {
         use std::os::unix::process::CommandExt as _;
         let exe = std::env::current_exe().context("cannot find ratectl's own executable for the guardian")?;
         let mut cmd = Command::new(exe);
@@ -70,6 +70,9 @@ impl Guardian {
             .arg(std::process::id().to_string())
             .arg("--reply-timeout-ms")
             .arg(reply_timeout.as_millis().to_string())
+            // The protocol to speak on the link, and a CAN table's interface.
+            .arg("--uri")
+            .arg(uri)
             .stdin(Stdio::piped())
             .stderr(Stdio::inherit())
             // Its own process group: a Ctrl-C of the terminal is the controller's to handle.
@@ -87,8 +90,8 @@ impl Guardian {
                     .arg(baud.to_string())
                     .stdout(Stdio::piped());
             }
-            Link::Can { uri } => {
-                cmd.arg("--link").arg("can").arg("--uri").arg(uri).stdout(Stdio::null());
+            Link::Can => {
+                cmd.arg("--link").arg("can").stdout(Stdio::null());
             }
         }
         let mut child = cmd.spawn().context("cannot start the guardian")?;
@@ -147,12 +150,13 @@ impl Drop for Guardian {
 /// rest and report a death that was an error message.
 pub struct PendingGuardian {
     link: Link,
+    uri: String,
     reply_timeout: Duration,
 }
 
 impl PendingGuardian {
     pub fn spawn(self) -> Result<Guardian> {
-        Guardian::spawn(self.link, self.reply_timeout)
+        Guardian::spawn(self.link, &self.uri, self.reply_timeout)
     }
 }
 
@@ -171,10 +175,11 @@ pub async fn open_guarded(
     let link = match hold {
         GuardHold::Tcp(fd) => Link::Tcp(fd),
         GuardHold::Serial { path, baud } => Link::Serial { path, baud },
-        GuardHold::Can { uri } => Link::Can { uri },
+        GuardHold::Can { .. } => Link::Can,
         GuardHold::None => return Ok((table, None)),
     };
-    Ok((table, Some(PendingGuardian { link, reply_timeout })))
+    let uri = uri.to_string();
+    Ok((table, Some(PendingGuardian { link, uri, reply_timeout })))
 }
 
 /// Why the guardian acts.
@@ -238,32 +243,29 @@ pub async fn run(
     reply_timeout: Duration,
 ) -> Result<()> {
     // A CAN table is opened only when the guardian acts: opening it runs the drives' set-up over SDO, which
-    // is the controller's business while it lives.
-    let table: Option<Box<dyn ratectl_drivers::Table>> = match (link, serial, &uri) {
-        ("can", _, Some(_)) => None,
-        ("tcp", _, _) => {
+    // is the controller's business while it lives. A table on TCP or serial is driven on the link held now,
+    // in the protocol of its URI, once the guardian acts.
+    let Some(uri) = uri else {
+        anyhow::bail!("guardian: --uri URI is required (the table's, for its protocol)");
+    };
+    let link: Option<Box<dyn Held>> = match (link, serial) {
+        ("can", _) => None,
+        ("tcp", _) => {
             let fd = std::os::fd::AsFd::as_fd(&std::io::stdout())
                 .try_clone_to_owned()
                 .context("the guardian's stdout is not the table's connection")?;
             let std_stream = std::net::TcpStream::from(fd);
             std_stream.set_nonblocking(true)?;
-            let stream = tokio::net::TcpStream::from_std(std_stream)?;
-            Some(Box::new(ratectl_drivers::table::AclTable::new(
-                ratectl_drivers::acl::AclClient::new(stream, reply_timeout),
-            )))
+            Some(Box::new(tokio::net::TcpStream::from_std(std_stream)?))
         }
-        ("serial", Some((path, baud)), _) => {
-            let t = ratectl_drivers::transport::open_serial_shared(&format!("acl+serial://{path}"), &path, baud)?;
+        ("serial", Some((path, baud))) => {
+            let t = ratectl_drivers::transport::open_serial_shared(&uri, &path, baud)?;
             let mut out = std::io::stdout();
             out.write_all(b"ready\n")?;
             out.flush()?;
-            Some(Box::new(ratectl_drivers::table::AclTable::new(
-                ratectl_drivers::acl::AclClient::new(t, reply_timeout),
-            )))
+            Some(Box::new(t))
         }
-        _ => anyhow::bail!(
-            "guardian: --link tcp, --link serial with --serial PATH --baud N, or --link can with --uri URI"
-        ),
+        _ => anyhow::bail!("guardian: --link tcp, --link serial with --serial PATH --baud N, or --link can"),
     };
     let trigger = tokio::task::spawn_blocking(|| watch(std::io::stdin())).await?;
     if trigger == Trigger::Dismissed {
@@ -277,20 +279,41 @@ pub async fn run(
         }
         _ => tracing::error!("guardian: ratectl (pid {controller_pid}) exited without dismissing its guardian"),
     }
-    let table = match (table, uri) {
-        (Some(mut table), _) => {
-            // A message the controller left half-written is ended here, and a reply it was owed is let
-            // through and dropped, before the first command of the guardian's own.
-            let _ = tokio::time::timeout(Duration::from_millis(300), table.identify()).await;
-            tokio::time::sleep(Duration::from_millis(200)).await;
-            table
-        }
-        (None, Some(uri)) => ratectl_drivers::open_table(&uri, reply_timeout)
+    let table = match link {
+        Some(io) => on_held_link(&uri, io, reply_timeout)
+            .await
+            .with_context(|| format!("guardian: cannot drive the table at {uri} to stop it"))?,
+        None => ratectl_drivers::open_table(&uri, reply_timeout)
             .await
             .with_context(|| format!("guardian: cannot open the table at {uri} to stop it"))?,
-        (None, None) => unreachable!("checked above"),
     };
     stop(table).await
+}
+
+/// The link the guardian holds for a table on TCP or serial.
+trait Held: tokio::io::AsyncRead + tokio::io::AsyncWrite + Unpin + Send {}
+impl<T: tokio::io::AsyncRead + tokio::io::AsyncWrite + Unpin + Send> Held for T {}
+
+/// Takes over a link a dead controller may have left mid-message: a line end finishes whatever line it
+/// was writing, the answers owed to it are let through and dropped, and then the driver of the table's
+/// protocol starts on it (an ACUTROL's driver needs nothing more; the others log in or read the status).
+async fn on_held_link<S>(uri: &str, mut io: S, reply_timeout: Duration) -> Result<Box<dyn ratectl_drivers::Table>>
+where
+    S: tokio::io::AsyncRead + tokio::io::AsyncWrite + Unpin + Send + 'static,
+{
+    use tokio::io::{AsyncReadExt as _, AsyncWriteExt as _};
+    io.write_all(b"\r\n").await?;
+    io.flush().await?;
+    let mut sink = [0u8; 1024];
+    let quiet = Duration::from_millis(200);
+    let deadline = tokio::time::Instant::now() + Duration::from_secs(1);
+    // Read until the link has been quiet for a moment (or a second has passed): what was owed is gone.
+    while let Ok(Ok(n)) = tokio::time::timeout_at(deadline.min(tokio::time::Instant::now() + quiet), io.read(&mut sink)).await {
+        if n == 0 {
+            anyhow::bail!("guardian: the table's link closed");
+        }
+    }
+    Ok(ratectl_drivers::transport::table_on(uri, io, reply_timeout).await?)
 }
 
 /// Stops the table of a controller that is gone.

@@ -141,6 +141,7 @@ mod with_sim {
             };
             let serve = sim_table::ServeOptions {
                 ptys: true,
+                table_protocol: sim_table::TableProtocol::default(),
                 acl_tcp: self.sim_acl_tcp,
                 imu_tcp: None,
                 can: self.sim_can.as_ref().map(|iface| sim_table::CanServe {
