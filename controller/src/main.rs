@@ -96,6 +96,9 @@ struct GuardianArgs {
     baud: u32,
     #[arg(long, default_value_t = 1000)]
     reply_timeout_ms: u64,
+    /// The station's rate-mode acceleration limits, A,B,C deg/s²: what the stop brakes rate axes at.
+    #[arg(long, value_name = "A,B,C")]
+    rate_accel_dps2: Option<String>,
 }
 
 #[derive(Subcommand)]
@@ -178,12 +181,21 @@ fn dispatch(cli: Cli) -> Result<ExitCode> {
         Command::Guardian(a) => {
             let rt = tokio::runtime::Runtime::new()?;
             let serial = a.serial.map(|p| (p, a.baud));
+            let rate_accel_dps2 = a
+                .rate_accel_dps2
+                .map(|s| {
+                    let v: Vec<f64> = s.split(',').filter_map(|x| x.trim().parse().ok()).collect();
+                    <[f64; 3]>::try_from(v)
+                        .map_err(|_| anyhow::anyhow!("guardian: --rate-accel-dps2 `{s}`: expected three numbers A,B,C"))
+                })
+                .transpose()?;
             rt.block_on(engine::guardian::run(
                 a.controller_pid,
                 &a.link,
                 serial,
                 a.uri,
                 std::time::Duration::from_millis(a.reply_timeout_ms),
+                rate_accel_dps2,
             ))
             .map(|()| ExitCode::SUCCESS)
         }

@@ -1,6 +1,6 @@
 //! The Actidyn rate-table controller, over TCP (port 62000) or the same bytes on a serial line.
 //!
-//! What public host programs show (Gipogrif/ActidynControllerGit, see `docs/src/reference/tables.md`):
+//! What public host programs show (Gipogrif/ActidynControllerGit, see `docs/src/hardware/serial-tcp-spi.md`):
 //! a command is one line, `MNEMONIC axis,args` ended by LF, the axis a number or `&` for all of them, `?`
 //! in place of the arguments a query, and `:` chains commands on one line. A query's reply is one line of
 //! comma-separated fields: first a field ending in the count of values, then the values, with leading
@@ -37,7 +37,9 @@ use tokio::io::{AsyncRead, AsyncWrite};
 use crate::acl::protocol;
 use crate::error::{Error, Result};
 use crate::line::LineLink;
-use crate::table::{AxisSel, AxisState, FactoryLimits, Interlock, LimitMode, Mode, Table, AXES};
+use crate::table::{
+    check_finite, check_positive, AxisSel, AxisState, FactoryLimits, Interlock, LimitMode, Mode, Table, AXES,
+};
 
 /// The controller's TCP port in the example program.
 pub const DEFAULT_TCP_PORT: u16 = 62000;
@@ -148,13 +150,17 @@ impl<T: AsyncRead + AsyncWrite + Unpin + Send> ActidynTable<T> {
             rate_accel_dps2: [10.0; 3],
         };
         t.command("RMT 0").await?;
-        t.command(&format!("USR 0,{},{}", config.user_level, config.user_code)).await?;
+        t.command(&format!("USR 0,{},{}", config.user_level, config.user_code))
+            .await?;
         let level = t.query("USR 0,?", Expect::Exactly(1)).await?;
         if level[0].parse::<u8>().ok() != Some(config.user_level) {
             return Err(protocol(
                 "USR 0,?",
                 &level.join(","),
-                &format!("the controller did not log in user level {}: wrong code?", config.user_level),
+                &format!(
+                    "the controller did not log in user level {}: wrong code?",
+                    config.user_level
+                ),
             ));
         }
         let modes = t.query("MOD &,?", Expect::PerAxis).await?;
@@ -193,7 +199,11 @@ impl<T: AsyncRead + AsyncWrite + Unpin + Send> ActidynTable<T> {
                     return Ok(values.into_iter().map(String::from).collect());
                 }
                 Some(k) => {
-                    tracing::warn!(command = line, reply, "Actidyn: dropped a late reply to an earlier query");
+                    tracing::warn!(
+                        command = line,
+                        reply,
+                        "Actidyn: dropped a late reply to an earlier query"
+                    );
                     self.owed.drain(..=k);
                 }
                 None => {
@@ -210,7 +220,6 @@ impl<T: AsyncRead + AsyncWrite + Unpin + Send> ActidynTable<T> {
             }
         }
     }
-
 
     fn check(&self, axis: u8) -> Result<()> {
         if (1..=self.axes).contains(&axis) {
@@ -266,20 +275,16 @@ impl<T: AsyncRead + AsyncWrite + Unpin + Send> ActidynTable<T> {
     }
 }
 
-fn check_finite(what: &str, v: f64) -> Result<()> {
-    if v.is_finite() {
-        Ok(())
-    } else {
-        Err(Error::InvalidArgument(format!("{what} must be finite, got {v}")))
-    }
-}
-
 #[async_trait]
 impl<T: AsyncRead + AsyncWrite + Unpin + Send> Table for ActidynTable<T> {
     async fn identify(&mut self) -> Result<String> {
         let modes = self.modes().await?;
         let words: Vec<String> = modes.iter().map(|(m, i)| format!("{m}/{i}")).collect();
-        Ok(format!("Actidyn controller, {} axis(es) ({})", self.axes, words.join(", ")))
+        Ok(format!(
+            "Actidyn controller, {} axis(es) ({})",
+            self.axes,
+            words.join(", ")
+        ))
     }
 
     async fn reset_faults(&mut self) -> Result<()> {
@@ -320,11 +325,8 @@ impl<T: AsyncRead + AsyncWrite + Unpin + Send> Table for ActidynTable<T> {
     }
 
     async fn set_rate_limit(&mut self, mode: LimitMode, axis: AxisSel, rate_dps: f64) -> Result<()> {
-        check_finite("rate limit", rate_dps)?;
+        check_positive("rate limit", rate_dps)?;
         self.axis_field(axis)?;
-        if !(rate_dps > 0.0) {
-            return Err(Error::InvalidArgument(format!("rate limit must be positive, got {rate_dps}")));
-        }
         // Rate mode: the demand itself is the rate, which the controller's safety layer bounds.
         if mode == LimitMode::Position {
             for a in self.axes_of(axis) {
@@ -335,13 +337,8 @@ impl<T: AsyncRead + AsyncWrite + Unpin + Send> Table for ActidynTable<T> {
     }
 
     async fn set_accel_limit(&mut self, mode: LimitMode, axis: AxisSel, accel_dps2: f64) -> Result<()> {
-        check_finite("acceleration limit", accel_dps2)?;
+        check_positive("acceleration limit", accel_dps2)?;
         self.axis_field(axis)?;
-        if !(accel_dps2 > 0.0) {
-            return Err(Error::InvalidArgument(format!(
-                "acceleration limit must be positive, got {accel_dps2}"
-            )));
-        }
         match mode {
             LimitMode::Rate => {
                 for a in self.axes_of(axis) {
@@ -373,7 +370,8 @@ impl<T: AsyncRead + AsyncWrite + Unpin + Send> Table for ActidynTable<T> {
         let bad = |what: String| protocol(CMD, &v.join(","), &what);
         let mut out = [AxisState::AT_REST_OPEN; 3];
         for (i, s) in out.iter_mut().enumerate().take(n) {
-            let (mode, interlock) = parse_mode(&v[i]).ok_or_else(|| bad(format!("axis {} mode `{}` unknown", i + 1, v[i])))?;
+            let (mode, interlock) =
+                parse_mode(&v[i]).ok_or_else(|| bad(format!("axis {} mode `{}` unknown", i + 1, v[i])))?;
             let num = |k: usize| -> Result<f64> {
                 v[k].parse::<f64>()
                     .ok()
@@ -435,18 +433,32 @@ mod tests {
         ("MOD &,?", " 3, OFF, OFF, OFF\n"),
     ];
 
-    async fn opened(script: Vec<(&'static str, &'static str)>) -> (ActidynTable<DuplexStream>, tokio::task::JoinHandle<()>) {
+    async fn opened(
+        script: Vec<(&'static str, &'static str)>,
+    ) -> (ActidynTable<DuplexStream>, tokio::task::JoinHandle<()>) {
         let (c, s) = tokio::io::duplex(4096);
         let server = serve(s, LOGIN.iter().copied().chain(script).collect());
-        let t = ActidynTable::open(c, Duration::from_secs(1), &ActidynConfig::default()).await.unwrap();
+        let t = ActidynTable::open(c, Duration::from_secs(1), &ActidynConfig::default())
+            .await
+            .unwrap();
         (t, server)
     }
 
     #[test]
     fn replies_and_modes_parse_as_the_example_program_reads_them() {
-        assert_eq!(parse_reply(" 2, POS, OFF", Expect::Exactly(2)), Some(vec!["POS", "OFF"]));
-        assert_eq!(parse_reply("PRV 3, 1, 2, 3", Expect::Exactly(3)), Some(vec!["1", "2", "3"]));
-        assert_eq!(parse_reply(" 2, POS", Expect::Exactly(2)), None, "fewer values than announced");
+        assert_eq!(
+            parse_reply(" 2, POS, OFF", Expect::Exactly(2)),
+            Some(vec!["POS", "OFF"])
+        );
+        assert_eq!(
+            parse_reply("PRV 3, 1, 2, 3", Expect::Exactly(3)),
+            Some(vec!["1", "2", "3"])
+        );
+        assert_eq!(
+            parse_reply(" 2, POS", Expect::Exactly(2)),
+            None,
+            "fewer values than announced"
+        );
         assert_eq!(parse_reply(" 2, POS, OFF", Expect::Exactly(3)), None);
         assert_eq!(parse_reply(" 2, POS, OFF", Expect::PerAxis), Some(vec!["POS", "OFF"]));
         assert_eq!(parse_reply(" 4, a, b, c, d", Expect::PerAxis), None);
@@ -469,7 +481,10 @@ mod tests {
             ("MOD &,?", " 3, RAT, POS, POS\n"),
             ("RAT 1,20,5", ""),
             ("POS 3,-90,12.5", ""),
-            ("MOD &,?:PRV &,?", " 12, RAT, POS, STP, 10.5, 20, 0, 0, 0, 0, -45, -12.5, 1e1\n"),
+            (
+                "MOD &,?:PRV &,?",
+                " 12, RAT, POS, STP, 10.5, 20, 0, 0, 0, 0, -45, -12.5, 1e1\n",
+            ),
             ("ALC 0", ""),
             ("MOD &,OFF", ""),
             ("MOD &,?", " 3, OFF, OFF, OFF\n"),
@@ -484,8 +499,14 @@ mod tests {
         t.demand_rate(1, 20.0).await.unwrap();
         t.demand_position(3, -90.0).await.unwrap();
         let st = t.read_state().await.unwrap();
-        assert_eq!((st[0].mode, st[0].position_deg, st[0].rate_dps), (Mode::Rate, 10.5, 20.0));
-        assert_eq!((st[2].mode, st[2].position_deg, st[2].rate_dps, st[2].accel_dps2), (Mode::Position, -45.0, -12.5, 10.0));
+        assert_eq!(
+            (st[0].mode, st[0].position_deg, st[0].rate_dps),
+            (Mode::Rate, 10.5, 20.0)
+        );
+        assert_eq!(
+            (st[2].mode, st[2].position_deg, st[2].rate_dps, st[2].accel_dps2),
+            (Mode::Position, -45.0, -12.5, 10.0)
+        );
         t.reset_faults().await.unwrap();
         t.set_interlock(AxisSel::All, false).await.unwrap();
         t.set_lockout(false).await.unwrap();
@@ -521,10 +542,16 @@ mod tests {
             s.read_line(&mut got).await.unwrap();
             assert_eq!(got, "MOD &,?:PRV &,?\n");
             tokio::time::sleep(Duration::from_millis(300)).await;
-            s.get_mut().write_all(b" 8, POS, POS, 1, 0, 0, 2, 0, 0\n").await.unwrap();
+            s.get_mut()
+                .write_all(b" 8, POS, POS, 1, 0, 0, 2, 0, 0\n")
+                .await
+                .unwrap();
             let mut got = String::new();
             s.read_line(&mut got).await.unwrap();
-            s.get_mut().write_all(b" 8, POS, POS, 3, 0, 0, 4, 0, 0\n").await.unwrap();
+            s.get_mut()
+                .write_all(b" 8, POS, POS, 3, 0, 0, 4, 0, 0\n")
+                .await
+                .unwrap();
         });
         let mut t = ActidynTable {
             link: LineLink::new(c, Duration::from_millis(150), "Actidyn"),
@@ -539,7 +566,11 @@ mod tests {
         t.command("ALC 0").await.unwrap();
         assert!(matches!(t.read_state().await, Err(Error::Timeout { .. })));
         let st = t.read_state().await.unwrap();
-        assert_eq!([st[0].position_deg, st[1].position_deg], [3.0, 4.0], "the late reply was dropped");
+        assert_eq!(
+            [st[0].position_deg, st[1].position_deg],
+            [3.0, 4.0],
+            "the late reply was dropped"
+        );
         assert_eq!(st[2], AxisState::AT_REST_OPEN, "a two-axis table's third axis");
         server.await.unwrap();
     }
@@ -549,7 +580,9 @@ mod tests {
         // A login the controller does not take.
         let (c, s) = tokio::io::duplex(4096);
         let server = serve(s, vec![("RMT 0", ""), ("USR 0,1,1234", ""), ("USR 0,?", " 1, 0\n")]);
-        let e = ActidynTable::open(c, Duration::from_secs(1), &ActidynConfig::default()).await.unwrap_err();
+        let e = ActidynTable::open(c, Duration::from_secs(1), &ActidynConfig::default())
+            .await
+            .unwrap_err();
         assert!(e.to_string().contains("did not log in user level 1"), "{e}");
         server.await.unwrap();
 
@@ -560,16 +593,29 @@ mod tests {
             ("MOD &,?:PRV &,?", " 12, POS, POS, OFF, 0, 0, 0, x, 0, 0, 0, 0, 0\n"),
         ])
         .await;
-        let e = t.set_mode(AxisSel::One(1), Mode::Position).await.unwrap_err().to_string();
+        let e = t
+            .set_mode(AxisSel::One(1), Mode::Position)
+            .await
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("did not take the mode") && e.contains("axis 1: Off"), "{e}");
         let e = t.read_state().await.unwrap_err().to_string();
         assert!(e.contains("axis 2 mode `SPIN`"), "{e}");
         let e = t.read_state().await.unwrap_err().to_string();
         assert!(e.contains("value 7 `x`"), "{e}");
         assert!(matches!(t.demand_rate(4, 1.0).await, Err(Error::InvalidArgument(_))));
-        assert!(matches!(t.demand_position(1, f64::NAN).await, Err(Error::InvalidArgument(_))));
-        assert!(matches!(t.set_mode(AxisSel::All, Mode::Synthesis).await, Err(Error::InvalidArgument(_))));
-        assert!(matches!(t.set_rate_limit(LimitMode::Position, AxisSel::All, -1.0).await, Err(Error::InvalidArgument(_))));
+        assert!(matches!(
+            t.demand_position(1, f64::NAN).await,
+            Err(Error::InvalidArgument(_))
+        ));
+        assert!(matches!(
+            t.set_mode(AxisSel::All, Mode::Synthesis).await,
+            Err(Error::InvalidArgument(_))
+        ));
+        assert!(matches!(
+            t.set_rate_limit(LimitMode::Position, AxisSel::All, -1.0).await,
+            Err(Error::InvalidArgument(_))
+        ));
         server.await.unwrap();
         // The link closes: said so, no hang.
         assert!(matches!(t.read_state().await, Err(Error::Disconnected)));

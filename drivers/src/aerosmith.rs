@@ -1,7 +1,7 @@
 //! The Ideal Aerosmith single-axis rate-table controller (the 1270VS), on a serial line (9600 8N1) or the
 //! same bytes through a serial-to-Ethernet converter.
 //!
-//! What public host programs show (actigraph/RateTableSweepGUI, see `docs/src/reference/tables.md`): a
+//! What public host programs show (actigraph/RateTableSweepGUI, see `docs/src/hardware/serial-tcp-spi.md`): a
 //! command is three letters and a number without a space (`VEL100`, `MOV90`, `ACL50`, `JOG10`), ended by
 //! CR; the controller answers with a reply line and a `>` prompt, and a `?` in the reply means an error.
 //! Commands: `VEL` (the rate of a move), `MOV` (a move to a position), `ACL` (acceleration), `JOG`
@@ -30,7 +30,9 @@ use tokio::io::{AsyncRead, AsyncWrite};
 use crate::acl::protocol;
 use crate::error::{Error, Result};
 use crate::line::LineLink;
-use crate::table::{AxisSel, AxisState, FactoryLimits, Interlock, LimitMode, Mode, Table};
+use crate::table::{
+    check_finite, check_positive, AxisSel, AxisState, FactoryLimits, Interlock, LimitMode, Mode, Table,
+};
 
 /// Serial settings of the example program and the 1270VS: 9600 8N1.
 pub const DEFAULT_BAUD: u32 = 9600;
@@ -137,7 +139,8 @@ impl<T: AsyncRead + AsyncWrite + Unpin + Send> AerosmithTable<T> {
 
     async fn status(&mut self) -> Result<u32> {
         let r = self.request("STA").await?;
-        r.parse::<u32>().map_err(|_| protocol("STA", &r, "expected a status number"))
+        r.parse::<u32>()
+            .map_err(|_| protocol("STA", &r, "expected a status number"))
     }
 
     /// Sends `VEL`/`ACL` when they differ from what the controller last took.
@@ -178,14 +181,6 @@ fn check_sel(axis: AxisSel) -> Result<()> {
     }
 }
 
-fn positive(what: &str, v: f64) -> Result<()> {
-    if v.is_finite() && v > 0.0 {
-        Ok(())
-    } else {
-        Err(Error::InvalidArgument(format!("{what} must be positive and finite, got {v}")))
-    }
-}
-
 #[async_trait]
 impl<T: AsyncRead + AsyncWrite + Unpin + Send> Table for AerosmithTable<T> {
     async fn identify(&mut self) -> Result<String> {
@@ -205,7 +200,8 @@ impl<T: AsyncRead + AsyncWrite + Unpin + Send> Table for AerosmithTable<T> {
             return self.stop().await;
         }
         let p = self.number("PPO").await?;
-        self.ensure(Some(self.position_rate_dps), self.position_accel_dps2).await?;
+        self.ensure(Some(self.position_rate_dps), self.position_accel_dps2)
+            .await?;
         self.request(&format!("MOV{p}")).await?;
         self.mode = Mode::Position;
         Ok(())
@@ -229,10 +225,9 @@ impl<T: AsyncRead + AsyncWrite + Unpin + Send> Table for AerosmithTable<T> {
 
     async fn demand_position(&mut self, axis: u8, position_deg: f64) -> Result<()> {
         check_axis(axis)?;
-        if !position_deg.is_finite() {
-            return Err(Error::InvalidArgument(format!("position demand must be finite, got {position_deg}")));
-        }
-        self.ensure(Some(self.position_rate_dps), self.position_accel_dps2).await?;
+        check_finite("position demand", position_deg)?;
+        self.ensure(Some(self.position_rate_dps), self.position_accel_dps2)
+            .await?;
         self.request(&format!("MOV{position_deg}")).await?;
         self.mode = Mode::Position;
         Ok(())
@@ -240,9 +235,7 @@ impl<T: AsyncRead + AsyncWrite + Unpin + Send> Table for AerosmithTable<T> {
 
     async fn demand_rate(&mut self, axis: u8, rate_dps: f64) -> Result<()> {
         check_axis(axis)?;
-        if !rate_dps.is_finite() {
-            return Err(Error::InvalidArgument(format!("rate demand must be finite, got {rate_dps}")));
-        }
+        check_finite("rate demand", rate_dps)?;
         self.ensure(None, self.rate_accel_dps2).await?;
         self.request(&format!("JOG{rate_dps}")).await?;
         self.mode = Mode::Rate;
@@ -253,7 +246,7 @@ impl<T: AsyncRead + AsyncWrite + Unpin + Send> Table for AerosmithTable<T> {
     /// which the controller's safety layer bounds.
     async fn set_rate_limit(&mut self, mode: LimitMode, axis: AxisSel, rate_dps: f64) -> Result<()> {
         check_sel(axis)?;
-        positive("rate limit", rate_dps)?;
+        check_positive("rate limit", rate_dps)?;
         if mode == LimitMode::Position {
             self.position_rate_dps = rate_dps;
         }
@@ -263,7 +256,7 @@ impl<T: AsyncRead + AsyncWrite + Unpin + Send> Table for AerosmithTable<T> {
     /// `ACL`, sent before the next move or jog with the limit of its mode.
     async fn set_accel_limit(&mut self, mode: LimitMode, axis: AxisSel, accel_dps2: f64) -> Result<()> {
         check_sel(axis)?;
-        positive("acceleration limit", accel_dps2)?;
+        check_positive("acceleration limit", accel_dps2)?;
         match mode {
             LimitMode::Position => self.position_accel_dps2 = accel_dps2,
             LimitMode::Rate => self.rate_accel_dps2 = accel_dps2,
@@ -291,7 +284,11 @@ impl<T: AsyncRead + AsyncWrite + Unpin + Send> Table for AerosmithTable<T> {
         } else {
             Interlock::Open
         };
-        let mode = if interlock == Interlock::Close { self.mode } else { Mode::Off };
+        let mode = if interlock == Interlock::Close {
+            self.mode
+        } else {
+            Mode::Off
+        };
         let mut out = [AxisState::AT_REST_OPEN; 3];
         out[0] = AxisState {
             position_deg,
@@ -348,7 +345,9 @@ mod tests {
         })
     }
 
-    async fn opened(script: Vec<(&'static str, &'static str)>) -> (AerosmithTable<DuplexStream>, tokio::task::JoinHandle<DuplexStream>) {
+    async fn opened(
+        script: Vec<(&'static str, &'static str)>,
+    ) -> (AerosmithTable<DuplexStream>, tokio::task::JoinHandle<DuplexStream>) {
         let (c, s) = tokio::io::duplex(4096);
         let server = serve(s, [("STA", "0\r\n>")].into_iter().chain(script).collect());
         (AerosmithTable::open(c, Duration::from_secs(1)).await.unwrap(), server)
@@ -361,7 +360,10 @@ mod tests {
         }
         assert_eq!(parse_reply("\r\n"), Ok(""));
         assert_eq!(parse_reply("?OUT OF RANGE\r\n"), Err("?OUT OF RANGE"));
-        assert_eq!((wrap(270.0), wrap(-180.0), wrap(180.0), wrap(359.5)), (-90.0, 180.0, 180.0, -0.5));
+        assert_eq!(
+            (wrap(270.0), wrap(-180.0), wrap(180.0), wrap(359.5)),
+            (-90.0, 180.0, 180.0, -0.5)
+        );
     }
 
     #[tokio::test]
@@ -386,19 +388,27 @@ mod tests {
         ])
         .await;
         t.set_rate_limit(LimitMode::Position, AxisSel::All, 20.0).await.unwrap();
-        t.set_accel_limit(LimitMode::Position, AxisSel::One(1), 40.0).await.unwrap();
+        t.set_accel_limit(LimitMode::Position, AxisSel::One(1), 40.0)
+            .await
+            .unwrap();
         t.set_accel_limit(LimitMode::Rate, AxisSel::All, 5.0).await.unwrap();
         t.set_interlock(AxisSel::All, true).await.unwrap();
         // The mode change itself jogs at zero with the acceleration last sent.
         t.set_mode(AxisSel::One(1), Mode::Rate).await.unwrap();
         t.demand_rate(1, -12.5).await.unwrap();
         let st = t.read_state().await.unwrap();
-        assert_eq!((st[0].position_deg, st[0].rate_dps, st[0].mode, st[0].interlock), (10.5, -12.5, Mode::Rate, Interlock::Close));
+        assert_eq!(
+            (st[0].position_deg, st[0].rate_dps, st[0].mode, st[0].interlock),
+            (10.5, -12.5, Mode::Rate, Interlock::Close)
+        );
         assert_eq!(st[1], AxisState::AT_REST_OPEN);
         t.demand_position(1, -90.0).await.unwrap();
         t.set_interlock(AxisSel::All, false).await.unwrap();
         let st = t.read_state().await.unwrap();
-        assert_eq!((st[0].position_deg, st[0].rate_dps, st[0].mode), (-90.0, 0.0, Mode::Position));
+        assert_eq!(
+            (st[0].position_deg, st[0].rate_dps, st[0].mode),
+            (-90.0, 0.0, Mode::Position)
+        );
         server.await.unwrap();
     }
 
@@ -417,7 +427,10 @@ mod tests {
             s
         });
         let e = t.request("PPO").await.unwrap_err();
-        assert!(matches!(e, Error::Timeout { .. }) && e.to_string().contains("1.5"), "{e}");
+        assert!(
+            matches!(e, Error::Timeout { .. }) && e.to_string().contains("1.5"),
+            "{e}"
+        );
         tokio::time::sleep(Duration::from_secs(3)).await;
         assert_eq!(t.number("PPO").await.unwrap(), 2.5);
         drop(controller.await.unwrap());
@@ -434,16 +447,31 @@ mod tests {
         ])
         .await;
         let e = t.set_mode(AxisSel::All, Mode::Rate).await.unwrap_err();
-        assert!(matches!(e, Error::Refused { .. }) && e.to_string().contains("?NOT READY"), "{e}");
+        assert!(
+            matches!(e, Error::Refused { .. }) && e.to_string().contains("?NOT READY"),
+            "{e}"
+        );
         // ACL went out before the refused jog and is not sent again.
         let e = t.read_state().await.unwrap_err().to_string();
-        assert!(e.contains("PPO") && e.contains("expected a number") && e.contains("12,5 deg"), "{e}");
+        assert!(
+            e.contains("PPO") && e.contains("expected a number") && e.contains("12,5 deg"),
+            "{e}"
+        );
         let e = t.identify().await.unwrap_err().to_string();
         assert!(e.contains("expected a status number"), "{e}");
         assert!(matches!(t.demand_rate(2, 1.0).await, Err(Error::InvalidArgument(_))));
-        assert!(matches!(t.set_interlock(AxisSel::One(3), true).await, Err(Error::InvalidArgument(_))));
-        assert!(matches!(t.demand_position(1, f64::INFINITY).await, Err(Error::InvalidArgument(_))));
-        assert!(matches!(t.set_accel_limit(LimitMode::Rate, AxisSel::All, 0.0).await, Err(Error::InvalidArgument(_))));
+        assert!(matches!(
+            t.set_interlock(AxisSel::One(3), true).await,
+            Err(Error::InvalidArgument(_))
+        ));
+        assert!(matches!(
+            t.demand_position(1, f64::INFINITY).await,
+            Err(Error::InvalidArgument(_))
+        ));
+        assert!(matches!(
+            t.set_accel_limit(LimitMode::Rate, AxisSel::All, 0.0).await,
+            Err(Error::InvalidArgument(_))
+        ));
         drop(server.await.unwrap());
     }
 }

@@ -24,7 +24,9 @@ pub fn check(buf: &[u8], delims: &[u8]) -> std::result::Result<Option<usize>, St
     match buf.iter().position(|b| delims.contains(b)) {
         Some(n) if n <= MAX_REPLY => Ok(Some(n)),
         None if buf.len() <= MAX_REPLY => Ok(None),
-        _ => Err(format!("more than {MAX_REPLY} bytes without a line end: the link is out of step")),
+        _ => Err(format!(
+            "more than {MAX_REPLY} bytes without a line end: the link is out of step"
+        )),
     }
 }
 
@@ -111,7 +113,11 @@ impl<T: AsyncRead + AsyncWrite + Unpin + Send> LineLink<T> {
                 }
                 let seen = self.describe_partial();
                 self.buf.clear();
-                return Err(crate::acl::protocol(command, &seen, "the link closed in the middle of the reply"));
+                return Err(crate::acl::protocol(
+                    command,
+                    &seen,
+                    "the link closed in the middle of the reply",
+                ));
             }
         }
     }
@@ -194,7 +200,10 @@ mod tests {
         s.write_all(b" 3, 1.5").await.unwrap();
         drop(s);
         let e = link.read_reply("PRV &,?", b"\n").await.unwrap_err().to_string();
-        assert!(e.contains("closed in the middle") && e.contains("1.5") && e.contains("PRV &,?"), "{e}");
+        assert!(
+            e.contains("closed in the middle") && e.contains("1.5") && e.contains("PRV &,?"),
+            "{e}"
+        );
     }
 
     #[tokio::test(start_paused = true)]
@@ -214,7 +223,10 @@ mod tests {
     async fn commands_must_be_one_line() {
         let (c, _s) = tokio::io::duplex(256);
         let mut link = LineLink::new(c, Duration::from_secs(1), "test");
-        assert!(matches!(link.send("MOD 1,POS\nMOD 2,POS", b"\n").await, Err(Error::InvalidArgument(_))));
+        assert!(matches!(
+            link.send("MOD 1,POS\nMOD 2,POS", b"\n").await,
+            Err(Error::InvalidArgument(_))
+        ));
         assert!(matches!(link.send("VEL°", b"\r").await, Err(Error::InvalidArgument(_))));
     }
 }

@@ -186,11 +186,22 @@ fn check_axis(axis: u8) -> Result<()> {
     }
 }
 
-fn check_finite(what: &str, v: f64) -> Result<()> {
+pub(crate) fn check_finite(what: &str, v: f64) -> Result<()> {
     if v.is_finite() {
         Ok(())
     } else {
         Err(Error::InvalidArgument(format!("{what} must be finite, got {v}")))
+    }
+}
+
+/// A limit a driver holds itself (the table has no command for it): finite and above zero.
+pub(crate) fn check_positive(what: &str, v: f64) -> Result<()> {
+    if v.is_finite() && v > 0.0 {
+        Ok(())
+    } else {
+        Err(Error::InvalidArgument(format!(
+            "{what} must be positive and finite, got {v}"
+        )))
     }
 }
 

@@ -163,9 +163,7 @@ pub fn parse_uri(uri: &str) -> Result<Target> {
             }
             ("baud", _) => return Err(bad("`baud` applies only to serial ports".into())),
             // The driver checks its own parameters.
-            ("user" | "code", _) if service == Service::Actidyn => {
-                params.push((key.into_owned(), value.into_owned()))
-            }
+            ("user" | "code", _) if service == Service::Actidyn => params.push((key.into_owned(), value.into_owned())),
             _ => return Err(bad(format!("unknown parameter `{key}`"))),
         }
     }
@@ -316,19 +314,22 @@ where
 {
     let target = parse_for(uri, &TABLE_SERVICES[..3])?;
     Ok(match target.service {
-        Service::Actidyn => {
-            let mut config = ActidynConfig::default();
-            for (k, v) in &target.params {
-                config.set(k, v).map_err(|reason| Error::Uri {
-                    uri: uri.to_string(),
-                    reason,
-                })?;
-            }
-            Box::new(ActidynTable::open(io, reply_timeout, &config).await?)
-        }
+        Service::Actidyn => Box::new(ActidynTable::open(io, reply_timeout, &actidyn_config(uri, &target)?).await?),
         Service::Aerosmith => Box::new(AerosmithTable::open(io, reply_timeout).await?),
         _ => Box::new(AclTable::new(AclClient::new(io, reply_timeout))),
     })
+}
+
+/// The login of an `actidyn+…` URI's parameters.
+fn actidyn_config(uri: &str, target: &Target) -> Result<ActidynConfig> {
+    let mut config = ActidynConfig::default();
+    for (k, v) in &target.params {
+        config.set(k, v).map_err(|reason| Error::Uri {
+            uri: uri.to_string(),
+            reason,
+        })?;
+    }
+    Ok(config)
 }
 
 /// Opens the rate table at `uri` (any of [`TABLE_SERVICES`], see the module's table).
@@ -339,6 +340,10 @@ pub async fn open_table(uri: &str, reply_timeout: Duration) -> Result<Box<dyn Ta
 /// The one way a table is opened; `guardable` shares a serial port and duplicates a TCP connection.
 async fn open_table_with(uri: &str, reply_timeout: Duration, guardable: bool) -> Result<(Box<dyn Table>, GuardHold)> {
     let target = parse_for(uri, &TABLE_SERVICES)?;
+    if target.service == Service::Actidyn {
+        // Bad parameters are the URI's fault: said before anything is opened.
+        actidyn_config(uri, &target)?;
+    }
     if let Endpoint::Can { iface } = &target.endpoint {
         let mut config = Cia402Config::default();
         for (k, v) in &target.params {
@@ -583,6 +588,66 @@ mod tests {
                 port: 6000
             }
         );
+    }
+
+    #[test]
+    fn vendor_table_uris_take_their_defaults_and_parameters() {
+        let t = parse_uri("actidyn+tcp://192.168.100.11?user=2&code=4321").unwrap();
+        assert_eq!(t.service, Service::Actidyn);
+        assert_eq!(
+            t.endpoint,
+            Endpoint::Tcp {
+                host: "192.168.100.11".into(),
+                port: 62000
+            }
+        );
+        assert_eq!(t.params, [("user".into(), "2".into()), ("code".into(), "4321".into())]);
+        let t = parse_uri("actidyn+serial:///dev/ttyS0").unwrap();
+        assert_eq!(
+            t.endpoint,
+            Endpoint::Serial {
+                path: "/dev/ttyS0".into(),
+                baud: 9600
+            }
+        );
+        let t = parse_uri("aerosmith+serial:///dev/ttyUSB0?baud=19200").unwrap();
+        assert_eq!(
+            (t.service, t.endpoint),
+            (
+                Service::Aerosmith,
+                Endpoint::Serial {
+                    path: "/dev/ttyUSB0".into(),
+                    baud: 19200
+                }
+            )
+        );
+        let t = parse_uri("aerosmith+tcp://10.0.0.5:4001").unwrap();
+        assert_eq!(
+            t.endpoint,
+            Endpoint::Tcp {
+                host: "10.0.0.5".into(),
+                port: 4001
+            }
+        );
+        assert!(uri_err("aerosmith+tcp://10.0.0.5").contains("missing port"));
+        assert!(uri_err("aerosmith+serial:///dev/x?code=1").contains("unknown parameter `code`"));
+        assert!(uri_err("actidyn+can://can0").contains("runs over serial or tcp"));
+    }
+
+    #[tokio::test]
+    async fn a_bad_actidyn_login_is_refused_before_connecting() {
+        // Port 1 would refuse the connection: the parameter error comes first.
+        for (uri, says) in [
+            (
+                "actidyn+tcp://127.0.0.1:1?code=12%2034",
+                "code `12 34` must be letters and digits",
+            ),
+            ("actidyn+tcp://127.0.0.1:1?user=0", "user `0` is not a user level"),
+            ("actidyn+tcp://127.0.0.1:1?level=1", "unknown parameter `level`"),
+        ] {
+            let e = open_table(uri, Duration::from_secs(1)).await.err().unwrap().to_string();
+            assert!(e.contains(says), "{uri}: {e}");
+        }
     }
 
     #[test]

@@ -197,7 +197,12 @@ impl ActidynServer {
             }
             ("MOD", true) => {
                 arity(2)?;
-                Ok(Some(axes(table, args[0])?.into_iter().map(|a| self.mode_word(table, a)).collect()))
+                Ok(Some(
+                    axes(table, args[0])?
+                        .into_iter()
+                        .map(|a| self.mode_word(table, a))
+                        .collect(),
+                ))
             }
             ("PRV", true) => {
                 arity(2)?;
@@ -317,9 +322,16 @@ mod tests {
         assert_eq!(run(&mut s, &mut t, "RMT 0"), "");
         assert!(run(&mut s, &mut t, "USR 0,1,9999").contains("wrong code"));
         assert_eq!(run(&mut s, &mut t, "USR 0,1,1234:USR 0,?"), " 1, 1\n");
-        assert!(run(&mut s, &mut t, "POS 1,90,30").contains("not ready"), "a move with the servo off is refused");
+        assert!(
+            run(&mut s, &mut t, "POS 1,90,30").contains("not ready"),
+            "a move with the servo off is refused"
+        );
         assert_eq!(run(&mut s, &mut t, "MOD &,1"), "");
-        assert_eq!(run(&mut s, &mut t, "MOD &,?"), " 3, POS, POS, POS\n", "servo on holds in position");
+        assert_eq!(
+            run(&mut s, &mut t, "MOD &,?"),
+            " 3, POS, POS, POS\n",
+            "servo on holds in position"
+        );
         assert_eq!(run(&mut s, &mut t, "mod 1,pos:POS 1,90,30:MOD 2,RAT:RAT 2,-20,10"), "");
         step(&mut t, 6.0);
         assert_eq!(run(&mut s, &mut t, "MOD &,?:PRV 1,?"), " 6, POS, RAT, POS, 90, 0, 0\n");
@@ -341,7 +353,13 @@ mod tests {
 
     #[test]
     fn bad_lines_raise_an_alarm_and_run_nothing_after_the_failure() {
-        let (mut s, mut t) = (ActidynServer::new(), Table::new(&TableConfig { axes: 2, ..Default::default() }));
+        let (mut s, mut t) = (
+            ActidynServer::new(),
+            Table::new(&TableConfig {
+                axes: 2,
+                ..Default::default()
+            }),
+        );
         run(&mut s, &mut t, "RMT 0:USR 0,2,4321");
         assert_eq!(run(&mut s, &mut t, "PRV &,?"), " 6, 0, 0, 0, 0, 0, 0\n", "two axes");
         for (line, says) in [

@@ -85,7 +85,9 @@ impl AerosmithServer {
                 table
                     .set_limit(AXIS, LimitSet::Position, LimitKind::Acceleration, a)
                     .map_err(tab)?;
-                table.set_limit(AXIS, LimitSet::Rate, LimitKind::Acceleration, a).map_err(tab)?;
+                table
+                    .set_limit(AXIS, LimitSet::Rate, LimitKind::Acceleration, a)
+                    .map_err(tab)?;
             }
             "MOV" | "RMO" | "HOM" => {
                 let to = match mnemonic.as_str() {
@@ -135,8 +137,7 @@ impl AerosmithServer {
             }
             "MCO" => {
                 let tol = number()?;
-                let done = s.rate_dps == 0.0
-                    && wrap_deg(s.position_deg - self.zero_deg - self.target_deg).abs() <= tol;
+                let done = s.rate_dps == 0.0 && wrap_deg(s.position_deg - self.zero_deg - self.target_deg).abs() <= tol;
                 return Ok(u8::from(done).to_string());
             }
             _ => return Err(format!("UNKNOWN COMMAND {cmd}")),
@@ -158,7 +159,13 @@ mod tests {
 
     #[test]
     fn moves_jogs_stops_and_reads_back() {
-        let (mut s, mut t) = (AerosmithServer::new(), Table::new(&TableConfig { axes: 1, ..Default::default() }));
+        let (mut s, mut t) = (
+            AerosmithServer::new(),
+            Table::new(&TableConfig {
+                axes: 1,
+                ..Default::default()
+            }),
+        );
         let mut say = |t: &mut Table, c: &str| s.handle_line(t, c);
         assert_eq!(say(&mut t, "STA"), "0\r\n>\r\n");
         assert_eq!(say(&mut t, "VEL45"), "\r\n>\r\n");
@@ -183,12 +190,22 @@ mod tests {
         assert_eq!(say(&mut t, "HOM"), "\r\n>\r\n");
         step(&mut t, 3.0);
         assert_eq!(say(&mut t, "PPO"), "0\r\n>\r\n");
-        assert_eq!(t.axis(1).unwrap().position_deg, -90.0, "the table itself is at the old -90");
+        assert_eq!(
+            t.axis(1).unwrap().position_deg,
+            -90.0,
+            "the table itself is at the old -90"
+        );
     }
 
     #[test]
     fn refusals_start_with_a_question_mark() {
-        let (mut s, mut t) = (AerosmithServer::new(), Table::new(&TableConfig { axes: 1, ..Default::default() }));
+        let (mut s, mut t) = (
+            AerosmithServer::new(),
+            Table::new(&TableConfig {
+                axes: 1,
+                ..Default::default()
+            }),
+        );
         for (cmd, says) in [
             ("XYZ", "?UNKNOWN COMMAND XYZ"),
             ("VE", "?UNKNOWN COMMAND VE"),

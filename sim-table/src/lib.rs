@@ -32,11 +32,11 @@ pub mod table;
 
 pub use fault::Fault;
 pub use imu::{BiasStep, Bump, ImuProfile, Varied};
+pub use protocol::TableProtocol;
 pub use serve::{
     default_unit_mounts, start, BiasTruthRow, CanServe, ServeOptions, SimConfig, SimHandle, SimUnit, UnitHandle,
     UnitLink, BIAS_TRUTH_EVERY,
 };
-pub use protocol::TableProtocol;
 pub use table::{AxisSnapshot, Interlock, Mode, TableConfig};
 
 /// Errors of the simulator library.

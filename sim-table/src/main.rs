@@ -306,7 +306,6 @@ fn config(args: &Args) -> anyhow::Result<SimConfig> {
             axes: args.axes.unwrap_or(args.table_protocol.default_axes()),
             ..Default::default()
         },
-        ..SimConfig::default()
     };
     c.validate()?;
     Ok(c)

@@ -72,7 +72,9 @@ impl FromStr for TableProtocol {
             "acutrol3000" | "acutrol" | "acl" => Ok(TableProtocol::Acutrol3000),
             "actidyn" => Ok(TableProtocol::Actidyn),
             "aerosmith" => Ok(TableProtocol::Aerosmith),
-            _ => Err(format!("unknown table protocol `{s}`, expected acutrol3000, actidyn or aerosmith")),
+            _ => Err(format!(
+                "unknown table protocol `{s}`, expected acutrol3000, actidyn or aerosmith"
+            )),
         }
     }
 }
@@ -103,7 +105,13 @@ impl Server {
 
     /// Runs one line (without its end) at wall-clock `now` and returns the bytes to send back.
     /// `corrupt` may change the reply's text (an injected fault) before it is framed.
-    pub fn handle_line(&mut self, table: &mut Table, line: &str, now: Instant, corrupt: impl FnOnce(&mut Vec<u8>)) -> Vec<u8> {
+    pub fn handle_line(
+        &mut self,
+        table: &mut Table,
+        line: &str,
+        now: Instant,
+        corrupt: impl FnOnce(&mut Vec<u8>),
+    ) -> Vec<u8> {
         match self {
             Server::Acl(acl) => {
                 let reply = acl.handle_line(table, line, now);

@@ -12,9 +12,9 @@
 //! go to its own outputs only (its pty or its TCP listener), and a unit's link can go down at a sample.
 
 use crate::acl::MAX_LINE_LEN;
-use crate::protocol::{Server, TableProtocol};
 use crate::fault::{AclLink, Dir, Fault, Faults};
 use crate::imu::{Bump, Imu, ImuProfile, Platform};
+use crate::protocol::{Server, TableProtocol};
 use crate::pty::Pty;
 use crate::table::{AxisSnapshot, Table, TableConfig};
 use crate::{Error, Result};
@@ -463,7 +463,10 @@ fn spawn(name: &str, f: impl FnOnce() + Send + 'static) -> Result<JoinHandle<()>
 /// Starts the simulator: the physics thread and the requested transports.
 pub fn start(config: SimConfig, serve: ServeOptions) -> Result<SimHandle> {
     config.validate()?;
-    serve.table_protocol.check_axes(config.table.axes).map_err(Error::Config)?;
+    serve
+        .table_protocol
+        .check_axes(config.table.axes)
+        .map_err(Error::Config)?;
     if let Some(c) = &serve.chamber {
         c.validate()?;
     }
@@ -839,9 +842,9 @@ fn handle_bytes(shared: &Shared, lines: &mut LineBuf, bytes: &[u8]) -> Vec<u8> {
         st.faults.corrupt_acl(index, Dir::Command, &mut cmd);
         let l = String::from_utf8_lossy(&cmd);
         let faults = &mut st.faults;
-        let reply = st
-            .server
-            .handle_line(&mut st.table, &l, Instant::now(), |text| faults.corrupt_acl(index, Dir::Reply, text));
+        let reply = st.server.handle_line(&mut st.table, &l, Instant::now(), |text| {
+            faults.corrupt_acl(index, Dir::Reply, text)
+        });
         tracing::trace!(line = %l, reply = %String::from_utf8_lossy(&reply).escape_debug(), "table link");
         out.extend_from_slice(&reply);
     });

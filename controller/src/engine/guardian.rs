@@ -61,7 +61,7 @@ pub struct Guardian {
 impl Guardian {
     /// Starts `ratectl guardian` for `link` (a serial one: and waits until it holds the port). Beats from a
     /// tokio task, so that a hung runtime falls silent too.
-    pub fn spawn(link: Link, uri: &str, reply_timeout: Duration) -> Result<Guardian> {
+    pub fn spawn(link: Link, uri: &str, reply_timeout: Duration, rate_accel_dps2: [f64; 3]) -> Result<Guardian> {
         use std::os::unix::process::CommandExt as _;
         let exe = std::env::current_exe().context("cannot find ratectl's own executable for the guardian")?;
         let mut cmd = Command::new(exe);
@@ -73,6 +73,9 @@ impl Guardian {
             // The protocol to speak on the link, and a CAN table's interface.
             .arg("--uri")
             .arg(uri)
+            // What the stop brakes at: a table whose driver holds the limits (not the table) needs them.
+            .arg("--rate-accel-dps2")
+            .arg(rate_accel_dps2.map(|a| a.to_string()).join(","))
             .stdin(Stdio::piped())
             .stderr(Stdio::inherit())
             // Its own process group: a Ctrl-C of the terminal is the controller's to handle.
@@ -155,8 +158,9 @@ pub struct PendingGuardian {
 }
 
 impl PendingGuardian {
-    pub fn spawn(self) -> Result<Guardian> {
-        Guardian::spawn(self.link, &self.uri, self.reply_timeout)
+    /// Starts it; its stop brakes rate axes at the station's rate-mode acceleration limits.
+    pub fn spawn(self, limits: &crate::config::Limits) -> Result<Guardian> {
+        Guardian::spawn(self.link, &self.uri, self.reply_timeout, limits.rate_accel_dps2)
     }
 }
 
@@ -179,7 +183,14 @@ pub async fn open_guarded(
         GuardHold::None => return Ok((table, None)),
     };
     let uri = uri.to_string();
-    Ok((table, Some(PendingGuardian { link, uri, reply_timeout })))
+    Ok((
+        table,
+        Some(PendingGuardian {
+            link,
+            uri,
+            reply_timeout,
+        }),
+    ))
 }
 
 /// Why the guardian acts.
@@ -241,6 +252,7 @@ pub async fn run(
     serial: Option<(String, u32)>,
     uri: Option<String>,
     reply_timeout: Duration,
+    rate_accel_dps2: Option<[f64; 3]>,
 ) -> Result<()> {
     // A CAN table is opened only when the guardian acts: opening it runs the drives' set-up over SDO, which
     // is the controller's business while it lives. A table on TCP or serial is driven on the link held now,
@@ -287,7 +299,7 @@ pub async fn run(
             .await
             .with_context(|| format!("guardian: cannot open the table at {uri} to stop it"))?,
     };
-    stop(table).await
+    stop(table, rate_accel_dps2).await
 }
 
 /// The link the guardian holds for a table on TCP or serial.
@@ -308,7 +320,9 @@ where
     let quiet = Duration::from_millis(200);
     let deadline = tokio::time::Instant::now() + Duration::from_secs(1);
     // Read until the link has been quiet for a moment (or a second has passed): what was owed is gone.
-    while let Ok(Ok(n)) = tokio::time::timeout_at(deadline.min(tokio::time::Instant::now() + quiet), io.read(&mut sink)).await {
+    while let Ok(Ok(n)) =
+        tokio::time::timeout_at(deadline.min(tokio::time::Instant::now() + quiet), io.read(&mut sink)).await
+    {
         if n == 0 {
             anyhow::bail!("guardian: the table's link closed");
         }
@@ -316,8 +330,19 @@ where
     Ok(ratectl_drivers::transport::table_on(uri, io, reply_timeout).await?)
 }
 
-/// Stops the table of a controller that is gone.
-async fn stop(mut table: Box<dyn ratectl_drivers::Table>) -> Result<()> {
+/// Stops the table of a controller that is gone, braking rate axes at `rate_accel_dps2` where given: an
+/// ACUTROL holds the limits the controller set, but the Actidyn and Ideal Aerosmith drivers hold them
+/// themselves, and the guardian's driver is a new one.
+async fn stop(mut table: Box<dyn ratectl_drivers::Table>, rate_accel_dps2: Option<[f64; 3]>) -> Result<()> {
+    for (i, a) in rate_accel_dps2.into_iter().flatten().enumerate() {
+        let axis = ratectl_drivers::table::AxisSel::One(i as u8 + 1);
+        if let Err(e) = table
+            .set_accel_limit(ratectl_drivers::table::LimitMode::Rate, axis, a)
+            .await
+        {
+            tracing::debug!("guardian: axis {}: rate-mode acceleration not set: {e}", i + 1);
+        }
+    }
     tracing::warn!("guardian: stopping the table: rate axes to zero rate and held, then the interlocks open");
     let st = crate::engine::safety::stop_sequence(table.as_mut(), Duration::from_secs(60)).await?;
     tracing::warn!(

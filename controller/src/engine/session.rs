@@ -234,7 +234,7 @@ pub async fn connect(req: &Request<'_>, prepared: Prepared, out: &mut RunOutput)
     let recorder = RecorderThread::start(&record_path, meta)?;
     let rec = recorder.handle();
     // Last: nothing has moved the table or locked its panel out before this (the sequencer's prepare does).
-    let guardian = pending_guardian.map(guardian::PendingGuardian::spawn).transpose()?;
+    let guardian = pending_guardian.map(|g| g.spawn(&cfg.limits)).transpose()?;
     out.opened(&procedure, &table_uri, &imu_uri, &record_path, &cfg);
     Ok(Session {
         procedure,

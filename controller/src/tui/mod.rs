@@ -262,9 +262,7 @@ pub async fn run(args: TuiArgs, cfg: Config) -> Result<ExitCode> {
         .await
         .context("cannot arm the table's watchdog")?;
     // Before the lockout, the first command the guardian must undo after a crash.
-    let guardian = pending_guardian
-        .map(crate::engine::guardian::PendingGuardian::spawn)
-        .transpose()?;
+    let guardian = pending_guardian.map(|g| g.spawn(&cfg.limits)).transpose()?;
     // Last before the worker takes the table, so every way out from here releases it.
     ratectl_drivers::Table::set_lockout(&mut table, true)
         .await
