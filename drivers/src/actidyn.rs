@@ -389,6 +389,10 @@ impl<T: AsyncRead + AsyncWrite + Unpin + Send> Table for ActidynTable<T> {
         Ok(out)
     }
 
+    async fn axis_count(&mut self) -> Result<u8> {
+        Ok(self.axes)
+    }
+
     async fn pop_error(&mut self) -> Result<Option<(u32, String)>> {
         Ok(None)
     }

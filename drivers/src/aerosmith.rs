@@ -300,6 +300,10 @@ impl<T: AsyncRead + AsyncWrite + Unpin + Send> Table for AerosmithTable<T> {
         Ok(out)
     }
 
+    async fn axis_count(&mut self) -> Result<u8> {
+        Ok(1)
+    }
+
     async fn pop_error(&mut self) -> Result<Option<(u32, String)>> {
         Ok(None)
     }

@@ -238,20 +238,46 @@ pub trait Table: Send {
     /// Keeps the table's other interfaces (its operator panel) from commanding it while on
     /// (`:Utility:Lockout`); a table without such interfaces takes it as done.
     async fn set_lockout(&mut self, on: bool) -> Result<()>;
+    /// How many axes the table has, 1 to 3, axis 1 the inner one (ACL's `:Query:System?`). An axis beyond
+    /// it reads at rest at 0° with its interlock open in [`Table::read_state`], and takes no command.
+    async fn axis_count(&mut self) -> Result<u8> {
+        Ok(AXES)
+    }
 }
 
-/// The chained query behind [`Table::read_state`].
+/// The reply to `:Query:System?`, `<count>,<first>,<last>`, as the axis count: axes numbered from 1.
+pub fn parse_system_reply(reply: &str) -> Result<u8> {
+    let v: Vec<Option<u8>> = reply.split(',').map(|f| f.trim().parse().ok()).collect();
+    match v[..] {
+        [Some(n @ 1..=AXES), Some(1), Some(last)] if last == n => Ok(n),
+        _ => Err(protocol(
+            ":Query:System?",
+            reply,
+            "expected <count>,<first>,<last> for a table of 1 to 3 axes numbered from 1 (e.g. 3,1,3)",
+        )),
+    }
+}
+
+/// The chained query behind [`Table::read_state`] on a table of three axes.
 pub const READ_STATE_COMMAND: &str = ":R:V? 1;:R:V? 2;:R:V? 3;:M? 1;:M? 2;:M? 3;:I? 1;:I? 2;:I? 3";
+
+/// The chained query behind [`Table::read_state`] on a table of `axes` axes: vectors, modes, interlocks.
+pub fn read_state_command(axes: u8) -> String {
+    let each = |q: &str| (1..=axes).map(|a| format!(":{q}? {a}")).collect::<Vec<_>>().join(";");
+    format!("{};{};{}", each("R:V"), each("M"), each("I"))
+}
 
 /// [`Table`] over ACL.
 #[derive(Debug)]
 pub struct AclTable<T> {
     acl: AclClient<T>,
+    /// The axis count, once `:Query:System?` gave it.
+    axes: Option<u8>,
 }
 
 impl<T: AsyncRead + AsyncWrite + Unpin + Send> AclTable<T> {
     pub fn new(acl: AclClient<T>) -> Self {
-        AclTable { acl }
+        AclTable { acl, axes: None }
     }
 
     pub fn client(&mut self) -> &mut AclClient<T> {
@@ -275,10 +301,21 @@ impl<T: AsyncRead + AsyncWrite + Unpin + Send> AclTable<T> {
 
 /// Parses the reply to [`READ_STATE_COMMAND`]: nine numbers, three modes, three interlock states.
 pub fn parse_state_reply(reply: &str) -> Result<[AxisState; 3]> {
-    let bad = |what: String| protocol(READ_STATE_COMMAND, reply, &what);
+    parse_state_reply_of(reply, AXES)
+}
+
+/// Parses the reply to [`read_state_command`] for `axes` axes; the axes beyond read at rest, interlock open.
+pub fn parse_state_reply_of(reply: &str, axes: u8) -> Result<[AxisState; 3]> {
+    let command = read_state_command(axes);
+    let bad = |what: String| protocol(&command, reply, &what);
+    let n = usize::from(axes);
     let fields: Vec<&str> = reply.split(';').map(str::trim).collect();
-    if fields.len() != 15 {
-        return Err(bad(format!("expected 15 `;`-separated values, got {}", fields.len())));
+    if fields.len() != 5 * n {
+        return Err(bad(format!(
+            "expected {} `;`-separated values, got {}",
+            5 * n,
+            fields.len()
+        )));
     }
     let num = |i: usize| -> Result<f64> {
         fields[i]
@@ -288,16 +325,16 @@ pub fn parse_state_reply(reply: &str) -> Result<[AxisState; 3]> {
             .ok_or_else(|| bad(format!("value {} `{}` is not a number", i + 1, fields[i])))
     };
     let mut out = [AxisState::AT_REST_OPEN; 3];
-    for (i, s) in out.iter_mut().enumerate() {
+    for (i, s) in out.iter_mut().enumerate().take(n) {
         s.position_deg = num(3 * i)?;
         s.rate_dps = num(3 * i + 1)?;
         s.accel_dps2 = num(3 * i + 2)?;
-        s.mode = fields[9 + i]
+        s.mode = fields[3 * n + i]
             .parse()
-            .map_err(|_| bad(format!("axis {} mode `{}` unknown", i + 1, fields[9 + i])))?;
-        s.interlock = fields[12 + i]
+            .map_err(|_| bad(format!("axis {} mode `{}` unknown", i + 1, fields[3 * n + i])))?;
+        s.interlock = fields[4 * n + i]
             .parse()
-            .map_err(|_| bad(format!("axis {} interlock `{}` unknown", i + 1, fields[12 + i])))?;
+            .map_err(|_| bad(format!("axis {} interlock `{}` unknown", i + 1, fields[4 * n + i])))?;
     }
     Ok(out)
 }
@@ -363,27 +400,33 @@ impl<T: AsyncRead + AsyncWrite + Unpin + Send> Table for AclTable<T> {
     }
 
     async fn read_state(&mut self) -> Result<[AxisState; 3]> {
-        let reply = self.acl.request(READ_STATE_COMMAND).await?;
-        parse_state_reply(&reply)
+        match self.axes {
+            Some(n) if n < AXES => {
+                let reply = self.acl.request(&read_state_command(n)).await?;
+                parse_state_reply_of(&reply, n)
+            }
+            _ => {
+                let reply = self.acl.request(READ_STATE_COMMAND).await?;
+                parse_state_reply(&reply)
+            }
+        }
     }
 
+    async fn axis_count(&mut self) -> Result<u8> {
+        let reply = self.acl.request(":Query:System?").await?;
+        let n = parse_system_reply(&reply)?;
+        self.axes = Some(n);
+        Ok(n)
+    }
+
+    /// The axes the table has not are given no limit.
     async fn factory_limits(&mut self) -> Result<Option<[FactoryLimits; 3]>> {
-        const SYSTEM: &str = ":Query:System?";
-        let reply = self.acl.request(SYSTEM).await?;
-        let axes: Vec<&str> = reply.split(',').map(str::trim).collect();
-        let count: Option<u32> = axes.first().and_then(|n| n.parse().ok());
-        if count != Some(3) || axes.get(1..) != Some(&["1", "3"][..]) {
-            return Err(protocol(
-                SYSTEM,
-                &reply,
-                "ratectl drives a table of three axes numbered 1 to 3 (<count>,<first>,<last> = 3,1,3)",
-            ));
-        }
+        let n = usize::from(self.axis_count().await?);
         let mut out = [FactoryLimits {
-            rate_dps: 0.0,
-            accel_dps2: 0.0,
+            rate_dps: f64::INFINITY,
+            accel_dps2: f64::INFINITY,
         }; 3];
-        for (i, l) in out.iter_mut().enumerate() {
+        for (i, l) in out.iter_mut().enumerate().take(n) {
             let cmd = format!(":Limit:Absolute? {}", i + 1);
             let reply = self.acl.request(&cmd).await?;
             // Rate and acceleration first; a real controller goes on with jerk, position and trip limits.
@@ -537,12 +580,12 @@ mod tests {
         t.set_lockout(false).await.unwrap();
         server.await.unwrap();
 
-        // A two-axis table, and a watchdog the controller refuses (as a real ACUTROL does).
+        // A system reply that does not add up, and a watchdog the controller refuses (as a real ACUTROL does).
         let mut t2 = AclTable::new(AclClient::new(c2, Duration::from_secs(1)));
         let server = tokio::spawn(async move {
             let mut server = BufReader::new(s2);
             for reply in [
-                crate::acl::frame::encode(0, b"2,1,2\r\n"),
+                crate::acl::frame::encode(0, b"2,1,3\r\n"),
                 crate::acl::frame::encode(100, b"unknown command\r\n"),
             ] {
                 let mut got = String::new();
@@ -551,9 +594,33 @@ mod tests {
             }
         });
         let e = t2.factory_limits().await.unwrap_err().to_string();
-        assert!(e.contains("three axes") && e.contains("2,1,2"), "{e}");
+        assert!(e.contains("1 to 3 axes") && e.contains("2,1,3"), "{e}");
         t2.set_watchdog_ms(500).await.unwrap();
         server.await.unwrap();
+    }
+
+    #[test]
+    fn a_table_with_fewer_axes_reads_its_own() {
+        assert_eq!(read_state_command(3), READ_STATE_COMMAND);
+        assert_eq!(read_state_command(1), ":R:V? 1;:M? 1;:I? 1");
+        let st = parse_state_reply_of("10;20;0;Rate;Close", 1).unwrap();
+        assert_eq!(
+            (st[0].position_deg, st[0].rate_dps, st[0].mode),
+            (10.0, 20.0, Mode::Rate)
+        );
+        assert_eq!(st[1], AxisState::AT_REST_OPEN);
+        let e = parse_state_reply_of("10;20;0;Rate", 1).unwrap_err().to_string();
+        assert!(e.contains("expected 5") && e.contains(":R:V? 1;:M? 1;:I? 1"), "{e}");
+    }
+
+    #[test]
+    fn system_replies_give_the_axis_count() {
+        assert_eq!(parse_system_reply("3,1,3").unwrap(), 3);
+        assert_eq!(parse_system_reply(" 1, 1, 1").unwrap(), 1);
+        assert_eq!(parse_system_reply("2,1,2").unwrap(), 2);
+        for bad in ["4,1,4", "0,1,0", "3,0,2", "3", "two,1,2", ""] {
+            assert!(parse_system_reply(bad).is_err(), "{bad}");
+        }
     }
 
     #[test]

@@ -10,7 +10,7 @@
 //! held when it entered the mode.
 
 use crate::oscillator::{OscConfig, OscDemand, Oscillator};
-use ratectl_procedures::geometry::frames::{wrap_deg, AxisTriple};
+use ratectl_procedures::geometry::frames::{gimbal_axis, wrap_deg, AxisTriple};
 use serde::{Deserialize, Serialize};
 
 // The same words as the controller's driver reads them, so both ends of the link share one definition.
@@ -56,8 +56,9 @@ pub struct TableConfig {
     pub synthesis_mode: [Limits; 3],
     /// Where the axes start, degrees.
     pub initial_position_deg: AxisTriple,
-    /// How many axes the table has, 1 to 3: axis 1 is the inner one. An axis the table has not stays where
-    /// it starts, and every command to it is refused.
+    /// How many axes the table has, 1 to 3. A table with fewer has the outermost ones: its axis 1 is the
+    /// outer (vertical) gimbal axis when it has one, the middle when it has two (`frames::gimbal_axis`).
+    /// The gimbal axes it has not stay where they start, and its protocols number only its own.
     pub axes: u8,
 }
 
@@ -380,11 +381,6 @@ fn check_oscillator(axis: u8, osc: &Oscillator, limits: Limits, absolute: Limits
     Ok(())
 }
 
-/// Checks an ACL axis number (1..=3) and returns its index.
-fn idx(axis: u8) -> Option<usize> {
-    (1..=3).contains(&axis).then(|| usize::from(axis - 1))
-}
-
 impl Table {
     pub fn new(config: &TableConfig) -> Self {
         let axis = |i: usize| Axis {
@@ -444,12 +440,12 @@ impl Table {
 
     /// Snapshot of one axis (1..=3); `None` for a bad axis number.
     pub fn axis(&self, axis: u8) -> Option<AxisSnapshot> {
-        idx(axis).map(|i| self.axes[i].snapshot())
+        self.idx(axis).map(|i| self.axes[i].snapshot())
     }
 
     /// The current rate or acceleration limit of one axis.
     pub fn limit(&self, axis: u8, set: LimitSet, kind: LimitKind) -> Option<f64> {
-        let a = &self.axes[idx(axis)?];
+        let a = &self.axes[self.idx(axis)?];
         let l = a.limits[set as usize];
         Some(match kind {
             LimitKind::Rate => l.rate_dps,
@@ -477,12 +473,12 @@ impl Table {
     /// One axis (1..=3) is where it was told to be: at its position target at rest, at its rate
     /// demand, or at rest in Off; false while braking and for a bad axis number.
     pub fn axis_at_target(&self, axis: u8) -> bool {
-        idx(axis).is_some_and(|i| self.axes[i].at_target())
+        self.idx(axis).is_some_and(|i| self.axes[i].at_target())
     }
 
     /// The absolute limits of one axis (1..=3).
     pub fn absolute_limits(&self, axis: u8) -> Option<Limits> {
-        idx(axis).map(|i| self.axes[i].absolute)
+        self.idx(axis).map(|i| self.axes[i].absolute)
     }
 
     /// Quick stop of one axis (1..=3), as a CiA 402 drive does it: servo off, brake to rest at
@@ -522,11 +518,17 @@ impl Table {
     /// The index of an axis the table has. The protocol layers check axis numbers too; this keeps the
     /// library API panic-free on its own, and refuses the axes a table with fewer has not.
     fn index(&self, axis: u8) -> Result<usize, TableError> {
-        match idx(axis) {
-            Some(i) if axis <= self.fitted => Ok(i),
-            Some(_) => Err(TableError::NoSuchAxis(axis)),
+        match self.idx(axis) {
+            Some(i) => Ok(i),
+            None if (1..=3).contains(&axis) => Err(TableError::NoSuchAxis(axis)),
             None => Err(TableError::OutOfRange(format!("axis {axis}"))),
         }
+    }
+
+    /// The index in `axes` (the gimbal's, physical) of the table's own axis `axis`: a table with fewer
+    /// axes has the outermost ones (`frames::gimbal_axis`).
+    fn idx(&self, axis: u8) -> Option<usize> {
+        gimbal_axis(axis, self.fitted).map(|g| usize::from(g - 1))
     }
 
     /// How many axes the table has.
@@ -712,7 +714,7 @@ impl Table {
 
     /// The oscillator of one axis (1..=3): its demand and slews.
     pub fn oscillator(&self, axis: u8) -> Option<&Oscillator> {
-        idx(axis).map(|i| &self.axes[i].osc)
+        self.idx(axis).map(|i| &self.axes[i].osc)
     }
 
     fn demand_ready(&self, axis: u8, i: usize, mode: Mode) -> Result<(), TableError> {

@@ -383,3 +383,171 @@ async fn the_aerosmith_driver_names_refusals_and_a_closed_link() {
         .to_string();
     assert!(e.contains("missing port"), "{e}");
 }
+
+/// A procedure a single-axis table can do: positions and a 200 deg/s rate on the outer (vertical) gimbal
+/// axis, which is the table's one axis; the inner axes stay at 0°.
+const SINGLE_AXIS: &str = r#"
+name = "single-axis-check"
+sample_rate_hz = 1000
+dwell_samples = 2000
+analysis = "noise"
+
+[[step]]
+label = "home"
+position_deg = [0, 0, 0]
+
+[[step]]
+label = "quarter turn"
+position_deg = [0, 0, 90]
+
+[[step]]
+label = "spin +200"
+position_deg = [0, 0, 0]
+rate_dps = 200
+rate_axis = 3
+dwell_samples = 40000
+
+[[step]]
+label = "half turn"
+position_deg = [0, 0, 180]
+"#;
+
+fn aerosmith_sim() -> Sim {
+    Sim::start(&[
+        "--table-protocol",
+        "aerosmith",
+        "--seed",
+        "5",
+        "--time-scale",
+        "20",
+        "--acl-tcp",
+        "127.0.0.1:0",
+    ])
+}
+
+/// The Ideal Aerosmith table at rest, servo holding, read with the test's own client.
+fn assert_aerosmith_at_rest(addr: &str) {
+    assert_eq!(aerosmith(addr, "PVE"), "0");
+    let sta: u32 = aerosmith(addr, "STA").parse().unwrap();
+    assert_eq!(sta & 2, 0, "moving: status {sta}");
+}
+
+/// A single-axis procedure runs end to end on the Ideal Aerosmith simulator, over its pty and over TCP:
+/// every step in the recording, the table where the last step put it, and at rest.
+#[test]
+fn a_single_axis_procedure_runs_on_the_aerosmith_table() {
+    let dir = tempfile::tempdir().unwrap();
+    let proc_path = dir.path().join("single-axis.toml");
+    std::fs::write(&proc_path, SINGLE_AXIS).unwrap();
+    for tcp in [false, true] {
+        let sim = aerosmith_sim();
+        let addr = sim.acl_tcp.clone().unwrap();
+        let table = if tcp {
+            format!("aerosmith+tcp://{addr}")
+        } else {
+            format!("aerosmith+serial://{}", sim.acl_pty.as_ref().unwrap())
+        };
+        let rec = dir.path().join(format!("r-{tcp}.mcap"));
+        let imu = format!("spibridge+serial://{}", sim.imu_pty.as_ref().unwrap());
+        let out = ratectl(&[
+            "run",
+            proc_path.to_str().unwrap(),
+            "--record",
+            rec.to_str().unwrap(),
+            "--table",
+            &table,
+            "--imu",
+            &imu,
+        ]);
+        let stderr = String::from_utf8_lossy(&out.stderr);
+        assert!(out.status.success(), "{stderr}");
+        assert!(
+            stderr.contains("the table has 1 axis(es)") && stderr.contains("step 4/4: half turn"),
+            "{stderr}"
+        );
+        let r = ratectl_tests::read_recording(&rec).unwrap();
+        let dwells = r
+            .events
+            .iter()
+            .filter(|(_, e)| e.event == ratectl_recordings::EventKind::DwellEnd)
+            .count();
+        assert_eq!(dwells, 4, "every step's dwell recorded");
+        assert_eq!(aerosmith(&addr, "PPO"), "180", "where the last step put the table");
+        assert_aerosmith_at_rest(&addr);
+    }
+}
+
+/// A procedure that needs axes a single-axis table has not is refused before anything moves, naming its
+/// steps.
+#[test]
+fn six_position_on_a_single_axis_table_is_refused_before_anything_moves() {
+    let sim = aerosmith_sim();
+    let addr = sim.acl_tcp.clone().unwrap();
+    let table = format!("aerosmith+serial://{}", sim.acl_pty.as_ref().unwrap());
+    let imu = format!("spibridge+serial://{}", sim.imu_pty.as_ref().unwrap());
+    let out = ratectl(&["run", "six-position", "--table", &table, "--imu", &imu]);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success());
+    assert!(
+        stderr.contains("`six-position` needs axes this table (1 axis(es)) has not")
+            && stderr.contains("step 1 (`x up`) turns axis 2 to -90°"),
+        "{stderr}"
+    );
+    assert!(!stderr.contains("guardian started"), "{stderr}");
+    assert_eq!(aerosmith(&addr, "STA"), "0", "the servo was never turned on");
+    assert_eq!(aerosmith(&addr, "PPO"), "0");
+}
+
+/// The Ideal Aerosmith has no host watchdog ratectl knows of: a killed ratectl is stopped by its guardian
+/// in the table's 200 deg/s step. Without the guardian the table keeps turning.
+#[test]
+fn a_killed_controller_on_an_aerosmith_table_is_stopped_by_its_guardian() {
+    let dir = tempfile::tempdir().unwrap();
+    let proc_path = dir.path().join("single-axis.toml");
+    std::fs::write(&proc_path, SINGLE_AXIS).unwrap();
+    for guardian in [true, false] {
+        let sim = aerosmith_sim();
+        let addr = sim.acl_tcp.clone().unwrap();
+        let cfg = dir.path().join("station.toml");
+        std::fs::write(&cfg, format!("[table]\nwatchdog_ms = 0\nguardian = {guardian}\n")).unwrap();
+        let rec = dir.path().join(format!("k-{guardian}.mcap"));
+        let table = format!("aerosmith+serial://{}", sim.acl_pty.as_ref().unwrap());
+        let imu = format!("spibridge+serial://{}", sim.imu_pty.as_ref().unwrap());
+        let run = Running::spawn(&[
+            "--config",
+            cfg.to_str().unwrap(),
+            "run",
+            proc_path.to_str().unwrap(),
+            "--record",
+            rec.to_str().unwrap(),
+            "--table",
+            &table,
+            "--imu",
+            &imu,
+        ]);
+        run.wait_for("step 3/4: spin +200");
+        let t0 = Instant::now();
+        while aerosmith(&addr, "PVE") != "200" {
+            assert!(
+                t0.elapsed() < Duration::from_secs(10),
+                "the table never reached 200 deg/s"
+            );
+            std::thread::sleep(Duration::from_millis(5));
+        }
+        let killed = Instant::now();
+        run.signal("-KILL");
+        let (_, stderr) = run.finish();
+        if guardian {
+            while aerosmith(&addr, "PVE") != "0" {
+                assert!(killed.elapsed() < Duration::from_secs(2), "the table still turns");
+                std::thread::sleep(Duration::from_millis(10));
+            }
+            eprintln!("Aerosmith, kill -9 on the pty: at rest {:?} after", killed.elapsed());
+            assert!(stderr.contains("exited without dismissing its guardian"), "{stderr}");
+            assert_aerosmith_at_rest(&addr);
+        } else {
+            std::thread::sleep(Duration::from_secs(1));
+            assert_eq!(aerosmith(&addr, "PVE"), "200", "nothing should have stopped it");
+        }
+    }
+}

@@ -4,6 +4,7 @@
 //! recorder thread, fixtures of several units, and the resumption of a run cut short from its recording.
 
 pub mod dataset;
+pub mod fewer_axes;
 pub mod fixture;
 pub mod guardian;
 pub mod links;

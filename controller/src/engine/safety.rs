@@ -203,6 +203,10 @@ impl Table for Supervised {
     async fn set_lockout(&mut self, on: bool) -> DriverResult<()> {
         self.inner.set_lockout(on).await
     }
+
+    async fn axis_count(&mut self) -> DriverResult<u8> {
+        self.inner.axis_count().await
+    }
 }
 
 /// Sets the configured limits on the table, for both modes and every axis, after checking them against the
@@ -212,7 +216,8 @@ pub async fn apply_limits(table: &mut dyn Table, limits: &Limits) -> DriverResul
     if let Some(factory) = table.factory_limits().await? {
         check_factory(limits, &factory)?;
     }
-    for i in 0..3u8 {
+    // The axes a table has not take no command.
+    for i in 0..table.axis_count().await? {
         let ax = AxisSel::One(i + 1);
         let k = usize::from(i);
         table

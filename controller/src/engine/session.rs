@@ -11,7 +11,7 @@ use crate::config::Config;
 use crate::engine::links::LinkArgs;
 use crate::engine::recorder::{RecorderHandle, RecorderThread};
 use crate::engine::sequencer::{run_safely, ImuMsg, RunOutcome, SeqUnit, Sequencer, Stop};
-use crate::engine::{guardian, safety};
+use crate::engine::{fewer_axes, guardian, safety};
 use crate::output::progress::RunOutput;
 use crate::output::report;
 use anyhow::{Context as _, Result};
@@ -190,6 +190,12 @@ pub async fn connect(req: &Request<'_>, prepared: Prepared, out: &mut RunOutput)
         ),
         (None, true) => None,
     };
+    // A table with fewer axes: the others locked at 0°, and a procedure that turns one refused here, before
+    // anything moves.
+    let (table, axes) = fewer_axes::LockedAxes::wrap(table)
+        .await
+        .with_context(|| format!("the table at {table_uri} does not say how many axes it has"))?;
+    fewer_axes::check_procedure(&procedure, axes).map_err(anyhow::Error::msg)?;
     let table = safety::Supervised::new(table, cfg.limits);
 
     let record_path = req.record.map(Path::to_path_buf).unwrap_or_else(|| match &resume {

@@ -250,6 +250,9 @@ pub async fn run(args: TuiArgs, cfg: Config) -> Result<ExitCode> {
     let mut imu = ratectl_drivers::open_imu(&imu_uri)
         .await
         .with_context(|| format!("cannot open the IMU {imu_uri}"))?;
+    let (table, _) = crate::engine::fewer_axes::LockedAxes::wrap(table)
+        .await
+        .with_context(|| format!("the table at {table_uri} does not say how many axes it has"))?;
     let mut table = safety::Supervised::new(table, cfg.limits);
     let id = ratectl_drivers::Table::identify(&mut table)
         .await

@@ -147,6 +147,9 @@ impl Table for Observed {
     async fn set_lockout(&mut self, on: bool) -> DResult<()> {
         self.inner.set_lockout(on).await
     }
+    async fn axis_count(&mut self) -> DResult<u8> {
+        self.inner.axis_count().await
+    }
 }
 
 impl TableHandle {

@@ -18,6 +18,9 @@
 //! a positive angle or rate turns counter-clockwise when seen from the tip of its axis (outer: seen from
 //! above).
 //!
+//! **A table with fewer axes** has the outermost ones (see [`gimbal_axis`]): a single-axis table's axis is
+//! the outer, vertical one, and the inner axes it has not are locked at 0°.
+//!
 //! **Mounting.** The IMU frame I is fixed to the inner platform: `R_PI = Rz(yaw) · Ry(pitch) · Rx(roll)` from
 //! the mounting angles `[roll, pitch, yaw]` in degrees. The identity mount puts IMU x, y, z along P x, y, z.
 //!
@@ -163,6 +166,24 @@ fn clean_deg(a: f64) -> f64 {
     }
 }
 
+/// The gimbal axis (1 inner, 2 middle, 3 outer) that axis `table_axis` (1..=`table_axes`) of a table
+/// with `table_axes` axes is.
+///
+/// **A table with fewer axes has the outermost ones**: a single-axis rate table turns about the vertical,
+/// which is the outer axis; a two-axis table's axes are the middle (horizontal) and the outer. Its own axis
+/// `k` is gimbal axis `3 − n + k`, and the inner gimbal axes it has not are locked at 0°. `None` for an axis
+/// the table has not.
+pub fn gimbal_axis(table_axis: u8, table_axes: u8) -> Option<u8> {
+    ((1..=3).contains(&table_axes) && (1..=table_axes).contains(&table_axis)).then(|| 3 - table_axes + table_axis)
+}
+
+/// The table's own axis number of gimbal axis `gimbal` on a table with `table_axes` axes; `None` for an
+/// inner axis it has not (locked at 0°). The inverse of [`gimbal_axis`].
+pub fn table_axis(gimbal: u8, table_axes: u8) -> Option<u8> {
+    ((1..=3).contains(&gimbal) && (1..=3).contains(&table_axes) && gimbal > 3 - table_axes)
+        .then(|| gimbal - (3 - table_axes))
+}
+
 /// Wraps an angle to (−180, 180].
 pub fn wrap_deg(a: f64) -> f64 {
     let w = a.rem_euclid(360.0);
@@ -176,6 +197,34 @@ pub fn wrap_deg(a: f64) -> f64 {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_table_with_fewer_axes_has_the_outermost_ones() {
+        // One axis: the vertical one, the outer gimbal.
+        assert_eq!(gimbal_axis(1, 1), Some(3));
+        assert_eq!(
+            (table_axis(3, 1), table_axis(2, 1), table_axis(1, 1)),
+            (Some(1), None, None)
+        );
+        // Two: middle and outer. Three: as numbered.
+        assert_eq!((gimbal_axis(1, 2), gimbal_axis(2, 2)), (Some(2), Some(3)));
+        assert_eq!(
+            (1..=3).map(|a| gimbal_axis(a, 3)).collect::<Vec<_>>(),
+            [Some(1), Some(2), Some(3)]
+        );
+        assert_eq!(
+            (gimbal_axis(2, 1), gimbal_axis(1, 0), gimbal_axis(4, 3)),
+            (None, None, None)
+        );
+        for n in 1..=3 {
+            for k in 1..=n {
+                assert_eq!(table_axis(gimbal_axis(k, n).unwrap(), n), Some(k));
+            }
+        }
+        // The single axis turns the platform about the vertical: a rate on it is a rate about z_B.
+        let w = platform_rate_radps(&[0.0, 0.0, 0.0], &[0.0, 0.0, 10.0]);
+        assert!((w - Vector3::new(0.0, 0.0, 10f64.to_radians())).norm() < EPS);
+    }
 
     const EPS: f64 = 1e-12;
 

@@ -1,0 +1,234 @@
+//! A table with fewer than three axes, as a run sees it: the gimbal's outermost axes, the inner ones it has
+//! not locked at 0°.
+//!
+//! The procedures, the reference inputs and the sequencer all think in three gimbal axes. A single-axis
+//! table (an Ideal Aerosmith 1270VS, `sim-table --axes 1`) turns about the vertical: it is the gimbal's
+//! outer axis, with the inner and middle axes locked at 0° (`frames::gimbal_axis`: the table's own axis
+//! `k` of `n` is gimbal axis `3 − n + k`). [`LockedAxes`] shows the run exactly that, in gimbal numbering,
+//! so nothing else needs to know: a locked axis reads servoed in Position at 0°, at rest, and takes the
+//! commands that leave it there (servo, Position mode, a 0° demand, limits) as done. Anything else is
+//! refused, naming the axis. [`check_procedure`] refuses a procedure that would turn one, before anything
+//! moves.
+//!
+//! What this does not do yet (issue 19): turn such steps into operator steps, the IMU re-mounted by hand
+//! in a cube fixture.
+
+use async_trait::async_trait;
+use ratectl_drivers::table::{AxisSel, AxisState, FactoryLimits, Interlock, LimitMode, Mode, AXES};
+use ratectl_drivers::{Error as DriverError, Result as DriverResult, Table};
+use ratectl_procedures::geometry::frames::{table_axis, wrap_deg};
+use ratectl_procedures::procedure::{AxisDemand, Procedure};
+
+/// How far from 0° a demand on a locked axis may be and still be 0°.
+const AT_ZERO_DEG: f64 = 1e-9;
+
+/// The state a locked axis reads.
+const LOCKED: AxisState = AxisState {
+    position_deg: 0.0,
+    rate_dps: 0.0,
+    accel_dps2: 0.0,
+    mode: Mode::Position,
+    interlock: Interlock::Close,
+};
+
+/// A table of `axes` axes, seen as the gimbal's outermost ones with the others locked at 0°.
+pub struct LockedAxes {
+    inner: Box<dyn Table>,
+    axes: u8,
+}
+
+impl LockedAxes {
+    /// Asks the table how many axes it has, and returns it with that count; a three-axis table is returned
+    /// as it is.
+    pub async fn wrap(mut inner: Box<dyn Table>) -> DriverResult<(Box<dyn Table>, u8)> {
+        let axes = inner.axis_count().await?;
+        if axes >= AXES {
+            return Ok((inner, axes));
+        }
+        tracing::info!(
+            "the table has {axes} axis(es): gimbal axes {} to 3, the inner ones locked at 0°",
+            AXES - axes + 1
+        );
+        Ok((Box::new(LockedAxes { inner, axes }), axes))
+    }
+
+    /// The table's own number of gimbal axis `axis`; `None` for a locked one.
+    fn own(&self, axis: u8) -> Option<u8> {
+        table_axis(axis, self.axes)
+    }
+
+    fn refuse(&self, axis: u8, what: &str) -> DriverError {
+        DriverError::InvalidArgument(format!(
+            "axis {axis}: the table has {} axis(es) (the outermost), and {what} would turn one it has not",
+            self.axes
+        ))
+    }
+}
+
+/// Refuses a procedure with a step that turns an axis a table of `axes` axes has not: every such step is
+/// named with what it asks.
+pub fn check_procedure(procedure: &Procedure, axes: u8) -> Result<(), String> {
+    let mut turns = Vec::new();
+    for step in &procedure.steps {
+        let locked = usize::from(AXES.saturating_sub(axes));
+        for (i, d) in step.demand.iter().enumerate().take(locked) {
+            let what = match *d {
+                AxisDemand::PositionDeg(p) if wrap_deg(p).abs() <= AT_ZERO_DEG => continue,
+                AxisDemand::PositionDeg(p) => format!("to {p}°"),
+                AxisDemand::RateDps(r) => format!("at {r} deg/s"),
+            };
+            turns.push(format!(
+                "step {} (`{}`) turns axis {} {what}",
+                step.index,
+                step.label,
+                i + 1
+            ));
+        }
+    }
+    if turns.is_empty() {
+        return Ok(());
+    }
+    let n = turns.len();
+    turns.truncate(3);
+    Err(format!(
+        "procedure `{}` needs axes this table ({axes} axis(es)) has not: {}{}. On a table with fewer axes the \
+         IMU is re-mounted by hand between such steps, which ratectl does not guide yet: run a procedure that \
+         turns only {}",
+        procedure.name,
+        turns.join("; "),
+        if n > 3 {
+            format!(" (and {} more)", n - 3)
+        } else {
+            String::new()
+        },
+        if axes == 1 {
+            "axis 3, the outer (vertical) one"
+        } else {
+            "axes 2 and 3"
+        }
+    ))
+}
+
+#[async_trait]
+impl Table for LockedAxes {
+    async fn identify(&mut self) -> DriverResult<String> {
+        self.inner.identify().await
+    }
+    async fn reset_faults(&mut self) -> DriverResult<()> {
+        self.inner.reset_faults().await
+    }
+    async fn set_interlock(&mut self, axis: AxisSel, closed: bool) -> DriverResult<()> {
+        match axis {
+            AxisSel::All => self.inner.set_interlock(axis, closed).await,
+            AxisSel::One(a) => match self.own(a) {
+                Some(t) => self.inner.set_interlock(AxisSel::One(t), closed).await,
+                None => Ok(()),
+            },
+        }
+    }
+    async fn set_mode(&mut self, axis: AxisSel, mode: Mode) -> DriverResult<()> {
+        match axis {
+            AxisSel::All => self.inner.set_mode(axis, mode).await,
+            AxisSel::One(a) => match self.own(a) {
+                Some(t) => self.inner.set_mode(AxisSel::One(t), mode).await,
+                None if mode == Mode::Position => Ok(()),
+                None => Err(self.refuse(a, &format!("{mode} mode"))),
+            },
+        }
+    }
+    async fn demand_position(&mut self, axis: u8, position_deg: f64) -> DriverResult<()> {
+        match self.own(axis) {
+            Some(t) => self.inner.demand_position(t, position_deg).await,
+            None if wrap_deg(position_deg).abs() <= AT_ZERO_DEG => Ok(()),
+            None => Err(self.refuse(axis, &format!("a position of {position_deg}°"))),
+        }
+    }
+    async fn demand_rate(&mut self, axis: u8, rate_dps: f64) -> DriverResult<()> {
+        match self.own(axis) {
+            Some(t) => self.inner.demand_rate(t, rate_dps).await,
+            None => Err(self.refuse(axis, &format!("a rate of {rate_dps} deg/s"))),
+        }
+    }
+    async fn set_rate_limit(&mut self, mode: LimitMode, axis: AxisSel, rate_dps: f64) -> DriverResult<()> {
+        match axis {
+            AxisSel::All => self.inner.set_rate_limit(mode, axis, rate_dps).await,
+            AxisSel::One(a) => match self.own(a) {
+                Some(t) => self.inner.set_rate_limit(mode, AxisSel::One(t), rate_dps).await,
+                None => Ok(()),
+            },
+        }
+    }
+    async fn set_accel_limit(&mut self, mode: LimitMode, axis: AxisSel, accel_dps2: f64) -> DriverResult<()> {
+        match axis {
+            AxisSel::All => self.inner.set_accel_limit(mode, axis, accel_dps2).await,
+            AxisSel::One(a) => match self.own(a) {
+                Some(t) => self.inner.set_accel_limit(mode, AxisSel::One(t), accel_dps2).await,
+                None => Ok(()),
+            },
+        }
+    }
+    async fn set_watchdog_ms(&mut self, ms: u32) -> DriverResult<()> {
+        self.inner.set_watchdog_ms(ms).await
+    }
+    /// The table's axes in their gimbal places, the others locked.
+    async fn read_state(&mut self) -> DriverResult<[AxisState; 3]> {
+        let own = self.inner.read_state().await?;
+        Ok(std::array::from_fn(|i| match self.own(i as u8 + 1) {
+            Some(t) => own[usize::from(t - 1)],
+            None => LOCKED,
+        }))
+    }
+    async fn pop_error(&mut self) -> DriverResult<Option<(u32, String)>> {
+        self.inner.pop_error().await
+    }
+    /// In gimbal places; a locked axis has no limit.
+    async fn factory_limits(&mut self) -> DriverResult<Option<[FactoryLimits; 3]>> {
+        let Some(own) = self.inner.factory_limits().await? else {
+            return Ok(None);
+        };
+        let none = FactoryLimits {
+            rate_dps: f64::INFINITY,
+            accel_dps2: f64::INFINITY,
+        };
+        Ok(Some(std::array::from_fn(|i| match self.own(i as u8 + 1) {
+            Some(t) => own[usize::from(t - 1)],
+            None => none,
+        })))
+    }
+    async fn set_lockout(&mut self, on: bool) -> DriverResult<()> {
+        self.inner.set_lockout(on).await
+    }
+    /// Three, in gimbal numbering: the locked axes take every command that leaves them at 0°.
+    async fn axis_count(&mut self) -> DriverResult<u8> {
+        Ok(AXES)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use ratectl_procedures::procedure::{Context, Procedure};
+
+    #[test]
+    fn a_procedure_that_turns_a_missing_axis_is_refused_naming_its_steps() {
+        let ctx = Context::default();
+        let six = Procedure::load("six-position", &ctx).unwrap();
+        let e = check_procedure(&six, 1).unwrap_err();
+        assert!(
+            e.contains("`six-position`") && e.contains("1 axis(es)") && e.contains("turns axis"),
+            "{e}"
+        );
+        assert!(e.contains("more)"), "{e}");
+        assert!(check_procedure(&six, 3).is_ok());
+        let toml = "name = \"spin\"\nsample_rate_hz = 1000\ndwell_samples = 100\n\n[[step]]\nposition_deg = [0, 0, 90]\n\n[[step]]\nposition_deg = [0, 0, 0]\nrate_dps = 20\nrate_axis = 3\n";
+        let spin = Procedure::from_toml(toml, "spin.toml", &ctx).unwrap();
+        assert!(check_procedure(&spin, 1).is_ok(), "the outer axis alone");
+        let tilt = Procedure::from_toml(&toml.replace("[0, 0, 90]", "[0, 45, 90]"), "tilt.toml", &ctx).unwrap();
+        let e = check_procedure(&tilt, 1).unwrap_err();
+        assert!(
+            e.contains("step 1 (`") && e.contains("turns axis 2 to 45°") && e.contains("only axis 3, the outer"),
+            "{e}"
+        );
+        assert!(check_procedure(&tilt, 2).is_ok(), "middle and outer");
+    }
+}
