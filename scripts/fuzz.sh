@@ -31,7 +31,7 @@ else
     fuzz=(cargo fuzz)
 fi
 
-targets=(acl_reply sim_acl_command bridge_decoder procedure_toml csv_import)
+targets=(acl_reply sim_acl_command sim_vendor_command bridge_decoder procedure_toml csv_import)
 "${fuzz[@]}" build -O >&2 || { echo "fuzz build failed" >&2; exit 2; }
 
 logs="$root/fuzz/target/fuzz-logs"

@@ -551,3 +551,43 @@ fn a_killed_controller_on_an_aerosmith_table_is_stopped_by_its_guardian() {
         }
     }
 }
+
+/// The same single-axis procedure on an ACUTROL of one axis (`sim-table --axes 1`): ratectl learns the count
+/// from `:Query:System?` and reads only the axis the table has.
+#[test]
+fn a_single_axis_procedure_runs_on_a_one_axis_acutrol() {
+    let dir = tempfile::tempdir().unwrap();
+    let proc_path = dir.path().join("single-axis.toml");
+    std::fs::write(&proc_path, SINGLE_AXIS).unwrap();
+    let sim = Sim::start(&[
+        "--axes",
+        "1",
+        "--seed",
+        "5",
+        "--time-scale",
+        "20",
+        "--acl-tcp",
+        "127.0.0.1:0",
+    ]);
+    let addr = sim.acl_tcp.clone().unwrap();
+    assert_eq!(ratectl_tests::acl(&addr, ":Query:System?"), "1,1,1");
+    let out = ratectl(&ratectl_tests::with_links(
+        &[
+            "run",
+            proc_path.to_str().unwrap(),
+            "--record",
+            dir.path().join("r.mcap").to_str().unwrap(),
+        ],
+        &sim.pty_links(),
+    ));
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{stderr}");
+    assert!(stderr.contains("the table has 1 axis(es)"), "{stderr}");
+    assert_eq!(ratectl_tests::acl(&addr, ":Read:Position? 1"), "180");
+    assert!(
+        ratectl_tests::acl(&addr, ":Read:Position? 2").starts_with("ERR 102"),
+        "axis 2 is not there"
+    );
+    assert_eq!(ratectl_tests::acl(&addr, ":Read:Rate? 1"), "0");
+    assert_eq!(ratectl_tests::acl(&addr, ":Interlock? 1"), "Open");
+}
