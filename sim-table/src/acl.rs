@@ -878,7 +878,12 @@ mod tests {
         }
         assert_eq!(t.axis(1).unwrap().position_deg, 30.0);
         // Over the Synthesis limits (100 deg/s²): 10 deg at 1.5 Hz peaks at 888 deg/s².
-        assert!(ask(&mut t, ":D:O 1,10,1.5,0").starts_with("ERR 103,"));
+        let r = ask(&mut t, ":D:O 1,10,1.5,0");
+        // ASCII, as every reply: a `²` in the text once made the driver take it for a corrupted byte.
+        assert!(
+            r.starts_with("ERR 103,") && r.is_ascii() && r.contains("deg/s^2"),
+            "{r}"
+        );
         // Beyond the absolute rate limit (500 deg/s).
         assert!(ask(&mut t, ":D:O 1,50,2,0").starts_with("ERR 104,"));
         assert_eq!(ask(&mut t, ":L:R S,1,200;:L:Acc S,1,900;:L:R? synt,1"), "200");

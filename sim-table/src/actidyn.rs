@@ -20,6 +20,7 @@
 use std::collections::VecDeque;
 
 use crate::oscillator::{FreqSlew, OscConfig, OscDemand};
+use crate::protocol::quoted;
 use crate::table::{Interlock, LimitKind, LimitSet, Mode, Table, TableError};
 
 /// Alarms kept until `ALC 0`; the oldest goes when there are more.
@@ -85,7 +86,7 @@ impl ActidynServer {
                 }
                 Ok(None) => {}
                 Err(e) => {
-                    let text = format!("{cmd}: {e}");
+                    let text = format!("{}: {e}", quoted(cmd));
                     tracing::debug!(line, alarm = %text, "Actidyn alarm");
                     if self.alarms.len() == MAX_ALARMS {
                         self.alarms.pop_front();

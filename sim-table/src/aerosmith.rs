@@ -12,6 +12,7 @@
 //! (−180, 180]), `PVE` (rate), `STA` (status: 1 servo on, 2 moving, 4 fault latched), `MCO<deg>` (1 when at
 //! rest within that of the move's target, else 0). A move or a jog turns the servo on.
 
+use crate::protocol::quoted;
 use crate::table::{Interlock, LimitKind, LimitSet, Mode, Table, TableError};
 use ratectl_drivers::aerosmith::status;
 use ratectl_procedures::geometry::frames::wrap_deg;
@@ -54,7 +55,7 @@ impl AerosmithServer {
 
     fn execute(&mut self, table: &mut Table, cmd: &str) -> Result<String, String> {
         if !cmd.is_ascii() || cmd.len() < 3 {
-            return Err(format!("UNKNOWN COMMAND {cmd}"));
+            return Err(format!("UNKNOWN COMMAND {}", quoted(cmd)));
         }
         let (mnemonic, arg) = cmd.split_at(3);
         let mnemonic = mnemonic.to_ascii_uppercase();
@@ -63,7 +64,7 @@ impl AerosmithServer {
             arg.parse::<f64>()
                 .ok()
                 .filter(|v| v.is_finite())
-                .ok_or_else(|| format!("BAD NUMBER {arg}"))
+                .ok_or_else(|| format!("BAD NUMBER {}", quoted(arg)))
         };
         let none = || -> Result<(), String> {
             if arg.is_empty() {
@@ -140,7 +141,7 @@ impl AerosmithServer {
                 let done = s.rate_dps == 0.0 && wrap_deg(s.position_deg - self.zero_deg - self.target_deg).abs() <= tol;
                 return Ok(u8::from(done).to_string());
             }
-            _ => return Err(format!("UNKNOWN COMMAND {cmd}")),
+            _ => return Err(format!("UNKNOWN COMMAND {}", quoted(cmd))),
         }
         Ok(String::new())
     }

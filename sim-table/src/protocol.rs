@@ -79,6 +79,27 @@ impl FromStr for TableProtocol {
     }
 }
 
+/// A command as a reply may quote it: printable ASCII only (anything else, and the characters that frame a
+/// reply, `>` and `?`, become `.`), at most 40 characters. A corrupted byte in a command must not become one
+/// in the reply, nor a prompt.
+pub fn quoted(command: &str) -> String {
+    let mut q: String = command
+        .chars()
+        .take(40)
+        .map(|c| {
+            if c.is_ascii_graphic() && c != '>' && c != '?' || c == ' ' {
+                c
+            } else {
+                '.'
+            }
+        })
+        .collect();
+    if command.chars().count() > 40 {
+        q.push_str("...");
+    }
+    q
+}
+
 /// The protocol state shared by every connection to the table link.
 #[derive(Debug)]
 pub enum Server {
@@ -132,5 +153,17 @@ impl Server {
                 out
             }
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::quoted;
+
+    #[test]
+    fn a_quoted_command_is_printable_ascii_without_a_prompt() {
+        assert_eq!(quoted("MOD 1,POS"), "MOD 1,POS");
+        assert_eq!(quoted("X>Y?\u{fffd}\t"), "X.Y...");
+        assert_eq!(quoted(&"A".repeat(50)), format!("{}...", "A".repeat(40)));
     }
 }

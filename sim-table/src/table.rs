@@ -369,7 +369,7 @@ fn check_oscillator(axis: u8, osc: &Oscillator, limits: Limits, absolute: Limits
     for (lim, error) in [absolute, limits].into_iter().zip(error_of) {
         for (q, v, unit, max) in [
             ("rate", rate, "deg/s", lim.rate_dps),
-            ("acceleration", accel, "deg/s²", lim.accel_dps2),
+            ("acceleration", accel, "deg/s^2", lim.accel_dps2),
         ] {
             if v > max {
                 return Err(error(format!(
