@@ -30,6 +30,23 @@ pub fn check(buf: &[u8], delims: &[u8]) -> std::result::Result<Option<usize>, St
     }
 }
 
+/// Appends to `buf` what `io` has ready now, without waiting: what a driver drops as stale before a request.
+/// EOF is [`Error::Disconnected`].
+pub(crate) fn take_ready<T: AsyncRead + Unpin>(io: &mut T, buf: &mut Vec<u8>) -> Result<()> {
+    let mut more = [0u8; 256];
+    loop {
+        // Polled once with a no-op waker: this takes only what is already there.
+        let mut rb = tokio::io::ReadBuf::new(&mut more);
+        let mut cx = std::task::Context::from_waker(std::task::Waker::noop());
+        match std::pin::Pin::new(&mut *io).poll_read(&mut cx, &mut rb) {
+            std::task::Poll::Ready(Ok(())) if rb.filled().is_empty() => return Err(Error::Disconnected),
+            std::task::Poll::Ready(Ok(())) => buf.extend_from_slice(rb.filled()),
+            std::task::Poll::Ready(Err(e)) => return Err(io_error(e)),
+            std::task::Poll::Pending => return Ok(()),
+        }
+    }
+}
+
 /// One line link; `protocol` names it in logs.
 #[derive(Debug)]
 pub struct LineLink<T> {
@@ -125,18 +142,7 @@ impl<T: AsyncRead + AsyncWrite + Unpin + Send> LineLink<T> {
     /// Drops what is already readable: with no reply owed it cannot be the reply to a request not yet sent
     /// (noise on a serial line, or a controller's unsolicited text). Returns how many bytes went.
     pub fn discard_stale_input(&mut self) -> Result<usize> {
-        let mut more = [0u8; 256];
-        loop {
-            // Polled once with a no-op waker: this takes only what is already there.
-            let mut rb = tokio::io::ReadBuf::new(&mut more);
-            let mut cx = std::task::Context::from_waker(std::task::Waker::noop());
-            match std::pin::Pin::new(&mut self.io).poll_read(&mut cx, &mut rb) {
-                std::task::Poll::Ready(Ok(())) if rb.filled().is_empty() => return Err(Error::Disconnected),
-                std::task::Poll::Ready(Ok(())) => self.buf.extend_from_slice(rb.filled()),
-                std::task::Poll::Ready(Err(e)) => return Err(io_error(e)),
-                std::task::Poll::Pending => break,
-            }
-        }
+        take_ready(&mut self.io, &mut self.buf)?;
         let n = self.buf.len();
         if self.buf.iter().any(|b| !b.is_ascii_whitespace()) {
             tracing::warn!(protocol = self.protocol, bytes = n, arrived = %self.describe_partial(), "discarded stale input");

@@ -337,18 +337,7 @@ impl<T: AsyncRead + AsyncWrite + Unpin + Send> AclClient<T> {
     /// Drops input that is already readable, but for the last frame's trailer: with no reply owed it cannot
     /// be the reply to a request not yet sent.
     fn discard_stale_input(&mut self) -> Result<()> {
-        let mut more = [0u8; 256];
-        loop {
-            // Polled once with a no-op waker: this takes only what is already there.
-            let mut rb = tokio::io::ReadBuf::new(&mut more);
-            let mut cx = std::task::Context::from_waker(std::task::Waker::noop());
-            match std::pin::Pin::new(&mut self.io).poll_read(&mut cx, &mut rb) {
-                std::task::Poll::Ready(Ok(())) if rb.filled().is_empty() => return Err(Error::Disconnected),
-                std::task::Poll::Ready(Ok(())) => self.buf.extend_from_slice(rb.filled()),
-                std::task::Poll::Ready(Err(e)) => return Err(io_error(e)),
-                std::task::Poll::Pending => break,
-            }
-        }
+        crate::line::take_ready(&mut self.io, &mut self.buf)?;
         self.eat_trailer();
         if !self.buf.is_empty() {
             tracing::warn!(bytes = self.buf.len(), "discarded stale ACL input");
