@@ -37,8 +37,8 @@ impl TableProtocol {
     pub fn check_axes(self, axes: u8) -> Result<(), String> {
         if self == TableProtocol::Aerosmith && axes != 1 {
             return Err(format!(
-                "--axes {axes}: the Ideal Aerosmith protocol drives one axis (the 1270VS); no public source \
-                 shows how it addresses more"
+                "a table of {axes} axes: the Ideal Aerosmith protocol drives one axis (the 1270VS); no public \
+                 source shows how it addresses more"
             ));
         }
         Ok(())

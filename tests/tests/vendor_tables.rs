@@ -591,3 +591,46 @@ fn a_single_axis_procedure_runs_on_a_one_axis_acutrol() {
     assert_eq!(ratectl_tests::acl(&addr, ":Read:Rate? 1"), "0");
     assert_eq!(ratectl_tests::acl(&addr, ":Interlock? 1"), "Open");
 }
+
+/// `run --sim` takes the simulator's controller and axis count too: the single-axis procedure on an
+/// in-process Ideal Aerosmith, and an Actidyn of two axes refusing what it cannot turn.
+#[test]
+fn the_in_process_simulator_is_any_of_the_controllers() {
+    let dir = tempfile::tempdir().unwrap();
+    let proc_path = dir.path().join("single-axis.toml");
+    std::fs::write(
+        &proc_path,
+        SINGLE_AXIS.replace("dwell_samples = 40000", "dwell_samples = 4000"),
+    )
+    .unwrap();
+    let rec = dir.path().join("r.mcap");
+    let out = ratectl(&[
+        "run",
+        proc_path.to_str().unwrap(),
+        "--sim",
+        "--sim-table-protocol",
+        "aerosmith",
+        "--time-scale",
+        "20",
+        "--record",
+        rec.to_str().unwrap(),
+    ]);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{stderr}");
+    assert!(stderr.contains("table: Ideal Aerosmith controller, 1 axis"), "{stderr}");
+    let out = ratectl(&[
+        "run",
+        "six-position",
+        "--sim",
+        "--sim-table-protocol",
+        "actidyn",
+        "--sim-axes",
+        "2",
+    ]);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success(), "{stderr}");
+    assert!(
+        stderr.contains("(2 axis(es)) has not") && stderr.contains("turns axis 1"),
+        "{stderr}"
+    );
+}

@@ -46,8 +46,12 @@ impl LockedAxes {
             return Ok((inner, axes));
         }
         tracing::info!(
-            "the table has {axes} axis(es): gimbal axes {} to 3, the inner ones locked at 0°",
-            AXES - axes + 1
+            "the table has {axes} axis(es): {}, the inner ones locked at 0°",
+            if axes == 1 {
+                "the outer (vertical) gimbal axis"
+            } else {
+                "the middle and outer gimbal axes"
+            }
         );
         Ok((Box::new(LockedAxes { inner, axes }), axes))
     }

@@ -97,6 +97,19 @@ mod with_sim {
         /// Put the simulated IMU on the --sim-can interface too: j1939, j1939:sa=ADDR, dbc or dbc-fd.
         #[arg(long, value_name = "FORMAT", requires = "sim_can")]
         pub sim_can_imu: Option<sim_table::can_imu::CanImuFormat>,
+        /// The controller the simulated table is, as `sim-table --table-protocol`: acutrol3000 (ACL),
+        /// actidyn or aerosmith; ratectl drives it over its pty in that protocol.
+        #[arg(
+            long,
+            value_name = "PROTOCOL",
+            requires = "sim",
+            conflicts_with = "sim_can",
+            default_value = "acutrol3000"
+        )]
+        pub sim_table_protocol: sim_table::TableProtocol,
+        /// How many axes the simulated table has, 1 to 3 (the outermost; default 3, and 1 for aerosmith).
+        #[arg(long, value_name = "N", requires = "sim", conflicts_with = "sim_can", value_parser = clap::value_parser!(u8).range(1..=3))]
+        pub sim_axes: Option<u8>,
     }
 
     impl SimArgs {
@@ -137,11 +150,14 @@ mod with_sim {
                 bumps: self.sim_bump.clone(),
                 faults: self.sim_fault.clone(),
                 units: sim_units.clone(),
-                ..Default::default()
+                table: sim_table::TableConfig {
+                    axes: self.sim_axes.unwrap_or(self.sim_table_protocol.default_axes()),
+                    ..Default::default()
+                },
             };
             let serve = sim_table::ServeOptions {
                 ptys: true,
-                table_protocol: sim_table::TableProtocol::default(),
+                table_protocol: self.sim_table_protocol,
                 acl_tcp: self.sim_acl_tcp,
                 imu_tcp: None,
                 can: self.sim_can.as_ref().map(|iface| sim_table::CanServe {
@@ -175,8 +191,9 @@ mod with_sim {
                     SIM_CAN_NODES.map(|n| n.to_string()).join(",")
                 ),
                 None => format!(
-                    "acl+serial://{}",
-                    h.acl_pty().context("the simulator has no ACL pty")?.display()
+                    "{}://{}",
+                    self.sim_table_protocol.scheme("serial"),
+                    h.acl_pty().context("the simulator has no table pty")?.display()
                 ),
             };
             let units: Vec<LinkUnit> = h
