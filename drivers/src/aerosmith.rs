@@ -16,7 +16,8 @@
 //!   simulator sets them. Position and rate come from `PPO` and `PVE`; the acceleration is not read
 //!   (reported 0).
 //! - Servo off: no command is known. Opening the interlock is `STO`, which brakes to rest and holds there;
-//!   a move (`MOV` to the present position) closes it.
+//!   the axis then reads Open (released: it does nothing until told to move again) whatever the servo bit.
+//!   A move (`MOV` to the present position) closes it.
 //! - No host watchdog, error queue or factory-limit query is known; the guardian covers a host that dies.
 //!
 //! Replies owed: every command is answered by a prompt, so the driver counts the prompts it is owed; a
@@ -82,6 +83,8 @@ pub struct AerosmithTable<T> {
     /// The `VEL` and `ACL` last sent, not to send them again.
     sent_vel: Option<f64>,
     sent_acl: Option<f64>,
+    /// Told to open its interlock (`STO`) and not told to move since: it reads Open.
+    released: bool,
 }
 
 impl<T: AsyncRead + AsyncWrite + Unpin + Send> AerosmithTable<T> {
@@ -97,6 +100,7 @@ impl<T: AsyncRead + AsyncWrite + Unpin + Send> AerosmithTable<T> {
             rate_accel_dps2: 10.0,
             sent_vel: None,
             sent_acl: None,
+            released: false,
         };
         let sta = t.status().await?;
         if sta & status::SERVO_ON != 0 {
@@ -197,24 +201,33 @@ impl<T: AsyncRead + AsyncWrite + Unpin + Send> Table for AerosmithTable<T> {
     async fn set_interlock(&mut self, axis: AxisSel, closed: bool) -> Result<()> {
         check_sel(axis)?;
         if !closed {
-            return self.stop().await;
+            self.stop().await?;
+            self.released = true;
+            return Ok(());
         }
         let p = self.number("PPO").await?;
         self.ensure(Some(self.position_rate_dps), self.position_accel_dps2)
             .await?;
         self.request(&format!("MOV{p}")).await?;
         self.mode = Mode::Position;
+        self.released = false;
         Ok(())
     }
 
     async fn set_mode(&mut self, axis: AxisSel, mode: Mode) -> Result<()> {
         check_sel(axis)?;
         match mode {
-            Mode::Position | Mode::Off => self.stop().await,
+            Mode::Position => self.stop().await,
+            Mode::Off => {
+                self.stop().await?;
+                self.released = true;
+                Ok(())
+            }
             Mode::Rate => {
                 self.ensure(None, self.rate_accel_dps2).await?;
                 self.request("JOG0").await?;
                 self.mode = Mode::Rate;
+                self.released = false;
                 Ok(())
             }
             Mode::Synthesis => Err(Error::InvalidArgument(
@@ -230,6 +243,7 @@ impl<T: AsyncRead + AsyncWrite + Unpin + Send> Table for AerosmithTable<T> {
             .await?;
         self.request(&format!("MOV{position_deg}")).await?;
         self.mode = Mode::Position;
+        self.released = false;
         Ok(())
     }
 
@@ -239,6 +253,7 @@ impl<T: AsyncRead + AsyncWrite + Unpin + Send> Table for AerosmithTable<T> {
         self.ensure(None, self.rate_accel_dps2).await?;
         self.request(&format!("JOG{rate_dps}")).await?;
         self.mode = Mode::Rate;
+        self.released = false;
         Ok(())
     }
 
@@ -279,7 +294,7 @@ impl<T: AsyncRead + AsyncWrite + Unpin + Send> Table for AerosmithTable<T> {
         let sta = self.status().await?;
         let interlock = if sta & status::FAULT != 0 {
             Interlock::Fault
-        } else if sta & status::SERVO_ON != 0 {
+        } else if sta & status::SERVO_ON != 0 && !self.released {
             Interlock::Close
         } else {
             Interlock::Open
@@ -410,8 +425,9 @@ mod tests {
         t.set_interlock(AxisSel::All, false).await.unwrap();
         let st = t.read_state().await.unwrap();
         assert_eq!(
-            (st[0].position_deg, st[0].rate_dps, st[0].mode),
-            (-90.0, 0.0, Mode::Position)
+            (st[0].position_deg, st[0].rate_dps, st[0].mode, st[0].interlock),
+            (-90.0, 0.0, Mode::Off, Interlock::Open),
+            "released by the stop, though the servo holds (status 1)"
         );
         server.await.unwrap();
     }

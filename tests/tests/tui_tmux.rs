@@ -143,6 +143,64 @@ fn servo_axis_1_at_10_dps(t: &Tmux, addr: &str) {
     assert!((r - 10.0).abs() < 1e-9, "the simulator turns at {r} deg/s");
 }
 
+/// The same on an in-process Ideal Aerosmith: one axis, the outer one on screen; the others locked at 0°.
+/// The simulator is read back in its own protocol.
+#[test]
+fn tui_on_a_single_axis_aerosmith_servo_rate_estop_quit() {
+    use std::io::{Read, Write};
+    let aerosmith = |addr: &str, command: &str| -> String {
+        let mut s = std::net::TcpStream::connect(addr).unwrap();
+        s.set_read_timeout(Some(Duration::from_secs(5))).unwrap();
+        s.write_all(format!("{command}\r").as_bytes()).unwrap();
+        let mut reply = Vec::new();
+        let mut b = [0u8; 1];
+        while b[0] != b'>' {
+            s.read_exact(&mut b).unwrap();
+            reply.push(b[0]);
+        }
+        String::from_utf8_lossy(&reply[..reply.len() - 1]).trim().to_string()
+    };
+    let dir = tempfile::tempdir().unwrap();
+    let log = dir.path().join("tui.log");
+    let t = Tmux::start_with("aerosmith", &log, "", "--sim-table-protocol aerosmith");
+    let addr = {
+        let deadline = Instant::now() + Duration::from_secs(20);
+        loop {
+            let text = std::fs::read_to_string(&log).unwrap_or_default();
+            if let Some(rest) = text.split("simulator table link also on aerosmith+tcp://").nth(1) {
+                break rest.split_whitespace().next().unwrap().to_string();
+            }
+            assert!(
+                Instant::now() < deadline,
+                "the TUI never logged the simulator's address:\n{text}"
+            );
+            std::thread::sleep(Duration::from_millis(50));
+        }
+    };
+    t.wait("the first table state", |s| {
+        axis_row(s, "3 outer").contains("interlock Open") && s.iter().any(|l| l.contains("sample rate"))
+    });
+    t.keys(&["3", "s"]);
+    t.wait("axis 3 servoed", |s| axis_row(s, "3 outer").contains("interlock Close"));
+    t.keys(&["r", "1", "0", "Enter"]);
+    t.wait("the confirmation", |s| {
+        s.iter()
+            .any(|l| l.contains("command axis 3 to 10 deg/s: start motion?"))
+    });
+    assert_eq!(aerosmith(&addr, "PVE"), "0", "nothing moves before the confirmation");
+    t.keys(&["y"]);
+    t.wait("the rate readout at 10 deg/s", |s| screen_rate(s, 3) == Some(10.0));
+    assert_eq!(aerosmith(&addr, "PVE"), "10", "the simulator's own reading");
+    t.keys(&["Space"]);
+    let s = t.wait("the table at rest after the E-stop", |s| {
+        s.iter().any(|l| l.contains("E-STOP: at rest, interlocks open"))
+    });
+    assert_eq!(screen_rate(&s, 3), Some(0.0), "{}", s.join("\n"));
+    assert_eq!(aerosmith(&addr, "PVE"), "0");
+    t.keys(&["q"]);
+    t.wait("the exit", |s| s.iter().any(|l| l.trim() == "EXIT=0"));
+}
+
 #[test]
 fn tui_servo_rate_estop_quit() {
     let dir = tempfile::tempdir().unwrap();

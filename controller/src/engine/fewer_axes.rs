@@ -5,8 +5,9 @@
 //! table (an Ideal Aerosmith 1270VS, `sim-table --axes 1`) turns about the vertical: it is the gimbal's
 //! outer axis, with the inner and middle axes locked at 0° (`frames::gimbal_axis`: the table's own axis
 //! `k` of `n` is gimbal axis `3 − n + k`). [`LockedAxes`] shows the run exactly that, in gimbal numbering,
-//! so nothing else needs to know: a locked axis reads servoed in Position at 0°, at rest, and takes the
-//! commands that leave it there (servo, Position mode, a 0° demand, limits) as done. Anything else is
+//! so nothing else needs to know: a locked axis reads at rest at 0°, servoed in Position while any of the
+//! table's own axes is servoed and open when none is (so an E-stop reads "every interlock open"), and takes
+//! the commands that leave it there (servo, Position mode, a 0° demand, limits) as done. Anything else is
 //! refused, naming the axis. [`check_procedure`] refuses a procedure that would turn one, before anything
 //! moves.
 //!
@@ -22,14 +23,19 @@ use ratectl_procedures::procedure::{AxisDemand, Procedure};
 /// How far from 0° a demand on a locked axis may be and still be 0°.
 const AT_ZERO_DEG: f64 = 1e-9;
 
-/// The state a locked axis reads.
-const LOCKED: AxisState = AxisState {
-    position_deg: 0.0,
-    rate_dps: 0.0,
-    accel_dps2: 0.0,
-    mode: Mode::Position,
-    interlock: Interlock::Close,
-};
+/// The state a locked axis reads: at rest at 0°, servoed (in Position) when `servoed`.
+fn locked(servoed: bool) -> AxisState {
+    let (mode, interlock) = if servoed {
+        (Mode::Position, Interlock::Close)
+    } else {
+        (Mode::Off, Interlock::Open)
+    };
+    AxisState {
+        mode,
+        interlock,
+        ..AxisState::AT_REST_OPEN
+    }
+}
 
 /// A table of `axes` axes, seen as the gimbal's outermost ones with the others locked at 0°.
 pub struct LockedAxes {
@@ -177,9 +183,12 @@ impl Table for LockedAxes {
     /// The table's axes in their gimbal places, the others locked.
     async fn read_state(&mut self) -> DriverResult<[AxisState; 3]> {
         let own = self.inner.read_state().await?;
+        let servoed = own[..usize::from(self.axes)]
+            .iter()
+            .any(|a| a.interlock == Interlock::Close);
         Ok(std::array::from_fn(|i| match self.own(i as u8 + 1) {
             Some(t) => own[usize::from(t - 1)],
-            None => LOCKED,
+            None => locked(servoed),
         }))
     }
     async fn pop_error(&mut self) -> DriverResult<Option<(u32, String)>> {
@@ -212,6 +221,128 @@ impl Table for LockedAxes {
 mod tests {
     use super::*;
     use ratectl_procedures::procedure::{Context, Procedure};
+
+    /// A one-axis table whose own axis is servoed or not, and records what it was told.
+    struct One {
+        servoed: bool,
+        told: std::sync::Arc<std::sync::Mutex<Vec<String>>>,
+    }
+
+    impl One {
+        fn tell(&self, what: String) {
+            self.told.lock().unwrap().push(what);
+        }
+    }
+
+    #[async_trait]
+    impl Table for One {
+        async fn identify(&mut self) -> DriverResult<String> {
+            Ok("one".into())
+        }
+        async fn reset_faults(&mut self) -> DriverResult<()> {
+            Ok(())
+        }
+        async fn set_interlock(&mut self, axis: AxisSel, closed: bool) -> DriverResult<()> {
+            self.tell(format!("interlock {axis} {closed}"));
+            self.servoed = closed;
+            Ok(())
+        }
+        async fn set_mode(&mut self, axis: AxisSel, mode: Mode) -> DriverResult<()> {
+            self.tell(format!("mode {axis} {mode}"));
+            Ok(())
+        }
+        async fn demand_position(&mut self, axis: u8, p: f64) -> DriverResult<()> {
+            self.tell(format!("position {axis} {p}"));
+            Ok(())
+        }
+        async fn demand_rate(&mut self, axis: u8, r: f64) -> DriverResult<()> {
+            self.tell(format!("rate {axis} {r}"));
+            Ok(())
+        }
+        async fn set_rate_limit(&mut self, _: LimitMode, axis: AxisSel, v: f64) -> DriverResult<()> {
+            self.tell(format!("rate limit {axis} {v}"));
+            Ok(())
+        }
+        async fn set_accel_limit(&mut self, _: LimitMode, axis: AxisSel, v: f64) -> DriverResult<()> {
+            self.tell(format!("accel limit {axis} {v}"));
+            Ok(())
+        }
+        async fn set_watchdog_ms(&mut self, _: u32) -> DriverResult<()> {
+            Ok(())
+        }
+        async fn read_state(&mut self) -> DriverResult<[AxisState; 3]> {
+            let mut st = [AxisState::AT_REST_OPEN; 3];
+            st[0].position_deg = 45.0;
+            if self.servoed {
+                st[0].interlock = Interlock::Close;
+                st[0].mode = Mode::Rate;
+            }
+            Ok(st)
+        }
+        async fn pop_error(&mut self) -> DriverResult<Option<(u32, String)>> {
+            Ok(None)
+        }
+        async fn factory_limits(&mut self) -> DriverResult<Option<[FactoryLimits; 3]>> {
+            Ok(None)
+        }
+        async fn set_lockout(&mut self, _: bool) -> DriverResult<()> {
+            Ok(())
+        }
+        async fn axis_count(&mut self) -> DriverResult<u8> {
+            Ok(1)
+        }
+    }
+
+    #[tokio::test]
+    async fn a_one_axis_table_is_the_outer_axis_with_the_others_locked() {
+        let told = std::sync::Arc::new(std::sync::Mutex::new(Vec::new()));
+        let one = One {
+            servoed: false,
+            told: told.clone(),
+        };
+        let (mut t, axes) = LockedAxes::wrap(Box::new(one)).await.unwrap();
+        assert_eq!((axes, t.axis_count().await.unwrap()), (1, 3));
+        let st = t.read_state().await.unwrap();
+        assert_eq!(st[2].position_deg, 45.0, "the table's axis is the outer one");
+        assert_eq!(
+            (st[0].interlock, st[1].mode),
+            (Interlock::Open, Mode::Off),
+            "released with it"
+        );
+        t.set_interlock(AxisSel::All, true).await.unwrap();
+        let st = t.read_state().await.unwrap();
+        assert_eq!(
+            (st[0], st[1].interlock),
+            (locked(true), Interlock::Close),
+            "servoed with it"
+        );
+        // The locked axes take what leaves them at 0°, and refuse what would turn them.
+        t.set_mode(AxisSel::One(1), Mode::Position).await.unwrap();
+        t.demand_position(2, 360.0).await.unwrap();
+        t.set_rate_limit(LimitMode::Rate, AxisSel::One(1), 5.0).await.unwrap();
+        let e = t.demand_position(1, 90.0).await.unwrap_err().to_string();
+        assert!(e.contains("axis 1") && e.contains("1 axis(es)"), "{e}");
+        assert!(t.demand_rate(2, 1.0).await.is_err());
+        assert!(t.set_mode(AxisSel::One(2), Mode::Rate).await.is_err());
+        // The outer axis reaches the table's axis 1.
+        t.set_mode(AxisSel::One(3), Mode::Rate).await.unwrap();
+        t.demand_rate(3, 20.0).await.unwrap();
+        t.set_accel_limit(LimitMode::Rate, AxisSel::One(3), 50.0).await.unwrap();
+        t.set_interlock(AxisSel::All, false).await.unwrap();
+        let st = t.read_state().await.unwrap();
+        assert!(st.iter().all(|a| a.interlock == Interlock::Open), "{st:?}");
+        assert_eq!(
+            *told.lock().unwrap(),
+            [
+                "interlock ALL true",
+                "mode 1 Rate",
+                "rate 1 20",
+                "accel limit 1 50",
+                "interlock ALL false"
+            ],
+            "the locked axes' commands never reach the table; the outer axis's reach its axis 1"
+        );
+    }
 
     #[test]
     fn a_procedure_that_turns_a_missing_axis_is_refused_naming_its_steps() {

@@ -183,7 +183,14 @@ mod with_sim {
             };
             let h = sim_table::start(config, serve)?;
             if let Some(addr) = h.acl_tcp() {
-                tracing::info!("simulator ACL also on acl+tcp://{addr}");
+                let what = match self.sim_table_protocol {
+                    sim_table::TableProtocol::Acutrol3000 => "ACL",
+                    _ => "table link",
+                };
+                tracing::info!(
+                    "simulator {what} also on {}://{addr}",
+                    self.sim_table_protocol.scheme("tcp")
+                );
             }
             let table_uri = match &self.sim_can {
                 Some(iface) => format!(
