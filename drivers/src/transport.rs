@@ -288,7 +288,7 @@ pub enum GuardHold {
     Serial { path: String, baud: u32 },
     /// A CAN table: a bus any process can reach, so the guardian opens the table itself from its URI when it
     /// has to act (the drives' own heartbeat applies too).
-    Can { uri: String },
+    Can,
     /// Nothing: the table was opened without a guardian in mind.
     None,
 }
@@ -353,11 +353,7 @@ async fn open_table_with(uri: &str, reply_timeout: Duration, guardable: bool) ->
             })?;
         }
         let bus = open_can(uri, iface, &cia402::host_filters(&config))?;
-        let hold = if guardable {
-            GuardHold::Can { uri: uri.to_string() }
-        } else {
-            GuardHold::None
-        };
+        let hold = if guardable { GuardHold::Can } else { GuardHold::None };
         return Ok((Box::new(Cia402Table::open(bus, config).await?), hold));
     }
     match target.endpoint {

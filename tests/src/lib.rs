@@ -481,6 +481,36 @@ pub fn try_acl(addr: &str, line: &str) -> std::io::Result<String> {
     })
 }
 
+/// One Ideal Aerosmith exchange on a fresh TCP connection to the simulator: the command ended by CR, and the
+/// reply line before the `>` prompt (trimmed), read from the protocol's description, not with the driver.
+pub fn aerosmith(addr: &str, command: &str) -> String {
+    let mut s = std::net::TcpStream::connect(addr).unwrap_or_else(|e| panic!("Aerosmith link {addr}: {e}"));
+    s.set_read_timeout(Some(Duration::from_secs(5))).unwrap();
+    s.write_all(format!("{command}\r").as_bytes()).unwrap();
+    let mut reply = Vec::new();
+    let mut b = [0u8; 1];
+    while b[0] != b'>' {
+        s.read_exact(&mut b)
+            .unwrap_or_else(|e| panic!("Aerosmith `{command}` to {addr}: {e}"));
+        reply.push(b[0]);
+    }
+    String::from_utf8_lossy(&reply[..reply.len() - 1]).trim().to_string()
+}
+
+/// Waits (up to 20 s) for ratectl's log to name a link after `prefix` (such as `simulator ACL also on
+/// acl+tcp://`), and returns what follows it: the in-process simulator's address.
+pub fn logged_address(log: &Path, prefix: &str) -> String {
+    let deadline = Instant::now() + Duration::from_secs(20);
+    loop {
+        let text = std::fs::read_to_string(log).unwrap_or_default();
+        if let Some(rest) = text.split(prefix).nth(1) {
+            return rest.split_whitespace().next().unwrap().to_string();
+        }
+        assert!(Instant::now() < deadline, "the log never named `{prefix}`:\n{text}");
+        std::thread::sleep(Duration::from_millis(50));
+    }
+}
+
 /// [`try_acl`], failing the test if the exchange fails.
 pub fn acl(addr: &str, line: &str) -> String {
     try_acl(addr, line).unwrap_or_else(|e| panic!("ACL `{line}` to {addr}: {e}"))

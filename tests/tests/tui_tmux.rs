@@ -3,7 +3,7 @@
 //!
 //! These tests need tmux and FAIL without it (tests/run.sh installs it).
 
-use ratectl_tests::{acl, assert_at_rest_and_open, bin, tmux};
+use ratectl_tests::{acl, aerosmith, assert_at_rest_and_open, bin, tmux};
 use std::path::Path;
 use std::process::Command;
 use std::time::{Duration, Instant};
@@ -110,18 +110,7 @@ fn axis_row(screen: &[String], name: &str) -> String {
 
 /// The simulator's ACL address, from the TUI's log.
 fn sim_addr(log: &Path) -> String {
-    let deadline = Instant::now() + Duration::from_secs(20);
-    loop {
-        let text = std::fs::read_to_string(log).unwrap_or_default();
-        if let Some(rest) = text.split("simulator ACL also on acl+tcp://").nth(1) {
-            return rest.split_whitespace().next().unwrap().to_string();
-        }
-        assert!(
-            Instant::now() < deadline,
-            "the TUI never logged the simulator's address:\n{text}"
-        );
-        std::thread::sleep(Duration::from_millis(50));
-    }
+    ratectl_tests::logged_address(log, "simulator ACL also on acl+tcp://")
 }
 
 fn servo_axis_1_at_10_dps(t: &Tmux, addr: &str) {
@@ -147,36 +136,10 @@ fn servo_axis_1_at_10_dps(t: &Tmux, addr: &str) {
 /// The simulator is read back in its own protocol.
 #[test]
 fn tui_on_a_single_axis_aerosmith_servo_rate_estop_quit() {
-    use std::io::{Read, Write};
-    let aerosmith = |addr: &str, command: &str| -> String {
-        let mut s = std::net::TcpStream::connect(addr).unwrap();
-        s.set_read_timeout(Some(Duration::from_secs(5))).unwrap();
-        s.write_all(format!("{command}\r").as_bytes()).unwrap();
-        let mut reply = Vec::new();
-        let mut b = [0u8; 1];
-        while b[0] != b'>' {
-            s.read_exact(&mut b).unwrap();
-            reply.push(b[0]);
-        }
-        String::from_utf8_lossy(&reply[..reply.len() - 1]).trim().to_string()
-    };
     let dir = tempfile::tempdir().unwrap();
     let log = dir.path().join("tui.log");
     let t = Tmux::start_with("aerosmith", &log, "", "--sim-table-protocol aerosmith");
-    let addr = {
-        let deadline = Instant::now() + Duration::from_secs(20);
-        loop {
-            let text = std::fs::read_to_string(&log).unwrap_or_default();
-            if let Some(rest) = text.split("simulator table link also on aerosmith+tcp://").nth(1) {
-                break rest.split_whitespace().next().unwrap().to_string();
-            }
-            assert!(
-                Instant::now() < deadline,
-                "the TUI never logged the simulator's address:\n{text}"
-            );
-            std::thread::sleep(Duration::from_millis(50));
-        }
-    };
+    let addr = ratectl_tests::logged_address(&log, "simulator table link also on aerosmith+tcp://");
     t.wait("the first table state", |s| {
         axis_row(s, "3 outer").contains("interlock Open") && s.iter().any(|l| l.contains("sample rate"))
     });

@@ -2,7 +2,7 @@
 //! own process, ratectl (or its drivers) on the simulator's pty and TCP link. The tests read the simulated
 //! table back with clients of their own, written from the protocols' descriptions, not with the drivers.
 
-use ratectl_tests::{json_stdout, ratectl, Running, Sim};
+use ratectl_tests::{aerosmith, json_stdout, ratectl, Running, Sim};
 use std::io::{Read, Write};
 use std::time::{Duration, Instant};
 
@@ -73,15 +73,13 @@ fn actidyn_sim(seed: &str, time_scale: &str) -> Sim {
     ])
 }
 
-/// The thesis on an Actidyn table over its pty: the same fit as on the ACUTROL (the seed is the ACL pty
-/// test's), and the table left at rest.
-#[test]
-fn thesis_on_actidyn_over_pty_recovers_the_truth() {
+/// `ratectl run thesis` on an Actidyn simulator, its links chosen by `links` from the simulator's: the fit
+/// recovers the truth, the table identified itself, and it is left at rest.
+fn thesis_on_actidyn(links: impl Fn(&Sim) -> (String, String)) {
     let dir = tempfile::tempdir().unwrap();
     let sim = actidyn_sim("11", "100");
     let rec = dir.path().join("thesis.mcap");
-    let table = format!("actidyn+serial://{}", sim.acl_pty.as_ref().unwrap());
-    let imu = format!("spibridge+serial://{}", sim.imu_pty.as_ref().unwrap());
+    let (table, imu) = links(&sim);
     let out = ratectl(&[
         "run",
         "thesis",
@@ -103,28 +101,27 @@ fn thesis_on_actidyn_over_pty_recovers_the_truth() {
     assert_actidyn_left_at_rest(sim.acl_tcp.as_ref().unwrap());
 }
 
+/// The thesis on an Actidyn table over its pty: the same fit as on the ACUTROL (the seed is the ACL pty
+/// test's).
+#[test]
+fn thesis_on_actidyn_over_pty_recovers_the_truth() {
+    thesis_on_actidyn(|sim| {
+        (
+            format!("actidyn+serial://{}", sim.acl_pty.as_ref().unwrap()),
+            format!("spibridge+serial://{}", sim.imu_pty.as_ref().unwrap()),
+        )
+    });
+}
+
 /// The thesis on an Actidyn table over TCP, the login in the URI.
 #[test]
 fn thesis_on_actidyn_over_tcp_recovers_the_truth() {
-    let dir = tempfile::tempdir().unwrap();
-    let sim = actidyn_sim("11", "100");
-    let rec = dir.path().join("thesis.mcap");
-    let table = format!("actidyn+tcp://{}?user=2&code=4321", sim.acl_tcp.as_ref().unwrap());
-    let imu = format!("spibridge+tcp://{}", sim.imu_tcp.as_ref().unwrap());
-    let out = ratectl(&[
-        "run",
-        "thesis",
-        "--record",
-        rec.to_str().unwrap(),
-        "--json",
-        "--table",
-        &table,
-        "--imu",
-        &imu,
-    ]);
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
-    ratectl_tests::assert_recovers_truth(&json_stdout(&out), &sim.truth);
-    assert_actidyn_left_at_rest(sim.acl_tcp.as_ref().unwrap());
+    thesis_on_actidyn(|sim| {
+        (
+            format!("actidyn+tcp://{}?user=2&code=4321", sim.acl_tcp.as_ref().unwrap()),
+            format!("spibridge+tcp://{}", sim.imu_tcp.as_ref().unwrap()),
+        )
+    });
 }
 
 /// A wrong login is refused before anything moves, naming the table and what is wrong.
@@ -264,20 +261,6 @@ fn aerosmith_with_more_axes_is_refused_by_the_simulator() {
         !out.status.success() && stderr.contains("unknown table protocol `heidenhain`"),
         "{stderr}"
     );
-}
-
-/// One Ideal Aerosmith exchange on a fresh TCP connection: the reply line before the `>` prompt.
-fn aerosmith(addr: &str, command: &str) -> String {
-    let mut s = std::net::TcpStream::connect(addr).unwrap();
-    s.set_read_timeout(Some(Duration::from_secs(5))).unwrap();
-    s.write_all(format!("{command}\r").as_bytes()).unwrap();
-    let mut reply = Vec::new();
-    let mut b = [0u8; 1];
-    while b[0] != b'>' {
-        s.read_exact(&mut b).unwrap();
-        reply.push(b[0]);
-    }
-    String::from_utf8_lossy(&reply[..reply.len() - 1]).trim().to_string()
 }
 
 /// The Ideal Aerosmith driver on the simulator's pty and TCP link, through the URI factory: a jog and a

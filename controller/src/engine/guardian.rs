@@ -179,7 +179,7 @@ pub async fn open_guarded(
     let link = match hold {
         GuardHold::Tcp(fd) => Link::Tcp(fd),
         GuardHold::Serial { path, baud } => Link::Serial { path, baud },
-        GuardHold::Can { .. } => Link::Can,
+        GuardHold::Can => Link::Can,
         GuardHold::None => return Ok((table, None)),
     };
     let uri = uri.to_string();
