@@ -11,11 +11,15 @@ use serde_json::Value;
 use std::path::Path;
 
 /// The seed of every run here: the simulator's noise depends on the seed and the sample index only, so the
-/// runs differ by the bump and by timing jitter of a few hundred samples.
+/// runs differ by the bump and by timing jitter of a few hundred samples. The jitter is wall-clock time
+/// (the controller's polling) times the time scale: at 50 a loaded CI machine once moved step 2's dwell by
+/// more than the bump's 1000-sample margin, so these runs go at [`TIME_SCALE`].
 const SEED: &str = "5";
 /// The bumped step: thesis step 2, static, the IMU turned 22.5° about z. Early, so that the jitter between
 /// runs is small against the margins below.
 const STEP: u64 = 2;
+/// Half the other end-to-end tests' 50: half the jitter in samples.
+const TIME_SCALE: &str = "25";
 /// The bump: 1000 samples (a third of the 3000-sample dwell) in the middle of the dwell, 50 mg on every
 /// accelerometer and 0.5 deg/s on every gyroscope. That moves the step's means by 17 mg and 0.17 deg/s,
 /// a hundred times their noise.
@@ -29,7 +33,7 @@ fn run_thesis(rec: &Path, extra: &[&str]) -> std::process::Output {
         "thesis",
         "--sim",
         "--time-scale",
-        "50",
+        TIME_SCALE,
         "--seed",
         SEED,
         "--record",
