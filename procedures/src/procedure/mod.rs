@@ -9,6 +9,7 @@
 //! the horizontal part of Earth rate (Ω cos φ, ≤ 0.0042 deg/s) turns in the IMU frame and averages to zero over
 //! whole revolutions only, so it is left out of the reference (see docs/src/method/reference-inputs.md).
 
+pub mod adapt;
 pub mod csv;
 pub mod plan;
 pub mod timing;
@@ -53,6 +54,10 @@ pub struct Step {
     pub dwell_samples: u64,
     /// In a thermal procedure: the temperature block of the step, and the chamber command before it.
     pub thermal: Option<ThermalStep>,
+    /// On a table with fewer axes (see [`adapt`]): how the IMU must sit for this step, in its cube fixture.
+    /// The sequencer has the operator re-mount it wherever it is not so already. `None`: as the station's
+    /// mount says, for the whole run.
+    pub mount: Option<Mount>,
 }
 
 /// A step's place in a thermal procedure (`[thermal]` in the script).
@@ -219,6 +224,7 @@ impl<'a> Builder<'a> {
             settle_samples,
             dwell_samples,
             thermal: None,
+            mount: None,
         });
     }
 
@@ -589,6 +595,32 @@ impl Procedure {
         }
     }
 
+    /// [`Procedure::load`] for the table `reach` describes: on a table with fewer axes, the steps it cannot
+    /// reach become re-mounts in the cube (see [`adapt`]), and `thesis` on a single axis is the version of
+    /// it a cube allows.
+    pub fn load_for(name_or_path: &str, ctx: &Context, reach: &adapt::Reach) -> Result<Procedure> {
+        if name_or_path == "thesis" && reach.axes == 1 {
+            return adapt::thesis_on_one_axis(ctx, &reach.cube);
+        }
+        adapt::for_table(&Self::load(name_or_path, ctx)?, ctx, reach)
+    }
+
+    /// The steps where the operator re-mounts the IMU, in order: where a step's mount differs from the one
+    /// before it (the station's mount before the first step).
+    pub fn remounts<'a>(&'a self, ctx: &Context) -> Vec<&'a Step> {
+        let mut current = ctx.mount;
+        let mut out = Vec::new();
+        for s in &self.steps {
+            if let Some(m) = s.mount {
+                if !crate::geometry::cube::same(&m, &current) {
+                    out.push(s);
+                    current = m;
+                }
+            }
+        }
+        out
+    }
+
     pub fn from_file(path: &Path, ctx: &Context) -> Result<Procedure> {
         let text = std::fs::read_to_string(path).map_err(|e| Error::Io(path.display().to_string(), e))?;
         Self::from_toml(&text, &path.display().to_string(), ctx)
@@ -779,6 +811,9 @@ impl Procedure {
                     "settle_samples": s.settle_samples,
                     "table": table,
                 });
+                if let Some(m) = s.mount {
+                    step["mount_rpy_deg"] = serde_json::json!(m.rpy_deg);
+                }
                 if let Some(t) = s.thermal {
                     step["thermal"] = serde_json::json!({"block": t.block + 1, "chamber": t.command});
                 }

@@ -441,6 +441,7 @@ mod tests {
             settle_samples,
             dwell_samples,
             thermal: None,
+            mount: None,
         }
     }
 
