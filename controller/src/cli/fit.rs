@@ -257,6 +257,7 @@ pub fn options(args: &FitArgs, noise: Option<NoiseModel>, site: Site) -> Result<
         noise,
         terms,
         site,
+        fixture: None,
     })
 }
 

@@ -160,6 +160,44 @@ pub struct FitOptions {
     pub terms: Vec<Term>,
     /// For the turning part of Earth rate in rate steps.
     pub site: Site,
+    /// On a table with fewer axes, the cube fixture's squareness: a stated uncertainty of the reference
+    /// inputs, common to the steps of one placement (see [`FixtureTilt`]).
+    pub fixture: Option<FixtureTilt>,
+}
+
+/// The cube fixture's squareness as the fit takes it: each placement of the cube tilts the IMU by an unknown
+/// small rotation δ, 1σ `sigma_rad` about each axis, the same for every step of that placement. A step's
+/// reference input u (specific force, angular rate) is then off by δ × u, so sensor k's step means share the
+/// covariance `σ² (u_i × e_k)·(u_j × e_k)` within a placement. With one placement per gravity direction and
+/// the table turning only about the vertical, δ cannot be told apart from the IMU's own misalignment, so it
+/// is not a parameter: it enters C, which both weighs the steps and makes σ honest. Applied with a noise
+/// model (without one, σ comes from the residuals).
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct FixtureTilt {
+    pub sigma_rad: f64,
+    /// Per step index, its placement (steps of one placement share δ).
+    pub placement: std::collections::BTreeMap<u32, u32>,
+}
+
+impl FixtureTilt {
+    /// The covariance of sensor `k`'s step means, for steps `steps` with reference inputs `u`.
+    fn covariance(
+        &self,
+        refs: &[StepRef],
+        steps: &[usize],
+        k: usize,
+        u: impl Fn(&StepRef) -> Vector3<f64>,
+    ) -> DMatrix<f64> {
+        let n = steps.len();
+        let e = Vector3::ith(k, 1.0);
+        let arms: Vec<Vector3<f64>> = steps.iter().map(|&i| u(&refs[i]).cross(&e)).collect();
+        let place: Vec<Option<&u32>> = steps.iter().map(|&i| self.placement.get(&refs[i].index)).collect();
+        let s2 = self.sigma_rad * self.sigma_rad;
+        DMatrix::from_fn(n, n, |r, c| match (place[r], place[c]) {
+            (Some(a), Some(b)) if a == b => s2 * arms[r].dot(&arms[c]),
+            _ => 0.0,
+        })
+    }
 }
 
 impl Default for FitOptions {
@@ -169,6 +207,7 @@ impl Default for FitOptions {
             noise: None,
             terms: Vec::new(),
             site: Site::default(),
+            fixture: None,
         }
     }
 }
@@ -329,7 +368,10 @@ struct Row {
 }
 
 impl Row {
-    fn covariance(&self, refs: &[StepRef], noise: Option<(&NoiseModel, &ChannelNoise)>) -> DMatrix<f64> {
+    /// The covariance of the row's step means: the noise model's, the per-step extra variance and the
+    /// fixture's squareness (`channel` 0..3 accel, 3..6 gyro).
+    fn covariance(&self, refs: &[StepRef], opts: &FitOptions, channel: usize) -> DMatrix<f64> {
+        let noise = channel_noise(opts, channel);
         let n = self.steps.len();
         let mut c = match noise {
             Some((m, ch)) => m.covariance(ch, &self.steps.iter().map(|&i| refs[i].block()).collect::<Vec<_>>()),
@@ -338,6 +380,13 @@ impl Row {
         if noise.is_some() {
             for (i, v) in self.extra_var.iter().enumerate() {
                 c[(i, i)] += v;
+            }
+            if let Some(f) = opts.fixture.as_ref().filter(|f| f.sigma_rad > 0.0) {
+                c += if channel < 3 {
+                    f.covariance(refs, &self.steps, channel, |s| s.specific_force_g)
+                } else {
+                    f.covariance(refs, &self.steps, channel - 3, |s| s.angular_rate_dps)
+                };
             }
         }
         c
@@ -567,7 +616,7 @@ fn plan(
     let mut accel = Vec::new();
     for k in 0..3 {
         let row = accel_row(refs, k);
-        let c = row.covariance(refs, channel_noise(opts, k));
+        let c = row.covariance(refs, opts, k);
         let m = map_for(opts, &row, &c)?;
         accel.push((row, m, c));
     }
@@ -575,11 +624,11 @@ fn plan(
     for k in 0..3 {
         let (row, m, c) = if effective(opts) == Estimator::Ols {
             let (row, m) = thesis_gyro_map(refs, turn, k, terms)?;
-            let c = row.covariance(refs, channel_noise(opts, 3 + k));
+            let c = row.covariance(refs, opts, 3 + k);
             (row, m, c)
         } else {
             let row = gyro_row(refs, turn, centripetal, k, terms);
-            let c = row.covariance(refs, channel_noise(opts, 3 + k));
+            let c = row.covariance(refs, opts, 3 + k);
             let m = map_for(opts, &row, &c)?;
             (row, m, c)
         };
@@ -1225,6 +1274,126 @@ mod tests {
             (no_noise.estimator, no_noise.sigma_source.kind),
             (Estimator::Ols, "residuals")
         );
+    }
+
+    /// The cube's squareness as stated uncertainty: over many runs of the single-axis thesis in which each
+    /// placement tilts the IMU by a random δ of the stated σ (and the sensors are otherwise ideal and
+    /// noiseless), the misalignments scatter as the fit's σ says; without the fixture in the fit, its σ is
+    /// far too small.
+    #[test]
+    fn fixture_squareness_enters_sigma_as_the_misalignment_it_causes() {
+        use crate::geometry::cube::{self, Cube};
+        use rand::{Rng, SeedableRng};
+        // At the pole Earth rate is vertical: no turning part for the rate steps' variance, which these
+        // noiseless data would not have.
+        let site = Site {
+            latitude_deg: 90.0,
+            ..Site::default()
+        };
+        let ctx = Context {
+            site,
+            ..Context::default()
+        };
+        let p = crate::procedure::adapt::thesis_on_one_axis(&ctx, &Cube::NOMINAL).unwrap();
+        // Placement of each step: the index of its mount among the distinct ones.
+        let mut mounts: Vec<crate::geometry::frames::Mount> = Vec::new();
+        let mut placement = std::collections::BTreeMap::new();
+        for s in &p.steps {
+            let m = s.mount.unwrap();
+            let k = match mounts.iter().position(|o| cube::same(o, &m)) {
+                Some(k) => k,
+                None => {
+                    mounts.push(m);
+                    mounts.len() - 1
+                }
+            };
+            placement.insert(s.index, k as u32);
+        }
+        assert_eq!(mounts.len(), 6);
+        let sigma_rad = (60.0f64 / 3600.0).to_radians();
+        let ch = |white| ChannelNoise {
+            white_density: white,
+            gm_sigma: 0.0,
+            gm_tau_s: 1.0,
+        };
+        let quiet = NoiseModel {
+            sample_rate_hz: 1000.0,
+            gyro_dps: [ch(1e-7); 3],
+            accel_g: [ch(1e-9); 3],
+            source: "nearly none".into(),
+        };
+        let with = FitOptions {
+            noise: Some(quiet.clone()),
+            fixture: Some(FixtureTilt { sigma_rad, placement }),
+            site,
+            ..FitOptions::default()
+        };
+        let without = FitOptions {
+            noise: Some(quiet),
+            site,
+            ..FitOptions::default()
+        };
+        let ideal = ErrorModel::identity();
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(19);
+        let trials = 300;
+        let mut values: Vec<Vec<(String, f64)>> = Vec::new();
+        let mut predicted = Vec::new();
+        for t in 0..trials {
+            let tilts: Vec<Vector3<f64>> = (0..6)
+                .map(|_| Vector3::from_fn(|_, _| sigma_rad * rng.sample::<f64, _>(rand_distr::StandardNormal)))
+                .collect();
+            let steps: Vec<StepData> = p
+                .steps
+                .iter()
+                .enumerate()
+                .map(|(i, s)| {
+                    let d = tilts[with.fixture.as_ref().unwrap().placement[&s.index] as usize];
+                    // The IMU turned by δ sees its inputs turned back by it.
+                    let r = nalgebra::Rotation3::new(d).inverse();
+                    let (f, w) = (r * s.specific_force_g, r * s.angular_rate_dps);
+                    StepData {
+                        index: s.index,
+                        kind: s.kind,
+                        specific_force_g: s.specific_force_g,
+                        angular_rate_dps: s.angular_rate_dps,
+                        first_sample: 5000 * i as u64,
+                        stats: DwellStats::constant(
+                            ideal.gyro_output_dps(&w, &f).into(),
+                            ideal.accel_output_g(&f).into(),
+                            3,
+                        ),
+                    }
+                })
+                .collect();
+            let r = fit(&steps, &with).unwrap();
+            values.push(r.model.calibration().named_values());
+            if t == 0 {
+                predicted = r.sigma.as_calibration().named_values();
+                let bare = fit(&steps, &without).unwrap().sigma.as_calibration().named_values();
+                for ((n, a), (_, b)) in predicted.iter().zip(&bare) {
+                    if n.contains("misalignment") {
+                        assert!(*b < 0.1 * a, "{n}: without the fixture σ {b} against {a}");
+                    }
+                }
+            }
+        }
+        let mut ratios = Vec::new();
+        for (j, (name, sigma)) in predicted.iter().enumerate() {
+            if !name.contains("misalignment") {
+                continue;
+            }
+            let xs: Vec<f64> = values.iter().map(|v| v[j].1).collect();
+            let mean = xs.iter().sum::<f64>() / xs.len() as f64;
+            let sd = (xs.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / (xs.len() - 1) as f64).sqrt();
+            assert!(mean.abs() < 4.0 * sd / (xs.len() as f64).sqrt() + 1e-9, "{name}: mean {mean}, sd {sd}");
+            ratios.push(sd / sigma);
+        }
+        assert_eq!(ratios.len(), 12);
+        let mean_ratio = ratios.iter().sum::<f64>() / ratios.len() as f64;
+        assert!((0.9..1.1).contains(&mean_ratio), "empirical/predicted σ: {ratios:?}");
+        for r in &ratios {
+            assert!((0.75..1.3).contains(r), "empirical/predicted σ: {ratios:?}");
+        }
     }
 
     #[test]

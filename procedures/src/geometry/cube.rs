@@ -54,7 +54,12 @@ impl SignedAxis {
 
 impl fmt::Display for SignedAxis {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        write!(f, "{}{}", if self.positive { '+' } else { '-' }, ["x", "y", "z"][self.axis])
+        write!(
+            f,
+            "{}{}",
+            if self.positive { '+' } else { '-' },
+            ["x", "y", "z"][self.axis]
+        )
     }
 }
 
@@ -131,7 +136,9 @@ impl Cube {
             }
             _ => format!("its {mark} axis towards the platter's 0° mark"),
         };
-        Some(format!("turn the cube so that the IMU's {up} axis points up and {towards}"))
+        Some(format!(
+            "turn the cube so that the IMU's {up} axis points up and {towards}"
+        ))
     }
 }
 

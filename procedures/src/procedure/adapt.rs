@@ -18,7 +18,7 @@
 
 use crate::geometry::cube::{self, Cube};
 use crate::geometry::frames::{self, Mount};
-use crate::procedure::{AxisDemand, Builder, Context, Procedure, Step, StepKind, THESIS_RATES_DPS};
+use crate::procedure::{AxisDemand, Builder, Context, Procedure, Step, THESIS_RATES_DPS};
 use crate::{Error, Result};
 use nalgebra::{Rotation3, Vector3};
 
@@ -61,7 +61,11 @@ fn placement(ctx: &Context, axes: u8, up: &Vector3<f64>, wanted: &Rotation3<f64>
         let outer = frames::wrap_deg(r[(1, 0)].atan2(r[(0, 0)]).to_degrees());
         let clean = |a: f64| if a.abs() < 1e-9 { 0.0 } else { (a * 1e9).round() / 1e9 };
         // The start placement as the station gave it, not as Euler angles recomputed.
-        let mount = if q.angle() < 1e-12 { ctx.mount } else { cube::mount_of(&m) };
+        let mount = if q.angle() < 1e-12 {
+            ctx.mount
+        } else {
+            cube::mount_of(&m)
+        };
         return Some((mount, [0.0, clean(middle), clean(outer)]));
     }
     None
@@ -102,7 +106,10 @@ pub fn for_table(procedure: &Procedure, ctx: &Context, reach: &Reach) -> Result<
             reach.axes
         )));
     }
-    if !matches!(procedure.analysis, super::Analysis::Calibration | super::Analysis::Noise) {
+    if !matches!(
+        procedure.analysis,
+        super::Analysis::Calibration | super::Analysis::Noise
+    ) {
         return Err(err(format!(
             "its {:?} analysis takes the IMU's mount as fixed: on this {}-axis table run one whose steps turn \
              only the table's own axes",
@@ -140,7 +147,10 @@ pub fn for_table(procedure: &Procedure, ctx: &Context, reach: &Reach) -> Result<
             order.push(m);
         }
     }
-    if !adapted.iter().any(|s| s.mount.is_some_and(|m| cube::same(&m, &ctx.mount))) {
+    if !adapted
+        .iter()
+        .any(|s| s.mount.is_some_and(|m| cube::same(&m, &ctx.mount)))
+    {
         order.remove(0);
     }
     let mut steps: Vec<Step> = order
@@ -263,7 +273,7 @@ pub fn thesis_on_one_axis(ctx: &Context, cube: &Cube) -> Result<Procedure> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::procedure::{six_position, thesis};
+    use crate::procedure::{six_position, thesis, StepKind};
 
     fn ctx() -> Context {
         Context::default()
@@ -288,10 +298,18 @@ mod tests {
             );
             if s.kind == StepKind::Rate {
                 // The rate about the IMU axis, Earth's vertical part aside, is the same.
-                assert!((o.angular_rate_dps - s.angular_rate_dps).amax() < 0.01, "step `{}`", s.label);
+                assert!(
+                    (o.angular_rate_dps - s.angular_rate_dps).amax() < 0.01,
+                    "step `{}`",
+                    s.label
+                );
             } else {
                 // Static: the heading is kept, so Earth rate too.
-                assert!((o.angular_rate_dps - s.angular_rate_dps).amax() < 1e-9, "step `{}`", s.label);
+                assert!(
+                    (o.angular_rate_dps - s.angular_rate_dps).amax() < 1e-9,
+                    "step `{}`",
+                    s.label
+                );
             }
         }
     }
@@ -299,7 +317,15 @@ mod tests {
     #[test]
     fn six_position_on_one_axis_turns_the_cube_six_times_and_keeps_every_reference() {
         let p = six_position(&ctx());
-        let a = for_table(&p, &ctx(), &Reach { axes: 1, ..Reach::THREE_AXES }).unwrap();
+        let a = for_table(
+            &p,
+            &ctx(),
+            &Reach {
+                axes: 1,
+                ..Reach::THREE_AXES
+            },
+        )
+        .unwrap();
         assert_eq!(a.steps.len(), 12);
         assert_eq!(placements(&a), 6);
         check_same_gravity(&p, &a, 1);
@@ -313,7 +339,15 @@ mod tests {
     #[test]
     fn thesis_on_two_axes_needs_three_placements_and_keeps_every_reference() {
         let p = thesis(&ctx());
-        let a = for_table(&p, &ctx(), &Reach { axes: 2, ..Reach::THREE_AXES }).unwrap();
+        let a = for_table(
+            &p,
+            &ctx(),
+            &Reach {
+                axes: 2,
+                ..Reach::THREE_AXES
+            },
+        )
+        .unwrap();
         assert_eq!(a.steps.len(), 87);
         check_same_gravity(&p, &a, 2);
         assert!(placements(&a) <= 4, "{} placements", placements(&a));
@@ -322,8 +356,20 @@ mod tests {
     #[test]
     fn thesis_on_one_axis_refused_as_is_but_its_cube_design_reaches_everything() {
         let p = thesis(&ctx());
-        let e = for_table(&p, &ctx(), &Reach { axes: 1, ..Reach::THREE_AXES }).unwrap_err().to_string();
-        assert!(e.contains("no placement of the cube on this 1-axis table reaches step 2"), "{e}");
+        let e = for_table(
+            &p,
+            &ctx(),
+            &Reach {
+                axes: 1,
+                ..Reach::THREE_AXES
+            },
+        )
+        .unwrap_err()
+        .to_string();
+        assert!(
+            e.contains("no placement of the cube on this 1-axis table reaches step 2"),
+            "{e}"
+        );
         assert!(e.contains("only ±x, ±y or ±z up"), "{e}");
         let t = thesis_on_one_axis(&ctx(), &Cube::NOMINAL).unwrap();
         assert_eq!(t.steps.len(), 24 + 60);
@@ -344,6 +390,17 @@ mod tests {
         let p = thesis(&ctx());
         assert_eq!(for_table(&p, &ctx(), &Reach::THREE_AXES).unwrap(), p);
         let n = crate::procedure::noise(&ctx());
-        assert_eq!(for_table(&n, &ctx(), &Reach { axes: 1, ..Reach::THREE_AXES }).unwrap(), n);
+        assert_eq!(
+            for_table(
+                &n,
+                &ctx(),
+                &Reach {
+                    axes: 1,
+                    ..Reach::THREE_AXES
+                }
+            )
+            .unwrap(),
+            n
+        );
     }
 }

@@ -183,6 +183,7 @@ fn measure(a: &AccuracyBench, cfg: &Config) -> Result<(serde_json::Value, usize)
         noise: Some(noise),
         terms,
         site: ctx.site,
+        fixture: None,
     };
     let ols = FitOptions {
         estimator: Estimator::Ols,
@@ -302,6 +303,7 @@ mod tests {
             noise: noise_from_profile(profile, "test"),
             terms: terms.to_vec(),
             site: cfg.site,
+            fixture: None,
         };
         let sched = plan::plan(&p, &planning::table(&cfg), &opts).unwrap().schedule;
         fit(&simulate(&p, &sched, profile, &cfg, seed), &opts).unwrap()
