@@ -3,8 +3,10 @@
 //! simulator.
 
 use anyhow::{bail, Context as _, Result};
+use ratectl_procedures::geometry::cube::Cube;
 use ratectl_procedures::geometry::frames::Mount;
 use ratectl_procedures::geometry::site::Site;
+use ratectl_procedures::procedure::adapt::Reach;
 use ratectl_procedures::procedure::Context;
 use serde::Deserialize;
 use std::path::Path;
@@ -20,6 +22,9 @@ pub struct Config {
     pub chamber: ratectl_drivers::chamber::ChamberConfig,
     /// The production station: its name, and the results database every calibration is stored in.
     pub results: ResultsConfig,
+    /// The cube fixture the IMU sits in on a table with fewer axes, turned by hand between steps (see
+    /// `ratectl_procedures::geometry::cube`). Needed by a run with re-mounts.
+    pub cube: Option<Cube>,
 }
 
 /// `[results]`: who calibrates where, and where the results go (see docs/src/guide/results-database.md).
@@ -91,7 +96,18 @@ impl Config {
         if self.imu.mount_rpy_deg.iter().any(|x| !x.is_finite()) {
             bail!("[imu] mount_rpy_deg must be finite");
         }
+        if let Some(c) = &self.cube {
+            c.validate().map_err(anyhow::Error::msg)?;
+        }
         Ok(())
+    }
+
+    /// What a table of `axes` axes reaches with this station's cube (a nominal one without `[cube]`).
+    pub fn reach(&self, axes: u8) -> Reach {
+        Reach {
+            axes,
+            cube: self.cube.unwrap_or(Cube::NOMINAL),
+        }
     }
 
     pub fn context(&self) -> Context {

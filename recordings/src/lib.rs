@@ -147,11 +147,19 @@ pub enum EventKind {
     RunEnd,
     /// The run stopped on an error or a cancellation; the message is the cause.
     Aborted,
+    /// A table with fewer axes: the table is at rest with its servo off and the operator is asked to
+    /// re-mount the IMU for the step; the message is the instruction.
+    OperatorStep,
+    /// The operator's re-mount was checked against gravity and accepted; the message says what the IMU saw.
+    Remounted,
+    /// The operator's re-mount was refused (the IMU is not as the step needs); the message says why, and the
+    /// operator is asked again. Nothing of that mount is in any dwell.
+    RemountRefused,
 }
 
 impl EventKind {
     /// Every kind, in the order of the embedded schema's list.
-    pub const ALL: [EventKind; 19] = [
+    pub const ALL: [EventKind; 22] = [
         EventKind::RunStart,
         EventKind::StepStart,
         EventKind::Settled,
@@ -171,6 +179,9 @@ impl EventKind {
         EventKind::Resumed,
         EventKind::RunEnd,
         EventKind::Aborted,
+        EventKind::OperatorStep,
+        EventKind::Remounted,
+        EventKind::RemountRefused,
     ];
 
     /// The name as recorded (serde's spelling).
@@ -195,6 +206,9 @@ impl EventKind {
             EventKind::Resumed => "resumed",
             EventKind::RunEnd => "run_end",
             EventKind::Aborted => "aborted",
+            EventKind::OperatorStep => "operator_step",
+            EventKind::Remounted => "remounted",
+            EventKind::RemountRefused => "remount_refused",
         }
     }
 }

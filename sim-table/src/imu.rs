@@ -239,6 +239,16 @@ pub struct RawSample {
 }
 
 impl Imu {
+    /// Re-mounts the IMU on the platform (a person turning its cube): from the next sample on.
+    pub fn set_mount(&mut self, mount: Mount) {
+        self.mount = mount;
+        self.platform_to_imu = mount.rotation().inverse();
+    }
+
+    pub fn mount(&self) -> Mount {
+        self.mount
+    }
+
     pub fn new(site: Site, mount: Mount, profile: &ImuProfile, seed: u64) -> Self {
         let dt = 1.0 / profile.sample_rate_hz;
         let mut rng = ChaCha8Rng::seed_from_u64(seed);

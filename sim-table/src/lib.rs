@@ -22,6 +22,7 @@ pub mod aerosmith;
 pub mod can_imu;
 pub mod chamber;
 pub mod cia402;
+pub mod control;
 pub mod fault;
 pub mod imu;
 pub mod oscillator;

@@ -1,7 +1,7 @@
 //! `sim-table`: runs the simulated rate table and IMU until killed.
 //!
 //! Prints, one per line and flushed: `acl-pty <path>`, `imu-pty <path>`, `acl-tcp <addr>`, `imu-tcp <addr>`,
-//! `table-can <URI>`, `imu-can <URI>`, `chamber <URI>` (those that apply), `truth <calibration JSON>`, then `ready`.
+//! `control-tcp <addr>`, `table-can <URI>`, `imu-can <URI>`, `chamber <URI>` (those that apply), `truth <calibration JSON>`, then `ready`.
 //! With `--units N` a fixture of N IMUs replaces the single one: `unit <NAME> <URI>` and
 //! `unit-truth <NAME> <calibration JSON>` per unit instead of `imu-pty`, `imu-tcp` and `truth`.
 //! `--bench-units N` measures the physics thread's CPU for N units instead of serving.
@@ -42,6 +42,10 @@ struct Args {
     /// Serve the IMU frame stream on TCP.
     #[arg(long, value_name = "ADDR")]
     imu_tcp: Option<SocketAddr>,
+    /// Serve the control port on TCP: `mount R,P,Y` re-mounts the IMU as a person turning its cube would
+    /// (for tests and demonstrations that play the operator of a table with fewer axes).
+    #[arg(long, value_name = "ADDR")]
+    control_tcp: Option<SocketAddr>,
     /// Do not create pseudo-terminals.
     #[arg(long)]
     no_pty: bool,
@@ -324,6 +328,7 @@ fn run(args: Args) -> anyhow::Result<()> {
             imu_tcp: args.imu_tcp,
             can: can_serve(&args)?,
             chamber: chamber_serve(&args)?,
+            control_tcp: args.control_tcp,
         },
     )?;
     let mut out = std::io::stdout().lock();
@@ -338,6 +343,9 @@ fn run(args: Args) -> anyhow::Result<()> {
     }
     if let Some(a) = sim.imu_tcp() {
         writeln!(out, "imu-tcp {a}")?;
+    }
+    if let Some(a) = sim.control_tcp() {
+        writeln!(out, "control-tcp {a}")?;
     }
     if let Some(can) = &args.can {
         if !args.can_no_table {

@@ -183,6 +183,8 @@ pub struct ServeOptions {
     pub can: Option<CanServe>,
     /// Serve a simulated temperature chamber on Modbus TCP; it drives the IMU's temperature.
     pub chamber: Option<crate::chamber::ChamberServe>,
+    /// Serve the control port (`crate::control`: re-mount the IMU by hand) on TCP.
+    pub control_tcp: Option<SocketAddr>,
 }
 
 /// What the simulator serves on a CAN interface: the table's axes as CiA 402 nodes, the IMU stream as
@@ -264,6 +266,22 @@ struct Shared {
     unit_down: Vec<AtomicBool>,
 }
 
+impl crate::control::Hands for Shared {
+    fn mount(&self) -> Option<Mount> {
+        let st = self.lock();
+        st.units.is_empty().then(|| st.imu.mount())
+    }
+    fn set_mount(&self, m: Mount) -> bool {
+        let mut st = self.lock();
+        if !st.units.is_empty() {
+            return false;
+        }
+        tracing::info!("IMU re-mounted at roll, pitch, yaw {:?}°", m.rpy_deg);
+        st.imu.set_mount(m);
+        true
+    }
+}
+
 impl Shared {
     /// The state, even if a thread panicked while holding it: the state itself stays consistent between
     /// samples, and a simulator that keeps running is more useful than one that cascades panics.
@@ -333,6 +351,7 @@ pub struct SimHandle {
     acl_tcp: Option<SocketAddr>,
     imu_tcp: Option<SocketAddr>,
     chamber: Option<(SocketAddr, crate::chamber::SimChamber)>,
+    control_tcp: Option<SocketAddr>,
     truth: Calibration,
     units: Vec<UnitHandle>,
 }
@@ -360,6 +379,14 @@ impl SimHandle {
     /// Slave path of the IMU-stream pseudo-terminal.
     pub fn imu_pty(&self) -> Option<&Path> {
         self.imu_pty.as_ref().map(Pty::path)
+    }
+    /// The bound control port (`crate::control`), if served.
+    pub fn control_tcp(&self) -> Option<SocketAddr> {
+        self.control_tcp
+    }
+    /// Re-mounts the single IMU (a person turning its cube); `false` for a fixture of units.
+    pub fn set_mount(&self, m: Mount) -> bool {
+        crate::control::Hands::set_mount(self.shared.as_ref(), m)
     }
     /// The bound ACL TCP address (the real port when 0 was asked for).
     pub fn acl_tcp(&self) -> Option<SocketAddr> {
@@ -541,6 +568,7 @@ pub fn start(config: SimConfig, serve: ServeOptions) -> Result<SimHandle> {
         acl_tcp: None,
         imu_tcp: None,
         chamber: None,
+        control_tcp: None,
         truth: config.profile.deterministic,
         units: Vec::new(),
     };
@@ -587,6 +615,14 @@ pub fn start(config: SimConfig, serve: ServeOptions) -> Result<SimHandle> {
     }
     if let Some(can) = &serve.can {
         serve_can(&shared, &mut handle, can)?;
+    }
+    if let Some(addr) = serve.control_tcp {
+        let (l, local) = bind(addr, "control TCP")?;
+        let s = shared.clone();
+        handle.threads.push(spawn("control-tcp", move || {
+            crate::control::serve(l, s.as_ref(), &|| s.stopped())
+        })?);
+        handle.control_tcp = Some(local);
     }
     if let (Some(c), Some(ch)) = (&serve.chamber, chamber) {
         let s = shared.clone();

@@ -33,6 +33,8 @@ pub struct Sim {
     pub imu_tcp: Option<String>,
     /// The simulated chamber's URI (`--chamber ADDR`).
     pub chamber: Option<String>,
+    /// The control port (`--control-tcp ADDR`): the hands that re-mount the IMU.
+    pub control_tcp: Option<String>,
     pub truth: serde_json::Value,
     /// A fixture's units (`--units N`): (name, URI, truth), in order.
     pub units: Vec<(String, String, serde_json::Value)>,
@@ -62,6 +64,7 @@ impl Sim {
             acl_tcp: None,
             imu_tcp: None,
             chamber: None,
+            control_tcp: None,
             truth: serde_json::Value::Null,
             units: Vec::new(),
         };
@@ -76,6 +79,7 @@ impl Sim {
                 "acl-tcp" => sim.acl_tcp = Some(val.to_string()),
                 "imu-tcp" => sim.imu_tcp = Some(val.to_string()),
                 "chamber" => sim.chamber = Some(val.to_string()),
+                "control-tcp" => sim.control_tcp = Some(val.to_string()),
                 "truth" => sim.truth = serde_json::from_str(val).expect("truth JSON"),
                 "unit" => {
                     let (name, uri) = val.split_once(' ').expect("unit NAME URI");

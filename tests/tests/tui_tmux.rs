@@ -164,6 +164,159 @@ fn tui_on_a_single_axis_aerosmith_servo_rate_estop_quit() {
     t.wait("the exit", |s| s.iter().any(|l| l.trim() == "EXIT=0"));
 }
 
+/// One line to the in-process simulator's control port (the operator's hands), and its reply.
+fn control(addr: &str, line: &str) -> String {
+    use std::io::{BufRead, Write};
+    let mut s = std::net::TcpStream::connect(addr).unwrap_or_else(|e| panic!("control port {addr}: {e}"));
+    s.set_read_timeout(Some(Duration::from_secs(5))).unwrap();
+    s.write_all(format!("{line}\n").as_bytes()).unwrap();
+    let mut reply = String::new();
+    std::io::BufReader::new(s).read_line(&mut reply).unwrap();
+    reply.trim().to_string()
+}
+
+/// The IMU's mount (roll, pitch, yaw) an instruction asks for, from its words alone: "… the IMU's +x axis
+/// points up and its -z axis towards the platter's 0° mark" (as tests/tests/remount.rs reads it). The rows
+/// of the mount are the IMU axes that land on platform x (the mark), y (up × mark) and z (up).
+fn mount_asked(instruction: &str) -> [f64; 3] {
+    use nalgebra::{Matrix3, Rotation3, Vector3};
+    use ratectl_procedures::geometry::cube::{mount_of, SignedAxis};
+    let axis_after = |key: &str| -> Vector3<f64> {
+        let at = instruction
+            .find(key)
+            .unwrap_or_else(|| panic!("no `{key}` in `{instruction}`"));
+        let word = instruction[at + key.len()..].split_whitespace().next().unwrap();
+        word.parse::<SignedAxis>().unwrap().vector()
+    };
+    let up = axis_after("the IMU's ");
+    let mark = axis_after("and its ");
+    assert!(instruction.contains("towards the platter's 0° mark"), "{instruction}");
+    let r = Matrix3::from_rows(&[mark.transpose(), up.cross(&mark).transpose(), up.transpose()]);
+    mount_of(&Rotation3::from_matrix_unchecked(r)).rpy_deg
+}
+
+/// The step the re-mount panel on screen asks for, with its instruction.
+fn remount_panel(s: &[String]) -> Option<(u32, String)> {
+    let title = s.iter().find_map(|l| l.split("Re-mount the IMU (step ").nth(1))?;
+    let step = title.split(')').next()?.parse().ok()?;
+    let line = s.iter().find(|l| l.contains("Turn the cube so that"))?;
+    let cell = line.split('│').find(|c| c.contains("Turn the cube so that"))?;
+    Some((step, cell.trim().to_string()))
+}
+
+/// Six-position on an in-process single-axis Ideal Aerosmith from the TUI: its steps about the horizontal
+/// axes become re-mounts by hand, each asked in the re-mount panel with the table at rest, servo off. The
+/// test plays the operator through the simulator's control port: a wrong face up first, which the panel
+/// refuses with what the IMU sees, then at every panel the mount its words ask for, and Enter; the run
+/// goes past each re-mount to the end.
+#[test]
+fn tui_single_axis_six_position_asks_each_remount_in_its_panel_refuses_a_wrong_one_and_finishes() {
+    let dir = tempfile::tempdir().unwrap();
+    let log = dir.path().join("tui.log");
+    let config = dir.path().join("station.toml");
+    std::fs::write(&config, "[cube]\nsquareness_arcsec = 5\n").unwrap();
+    let rec = dir.path().join("run.mcap");
+    let t = Tmux::start_with(
+        "remount",
+        &log,
+        "",
+        &format!(
+            "--config {} --sim-table-protocol aerosmith --time-scale 50 --procedure six-position --record {}",
+            config.display(),
+            rec.display()
+        ),
+    );
+    let table = ratectl_tests::logged_address(&log, "simulator table link also on aerosmith+tcp://");
+    let hands = ratectl_tests::logged_address(&log, "simulator control port on tcp://");
+    t.wait("the procedure panel, ready", |s| {
+        s.iter().any(|l| l.contains("Procedure six-position")) && s.iter().any(|l| l.contains("ready: g starts"))
+    });
+    t.keys(&["g"]);
+    t.wait("the start confirmation", |s| {
+        s.iter().any(|l| l.contains("start procedure six-position (12 steps)?"))
+    });
+    t.keys(&["y"]);
+    let s = t.wait_for(Duration::from_secs(30), "the first re-mount panel", |s| {
+        remount_panel(s).is_some()
+    });
+    let all = s.join("\n");
+    let (step, instruction) = remount_panel(&s).unwrap();
+    assert_eq!(step, 4, "{all}");
+    assert_eq!(
+        instruction, "Turn the cube so that the IMU's +x axis points up and its -z axis towards the platter's 0° mark.",
+        "{all}"
+    );
+    assert!(
+        all.contains("The table is at rest at 0° with its servo off") && all.contains("Enter: done · a: abort the run"),
+        "{all}"
+    );
+    assert_eq!(steps_done(&s), Some(3), "{all}");
+    assert_eq!(
+        aerosmith(&table, "PVE"),
+        "0",
+        "the table is at rest during the re-mount"
+    );
+    // The wrong face up (roll −90° takes the IMU's y to platform z): refused with what the IMU sees.
+    assert_eq!(control(&hands, "mount -90,0,0"), "ok");
+    std::thread::sleep(Duration::from_millis(1000));
+    t.keys(&["Enter"]);
+    let s = t.wait("the refusal in the panel", |s| {
+        s.iter().any(|l| l.contains("Refused: +y is up, expected +x"))
+    });
+    assert_eq!(remount_panel(&s).map(|p| p.0), Some(4), "{}", s.join("\n"));
+    assert_eq!(
+        steps_done(&s),
+        Some(3),
+        "nothing measured on the wrong mount:\n{}",
+        s.join("\n")
+    );
+    // Now each panel as it asks, to the end of the run.
+    let mut asked = vec![4];
+    let mut current = (step, instruction);
+    loop {
+        let m = mount_asked(&current.1);
+        assert_eq!(control(&hands, &format!("mount {},{},{}", m[0], m[1], m[2])), "ok");
+        t.keys(&["Enter"]);
+        let answered = current.0;
+        t.wait("the panel closed", |s| {
+            remount_panel(s).is_none_or(|(step, _)| step != answered)
+        });
+        let s = t.wait_for(Duration::from_secs(30), "the run past the re-mount", |s| {
+            s.iter().any(|l| l.contains("FINISHED"))
+                || remount_panel(s).is_some_and(|(step, _)| step != answered)
+                || s.iter().any(|l| l.contains("Refused:") || l.contains("FAILED"))
+        });
+        let all = s.join("\n");
+        assert!(!all.contains("Refused:") && !all.contains("FAILED"), "{all}");
+        match remount_panel(&s) {
+            Some(next) => {
+                assert!(
+                    steps_done(&s).is_some_and(|n| n >= answered as usize),
+                    "the run went past step {answered}:\n{all}"
+                );
+                asked.push(next.0);
+                current = next;
+            }
+            None => break,
+        }
+        assert!(asked.len() <= 5, "{asked:?}");
+    }
+    assert_eq!(asked, [4, 7, 8, 11, 12]);
+    let s = t.wait("the run finished", |s| {
+        s.iter()
+            .any(|l| l.contains("procedure six-position finished: every step done, the table at rest"))
+    });
+    assert_eq!(steps_done(&s), Some(12), "{}", s.join("\n"));
+    assert_eq!(aerosmith(&table, "PVE"), "0");
+    t.keys(&["q"]);
+    let s = exited(&t);
+    assert!(s.iter().any(|l| l.trim() == "EXIT=0"), "{}", s.join("\n"));
+    let r = ratectl_tests::read_recording(&rec).unwrap_or_else(|e| panic!("no recording at {}: {e}", rec.display()));
+    let count = |k: ratectl_recordings::EventKind| r.events.iter().filter(|(_, e)| e.event == k).count();
+    assert_eq!(count(ratectl_recordings::EventKind::Remounted), 5);
+    assert_eq!(count(ratectl_recordings::EventKind::RemountRefused), 1);
+}
+
 #[test]
 fn tui_servo_rate_estop_quit() {
     let dir = tempfile::tempdir().unwrap();

@@ -3,8 +3,9 @@
 use crate::cli::fit::{self as fitting, FitArgs};
 use crate::config::Config;
 use anyhow::{bail, Context as _, Result};
-use ratectl_procedures::estimate::fit::FitOptions;
+use ratectl_procedures::estimate::fit::{FitOptions, FixtureTilt};
 use ratectl_procedures::estimate::uncertainty::NoiseModel;
+use ratectl_procedures::geometry::cube::Cube;
 use ratectl_procedures::model::profile::ImuProfile;
 use ratectl_procedures::procedure::plan::{self, Plan, Table};
 use ratectl_procedures::procedure::timing::SettleModel;
@@ -27,6 +28,9 @@ pub struct PlanArgs {
     /// Find the dwell at which a parameter (or a group) reaches this σ, e.g. `gyroscope.scale_factor_ppm=5`.
     #[arg(long, value_name = "NAME=SIGMA")]
     pub target: Option<String>,
+    /// Plan for a table of this many axes (1, 2 or 3): what it cannot reach becomes a re-mount by hand.
+    #[arg(long, value_name = "N", default_value_t = 3, value_parser = clap::value_parser!(u8).range(1..=3))]
+    pub table_axes: u8,
     #[arg(long)]
     pub json: bool,
     #[command(flatten)]
@@ -56,13 +60,20 @@ pub fn table(cfg: &Config) -> Table {
 }
 
 pub fn plan_cmd(args: PlanArgs, cfg: &Config) -> Result<()> {
-    let mut p = Procedure::load(&args.name, &cfg.context())?;
-    if let Some(d) = args.dwell_s {
-        p.set_dwell_s(d)?;
+    let p = crate::cli::procedure::load(&args.name, args.dwell_s, args.table_axes, cfg)?;
+    let remounts = p.remounts(&cfg.context()).len();
+    if remounts > 0 && args.optimize_order {
+        bail!(
+            "--optimize-order: procedure '{}' on a {}-axis table re-mounts the IMU by hand {remounts} time(s), \
+             grouped by placement; reordering would undo that",
+            p.name,
+            args.table_axes
+        );
     }
     let noise = plan_noise(&args.fit)?;
     let source = noise.source.clone();
-    let opts = fitting::options(&args.fit, Some(noise), cfg.site)?;
+    let mut opts = fitting::options(&args.fit, Some(noise), cfg.site)?;
+    opts.fixture = fixture_tilt(&p, cfg);
     let t = table(cfg);
     let mut dwell_s = p
         .steps
@@ -103,6 +114,9 @@ pub fn plan_cmd(args: PlanArgs, cfg: &Config) -> Result<()> {
             "minimum_s": result.schedule.minimum_s,
             "dwell_s": dwell_s,
             "steps": result.order,
+            "table_axes": args.table_axes,
+            "remounts": remounts,
+            "squareness_arcsec": opts.fixture.as_ref().map(|_| cfg.cube.unwrap_or(Cube::NOMINAL).squareness_arcsec),
             "estimator": opts.estimator,
             "noise_model": source,
         });
@@ -119,8 +133,26 @@ pub fn plan_cmd(args: PlanArgs, cfg: &Config) -> Result<()> {
                 &opts
             )
         );
+        if remounts > 0 {
+            let cube = cfg.cube.unwrap_or(Cube::NOMINAL);
+            println!(
+                "{remounts} operator step(s): the IMU re-mounted by hand in its cube (the duration leaves out the \
+                 operator's time); cube squareness {} arcsec 1σ{} in σ",
+                cube.squareness_arcsec,
+                if cfg.cube.is_none() {
+                    " (no [cube] in the station configuration)"
+                } else {
+                    ""
+                }
+            );
+        }
     }
     Ok(())
+}
+
+/// The cube's squareness for the fit of procedure `p`, where it re-mounts the IMU.
+pub fn fixture_tilt(p: &Procedure, cfg: &Config) -> Option<FixtureTilt> {
+    ratectl_procedures::procedure::adapt::fixture_tilt(p, &cfg.cube.unwrap_or(Cube::NOMINAL))
 }
 
 fn text(name: &str, r: &Plan, base: Option<&Plan>, dwell_s: f64, source: &str, opts: &FitOptions) -> String {

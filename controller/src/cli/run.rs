@@ -55,6 +55,11 @@ pub struct RunArgs {
     /// With --optimize-order: the reordered procedure may take at most this many times as long.
     #[arg(long, value_name = "RATIO", default_value_t = 1.5, requires = "optimize_order")]
     pub max_time_ratio: f64,
+    /// On a table with fewer axes, who confirms each re-mount of the IMU in its cube: `stdin` prints the
+    /// instruction on stderr and reads Enter from stdin (each re-mount is checked against gravity); `fail`
+    /// (the default) refuses a procedure that needs one, before anything moves.
+    #[arg(long, value_name = "MODE")]
+    pub operator: Option<crate::engine::operator::OperatorMode>,
     #[command(flatten)]
     pub fit: crate::cli::fit::FitArgs,
     #[command(flatten)]
@@ -85,6 +90,7 @@ async fn run_procedure(args: RunArgs, cfg: Config, out: &mut crate::output::prog
         max_time_ratio: args.max_time_ratio,
         fit: &args.fit,
         production: &args.production,
+        operator: args.operator,
     };
     let mut session = session::connect(&req, prepared, out).await?;
     let cancel = CancellationToken::new();
@@ -112,7 +118,7 @@ fn dry_run(args: &RunArgs, cfg: &Config, mut procedure: Procedure) -> Result<Exi
         doc["valid"] = serde_json::json!(true);
         println!("{}", serde_json::to_string_pretty(&doc)?);
     } else {
-        crate::cli::procedure::print_plan(&procedure);
+        crate::cli::procedure::print_plan(&procedure, cfg);
         println!(
             "valid: every step within the limits; estimated duration {:.1} s (physical minimum {:.1} s); \
              dry run, nothing moved",

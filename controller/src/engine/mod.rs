@@ -8,6 +8,7 @@ pub mod fewer_axes;
 pub mod fixture;
 pub mod guardian;
 pub mod links;
+pub mod operator;
 pub mod recorder;
 pub mod resume;
 pub mod safety;

@@ -45,6 +45,8 @@ pub struct Request<'a> {
     pub max_time_ratio: f64,
     pub fit: &'a FitArgs,
     pub production: &'a ProductionArgs,
+    /// Who confirms the re-mounts of a table with fewer axes; `None` refuses them, as `fail` does.
+    pub operator: Option<crate::engine::operator::OperatorMode>,
 }
 
 /// The procedure, checked against the limits, and the config with the limits it runs under.
@@ -54,6 +56,9 @@ pub struct Prepared {
     /// The site and the IMU's mounting of the config.
     ctx: Context,
     resume: Option<crate::engine::resume::Resume>,
+    /// As asked, for the procedure to be loaded again for a table with fewer axes.
+    name: String,
+    dwell_s: Option<f64>,
 }
 
 /// Prepare: loads the procedure (`dwell_s` replacing its dwells), derives the limits it runs under and checks
@@ -86,7 +91,59 @@ pub fn prepare(name: &str, dwell_s: Option<f64>, resume: Option<&Path>, cfg: Con
         cfg,
         ctx,
         resume,
+        name: name.to_string(),
+        dwell_s,
     })
+}
+
+/// The procedure as a table of `axes` axes runs it (see `ratectl_procedures::procedure::adapt`), with the
+/// limits it runs under; `prepared` as it is on three axes. Refuses what a run with re-mounts cannot do, and
+/// a run with re-mounts without an operator, before anything moves.
+fn for_table(prepared: &mut Prepared, axes: u8, req: &Request<'_>, units: bool) -> Result<()> {
+    if axes >= 3 {
+        return Ok(());
+    }
+    let mut p = Procedure::load_for(&prepared.name, &prepared.ctx, &prepared.cfg.reach(axes))?;
+    if let Some(d) = prepared.dwell_s {
+        p.set_dwell_s(d)?;
+    }
+    let remounts = p.remounts(&prepared.ctx);
+    let Some(first) = remounts.first() else {
+        return Ok(());
+    };
+    let what = format!(
+        "procedure '{}' on this {axes}-axis table re-mounts the IMU by hand {} time(s), first before step {}",
+        p.name,
+        remounts.len(),
+        first.index
+    );
+    if units {
+        anyhow::bail!("{what}: a fixture of several units cannot be re-mounted in one cube");
+    }
+    if prepared.resume.is_some() {
+        anyhow::bail!("{what}: a run with re-mounts cannot be resumed; run it again from the start");
+    }
+    if req.optimize_order {
+        anyhow::bail!("{what}, grouped by placement: --optimize-order would undo that");
+    }
+    if prepared.cfg.cube.is_none() {
+        anyhow::bail!(
+            "{what}: describe the cube fixture in the station configuration's [cube] (squareness_arcsec at \
+             least; see docs/src/hardware/serial-tcp-spi.md)"
+        );
+    }
+    if req.operator != Some(crate::engine::operator::OperatorMode::Stdin) {
+        let m = first.mount.expect("a re-mount step carries its mount");
+        anyhow::bail!(
+            "{what} ({}): give --operator stdin to confirm each at the terminal, or run it from the TUI",
+            crate::cli::procedure::instruction(&m, &prepared.cfg)
+        );
+    }
+    prepared.cfg.limits = safety::limits_for(&p, &prepared.cfg.limits)?;
+    safety::check_procedure(&p, &prepared.cfg.limits)?;
+    tracing::info!("{what}");
+    prepared.procedure = p;
+    Ok(())
 }
 
 /// A run connected: its links open, its recording started.
@@ -112,6 +169,8 @@ pub struct Session {
     record_path: PathBuf,
     recorder: RecorderThread,
     rec: RecorderHandle,
+    /// Who re-mounts the IMU, for a procedure that needs it on this table.
+    operator: Option<crate::engine::operator::OperatorLink>,
 }
 
 /// Connect: resolves the links (or starts the simulator), settles the fit's options (and with
@@ -119,9 +178,11 @@ pub struct Session {
 pub async fn connect(req: &Request<'_>, prepared: Prepared, out: &mut RunOutput) -> Result<Session> {
     let Prepared {
         mut procedure,
-        cfg,
+        mut cfg,
         ctx,
-        resume,
+        mut resume,
+        name,
+        dwell_s,
     } = prepared;
     let crate::engine::links::Links {
         table_uri,
@@ -195,6 +256,18 @@ pub async fn connect(req: &Request<'_>, prepared: Prepared, out: &mut RunOutput)
     let (table, axes) = fewer_axes::LockedAxes::wrap(table)
         .await
         .with_context(|| format!("the table at {table_uri} does not say how many axes it has"))?;
+    // What the table cannot reach becomes a re-mount by hand, or the run is refused here.
+    let mut again = Prepared {
+        procedure,
+        cfg,
+        ctx,
+        resume,
+        name,
+        dwell_s,
+    };
+    for_table(&mut again, axes, req, !units.is_empty())?;
+    (procedure, cfg, resume) = (again.procedure, again.cfg, again.resume);
+    let operator = (!procedure.remounts(&ctx).is_empty()).then(crate::engine::operator::stdin);
     fewer_axes::check_procedure(&procedure, axes).map_err(anyhow::Error::msg)?;
     let table = safety::Supervised::new(table, cfg.limits);
 
@@ -233,7 +306,9 @@ pub async fn connect(req: &Request<'_>, prepared: Prepared, out: &mut RunOutput)
         extra,
     };
     let fit_opts = if fitted {
-        Some(crate::cli::fit::options(req.fit, noise.clone(), ctx.site)?)
+        let mut o = crate::cli::fit::options(req.fit, noise.clone(), ctx.site)?;
+        o.fixture = crate::cli::plan::fixture_tilt(&procedure, &cfg);
+        Some(o)
     } else {
         None
     };
@@ -261,6 +336,7 @@ pub async fn connect(req: &Request<'_>, prepared: Prepared, out: &mut RunOutput)
         record_path,
         recorder,
         rec,
+        operator,
     })
 }
 
@@ -324,6 +400,9 @@ impl Session {
             cancel.clone(),
         )
         .with_progress(out.sender());
+        if let Some(op) = self.operator.take() {
+            seq = seq.with_operator(op);
+        }
         if let Some(done) = self.done.take() {
             seq = seq.with_done(done);
         }

@@ -180,8 +180,13 @@ mod with_sim {
                     }
                     c
                 }),
+                // A table with fewer axes has the operator re-mount the IMU: the port plays those hands.
+                control_tcp: (config.table.axes < 3).then(|| std::net::SocketAddr::from(([127, 0, 0, 1], 0))),
             };
             let h = sim_table::start(config, serve)?;
+            if let Some(addr) = h.control_tcp() {
+                tracing::info!("simulator control port on tcp://{addr} (`mount R,P,Y` re-mounts the IMU)");
+            }
             if let Some(addr) = h.acl_tcp() {
                 let what = match self.sim_table_protocol {
                     sim_table::TableProtocol::Acutrol3000 => "ACL",

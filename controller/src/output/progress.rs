@@ -88,6 +88,22 @@ pub enum Event {
         index: u32,
     },
     Resumed,
+    /// Before step k the operator is asked to re-mount the IMU; `refused` says why the previous confirmation
+    /// was not accepted.
+    Operator {
+        k: usize,
+        n: usize,
+        index: u32,
+        instruction: String,
+        #[serde(skip_serializing_if = "Option::is_none")]
+        refused: Option<String>,
+    },
+    /// The re-mount before step k was checked against gravity and accepted.
+    Remounted {
+        k: usize,
+        n: usize,
+        index: u32,
+    },
     RunEnd {
         /// The exit status: 0, 130 (interrupted) or 1.
         status: u8,
@@ -477,6 +493,20 @@ async fn observe(
             SeqEvent::Resumed => {
                 status.holding = false;
                 sink.emit(&Event::Resumed);
+            }
+            SeqEvent::Operator(pos, instruction, refused) => {
+                let index = at(*pos).0;
+                sink.emit(&Event::Operator {
+                    k: pos + 1,
+                    n,
+                    index,
+                    instruction: instruction.clone(),
+                    refused: refused.clone(),
+                });
+            }
+            SeqEvent::Remounted(pos) => {
+                let index = at(*pos).0;
+                sink.emit(&Event::Remounted { k: pos + 1, n, index });
             }
         }
         if let Some(b) = &bar {

@@ -8,6 +8,7 @@
 
 use super::procedure::{FitView, ProcView, RunState};
 use crate::config::Limits;
+use crate::engine::operator::{Prompt, Reply};
 use crate::engine::sequencer::SeqEvent;
 use nalgebra::Vector3;
 use ratatui::crossterm::event::{KeyCode, KeyEvent, KeyEventKind, KeyModifiers};
@@ -38,6 +39,9 @@ pub const ADEV_BUFFER_S: f64 = 600.0;
 pub const ADEV_PERIOD_S: f64 = 1.0;
 /// Fewest static samples before a curve is computed (a few octaves of τ).
 pub const ADEV_MIN_SAMPLES: usize = 64;
+
+/// Why the run stops when the operator gives up a re-mount in the TUI (`a` in the re-mount panel).
+pub const OPERATOR_ABORT: &str = "the operator aborted in the TUI";
 
 /// IMU channel names, in [`ImuPoint::values`] order.
 pub const CHANNELS: [&str; 6] = ratectl_procedures::noise::Channel::NAMES;
@@ -89,6 +93,8 @@ pub enum Effect {
     StartProcedure,
     /// Pause (`true`: hold before the next step) or resume the procedure.
     Pause(bool),
+    /// Answer the sequencer's re-mount prompt: done (it checks the mount against gravity) or abort.
+    Operator(Reply),
 }
 
 /// What the table task reports back.
@@ -400,6 +406,9 @@ pub struct App {
     /// With `--calibration`, or once `u` applied a finished run's fit: the IMU panel shows calibrated values.
     pub calibration: Option<LiveCal>,
     pub adev: AdevView,
+    /// The re-mount the sequencer waits for (a table with fewer axes): its panel shows over the screen
+    /// whenever no other question does, until Enter (done) or `a` (abort) answers it, or the run ends.
+    pub remount: Option<Prompt>,
 }
 
 fn is_at_rest(st: &[AxisState; 3]) -> bool {
@@ -441,6 +450,7 @@ impl App {
             now_s: 0.0,
             calibration: None,
             adev: AdevView::new(ratectl_procedures::procedure::DEFAULT_SAMPLE_RATE_HZ),
+            remount: None,
         }
     }
 
@@ -570,16 +580,40 @@ impl App {
     pub fn on_seq(&mut self, ev: SeqEvent) {
         let now = self.now_s;
         if let Some(p) = self.proc.as_mut() {
-            if let SeqEvent::Flagged(i, why) = &ev {
-                self.status = Some(format!("step {} flagged: {why}; measuring it again", i + 1));
+            match &ev {
+                SeqEvent::Flagged(i, why) => {
+                    self.status = Some(format!("step {} flagged: {why}; measuring it again", i + 1));
+                }
+                SeqEvent::Remounted(i) => {
+                    self.status = Some(format!(
+                        "step {}: re-mount accepted (the IMU sees gravity where the step needs it); the run goes on",
+                        i + 1
+                    ));
+                }
+                _ => {}
             }
             p.on_seq(ev, now);
         }
     }
 
+    /// The sequencer asks the operator to re-mount the IMU (again, with the reason, when the last
+    /// confirmation was refused): the re-mount panel shows.
+    pub fn on_prompt(&mut self, p: Prompt) {
+        self.status = Some(match &p.refused {
+            Some(why) => format!("step {}: re-mount refused: {why}", p.step),
+            None => format!(
+                "step {}: re-mount the IMU by hand; the table is at rest with its servo off",
+                p.step
+            ),
+        });
+        self.remount = Some(p);
+    }
+
     /// The procedure run has ended (`Err((interrupted, why))` when it stopped early).
     pub fn on_proc_finished(&mut self, outcome: Result<(), (bool, String)>, recording: Option<String>) {
         let now = self.now_s;
+        // Nobody waits for an answer any more.
+        self.remount = None;
         let Some(p) = self.proc.as_mut() else { return };
         self.status = Some(match &outcome {
             Ok(()) => format!("procedure {} finished: every step done, the table at rest", p.name),
@@ -598,6 +632,10 @@ impl App {
             self.status = Some("no procedure loaded: start the TUI with --procedure".into());
             return Vec::new();
         };
+        if let Some(why) = &p.refused {
+            self.status = Some(format!("refused: {why}"));
+            return Vec::new();
+        }
         match &p.run {
             RunState::Pausing | RunState::Paused => {
                 let p = self.proc.as_mut().map(|p| {
@@ -617,11 +655,17 @@ impl App {
             self.status = Some("refused: manual commands are still pending".into());
             return Vec::new();
         }
-        let q = format!(
+        let mut q = format!(
             "start procedure {} ({} steps)? It servos every axis and moves the table.",
             p.name,
             p.steps.len()
         );
+        if p.remounts > 0 {
+            q += &format!(
+                " It stops {} time(s) at rest, servo off, for the IMU to be re-mounted by hand.",
+                p.remounts
+            );
+        }
         self.overlay = Overlay::ConfirmStart(q);
         Vec::new()
     }
@@ -716,6 +760,9 @@ impl App {
         if key.code == KeyCode::Char('c') && key.modifiers.contains(KeyModifiers::CONTROL) {
             return self.request_quit();
         }
+        if self.overlay == Overlay::None && self.remount.is_some() {
+            return self.on_remount_key(key);
+        }
         match std::mem::replace(&mut self.overlay, Overlay::None) {
             Overlay::Help => {
                 // Any key closes the help; only `?`, Esc and q are swallowed.
@@ -773,6 +820,39 @@ impl App {
         }
     }
 
+    /// A key while the re-mount panel shows: Enter confirms, `a` aborts the run; help and quit still work
+    /// (the panel comes back when their question closes), and the E-stop is handled before this.
+    fn on_remount_key(&mut self, key: KeyEvent) -> Vec<Effect> {
+        let step = self.remount.as_ref().map_or(0, |p| p.step);
+        match key.code {
+            KeyCode::Enter => {
+                self.remount = None;
+                self.status = Some(format!(
+                    "step {step}: re-mount confirmed; checking the IMU against gravity"
+                ));
+                vec![Effect::Operator(Reply::Done)]
+            }
+            KeyCode::Char('a') | KeyCode::Char('A') => {
+                self.remount = None;
+                self.status = Some(format!(
+                    "step {step}: re-mount aborted: the run stops, the table stays at rest"
+                ));
+                vec![Effect::Operator(Reply::Abort(OPERATOR_ABORT.into()))]
+            }
+            KeyCode::Char('?') => {
+                self.overlay = Overlay::Help;
+                Vec::new()
+            }
+            KeyCode::Char('q') => self.request_quit(),
+            _ => {
+                self.status = Some(format!(
+                    "step {step}: the run waits for the re-mount: Enter when it is done, a aborts, Space E-stop"
+                ));
+                Vec::new()
+            }
+        }
+    }
+
     fn send(&mut self, cmds: Vec<TableCmd>) -> Vec<Effect> {
         if cmds.is_empty() {
             return Vec::new();
@@ -783,6 +863,8 @@ impl App {
 
     fn request_estop(&mut self) -> Vec<Effect> {
         self.overlay = Overlay::None;
+        // The E-stop ends the run: the re-mount it waited for is moot.
+        self.remount = None;
         self.estop = EStop::Requested;
         self.status = Some("E-STOP: bringing every axis to rest, interlocks opening".into());
         vec![Effect::EStop]
@@ -1071,6 +1153,14 @@ impl App {
 
     /// The keys that apply now, for the footer.
     pub fn context_keys(&self) -> Vec<(&'static str, &'static str)> {
+        if self.overlay == Overlay::None && self.remount.is_some() {
+            return vec![
+                ("Enter", "re-mounted: check it"),
+                ("a", "abort the run"),
+                ("?", "help"),
+                ("q", "quit"),
+            ];
+        }
         match &self.overlay {
             Overlay::Help => vec![("?/Esc", "close help")],
             Overlay::Form(_) => vec![("0-9 . -", "type value"), ("Enter", "check"), ("Esc", "cancel")],
@@ -1151,6 +1241,10 @@ pub const HELP: &[(&str, &str)] = &[
     ("g", "start the procedure (confirmed: it moves the table), or resume it"),
     ("h", "pause the procedure: the current step finishes, then it holds"),
     ("a", "abort the procedure: E-stop, every axis to rest"),
+    (
+        "Enter / a",
+        "re-mount panel: done (the mount is checked against gravity) / abort the run",
+    ),
     (
         "u",
         "apply the finished run's fit to the live IMU readouts (calibrated row)",
@@ -1481,6 +1575,132 @@ pub(crate) mod tests {
         let mut c = app();
         assert!(c.on_key(ch('g')).is_empty());
         assert!(c.status.as_deref().unwrap().contains("--procedure"));
+    }
+
+    /// The first re-mount of six-position on a single-axis table, as the sequencer asks it.
+    pub fn remount_prompt(refused: Option<&str>) -> Prompt {
+        Prompt {
+            step: 4,
+            instruction: "turn the cube so that the IMU's +x axis points up and its -z axis towards the platter's \
+                          0° mark"
+                .into(),
+            refused: refused.map(str::to_string),
+        }
+    }
+
+    /// A run started and waiting, before step 4, for the operator to re-mount the IMU.
+    pub fn app_waiting_for_a_remount() -> App {
+        let mut a = proc_app();
+        a.proc.as_mut().unwrap().remounts = 5;
+        a.on_key(ch('g'));
+        let Overlay::ConfirmStart(q) = &a.overlay else {
+            panic!("{:?}", a.overlay)
+        };
+        assert!(
+            q.contains("It stops 5 time(s) at rest, servo off, for the IMU to be re-mounted by hand"),
+            "{q}"
+        );
+        assert_eq!(a.on_key(ch('y')), vec![Effect::StartProcedure]);
+        a.on_seq(SeqEvent::Started);
+        a.on_seq(SeqEvent::StepStarted(3));
+        let p = remount_prompt(None);
+        a.on_seq(SeqEvent::Operator(3, p.instruction.clone(), None));
+        a.on_prompt(p);
+        a
+    }
+
+    #[test]
+    fn a_remount_prompt_shows_its_panel_and_enter_answers_done() {
+        let mut a = app_waiting_for_a_remount();
+        assert_eq!(a.remount, Some(remount_prompt(None)));
+        assert_eq!(a.proc.as_ref().unwrap().steps[3].state, StepState::Remounting);
+        let st = a.status.clone().unwrap();
+        assert!(st.contains("step 4: re-mount the IMU by hand"), "{st}");
+        assert_eq!(a.context_keys()[0], ("Enter", "re-mounted: check it"));
+        // Other keys answer nothing, and no manual command gets through: the panel stays.
+        for k in ['s', 'r', 'g', 'h', 'x'] {
+            assert!(a.on_key(ch(k)).is_empty(), "{k}");
+        }
+        assert_eq!(a.overlay, Overlay::None);
+        assert_eq!(a.remount, Some(remount_prompt(None)));
+        assert!(a.status.as_deref().unwrap().contains("Enter when it is done"));
+        assert_eq!(a.on_key(key(KeyCode::Enter)), vec![Effect::Operator(Reply::Done)]);
+        assert_eq!(a.remount, None);
+        assert!(a
+            .status
+            .as_deref()
+            .unwrap()
+            .contains("checking the IMU against gravity"));
+        // A second Enter is a main-screen key again: it answers nothing.
+        assert!(a.on_key(key(KeyCode::Enter)).is_empty());
+        // Accepted: the step goes on.
+        a.on_seq(SeqEvent::Remounted(3));
+        assert_eq!(a.proc.as_ref().unwrap().steps[3].state, StepState::Moving);
+        assert!(a.status.as_deref().unwrap().contains("step 4: re-mount accepted"));
+    }
+
+    #[test]
+    fn a_refused_remount_is_asked_again_with_the_reason_and_a_aborts_the_run() {
+        let mut a = app_waiting_for_a_remount();
+        assert_eq!(a.on_key(key(KeyCode::Enter)), vec![Effect::Operator(Reply::Done)]);
+        let why = "+y is up, expected +x (90.0° from the expected direction, more than 1°)";
+        a.on_prompt(remount_prompt(Some(why)));
+        assert_eq!(a.remount.as_ref().and_then(|p| p.refused.as_deref()), Some(why));
+        assert_eq!(
+            a.status.as_deref(),
+            Some(format!("step 4: re-mount refused: {why}").as_str())
+        );
+        assert_eq!(
+            a.on_key(ch('a')),
+            vec![Effect::Operator(Reply::Abort(OPERATOR_ABORT.into()))]
+        );
+        assert_eq!(OPERATOR_ABORT, "the operator aborted in the TUI");
+        assert_eq!(a.remount, None);
+        assert!(a.procedure_active(), "the sequencer ends the run");
+        a.on_proc_finished(
+            Err((
+                false,
+                "step 4: the re-mount was not confirmed: the operator aborted in the TUI".into(),
+            )),
+            None,
+        );
+        assert!(matches!(&a.proc.as_ref().unwrap().run, RunState::Failed(w) if w.contains("aborted in the TUI")));
+        assert_eq!(a.proc.as_ref().unwrap().steps[3].state, StepState::Pending);
+    }
+
+    #[test]
+    fn the_estop_works_while_the_remount_panel_shows_and_quit_asks_over_it() {
+        let mut a = app_waiting_for_a_remount();
+        // Quitting asks first (a run holds the table); staying brings the panel back.
+        assert!(a.on_key(ch('q')).is_empty());
+        assert_eq!(a.overlay, Overlay::ConfirmQuit);
+        assert!(a.on_key(ch('n')).is_empty());
+        assert_eq!(a.overlay, Overlay::None);
+        assert!(a.remount.is_some());
+        // Help too, and Enter there does not answer the prompt.
+        a.on_key(ch('?'));
+        assert_eq!(a.overlay, Overlay::Help);
+        assert!(a.on_key(key(KeyCode::Esc)).is_empty());
+        assert!(a.remount.is_some());
+        assert_eq!(a.on_key(ch(' ')), vec![Effect::EStop]);
+        assert_eq!(a.remount, None, "the E-stop ends the run: nothing to answer");
+        assert_eq!(a.estop, EStop::Requested);
+        // A run that ends while the panel shows takes it away.
+        let mut b = app_waiting_for_a_remount();
+        b.on_proc_finished(Err((true, "E-stop".into())), None);
+        assert_eq!(b.remount, None);
+    }
+
+    #[test]
+    fn a_procedure_this_table_cannot_run_is_refused_with_the_reason() {
+        let why = "procedure 'six-position' on this 1-axis table re-mounts the IMU by hand 5 time(s), first before \
+                   step 4: describe the cube fixture in the station configuration's [cube]";
+        let mut a = proc_app();
+        a.proc = a.proc.map(|p| p.with_refusal(Some(why.into())));
+        assert!(a.on_key(ch('g')).is_empty());
+        assert_eq!(a.overlay, Overlay::None, "no start question");
+        assert_eq!(a.status, Some(format!("refused: {why}")));
+        assert_eq!(a.proc.as_ref().unwrap().run, RunState::Ready);
     }
 
     #[test]

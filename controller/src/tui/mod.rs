@@ -17,9 +17,10 @@ pub mod ui;
 pub mod worker;
 
 use crate::config::Config;
+use crate::engine::operator::{OperatorLink, Prompt, Reply};
 use crate::engine::recorder::{RecorderHandle, RecorderThread};
-use crate::engine::safety;
 use crate::engine::sequencer::{run_safely, ImuMsg, SeqEvent, Sequencer, Stop};
+use crate::engine::{fewer_axes, safety};
 use anyhow::{bail, Context as _, Result};
 use app::{App, Effect, TableEvent};
 use clap::Args;
@@ -72,6 +73,8 @@ struct ImuFeed {
 /// What the procedure task reports back to the UI.
 enum ProcUpdate {
     Seq(SeqEvent),
+    /// The sequencer waits for the operator to re-mount the IMU.
+    Prompt(Prompt),
     /// The run ended: `Err((interrupted, why))` when it stopped early; where it was recorded.
     Finished(Result<(), (bool, String)>, Option<String>),
 }
@@ -85,16 +88,60 @@ struct ProcSetup {
     truth: Option<Calibration>,
     /// How the run's data are fitted: on the simulator its IMU profile is the noise model.
     fit: ratectl_procedures::estimate::fit::FitOptions,
+    /// Why the procedure cannot run on this table (see [`for_table`]), when it cannot.
+    refused: Option<String>,
+}
+
+/// The procedure `name` as a table of `axes` axes runs it (see `ratectl_procedures::procedure::adapt`): the
+/// steps it cannot reach become re-mounts by hand, which the TUI's re-mount panel asks for. `cfg.limits`
+/// become the ones it runs under. A procedure that still turns an axis the table has not is an error; one
+/// that needs a re-mount on a station without `[cube]` comes with the reason it cannot run (shown, and
+/// nothing moves), as `ratectl run` refuses it.
+fn for_table(name: &str, axes: u8, cfg: &mut Config) -> Result<(Procedure, Option<String>)> {
+    let ctx = cfg.context();
+    let p = Procedure::load_for(name, &ctx, &cfg.reach(axes))?;
+    cfg.limits = safety::limits_for(&p, &cfg.limits)?;
+    safety::check_procedure(&p, &cfg.limits)?;
+    fewer_axes::check_procedure(&p, axes).map_err(anyhow::Error::msg)?;
+    let remounts = p.remounts(&ctx);
+    let Some(first) = remounts.first() else {
+        return Ok((p, None));
+    };
+    let what = format!(
+        "procedure '{}' on this {axes}-axis table re-mounts the IMU by hand {} time(s), first before step {}",
+        p.name,
+        remounts.len(),
+        first.index
+    );
+    if cfg.cube.is_none() {
+        let why = format!(
+            "{what}: describe the cube fixture in the station configuration's [cube] (squareness_arcsec at \
+             least; see docs/src/hardware/serial-tcp-spi.md)"
+        );
+        tracing::warn!("{why}");
+        return Ok((p, Some(why)));
+    }
+    tracing::info!("{what}: the re-mount panel asks for each");
+    Ok((p, None))
+}
+
+/// The sequencer's end of the operator link, and the prompts it sends, which the run forwards to the UI
+/// (the UI keeps the sender of the replies).
+struct Operator {
+    link: OperatorLink,
+    prompts: mpsc::UnboundedReceiver<Prompt>,
 }
 
 /// One procedure run: borrows the table from the table task, records, runs the sequencer (the same one
-/// `ratectl run` uses) with a progress hook and a pause control, and gives the table back.
+/// `ratectl run` uses) with a progress hook, a pause control and the operator link (the re-mount panel),
+/// and gives the table back.
 async fn run_procedure(
     setup: std::sync::Arc<ProcSetup>,
     handle: TableHandle,
     feed: mpsc::UnboundedSender<ImuFeed>,
     pause: watch::Receiver<bool>,
     cancel: CancellationToken,
+    operator: Operator,
     out: mpsc::UnboundedSender<ProcUpdate>,
 ) {
     let finished = |r: Result<(), (bool, String)>, rec: Option<String>| {
@@ -135,13 +182,23 @@ async fn run_procedure(
             let _ = fwd_out.send(ProcUpdate::Seq(ev));
         }
     });
+    // The prompts end with the sequencer (its link): none can reach the UI after the run has ended.
+    let Operator { link, mut prompts } = operator;
+    let prompt_out = out.clone();
+    let forward_prompts = tokio::spawn(async move {
+        while let Some(p) = prompts.recv().await {
+            let _ = prompt_out.send(ProcUpdate::Prompt(p));
+        }
+    });
     let mut seq = Sequencer::new(lease.table(), imu_rx, rec.clone(), p, &setup.cfg, cancel)
         .with_progress(progress_tx)
-        .with_pause(pause);
+        .with_pause(pause)
+        .with_operator(link);
     let (outcome, rest) = run_safely(&mut seq).await;
     drop(seq);
     drop(lease);
     let _ = forward.await;
+    let _ = forward_prompts.await;
     let outcome = match (outcome, rest) {
         (Ok(o), Ok(())) => Ok(o.steps),
         (Ok(_), Err(e)) => Err((false, format!("{:#}", e.context("after the last step")))),
@@ -250,9 +307,17 @@ pub async fn run(args: TuiArgs, cfg: Config) -> Result<ExitCode> {
     let mut imu = ratectl_drivers::open_imu(&imu_uri)
         .await
         .with_context(|| format!("cannot open the IMU {imu_uri}"))?;
-    let (table, _) = crate::engine::fewer_axes::LockedAxes::wrap(table)
+    let (table, axes) = fewer_axes::LockedAxes::wrap(table)
         .await
         .with_context(|| format!("the table at {table_uri} does not say how many axes it has"))?;
+    // On a table with fewer axes, the procedure it can run: what it cannot reach becomes a re-mount by hand.
+    let (procedure, refused) = match (procedure, &args.procedure) {
+        (Some(_), Some(name)) if axes < ratectl_drivers::table::AXES => {
+            let (p, refused) = for_table(name, axes, &mut cfg)?;
+            (Some(p), refused)
+        }
+        (p, _) => (p, None),
+    };
     let mut table = safety::Supervised::new(table, cfg.limits);
     let id = ratectl_drivers::Table::identify(&mut table)
         .await
@@ -327,6 +392,7 @@ pub async fn run(args: TuiArgs, cfg: Config) -> Result<ExitCode> {
             meta_extra: extra,
             truth,
             fit: fit.clone(),
+            refused: refused.clone(),
         })
     });
     let (proc_tx, mut proc_rx) = mpsc::unbounded_channel::<ProcUpdate>();
@@ -335,6 +401,8 @@ pub async fn run(args: TuiArgs, cfg: Config) -> Result<ExitCode> {
     // The current run's token: the E-stop cancels it here too, so a press that comes before the table
     // task has lent the table still stops the run.
     let mut run_cancel: Option<CancellationToken> = None;
+    // The current run's answers to its re-mount prompts.
+    let mut operator_replies: Option<mpsc::UnboundedSender<Reply>> = None;
 
     let mut log_rx = log::take_lines();
     let (key_tx, mut key_rx) = mpsc::unbounded_channel();
@@ -352,7 +420,14 @@ pub async fn run(args: TuiArgs, cfg: Config) -> Result<ExitCode> {
     // Allan deviations are computed on a blocking thread, at most one at a time (the app hands out jobs).
     let (adev_tx, mut adev_rx) = mpsc::unbounded_channel();
     if let Some(s) = &setup {
-        app = app.with_procedure(procedure::ProcView::new(&s.procedure, truth).with_fit_options(s.fit.clone()));
+        let view = procedure::ProcView::new(&s.procedure, truth)
+            .with_fit_options(s.fit.clone())
+            .with_remounts(s.procedure.remounts(&cfg.context()).len())
+            .with_refusal(s.refused.clone());
+        app = app.with_procedure(view);
+        if let Some(why) = &s.refused {
+            app.status = Some(format!("refused: {why}"));
+        }
     }
     if let Some((cal, source)) = &calibration {
         app = app.with_calibration(cal, source.clone());
@@ -387,17 +462,29 @@ pub async fn run(args: TuiArgs, cfg: Config) -> Result<ExitCode> {
                                 Effect::Pause(on) => {
                                     pause_tx.send_replace(on);
                                 }
+                                Effect::Operator(reply) => {
+                                    let sent = operator_replies.as_ref().is_some_and(|tx| tx.send(reply).is_ok());
+                                    if !sent {
+                                        app.status = Some("no run waits for the operator any more".into());
+                                    }
+                                }
                                 Effect::StartProcedure => match &setup {
+                                    Some(s) if s.refused.is_some() => {
+                                        app.status = s.refused.as_ref().map(|why| format!("refused: {why}"));
+                                    }
                                     Some(s) if proc_task.as_ref().is_none_or(|t| t.is_finished()) => {
                                         pause_tx.send_replace(false);
                                         let cancel = CancellationToken::new();
                                         run_cancel = Some(cancel.clone());
+                                        let (link, desk) = crate::engine::operator::pair();
+                                        operator_replies = Some(desk.replies);
                                         proc_task = Some(tokio::spawn(run_procedure(
                                             s.clone(),
                                             handle.clone(),
                                             feed_tx.clone(),
                                             pause_rx.clone(),
                                             cancel,
+                                            Operator { link, prompts: desk.prompts },
                                             proc_tx.clone(),
                                         )));
                                     }
@@ -412,6 +499,7 @@ pub async fn run(args: TuiArgs, cfg: Config) -> Result<ExitCode> {
             Some(ev) = ev_rx.recv() => app.on_table(ev),
             Some(u) = proc_rx.recv() => match u {
                 ProcUpdate::Seq(ev) => app.on_seq(ev),
+                ProcUpdate::Prompt(p) => app.on_prompt(p),
                 ProcUpdate::Finished(outcome, recording) => app.on_proc_finished(outcome, recording),
             },
             Some(u) = imu_rx.recv() => match u {

@@ -20,6 +20,8 @@ pub enum StepState {
     Moving,
     Settling,
     Dwelling,
+    /// The table at rest with its servo off: the operator re-mounts the IMU by hand before the step.
+    Remounting,
     Done,
     /// Flagged and being measured again, with the reason.
     Flagged(String),
@@ -32,6 +34,7 @@ impl StepState {
             StepState::Moving => "moving",
             StepState::Settling => "settling",
             StepState::Dwelling => "dwelling",
+            StepState::Remounting => "re-mount",
             StepState::Done => "done",
             StepState::Flagged(_) => "flagged",
         }
@@ -110,11 +113,27 @@ pub struct ProcView {
     pub scroll: usize,
     /// How the steps are fitted as they come in.
     pub fit_options: FitOptions,
+    /// How often the run stops for the operator to re-mount the IMU by hand (a table with fewer axes).
+    pub remounts: usize,
+    /// Why this procedure cannot run on this table, when it cannot: it is shown, and never started.
+    pub refused: Option<String>,
 }
 
 impl ProcView {
     pub fn with_fit_options(mut self, opts: FitOptions) -> ProcView {
         self.fit_options = opts;
+        self
+    }
+
+    /// The run stops `n` times for a re-mount by hand.
+    pub fn with_remounts(mut self, n: usize) -> ProcView {
+        self.remounts = n;
+        self
+    }
+
+    /// The procedure cannot run on this table, for this reason: `g` says so and starts nothing.
+    pub fn with_refusal(mut self, why: Option<String>) -> ProcView {
+        self.refused = why;
         self
     }
 
@@ -145,6 +164,8 @@ impl ProcView {
             recording: None,
             scroll: 0,
             fit_options: FitOptions::default(),
+            remounts: 0,
+            refused: None,
         }
     }
 
@@ -236,6 +257,10 @@ impl ProcView {
                     self.run = RunState::Running;
                 }
             }
+            // The operator's panel comes with the prompt (`App::on_prompt`); the row shows the wait.
+            SeqEvent::Operator(i, ..) => self.set_state(i, StepState::Remounting),
+            // The step goes on: its phases follow.
+            SeqEvent::Remounted(i) => self.set_state(i, StepState::Moving),
             // The alarm is in the recording and the log; the step's own data decide its state.
             SeqEvent::Alarm(..) => {}
         }
@@ -270,7 +295,11 @@ impl ProcView {
         for s in &mut self.steps {
             if matches!(
                 s.state,
-                StepState::Moving | StepState::Settling | StepState::Dwelling | StepState::Flagged(_)
+                StepState::Moving
+                    | StepState::Settling
+                    | StepState::Dwelling
+                    | StepState::Remounting
+                    | StepState::Flagged(_)
             ) {
                 s.state = StepState::Pending;
             }

@@ -122,6 +122,10 @@ fn fmt_duration(s: f64) -> String {
 
 fn run_label(p: &ProcView) -> (String, Style) {
     match &p.run {
+        RunState::Ready if p.refused.is_some() => (
+            "cannot run on this table: g says why".into(),
+            Style::new().fg(Color::Red).bold(),
+        ),
         RunState::Ready => ("ready: g starts".into(), Style::new()),
         RunState::Starting => (
             "starting: preparing the table".into(),
@@ -186,7 +190,7 @@ fn render_procedure(app: &App, area: Rect, buf: &mut Buffer) {
                 StepState::Moving | StepState::Settling | StepState::Dwelling => Style::new().fg(Color::Cyan).bold(),
                 StepState::Done if s.flags > 0 => Style::new().fg(Color::Yellow),
                 StepState::Done => Style::new().fg(Color::Green),
-                StepState::Flagged(_) => Style::new().fg(Color::Yellow).bold(),
+                StepState::Flagged(_) | StepState::Remounting => Style::new().fg(Color::Yellow).bold(),
             };
             let kind = match s.kind {
                 StepKind::Static => "static",
@@ -759,9 +763,38 @@ fn centered(area: Rect, width: u16, height: u16) -> Rect {
     Rect::new(area.x + (area.width - w) / 2, area.y + (area.height - h) / 2, w, h)
 }
 
+/// The re-mount panel: what the operator must do, and why the last confirmation was refused.
+fn remount_panel(p: &crate::engine::operator::Prompt) -> (String, Vec<Line<'static>>) {
+    let mut lines = Vec::new();
+    if let Some(why) = &p.refused {
+        lines.push(Line::styled(
+            format!("Refused: {why}. Mount it again:"),
+            Style::new().fg(Color::Red).bold(),
+        ));
+    }
+    let mut instruction = p.instruction.clone();
+    if let Some(first) = instruction.get(..1) {
+        instruction.replace_range(..1, &first.to_uppercase());
+    }
+    lines.push(Line::raw(format!("{instruction}.")).bold());
+    lines.push(Line::raw(
+        "The table is at rest at 0° with its servo off; the mount is checked against gravity.",
+    ));
+    lines.push(Line::raw("Enter: done · a: abort the run · Space: E-stop").fg(Color::Cyan));
+    (format!("Re-mount the IMU (step {})", p.step), lines)
+}
+
 fn render_overlay(app: &App, area: Rect, buf: &mut Buffer) {
+    let remount_title;
     let (title, lines, width): (&str, Vec<Line>, u16) = match &app.overlay {
-        Overlay::None => return,
+        Overlay::None => match &app.remount {
+            Some(p) => {
+                let (t, lines) = remount_panel(p);
+                remount_title = t;
+                (remount_title.as_str(), lines, 120)
+            }
+            None => return,
+        },
         Overlay::Help => {
             let lines = HELP
                 .iter()
@@ -831,7 +864,16 @@ fn render_overlay(app: &App, area: Rect, buf: &mut Buffer) {
             70,
         ),
     };
-    let height = lines.len() as u16 + 2;
+    // Long lines wrap: each takes the rows its width needs, and one more for what word wrapping loses.
+    let inner_w = usize::from(width.min(area.width).saturating_sub(2)).max(1);
+    let rows: usize = lines
+        .iter()
+        .map(|l| match l.width() {
+            w if w <= inner_w => 1,
+            w => w.div_ceil(inner_w) + 1,
+        })
+        .sum();
+    let height = u16::try_from(rows).unwrap_or(u16::MAX).saturating_add(2);
     let r = centered(area, width, height);
     Clear.render(r, buf);
     Paragraph::new(lines)
@@ -1088,6 +1130,48 @@ mod tests {
         );
         assert!(s[0].contains("[Space] E-STOP"));
         assert!(s[47].contains("h pause") && s[47].contains("a abort"), "{}", s[47]);
+    }
+
+    #[test]
+    fn the_remount_panel_shows_the_instruction_and_the_refusal() {
+        use crate::tui::app::tests::{app_waiting_for_a_remount, remount_prompt};
+        let mut a = app_waiting_for_a_remount();
+        let s = screen(&a, 160, 48);
+        find(&s, "Re-mount the IMU (step 4)");
+        find(
+            &s,
+            "Turn the cube so that the IMU's +x axis points up and its -z axis towards the platter's 0° mark.",
+        );
+        find(
+            &s,
+            "The table is at rest at 0° with its servo off; the mount is checked against gravity.",
+        );
+        find(&s, "Enter: done · a: abort the run · Space: E-stop");
+        assert!(!s.iter().any(|l| l.contains("Refused")), "{}", s.join("\n"));
+        assert!(squash(find(&s, "step 4 ")).contains("4 re-mount static step 4"));
+        assert!(
+            s[47].contains("Enter re-mounted: check it") && s[47].contains("a abort the run"),
+            "{}",
+            s[47]
+        );
+        assert!(s[0].contains("[Space] E-STOP"));
+        a.on_key(ratatui::crossterm::event::KeyEvent::new(
+            ratatui::crossterm::event::KeyCode::Enter,
+            ratatui::crossterm::event::KeyModifiers::NONE,
+        ));
+        assert!(!screen(&a, 160, 48).iter().any(|l| l.contains("Re-mount the IMU")));
+        a.on_prompt(remount_prompt(Some(
+            "+y is up, expected +x (90.0° from the expected direction, more than 1°)",
+        )));
+        let s = screen(&a, 160, 48);
+        find(
+            &s,
+            "Refused: +y is up, expected +x (90.0° from the expected direction, more than 1°). Mount it again:",
+        );
+        find(&s, "Turn the cube so that the IMU's +x axis points up");
+        // On a narrow terminal the lines wrap inside the panel: the last one is still there.
+        let s = screen(&a, 80, 40);
+        find(&s, "Enter: done · a: abort the run · Space: E-stop");
     }
 
     #[test]

@@ -1282,7 +1282,7 @@ mod tests {
     /// far too small.
     #[test]
     fn fixture_squareness_enters_sigma_as_the_misalignment_it_causes() {
-        use crate::geometry::cube::{self, Cube};
+        use crate::geometry::cube::Cube;
         use rand::{Rng, SeedableRng};
         // At the pole Earth rate is vertical: no turning part for the rate steps' variance, which these
         // noiseless data would not have.
@@ -1295,22 +1295,14 @@ mod tests {
             ..Context::default()
         };
         let p = crate::procedure::adapt::thesis_on_one_axis(&ctx, &Cube::NOMINAL).unwrap();
-        // Placement of each step: the index of its mount among the distinct ones.
-        let mut mounts: Vec<crate::geometry::frames::Mount> = Vec::new();
-        let mut placement = std::collections::BTreeMap::new();
-        for s in &p.steps {
-            let m = s.mount.unwrap();
-            let k = match mounts.iter().position(|o| cube::same(o, &m)) {
-                Some(k) => k,
-                None => {
-                    mounts.push(m);
-                    mounts.len() - 1
-                }
-            };
-            placement.insert(s.index, k as u32);
-        }
-        assert_eq!(mounts.len(), 6);
         let sigma_rad = (60.0f64 / 3600.0).to_radians();
+        let cube = Cube {
+            squareness_arcsec: 60.0,
+            ..Cube::NOMINAL
+        };
+        let tilt = crate::procedure::adapt::fixture_tilt(&p, &cube).unwrap();
+        assert!((tilt.sigma_rad - sigma_rad).abs() < 1e-15);
+        assert_eq!(tilt.placement.values().max(), Some(&5));
         let ch = |white| ChannelNoise {
             white_density: white,
             gm_sigma: 0.0,
@@ -1324,7 +1316,7 @@ mod tests {
         };
         let with = FitOptions {
             noise: Some(quiet.clone()),
-            fixture: Some(FixtureTilt { sigma_rad, placement }),
+            fixture: Some(tilt),
             site,
             ..FitOptions::default()
         };
@@ -1385,7 +1377,10 @@ mod tests {
             let xs: Vec<f64> = values.iter().map(|v| v[j].1).collect();
             let mean = xs.iter().sum::<f64>() / xs.len() as f64;
             let sd = (xs.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / (xs.len() - 1) as f64).sqrt();
-            assert!(mean.abs() < 4.0 * sd / (xs.len() as f64).sqrt() + 1e-9, "{name}: mean {mean}, sd {sd}");
+            assert!(
+                mean.abs() < 4.0 * sd / (xs.len() as f64).sqrt() + 1e-9,
+                "{name}: mean {mean}, sd {sd}"
+            );
             ratios.push(sd / sigma);
         }
         assert_eq!(ratios.len(), 12);

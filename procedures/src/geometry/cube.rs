@@ -98,13 +98,25 @@ pub struct Cube {
     pub squareness_arcsec: f64,
     /// The IMU axis along which its connector leaves the cube, if instructions should name it.
     pub connector: Option<SignedAxis>,
+    /// A re-mount is accepted when the gravity direction the IMU measures is within this of the expected
+    /// one, degrees (default 5).
+    #[serde(default = "default_check_deg")]
+    pub check_deg: f64,
 }
+
+fn default_check_deg() -> f64 {
+    DEFAULT_CHECK_DEG
+}
+
+/// The default [`Cube::check_deg`].
+pub const DEFAULT_CHECK_DEG: f64 = 5.0;
 
 impl Cube {
     /// A cube with no connector named and perfectly square faces: what a plan assumes without `[cube]`.
     pub const NOMINAL: Cube = Cube {
         squareness_arcsec: 0.0,
         connector: None,
+        check_deg: DEFAULT_CHECK_DEG,
     };
 
     pub fn validate(&self) -> Result<(), String> {
@@ -112,6 +124,12 @@ impl Cube {
             return Err(format!(
                 "[cube] squareness_arcsec must be a non-negative number of arcseconds, got {}",
                 self.squareness_arcsec
+            ));
+        }
+        if !(self.check_deg.is_finite() && self.check_deg > 0.0 && self.check_deg < 45.0) {
+            return Err(format!(
+                "[cube] check_deg must be between 0 and 45 degrees (a wrong face is 90° off), got {}",
+                self.check_deg
             ));
         }
         Ok(())

@@ -234,6 +234,28 @@ fn adapt_step(s: &Step, ctx: &Context, axes: u8) -> std::result::Result<Step, St
     })
 }
 
+/// The fit's view of the cube's squareness for an adapted procedure: each step's placement (the index of its
+/// mount among the procedure's distinct ones). `None` for a procedure without re-mounts.
+pub fn fixture_tilt(procedure: &Procedure, cube: &Cube) -> Option<crate::estimate::fit::FixtureTilt> {
+    let mut mounts: Vec<Mount> = Vec::new();
+    let mut placement = std::collections::BTreeMap::new();
+    for s in &procedure.steps {
+        let m = s.mount?;
+        let k = match mounts.iter().position(|o| cube::same(o, &m)) {
+            Some(k) => k,
+            None => {
+                mounts.push(m);
+                mounts.len() - 1
+            }
+        };
+        placement.insert(s.index, k as u32);
+    }
+    (mounts.len() > 1).then(|| crate::estimate::fit::FixtureTilt {
+        sigma_rad: cube.squareness_rad(),
+        placement,
+    })
+}
+
 /// `thesis` as a cube on a single-axis table allows it: each face up at the headings 0°, 90°, 180° and 270°
 /// (24 static positions in place of 27: the cube reaches no tilted one), and the 60 rates of the dynamic
 /// test about each IMU axis held up, grouped so that the cube is turned six times.

@@ -12,6 +12,7 @@
 
 mod chamber;
 mod remeasure;
+mod remount;
 mod target;
 #[cfg(test)]
 mod tests;
@@ -75,6 +76,11 @@ pub enum SeqEvent {
     Resumed,
     /// The IMU health monitor raised an alarm during step `usize` (what, on which channel, at which sample).
     Alarm(usize, String),
+    /// Before step `usize` the operator is asked to re-mount the IMU: the instruction, and why the previous
+    /// confirmation was refused when it was.
+    Operator(usize, String, Option<String>),
+    /// The re-mount before step `usize` was checked and accepted.
+    Remounted(usize),
 }
 
 /// How often the table is polled while it moves, and while it holds (wall time: this is link traffic,
@@ -161,6 +167,11 @@ pub struct Sequencer<'a> {
     lead: usize,
     /// Set when the lead failed and another took over: the step under way is run again.
     lead_changed: bool,
+    /// Who re-mounts the IMU on a table with fewer axes (see `remount`).
+    operator: Option<crate::engine::operator::OperatorLink>,
+    /// The accelerometers' offset from their reference at rest, as last seen (the baseline, a static dwell):
+    /// what the re-mount's gravity check removes, so that a large bias does not read as a tilted mount.
+    accel_offset_g: Option<nalgebra::Vector3<f64>>,
 }
 
 /// What a completed run hands back ([`Sequencer::run`]): the dwells, and what the conclusions need besides.
@@ -277,7 +288,15 @@ impl<'a> Sequencer<'a> {
             unit_procedures: vec![procedure],
             lead: 0,
             lead_changed: false,
+            operator: None,
+            accel_offset_g: None,
         }
+    }
+
+    /// Has `operator` re-mount the IMU wherever a step's mount asks for it (a table with fewer axes).
+    pub fn with_operator(mut self, operator: crate::engine::operator::OperatorLink) -> Self {
+        self.operator = Some(operator);
+        self
     }
 
     /// Runs a fixture of several units: unit `k`'s stream is `ImuMsg` unit `k`. The first unit still alive
@@ -532,6 +551,12 @@ impl<'a> Sequencer<'a> {
         while xs.len() < BASELINE_SAMPLES {
             xs.push(channels(&self.next_sample().await?));
         }
+        let mean_accel: nalgebra::Vector3<f64> = xs
+            .iter()
+            .map(|c| nalgebra::Vector3::new(c[3], c[4], c[5]))
+            .sum::<nalgebra::Vector3<f64>>()
+            / xs.len() as f64;
+        self.accel_offset_g = Some(mean_accel - f);
         // Every follower's too, from its own link (which may lag): a unit without one by the lead's budget
         // is given up.
         let budget = self.last + (PIPELINE_ALLOWANCE_S * self.procedure.sample_rate_hz) as u64;
@@ -587,6 +612,9 @@ impl<'a> Sequencer<'a> {
     }
 
     async fn run_step(&mut self, step: &Step) -> Result<StepData, Stop> {
+        if let Some(mount) = self.needs_remount(step) {
+            self.remount(step, mount).await?;
+        }
         self.event(EventKind::StepStart, Some(step), Some(step.label.clone()));
         tracing::info!("step {}/{}: {}", step.index, self.procedure.steps.len(), step.label);
         self.command(step).await?;
@@ -757,6 +785,9 @@ impl<'a> Sequencer<'a> {
                         }
                         self.event(EventKind::DwellEnd, Some(step), None);
                         self.baseline = Some(dwell_baseline(&data));
+                        if step.kind == StepKind::Static {
+                            self.accel_offset_g = Some(data.mean_accel_g() - step.specific_force_g);
+                        }
                         return Ok(data);
                     }
                 }
