@@ -48,7 +48,7 @@ pub const TABLE_STATE_SCHEMA: &str = r#"{
 pub const PROCEDURE_EVENT_SCHEMA: &str = r#"{
   "$schema": "https://json-schema.org/draft/2020-12/schema",
   "title": "ratectl.ProcedureEvent",
-  "description": "An event of the calibration run: a step starting, settling, dwelling, ending, flagged or measured again; a fixture unit, the temperature chamber, a pause, the run's start and end",
+  "description": "An event of the calibration run: a step starting, settling, dwelling, ending, flagged or measured again; a fixture unit, the temperature chamber, a pause, a re-mount by hand, the run's start and end",
   "type": "object",
   "properties": {
     "event": {
@@ -56,7 +56,8 @@ pub const PROCEDURE_EVENT_SCHEMA: &str = r#"{
       "enum": [
         "run_start", "step_start", "settled", "dwell_start", "dwell_end", "step_flagged", "step_restart",
         "step_remeasure", "health_alarm", "unit_failed", "unit_dwell", "chamber_status", "chamber_set_point",
-        "soak_start", "soak_end", "paused", "resumed", "run_end", "aborted"
+        "soak_start", "soak_end", "paused", "resumed", "run_end", "aborted", "operator_step", "remounted",
+        "remount_refused"
       ]
     },
     "step": { "type": "integer", "minimum": 0 },

@@ -111,12 +111,21 @@ fn run_with_operator(
     let control_addr = sim.control_tcp.clone().unwrap();
     let operator = std::thread::spawn(move || {
         let mut seen = Vec::new();
+        let mut refusals = 0;
         for line in BufReader::new(stderr).lines().map_while(Result::ok) {
             eprintln!("ratectl: {line}");
             seen.push(line.clone());
+            if line.starts_with("operator: ") && line.contains("refused:") {
+                refusals += 1;
+                if refusals > 3 {
+                    // A re-mount that keeps failing would wait for ever: give up, and the run fails.
+                    let _ = stdin.write_all(b"abort\n");
+                    continue;
+                }
+            }
             let Some(rest) = line
                 .strip_prefix("operator: ")
-                .and_then(|l| l.split_once(": Please "))
+                .and_then(|l| l.split_once(" Please "))
                 .map(|(_, r)| r)
             else {
                 continue;
@@ -128,6 +137,9 @@ fn run_with_operator(
             };
             let m = format!("mount {},{},{}", mount[0], mount[1], mount[2]);
             assert_eq!(control(&control_addr, &m), "ok", "{m}");
+            // Hands off before the confirmation, as a person's are: the samples on their way were measured
+            // before the turn (at 50× time, 0.2 s of wall time is 10 s of the IMU's).
+            std::thread::sleep(Duration::from_millis(200));
             if stdin.write_all(b"\n").is_err() {
                 break;
             }
@@ -150,9 +162,13 @@ fn run_with_operator(
     )
 }
 
-/// Every dwell of the recording measured gravity where its step's reference says (within 1°), and none lies
-/// between an operator step and its accepted re-mount.
-fn assert_dwells_match_their_steps(rec: &std::path::Path) {
+/// Every dwell of the recording measured what the simulated IMU (`truth`, its errors) outputs for its step's
+/// reference specific force (within 0.01 g), and none lies between an operator step and its accepted
+/// re-mount.
+fn assert_dwells_match_their_steps(rec: &std::path::Path, truth: &serde_json::Value) {
+    let model = serde_json::from_value::<ratectl_procedures::model::Calibration>(truth.clone())
+        .unwrap()
+        .model();
     let r = read_recording(rec).unwrap();
     let mut open: Option<(u64, [f64; 3])> = None;
     let mut remounting: Option<u64> = None;
@@ -175,10 +191,10 @@ fn assert_dwells_match_their_steps(rec: &std::path::Path) {
                 assert!(!xs.is_empty());
                 let mean: Vector3<f64> =
                     xs.iter().map(|s| Vector3::from(s.accel_g)).sum::<Vector3<f64>>() / xs.len() as f64;
-                let angle = mean.angle(&Vector3::from(f)).to_degrees();
+                let want = model.accel_output_g(&Vector3::from(f));
                 assert!(
-                    angle < 1.0,
-                    "step {}: the dwell saw gravity {angle:.2}° from its reference",
+                    (mean - want).amax() < 0.01,
+                    "step {}: the dwell's accelerometers read {mean}, the IMU gives {want} for its reference",
                     e.step
                 );
                 dwells += 1;
@@ -196,13 +212,13 @@ fn thesis_on_one_axis(link: &str) {
     // The six faces up: five re-mounts from the start (z up), each accepted at once.
     let asked = seen
         .iter()
-        .filter(|l| l.starts_with("operator: ") && l.contains(": Please "))
+        .filter(|l| l.starts_with("operator: ") && l.contains(" Please "))
         .count();
     assert!(asked >= 5, "{asked} operator steps:\n{stderr}");
     assert!(!stderr.contains("re-mount refused"), "{stderr}");
     let doc = json_stdout(&out);
     ratectl_tests::assert_recovers_truth(&doc, &sim.truth);
-    assert_dwells_match_their_steps(&dir.path().join("run.mcap"));
+    assert_dwells_match_their_steps(&dir.path().join("run.mcap"), &sim.truth);
     // Left at rest, servo off.
     assert_eq!(ratectl_tests::aerosmith(sim.acl_tcp.as_ref().unwrap(), "PVE"), "0");
 }
@@ -224,9 +240,9 @@ fn single_axis_thesis_with_the_test_as_operator_recovers_the_truth_over_tcp() {
 /// then accepted, and nothing of the wrong one is in any dwell.
 #[test]
 fn a_wrong_face_is_refused_with_what_the_imu_sees_and_never_recorded() {
-    // six-position starts z up; its first re-mount asks for +x up. The operator puts +y up instead (roll −90
+    // six-position starts z up; its first re-mount asks for +x up. The operator puts +y up instead (roll +90
     // takes IMU y to platform z).
-    let (out, seen, _sim, dir) = run_with_operator("six-position", "pty", Some([-90.0, 0.0, 0.0]), &["--dwell-s", "1"]);
+    let (out, seen, sim, dir) = run_with_operator("six-position", "pty", Some([90.0, 0.0, 0.0]), &["--dwell-s", "1"]);
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert!(out.status.success(), "{stderr}");
     let refused: Vec<&String> = seen
@@ -243,7 +259,7 @@ fn a_wrong_face_is_refused_with_what_the_imu_sees_and_never_recorded() {
     let kinds: Vec<EventKind> = r.events.iter().map(|(_, e)| e.event).collect();
     assert_eq!(kinds.iter().filter(|k| **k == EventKind::RemountRefused).count(), 1);
     assert_eq!(kinds.iter().filter(|k| **k == EventKind::Remounted).count(), 5);
-    assert_dwells_match_their_steps(&dir.path().join("run.mcap"));
+    assert_dwells_match_their_steps(&dir.path().join("run.mcap"), &sim.truth);
 }
 
 /// Without an operator, a procedure that needs a re-mount is refused before anything moves, with the first

@@ -195,6 +195,10 @@ fn mount_asked(instruction: &str) -> [f64; 3] {
     mount_of(&Rotation3::from_matrix_unchecked(r)).rpy_deg
 }
 
+/// How long the operator's hands take to leave the cube before Enter: the IMU samples the TUI still has in
+/// flight (at 50× a few ms of them are a few hundred samples) are then all of the new mount.
+const HANDS_OFF: Duration = Duration::from_millis(300);
+
 /// The step the re-mount panel on screen asks for, with its instruction.
 fn remount_panel(s: &[String]) -> Option<(u32, String)> {
     let title = s.iter().find_map(|l| l.split("Re-mount the IMU (step ").nth(1))?;
@@ -256,12 +260,13 @@ fn tui_single_axis_six_position_asks_each_remount_in_its_panel_refuses_a_wrong_o
         "0",
         "the table is at rest during the re-mount"
     );
-    // The wrong face up (roll −90° takes the IMU's y to platform z): refused with what the IMU sees.
+    // A wrong face up (a y axis where x should be): refused with what the IMU sees.
     assert_eq!(control(&hands, "mount -90,0,0"), "ok");
-    std::thread::sleep(Duration::from_millis(1000));
+    std::thread::sleep(HANDS_OFF);
     t.keys(&["Enter"]);
     let s = t.wait("the refusal in the panel", |s| {
-        s.iter().any(|l| l.contains("Refused: +y is up, expected +x"))
+        s.iter()
+            .any(|l| l.contains("Refused: ") && l.contains("y is up, expected +x"))
     });
     assert_eq!(remount_panel(&s).map(|p| p.0), Some(4), "{}", s.join("\n"));
     assert_eq!(
@@ -276,6 +281,7 @@ fn tui_single_axis_six_position_asks_each_remount_in_its_panel_refuses_a_wrong_o
     loop {
         let m = mount_asked(&current.1);
         assert_eq!(control(&hands, &format!("mount {},{},{}", m[0], m[1], m[2])), "ok");
+        std::thread::sleep(HANDS_OFF);
         t.keys(&["Enter"]);
         let answered = current.0;
         t.wait("the panel closed", |s| {
@@ -315,6 +321,47 @@ fn tui_single_axis_six_position_asks_each_remount_in_its_panel_refuses_a_wrong_o
     let count = |k: ratectl_recordings::EventKind| r.events.iter().filter(|(_, e)| e.event == k).count();
     assert_eq!(count(ratectl_recordings::EventKind::Remounted), 5);
     assert_eq!(count(ratectl_recordings::EventKind::RemountRefused), 1);
+}
+
+/// The same without a `[cube]` in the station configuration: the re-mounts cannot be checked, so the
+/// procedure is shown with why it cannot run, `g` refuses it, and nothing moves or is recorded.
+#[test]
+fn tui_single_axis_six_position_without_a_cube_is_refused_and_nothing_moves() {
+    let dir = tempfile::tempdir().unwrap();
+    let log = dir.path().join("tui.log");
+    let rec = dir.path().join("run.mcap");
+    let t = Tmux::start_with(
+        "nocube",
+        &log,
+        "",
+        &format!(
+            "--sim-table-protocol aerosmith --time-scale 50 --procedure six-position --record {}",
+            rec.display()
+        ),
+    );
+    let table = ratectl_tests::logged_address(&log, "simulator table link also on aerosmith+tcp://");
+    t.wait("the procedure panel, refused", |s| {
+        s.iter().any(|l| l.contains("cannot run on this table: g says why"))
+            && s.iter().any(|l| l.contains("sample rate"))
+    });
+    t.keys(&["g"]);
+    let s = t.wait("the refusal", |s| {
+        s.iter().any(|l| {
+            l.starts_with("refused: procedure 'six-position' on this 1-axis table re-mounts the IMU by hand 5 time(s)")
+        })
+    });
+    let all = s.join("\n");
+    assert!(!all.contains("start procedure"), "no start question:\n{all}");
+    let text = std::fs::read_to_string(&log).unwrap();
+    assert!(
+        text.contains("describe the cube fixture in the station configuration's [cube]"),
+        "{text}"
+    );
+    assert_eq!(aerosmith(&table, "PVE"), "0", "nothing moves");
+    t.keys(&["q"]);
+    let s = exited(&t);
+    assert!(s.iter().any(|l| l.trim() == "EXIT=0"), "{}", s.join("\n"));
+    assert!(!rec.exists(), "nothing is recorded");
 }
 
 #[test]

@@ -460,8 +460,8 @@ fn a_single_axis_procedure_runs_on_the_aerosmith_table() {
     }
 }
 
-/// A procedure that needs axes a single-axis table has not is refused before anything moves, naming its
-/// steps.
+/// A procedure that needs axes a single-axis table has not, on a station without a cube fixture, is refused
+/// before anything moves, naming the re-mounts it would need.
 #[test]
 fn six_position_on_a_single_axis_table_is_refused_before_anything_moves() {
     let sim = aerosmith_sim();
@@ -472,8 +472,8 @@ fn six_position_on_a_single_axis_table_is_refused_before_anything_moves() {
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert!(!out.status.success());
     assert!(
-        stderr.contains("`six-position` needs axes this table (1 axis(es)) has not")
-            && stderr.contains("step 1 (`x up`) turns axis 2 to -90°"),
+        stderr.contains("'six-position' on this 1-axis table re-mounts the IMU by hand 5 time(s), first before step 4")
+            && stderr.contains("[cube]"),
         "{stderr}"
     );
     assert!(!stderr.contains("guardian started"), "{stderr}");
@@ -613,7 +613,7 @@ fn the_in_process_simulator_is_any_of_the_controllers() {
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert!(!out.status.success(), "{stderr}");
     assert!(
-        stderr.contains("(2 axis(es)) has not") && stderr.contains("turns axis 1"),
+        stderr.contains("on this 2-axis table re-mounts the IMU by hand") && stderr.contains("[cube]"),
         "{stderr}"
     );
 }

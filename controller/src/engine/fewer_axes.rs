@@ -9,10 +9,8 @@
 //! table's own axes is servoed and open when none is (so an E-stop reads "every interlock open"), and takes
 //! the commands that leave it there (servo, Position mode, a 0° demand, limits) as done. Anything else is
 //! refused, naming the axis. [`check_procedure`] refuses a procedure that would turn one, before anything
-//! moves.
-//!
-//! What this does not do yet (issue 19): turn such steps into operator steps, the IMU re-mounted by hand
-//! in a cube fixture.
+//! moves: the last guard, after `ratectl_procedures::procedure::adapt` has turned what the table cannot
+//! reach into re-mounts of the IMU by hand (which the sequencer's `remount` carries out).
 
 use async_trait::async_trait;
 use ratectl_drivers::table::{AxisSel, AxisState, FactoryLimits, Interlock, LimitMode, Mode, AXES};
@@ -102,8 +100,8 @@ pub fn check_procedure(procedure: &Procedure, axes: u8) -> Result<(), String> {
     turns.truncate(3);
     Err(format!(
         "procedure `{}` needs axes this table ({axes} axis(es)) has not: {}{}. On a table with fewer axes the \
-         IMU is re-mounted by hand between such steps, which ratectl does not guide yet: run a procedure that \
-         turns only {}",
+         IMU is re-mounted by hand where a cube placement reaches the step; this one none does: run a procedure \
+         that turns only {}",
         procedure.name,
         turns.join("; "),
         if n > 3 {

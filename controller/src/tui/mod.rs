@@ -9,6 +9,10 @@
 //! and the key reader as their own tasks, and redraws at 20 fps. The UI never waits on the table or the
 //! IMU: both talk to it over channels. Every way out (quit, SIGTERM, SIGINT) opens the interlocks and waits
 //! for rest after the terminal is restored; a panic restores the terminal through ratatui's panic hook.
+//!
+//! On a table with fewer axes the procedure runs as that table can (`for_table`): what it cannot reach
+//! becomes a re-mount by hand, which the sequencer asks through its operator link and the re-mount panel
+//! shows (Enter confirms, `a` aborts, Space is still the E-stop).
 
 pub mod app;
 pub mod log;

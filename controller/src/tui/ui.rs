@@ -172,7 +172,18 @@ fn render_procedure(app: &App, area: Rect, buf: &mut Buffer) {
         .unfilled_symbol("─")
         .filled_style(Style::new().fg(Color::Green))
         .render(Rect::new(inner.x, inner.y + 2, inner.width, 1), buf);
-    let list = Rect::new(inner.x, inner.y + 3, inner.width, inner.height - 3);
+    let mut list = Rect::new(inner.x, inner.y + 3, inner.width, inner.height - 3);
+    // Why it cannot run here, whole (the status line holds one row of it), above the steps.
+    if let Some(why) = &p.refused {
+        let text = format!("refused: {why}");
+        let rows = text.chars().count().div_ceil(usize::from(list.width.max(1))) + 1;
+        let h = u16::try_from(rows).unwrap_or(u16::MAX).min(list.height);
+        Paragraph::new(Line::styled(text, Style::new().fg(Color::Red)))
+            .wrap(Wrap { trim: true })
+            .render(Rect::new(list.x, list.y, list.width, h), buf);
+        list.y += h;
+        list.height -= h;
+    }
     let n = usize::from(list.height);
     // Keep the current step in view, a few rows from the top.
     let focus = p.current.unwrap_or_else(|| done.min(total.saturating_sub(1)));
@@ -1172,6 +1183,31 @@ mod tests {
         // On a narrow terminal the lines wrap inside the panel: the last one is still there.
         let s = screen(&a, 80, 40);
         find(&s, "Enter: done · a: abort the run · Space: E-stop");
+    }
+
+    #[test]
+    fn a_procedure_this_table_cannot_run_shows_why_in_its_panel() {
+        use crate::tui::app::tests::proc_app;
+        let why = "procedure 'six-position' on this 1-axis table re-mounts the IMU by hand 5 time(s), first before \
+                   step 4: describe the cube fixture in the station configuration's [cube] (squareness_arcsec at \
+                   least; see docs/src/hardware/serial-tcp-spi.md)";
+        let mut a = proc_app();
+        a.proc = a.proc.map(|p| p.with_refusal(Some(why.into())));
+        let s = screen(&a, 160, 48);
+        find(&s, "cannot run on this table: g says why");
+        // The whole reason, wrapped in the procedure panel: the [cube] section is named.
+        let panel: String = s
+            .iter()
+            .filter_map(|l| l.split('│').nth(1))
+            .map(str::trim)
+            .collect::<Vec<_>>()
+            .join(" ");
+        assert!(
+            panel.contains("refused: procedure 'six-position' on this 1-axis table"),
+            "{panel}"
+        );
+        assert!(panel.contains("[cube] (squareness_arcsec at least;"), "{panel}");
+        find(&s, "step 1 ");
     }
 
     #[test]

@@ -1364,6 +1364,7 @@ mod tests {
                 let bare = fit(&steps, &without).unwrap().sigma.as_calibration().named_values();
                 for ((n, a), (_, b)) in predicted.iter().zip(&bare) {
                     if n.contains("misalignment") {
+                        eprintln!("{n}: σ {a:.4} with the fixture, {b:.4} without");
                         assert!(*b < 0.1 * a, "{n}: without the fixture σ {b} against {a}");
                     }
                 }
@@ -1384,6 +1385,7 @@ mod tests {
             ratios.push(sd / sigma);
         }
         assert_eq!(ratios.len(), 12);
+        eprintln!("empirical/predicted σ of the 12 misalignments: {ratios:.3?}");
         let mean_ratio = ratios.iter().sum::<f64>() / ratios.len() as f64;
         assert!((0.9..1.1).contains(&mean_ratio), "empirical/predicted σ: {ratios:?}");
         for r in &ratios {

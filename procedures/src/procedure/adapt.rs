@@ -279,10 +279,10 @@ pub fn thesis_on_one_axis(ctx: &Context, cube: &Cube) -> Result<Procedure> {
                 *o = frames::wrap_deg(*o + heading);
             }
         }
-        if name.starts_with('+') {
+        if let Some(axis) = name.strip_prefix('+') {
             for sign in [1.0, -1.0] {
                 for r in THESIS_RATES_DPS {
-                    b.rate_about(format!("{} at {:+} deg/s", &name[1..], sign * r), up, sign * r);
+                    b.rate_about(format!("{axis} at {:+} deg/s", sign * r), up, sign * r);
                 }
             }
         }

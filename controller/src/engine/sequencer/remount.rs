@@ -19,8 +19,11 @@ use ratectl_procedures::geometry::frames::{self, Mount};
 use ratectl_procedures::procedure::{AxisDemand, Step};
 use ratectl_recordings::EventKind;
 
-/// The gravity check averages this long of the stream, seconds.
+/// The gravity check averages this long of the stream, seconds,
 const CHECK_S: f64 = 0.5;
+/// after letting this much go by from the confirmation: samples on their way from before it, and the hands
+/// leaving the table.
+const HANDS_OFF_S: f64 = 0.25;
 
 impl Sequencer<'_> {
     /// Whether `step` needs the IMU re-mounted first.
@@ -171,6 +174,9 @@ impl Sequencer<'_> {
         let expected = frames::imu_inputs(&self.config.site, mount, &angles, &[0.0; 3]).specific_force_g;
         // Samples from now on: the ones queued may be from before the confirmation.
         self.pending.clear();
+        let skip = (HANDS_OFF_S * self.procedure.sample_rate_hz).ceil() as u64;
+        let from = self.last + skip;
+        while self.next_sample().await?.counter < from {}
         let n = ((CHECK_S * self.procedure.sample_rate_hz).ceil() as usize).max(10);
         let mut sum = Vector3::zeros();
         for _ in 0..n {
