@@ -545,7 +545,9 @@ mod tests {
             let mut got = String::new();
             s.read_line(&mut got).await.unwrap();
             assert_eq!(got, "MOD &,?:PRV &,?\n");
-            tokio::time::sleep(Duration::from_millis(300)).await;
+            // Late for the first query (its 150 ms timeout), early in the second's window (150 to 300 ms):
+            // at 300 ms it raced the second's timeout.
+            tokio::time::sleep(Duration::from_millis(220)).await;
             s.get_mut()
                 .write_all(b" 8, POS, POS, 1, 0, 0, 2, 0, 0\n")
                 .await
