@@ -581,3 +581,34 @@ pub fn assert_recovers_truth(doc: &serde_json::Value, truth: &serde_json::Value)
         );
     }
 }
+
+/// One line to the simulator's control port (`--control-tcp`: the operator's hands), and its reply.
+pub fn control(addr: &str, line: &str) -> String {
+    let mut s = std::net::TcpStream::connect(addr).unwrap_or_else(|e| panic!("control port {addr}: {e}"));
+    s.set_read_timeout(Some(Duration::from_secs(5))).unwrap();
+    s.write_all(format!("{line}\n").as_bytes()).unwrap();
+    let mut reply = String::new();
+    BufReader::new(s).read_line(&mut reply).unwrap();
+    reply.trim().to_string()
+}
+
+/// The IMU's mount (roll, pitch, yaw) a re-mount instruction asks for, from its words alone: "… the IMU's
+/// +x axis points up and its -z axis towards the platter's 0° mark". The mount R_PI takes the IMU axis named
+/// up to platform +z and the one named at the 0° mark to platform +x: its rows are the IMU axes that land on
+/// platform x (the mark), y (up × mark) and z (up). A test that mounts the simulated IMU so checks the words.
+pub fn mount_asked(instruction: &str) -> [f64; 3] {
+    use nalgebra::{Matrix3, Rotation3, Vector3};
+    use ratectl_procedures::geometry::cube::{mount_of, SignedAxis};
+    let axis_after = |key: &str| -> Vector3<f64> {
+        let at = instruction
+            .find(key)
+            .unwrap_or_else(|| panic!("no `{key}` in `{instruction}`"));
+        let word = instruction[at + key.len()..].split_whitespace().next().unwrap();
+        word.parse::<SignedAxis>().unwrap().vector()
+    };
+    let up = axis_after("the IMU's ");
+    let mark = axis_after("and its ");
+    assert!(instruction.contains("towards the platter's 0° mark"), "{instruction}");
+    let r = Matrix3::from_rows(&[mark.transpose(), up.cross(&mark).transpose(), up.transpose()]);
+    mount_of(&Rotation3::from_matrix_unchecked(r)).rpy_deg
+}

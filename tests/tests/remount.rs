@@ -6,42 +6,12 @@
 //! The simulator's IMU then sits where the words said, so a wrong instruction fails the gravity check and the
 //! run; a wrong mount, on purpose, must be refused with what the IMU sees.
 
-use nalgebra::{Rotation3, Vector3};
-use ratectl_procedures::geometry::cube::{mount_of, SignedAxis};
+use nalgebra::Vector3;
 use ratectl_recordings::EventKind;
-use ratectl_tests::{json_stdout, read_recording, Ratectl, Sim};
+use ratectl_tests::{control, json_stdout, mount_asked, read_recording, Ratectl, Sim};
 use std::io::{BufRead, BufReader, Write};
 use std::process::Stdio;
 use std::time::Duration;
-
-/// One line to the simulator's control port, and its reply.
-fn control(addr: &str, line: &str) -> String {
-    let mut s = std::net::TcpStream::connect(addr).unwrap();
-    s.set_read_timeout(Some(Duration::from_secs(5))).unwrap();
-    s.write_all(format!("{line}\n").as_bytes()).unwrap();
-    let mut reply = String::new();
-    BufReader::new(s).read_line(&mut reply).unwrap();
-    reply.trim().to_string()
-}
-
-/// The IMU's mount an instruction asks for, from its words: "the IMU's +x axis points up and its -z axis
-/// towards the platter's 0° mark". The mount R_PI takes the IMU axis named up to platform +z and the one
-/// named at the 0° mark to platform +x.
-fn mount_asked(instruction: &str) -> [f64; 3] {
-    let axis_after = |key: &str| -> Vector3<f64> {
-        let at = instruction
-            .find(key)
-            .unwrap_or_else(|| panic!("no `{key}` in `{instruction}`"));
-        let word = instruction[at + key.len()..].split_whitespace().next().unwrap();
-        word.parse::<SignedAxis>().unwrap().vector()
-    };
-    let up = axis_after("the IMU's ");
-    let mark = axis_after("and its ");
-    assert!(instruction.contains("towards the platter's 0° mark"), "{instruction}");
-    // Rows: the IMU axes that land on platform x, y, z.
-    let r = nalgebra::Matrix3::from_rows(&[mark.transpose(), up.cross(&mark).transpose(), up.transpose()]);
-    mount_of(&Rotation3::from_matrix_unchecked(r)).rpy_deg
-}
 
 /// What the test does at each prompt: `Some(mount)` to mount this instead of what was asked (once).
 type Mistake = Option<[f64; 3]>;

@@ -3,7 +3,7 @@
 //!
 //! These tests need tmux and FAIL without it (tests/run.sh installs it).
 
-use ratectl_tests::{acl, aerosmith, assert_at_rest_and_open, bin, tmux};
+use ratectl_tests::{acl, aerosmith, assert_at_rest_and_open, bin, control, mount_asked, tmux};
 use std::path::Path;
 use std::process::Command;
 use std::time::{Duration, Instant};
@@ -162,37 +162,6 @@ fn tui_on_a_single_axis_aerosmith_servo_rate_estop_quit() {
     assert_eq!(aerosmith(&addr, "PVE"), "0");
     t.keys(&["q"]);
     t.wait("the exit", |s| s.iter().any(|l| l.trim() == "EXIT=0"));
-}
-
-/// One line to the in-process simulator's control port (the operator's hands), and its reply.
-fn control(addr: &str, line: &str) -> String {
-    use std::io::{BufRead, Write};
-    let mut s = std::net::TcpStream::connect(addr).unwrap_or_else(|e| panic!("control port {addr}: {e}"));
-    s.set_read_timeout(Some(Duration::from_secs(5))).unwrap();
-    s.write_all(format!("{line}\n").as_bytes()).unwrap();
-    let mut reply = String::new();
-    std::io::BufReader::new(s).read_line(&mut reply).unwrap();
-    reply.trim().to_string()
-}
-
-/// The IMU's mount (roll, pitch, yaw) an instruction asks for, from its words alone: "… the IMU's +x axis
-/// points up and its -z axis towards the platter's 0° mark" (as tests/tests/remount.rs reads it). The rows
-/// of the mount are the IMU axes that land on platform x (the mark), y (up × mark) and z (up).
-fn mount_asked(instruction: &str) -> [f64; 3] {
-    use nalgebra::{Matrix3, Rotation3, Vector3};
-    use ratectl_procedures::geometry::cube::{mount_of, SignedAxis};
-    let axis_after = |key: &str| -> Vector3<f64> {
-        let at = instruction
-            .find(key)
-            .unwrap_or_else(|| panic!("no `{key}` in `{instruction}`"));
-        let word = instruction[at + key.len()..].split_whitespace().next().unwrap();
-        word.parse::<SignedAxis>().unwrap().vector()
-    };
-    let up = axis_after("the IMU's ");
-    let mark = axis_after("and its ");
-    assert!(instruction.contains("towards the platter's 0° mark"), "{instruction}");
-    let r = Matrix3::from_rows(&[mark.transpose(), up.cross(&mark).transpose(), up.transpose()]);
-    mount_of(&Rotation3::from_matrix_unchecked(r)).rpy_deg
 }
 
 /// How long the operator's hands take to leave the cube before Enter: the IMU samples the TUI still has in
