@@ -119,3 +119,67 @@ fn bad_plans_are_refused_with_the_reason() {
         &["unknown estimator 'wls'"],
     );
 }
+
+/// On a single-axis table: `procedure show --table-axes 1` lists the re-mounts with their instructions, and
+/// the plan counts them and carries the cube's squareness into σ: a coarser cube, a larger misalignment σ,
+/// while the scale factors, which a tilt reaches only at second order, keep theirs.
+#[test]
+fn a_single_axis_plan_counts_its_re_mounts_and_takes_the_cube_into_sigma() {
+    let show = json_stdout(&ratectl(&[
+        "procedure",
+        "show",
+        "six-position",
+        "--table-axes",
+        "1",
+        "--json",
+    ]));
+    let before: Vec<u64> = show["remounts"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|r| r["before_step"].as_u64().unwrap())
+        .collect();
+    assert_eq!(before, [4, 7, 8, 11, 12]);
+    assert_eq!(
+        show["remounts"][0]["instruction"],
+        "turn the cube so that the IMU's +x axis points up and its -z axis towards the platter's 0° mark"
+    );
+    assert_eq!(show["table_axes"], 1);
+    let dir = tempfile::tempdir().unwrap();
+    let plan_with = |arcsec: f64| {
+        let cfg = dir.path().join(format!("cube-{arcsec}.toml"));
+        std::fs::write(&cfg, format!("[cube]\nsquareness_arcsec = {arcsec}\n")).unwrap();
+        plan(&[
+            "thesis",
+            "--table-axes",
+            "1",
+            "--json",
+            "--config",
+            cfg.to_str().unwrap(),
+        ])
+    };
+    let (square, coarse) = (plan_with(0.0), plan_with(120.0));
+    assert_eq!(square["remounts"], 5);
+    assert_eq!(square["steps"].as_array().unwrap().len(), 84);
+    for m in sigma(&coarse, "accelerometer.misalignment_mrad")
+        .iter()
+        .zip(sigma(&square, "accelerometer.misalignment_mrad"))
+    {
+        // 120" is 0.58 mrad: each misalignment comes from two placements, so about 0.41 mrad more in quadrature.
+        assert!(*m.0 > 0.3 && *m.0 > 3.0 * m.1, "{m:?}");
+    }
+    // A tilt changes the reading along the axis up only at second order: the scale factors keep their σ.
+    for b in sigma(&coarse, "accelerometer.scale_factor_ppm")
+        .iter()
+        .zip(sigma(&square, "accelerometer.scale_factor_ppm"))
+    {
+        assert!((b.0 / b.1 - 1.0).abs() < 0.02, "{b:?}");
+    }
+    // A station without a cube plans with a square one, and says so.
+    let out = ratectl(&["procedure", "plan", "thesis", "--table-axes", "1"]);
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        text.contains("5 operator step(s)") && text.contains("no [cube] in the station configuration"),
+        "{text}"
+    );
+}

@@ -188,7 +188,12 @@ fn thesis_on_one_axis(link: &str) {
     assert!(!stderr.contains("re-mount refused"), "{stderr}");
     let doc = json_stdout(&out);
     ratectl_tests::assert_recovers_truth(&doc, &sim.truth);
-    assert_dwells_match_their_steps(&dir.path().join("run.mcap"), &sim.truth);
+    let rec = dir.path().join("run.mcap");
+    assert_dwells_match_their_steps(&rec, &sim.truth);
+    // The recording alone gives the same fit, the cube's squareness in its σ (placements from its events).
+    let offline = json_stdout(&ratectl_tests::ratectl(&["fit", rec.to_str().unwrap(), "--json"]));
+    ratectl_tests::assert_same_numbers(&doc["calibration"], &offline["calibration"]);
+
     // Left at rest, servo off.
     assert_eq!(ratectl_tests::aerosmith(sim.acl_tcp.as_ref().unwrap(), "PVE"), "0");
 }

@@ -4,7 +4,7 @@
 //! profile recorded with a run).
 
 use anyhow::{bail, Context as _, Result};
-use ratectl_procedures::estimate::fit::{Estimator, FitOptions, Term};
+use ratectl_procedures::estimate::fit::{Estimator, FitOptions, FixtureTilt, Term};
 use ratectl_procedures::estimate::uncertainty::{ChannelNoise, NoiseModel};
 use ratectl_procedures::geometry::site::Site;
 use ratectl_procedures::model::profile::ImuProfile;
@@ -38,6 +38,7 @@ pub struct FitCommand {
 
 /// `ratectl fit`: fits, verifies and prints the calibration; `--output` writes its JSON too.
 pub fn fit_cmd(args: FitCommand, cfg: &crate::config::Config) -> Result<std::process::ExitCode> {
+    let mut recs_read = Vec::new();
     let (steps, truth, noise) = match (args.recordings.is_empty(), args.csv) {
         (false, None) => {
             let (recs, steps) = crate::engine::resume::read_parts(&args.recordings)?;
@@ -57,6 +58,7 @@ pub fn fit_cmd(args: FitCommand, cfg: &crate::config::Config) -> Result<std::pro
                 );
             }
             let noise = noise_model(&args.fit, rec)?;
+            recs_read = recs;
             (steps, truth, noise)
         }
         (true, Some(csv)) => {
@@ -67,7 +69,10 @@ pub fn fit_cmd(args: FitCommand, cfg: &crate::config::Config) -> Result<std::pro
         }
         _ => bail!("give a recording, or --procedure P --csv FILE"),
     };
-    let opts = options(&args.fit, noise, cfg.site)?;
+    let mut opts = options(&args.fit, noise, cfg.site)?;
+    if let [rec] = recs_read.as_slice() {
+        opts.fixture = fixture_from_recording(rec)?;
+    }
     let result = ratectl_procedures::estimate::fit::fit(&steps, &opts)?;
     let ver = ratectl_procedures::estimate::verify::verify(&steps, &result.model);
     if let Some(out) = args.output {
@@ -239,6 +244,40 @@ pub fn noise_model(args: &FitArgs, rec: Option<&Recording>) -> Result<Option<Noi
         ));
     }
     Ok(None)
+}
+
+/// The cube's squareness of a run with re-mounts, from its recording: its stated σ (run metadata) and each
+/// step's placement, the number of re-mounts accepted before its last complete dwell, as the run counted.
+/// `None` for a run without re-mounts.
+pub fn fixture_from_recording(rec: &ratectl_recordings::Recording) -> Result<Option<FixtureTilt>> {
+    let key = crate::engine::session::CUBE_SQUARENESS_KEY;
+    let Some(v) = rec
+        .meta
+        .get(ratectl_recordings::RUN_METADATA_NAME)
+        .and_then(|m| m.get(key))
+    else {
+        return Ok(None);
+    };
+    let arcsec: f64 = v
+        .parse()
+        .ok()
+        .filter(|a: &f64| a.is_finite() && *a >= 0.0)
+        .with_context(|| format!("the recording's {key} `{v}` is not a number of arcseconds"))?;
+    let mut placement = std::collections::BTreeMap::new();
+    let mut remounts = 0;
+    for (_, e) in &rec.events {
+        match e.event {
+            ratectl_recordings::EventKind::Remounted => remounts += 1,
+            ratectl_recordings::EventKind::DwellEnd => {
+                placement.insert(e.step, remounts);
+            }
+            _ => {}
+        }
+    }
+    Ok(Some(FixtureTilt {
+        sigma_rad: (arcsec / 3600.0).to_radians(),
+        placement,
+    }))
 }
 
 pub fn options(args: &FitArgs, noise: Option<NoiseModel>, site: Site) -> Result<FitOptions> {

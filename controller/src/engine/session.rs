@@ -31,6 +31,9 @@ use std::time::Duration;
 use tokio::sync::mpsc;
 use tokio_util::sync::CancellationToken;
 
+/// The run metadata key of the cube's squareness, arcsec, in a run with re-mounts.
+pub const CUBE_SQUARENESS_KEY: &str = "cube_squareness_arcsec";
+
 /// How long the chamber has to answer each Modbus request.
 const CHAMBER_REPLY_TIMEOUT: Duration = Duration::from_millis(1000);
 
@@ -295,6 +298,10 @@ pub async fn connect(req: &Request<'_>, prepared: Prepared, out: &mut RunOutput)
             procedure.steps.len(),
             r.start
         );
+    }
+    if let (false, Some(c)) = (procedure.remounts(&ctx).is_empty(), &cfg.cube) {
+        // For an offline fit: the cube's squareness (the placements are in the events).
+        extra.insert(CUBE_SQUARENESS_KEY.into(), c.squareness_arcsec.to_string());
     }
     if let Some((seed, time_scale)) = req.links.simulated() {
         extra.insert("sim_seed".into(), seed.to_string());
@@ -707,11 +714,20 @@ impl Session {
             rec,
             ..
         } = self;
-        let RunOutcome { steps, remeasured, .. } = outcome;
+        let RunOutcome {
+            steps,
+            remeasured,
+            placements,
+            ..
+        } = outcome;
         if let Some(p) = &sim_profile {
             rec.attach_json("sim_profile.json", serde_json::to_value(p)?);
         }
-        let opts = fit_opts.context("internal: a calibration run without fit options")?;
+        let mut opts = fit_opts.context("internal: a calibration run without fit options")?;
+        // The placements as they were: a step measured again after another re-mount has its own tilt.
+        if let Some(f) = opts.fixture.as_mut() {
+            f.placement = placements;
+        }
         let result = rec.fit_and_attach(&steps, &opts);
         rec.attach_truth(truth.as_ref());
         out.calibration(&result, truth.as_ref(), &remeasured);

@@ -172,6 +172,9 @@ pub struct Sequencer<'a> {
     /// The accelerometers' offset from their reference at rest, as last seen (the baseline, a static dwell):
     /// what the re-mount's gravity check removes, so that a large bias does not read as a tilted mount.
     accel_offset_g: Option<nalgebra::Vector3<f64>>,
+    /// Re-mounts accepted so far, and per step index the count before its (last) dwell.
+    remounts_done: u32,
+    placements: BTreeMap<u32, u32>,
 }
 
 /// What a completed run hands back ([`Sequencer::run`]): the dwells, and what the conclusions need besides.
@@ -191,6 +194,9 @@ pub struct RunOutcome {
     pub units: Vec<UnitOutcome>,
     /// The table's time of the run in samples of the lead: from its first sample to the end of the run.
     pub span_samples: u64,
+    /// A run with re-mounts: per step index, the placement of its (last) dwell: how many re-mounts had
+    /// been accepted before it (what the fit's `FixtureTilt` takes, and the recording's events give again).
+    pub placements: BTreeMap<u32, u32>,
 }
 
 /// Samples of the table at rest taken before the first step, as its baseline.
@@ -290,6 +296,8 @@ impl<'a> Sequencer<'a> {
             lead_changed: false,
             operator: None,
             accel_offset_g: None,
+            remounts_done: 0,
+            placements: BTreeMap::new(),
         }
     }
 
@@ -515,6 +523,7 @@ impl<'a> Sequencer<'a> {
             step_mag_ut: std::mem::take(&mut self.step_mag_ut),
             units: self.units.iter_mut().map(|u| std::mem::take(&mut u.outcome)).collect(),
             span_samples: self.last.saturating_sub(first),
+            placements: std::mem::take(&mut self.placements),
         })
     }
 
@@ -788,6 +797,7 @@ impl<'a> Sequencer<'a> {
                         if step.kind == StepKind::Static {
                             self.accel_offset_g = Some(data.mean_accel_g() - step.specific_force_g);
                         }
+                        self.placements.insert(step.index, self.remounts_done);
                         return Ok(data);
                     }
                 }

@@ -101,6 +101,7 @@ impl Sequencer<'_> {
         }
         let lead = self.lead;
         self.units[lead].mount = mount;
+        self.remounts_done += 1;
         self.report(SeqEvent::Remounted(self.current));
         self.table.set_interlock(AxisSel::All, true).await?;
         self.baseline = Some(self.take_baseline().await?);
