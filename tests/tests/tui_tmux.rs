@@ -168,13 +168,27 @@ fn tui_on_a_single_axis_aerosmith_servo_rate_estop_quit() {
 /// flight (at 50× a few ms of them are a few hundred samples) are then all of the new mount.
 const HANDS_OFF: Duration = Duration::from_millis(300);
 
-/// The step the re-mount panel on screen asks for, with its instruction.
+/// The step the re-mount panel on screen asks for, with its instruction: the panel's text from its title to
+/// its keys, its wrapped lines joined, from "Turn the cube" to the sentence's end.
 fn remount_panel(s: &[String]) -> Option<(u32, String)> {
-    let title = s.iter().find_map(|l| l.split("Re-mount the IMU (step ").nth(1))?;
+    let at = s.iter().position(|l| l.contains("Re-mount the IMU (step "))?;
+    let title = s[at].split("Re-mount the IMU (step ").nth(1)?;
     let step = title.split(')').next()?.parse().ok()?;
-    let line = s.iter().find(|l| l.contains("Turn the cube so that"))?;
-    let cell = line.split('│').find(|c| c.contains("Turn the cube so that"))?;
-    Some((step, cell.trim().to_string()))
+    // The panel's own cell of each line: the widest one between its borders.
+    let text: Vec<String> = s[at + 1..]
+        .iter()
+        .take_while(|l| !l.contains('└') && !l.contains('╰'))
+        .filter_map(|l| {
+            l.split('│')
+                .map(str::trim)
+                .max_by_key(|c| c.chars().count())
+                .map(str::to_string)
+        })
+        .collect();
+    let text = text.join(" ");
+    let from = text.find("Turn the cube so that")?;
+    let end = text[from..].find("mark.")? + from + "mark.".len();
+    Some((step, text[from..end].to_string()))
 }
 
 /// Six-position on an in-process single-axis Ideal Aerosmith from the TUI: its steps about the horizontal

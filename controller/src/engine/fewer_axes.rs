@@ -73,6 +73,51 @@ impl LockedAxes {
     }
 }
 
+/// A procedure as a table with fewer axes runs it, with what its re-mounts mean for the run.
+pub struct Adapted {
+    pub procedure: Procedure,
+    /// "procedure 'P' on this 1-axis table re-mounts the IMU by hand 5 time(s), first before step 4", when
+    /// it has re-mounts.
+    pub remounts: Option<String>,
+    /// Why it cannot run on this station (no `[cube]`), when it cannot.
+    pub refused: Option<String>,
+}
+
+/// The procedure `name` (its dwells `dwell_s` where given) as a table of `axes` axes runs it, checked against
+/// the limits (`cfg.limits` become those it runs under): what the table cannot reach becomes a re-mount by
+/// hand (`ratectl_procedures::procedure::adapt`). `ratectl run` and the TUI both take it from here.
+pub fn adapt(name: &str, dwell_s: Option<f64>, axes: u8, cfg: &mut crate::config::Config) -> anyhow::Result<Adapted> {
+    let ctx = cfg.context();
+    let mut p = Procedure::load_for(name, &ctx, &cfg.reach(axes))?;
+    if let Some(d) = dwell_s {
+        p.set_dwell_s(d)?;
+    }
+    cfg.limits = crate::engine::safety::limits_for(&p, &cfg.limits)?;
+    crate::engine::safety::check_procedure(&p, &cfg.limits)?;
+    check_procedure(&p, axes).map_err(anyhow::Error::msg)?;
+    let list = p.remounts(&ctx);
+    let remounts = list.first().map(|first| {
+        format!(
+            "procedure '{}' on this {axes}-axis table re-mounts the IMU by hand {} time(s), first before step {}",
+            p.name,
+            list.len(),
+            first.index
+        )
+    });
+    let refused = match (&remounts, cfg.cube) {
+        (Some(what), None) => Some(format!(
+            "{what}: describe the cube fixture in the station configuration's [cube] (squareness_arcsec at \
+             least; see docs/src/hardware/serial-tcp-spi.md)"
+        )),
+        _ => None,
+    };
+    Ok(Adapted {
+        procedure: p,
+        remounts,
+        refused,
+    })
+}
+
 /// Refuses a procedure with a step that turns an axis a table of `axes` axes has not: every such step is
 /// named with what it asks.
 pub fn check_procedure(procedure: &Procedure, axes: u8) -> Result<(), String> {

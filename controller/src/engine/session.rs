@@ -99,27 +99,18 @@ pub fn prepare(name: &str, dwell_s: Option<f64>, resume: Option<&Path>, cfg: Con
     })
 }
 
-/// The procedure as a table of `axes` axes runs it (see `ratectl_procedures::procedure::adapt`), with the
-/// limits it runs under; `prepared` as it is on three axes. Refuses what a run with re-mounts cannot do, and
-/// a run with re-mounts without an operator, before anything moves.
+/// The procedure as a table of `axes` axes runs it (`fewer_axes::adapt`), with the limits it runs under;
+/// `prepared` as it is on three axes. Refuses what a run with re-mounts cannot do, and a run with re-mounts
+/// without an operator, before anything moves.
 fn for_table(prepared: &mut Prepared, axes: u8, req: &Request<'_>, units: bool) -> Result<()> {
     if axes >= 3 {
         return Ok(());
     }
-    let mut p = Procedure::load_for(&prepared.name, &prepared.ctx, &prepared.cfg.reach(axes))?;
-    if let Some(d) = prepared.dwell_s {
-        p.set_dwell_s(d)?;
-    }
-    let remounts = p.remounts(&prepared.ctx);
-    let Some(first) = remounts.first() else {
+    let mut cfg = prepared.cfg.clone();
+    let a = fewer_axes::adapt(&prepared.name, prepared.dwell_s, axes, &mut cfg)?;
+    let Some(what) = a.remounts else {
         return Ok(());
     };
-    let what = format!(
-        "procedure '{}' on this {axes}-axis table re-mounts the IMU by hand {} time(s), first before step {}",
-        p.name,
-        remounts.len(),
-        first.index
-    );
     if units {
         anyhow::bail!("{what}: a fixture of several units cannot be re-mounted in one cube");
     }
@@ -129,23 +120,21 @@ fn for_table(prepared: &mut Prepared, axes: u8, req: &Request<'_>, units: bool) 
     if req.optimize_order {
         anyhow::bail!("{what}, grouped by placement: --optimize-order would undo that");
     }
-    if prepared.cfg.cube.is_none() {
-        anyhow::bail!(
-            "{what}: describe the cube fixture in the station configuration's [cube] (squareness_arcsec at \
-             least; see docs/src/hardware/serial-tcp-spi.md)"
-        );
+    if let Some(why) = a.refused {
+        anyhow::bail!("{why}");
     }
     if req.operator != Some(crate::engine::operator::OperatorMode::Stdin) {
-        let m = first.mount.expect("a re-mount step carries its mount");
+        let first = a.procedure.remounts(&prepared.ctx)[0]
+            .mount
+            .expect("a re-mount step carries its mount");
         anyhow::bail!(
             "{what} ({}): give --operator stdin to confirm each at the terminal, or run it from the TUI",
-            crate::cli::procedure::instruction(&m, &prepared.cfg)
+            crate::cli::procedure::instruction(&first, &cfg)
         );
     }
-    prepared.cfg.limits = safety::limits_for(&p, &prepared.cfg.limits)?;
-    safety::check_procedure(&p, &prepared.cfg.limits)?;
     tracing::info!("{what}");
-    prepared.procedure = p;
+    prepared.procedure = a.procedure;
+    prepared.cfg = cfg;
     Ok(())
 }
 

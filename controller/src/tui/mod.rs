@@ -10,7 +10,7 @@
 //! IMU: both talk to it over channels. Every way out (quit, SIGTERM, SIGINT) opens the interlocks and waits
 //! for rest after the terminal is restored; a panic restores the terminal through ratatui's panic hook.
 //!
-//! On a table with fewer axes the procedure runs as that table can (`for_table`): what it cannot reach
+//! On a table with fewer axes the procedure runs as that table can (`fewer_axes::adapt`): what it cannot reach
 //! becomes a re-mount by hand, which the sequencer asks through its operator link and the re-mount panel
 //! shows (Enter confirms, `a` aborts, Space is still the E-stop).
 
@@ -92,41 +92,8 @@ struct ProcSetup {
     truth: Option<Calibration>,
     /// How the run's data are fitted: on the simulator its IMU profile is the noise model.
     fit: ratectl_procedures::estimate::fit::FitOptions,
-    /// Why the procedure cannot run on this table (see [`for_table`]), when it cannot.
+    /// Why the procedure cannot run on this table (see `fewer_axes::adapt`), when it cannot.
     refused: Option<String>,
-}
-
-/// The procedure `name` as a table of `axes` axes runs it (see `ratectl_procedures::procedure::adapt`): the
-/// steps it cannot reach become re-mounts by hand, which the TUI's re-mount panel asks for. `cfg.limits`
-/// become the ones it runs under. A procedure that still turns an axis the table has not is an error; one
-/// that needs a re-mount on a station without `[cube]` comes with the reason it cannot run (shown, and
-/// nothing moves), as `ratectl run` refuses it.
-fn for_table(name: &str, axes: u8, cfg: &mut Config) -> Result<(Procedure, Option<String>)> {
-    let ctx = cfg.context();
-    let p = Procedure::load_for(name, &ctx, &cfg.reach(axes))?;
-    cfg.limits = safety::limits_for(&p, &cfg.limits)?;
-    safety::check_procedure(&p, &cfg.limits)?;
-    fewer_axes::check_procedure(&p, axes).map_err(anyhow::Error::msg)?;
-    let remounts = p.remounts(&ctx);
-    let Some(first) = remounts.first() else {
-        return Ok((p, None));
-    };
-    let what = format!(
-        "procedure '{}' on this {axes}-axis table re-mounts the IMU by hand {} time(s), first before step {}",
-        p.name,
-        remounts.len(),
-        first.index
-    );
-    if cfg.cube.is_none() {
-        let why = format!(
-            "{what}: describe the cube fixture in the station configuration's [cube] (squareness_arcsec at \
-             least; see docs/src/hardware/serial-tcp-spi.md)"
-        );
-        tracing::warn!("{why}");
-        return Ok((p, Some(why)));
-    }
-    tracing::info!("{what}: the re-mount panel asks for each");
-    Ok((p, None))
 }
 
 /// The sequencer's end of the operator link, and the prompts it sends, which the run forwards to the UI
@@ -317,8 +284,14 @@ pub async fn run(args: TuiArgs, cfg: Config) -> Result<ExitCode> {
     // On a table with fewer axes, the procedure it can run: what it cannot reach becomes a re-mount by hand.
     let (procedure, refused) = match (procedure, &args.procedure) {
         (Some(_), Some(name)) if axes < ratectl_drivers::table::AXES => {
-            let (p, refused) = for_table(name, axes, &mut cfg)?;
-            (Some(p), refused)
+            let a = fewer_axes::adapt(name, None, axes, &mut cfg)?;
+            if let Some(what) = a.remounts.as_ref().filter(|_| a.refused.is_none()) {
+                tracing::info!("{what}: the re-mount panel asks for each");
+            }
+            if let Some(why) = &a.refused {
+                tracing::warn!("{why}");
+            }
+            (Some(a.procedure), a.refused)
         }
         (p, _) => (p, None),
     };
@@ -389,13 +362,15 @@ pub async fn run(args: TuiArgs, cfg: Config) -> Result<ExitCode> {
             extra.insert("sim_seed".into(), seed.to_string());
             extra.insert("sim_time_scale".into(), time_scale.to_string());
         }
+        // On a table with fewer axes, the cube's squareness in σ (see `fit::FixtureTilt`).
+        let fixture = crate::cli::plan::fixture_tilt(&procedure, &cfg);
         std::sync::Arc::new(ProcSetup {
             procedure,
             cfg: cfg.clone(),
             record: args.record.clone(),
             meta_extra: extra,
             truth,
-            fit: fit.clone(),
+            fit: ratectl_procedures::estimate::fit::FitOptions { fixture, ..fit.clone() },
             refused: refused.clone(),
         })
     });
