@@ -213,3 +213,13 @@ fn command_reference() -> String {
         .show_footer(false);
     clap_markdown::help_markdown_custom::<Cli>(&options)
 }
+
+#[cfg(test)]
+mod tests {
+    /// clap's own consistency checks of the whole command line (two options of one name, say, which a
+    /// release build would otherwise accept and resolve silently to one of them).
+    #[test]
+    fn the_command_line_is_consistent() {
+        <super::Cli as clap::CommandFactory>::command().debug_assert();
+    }
+}

@@ -55,11 +55,6 @@ pub struct RunArgs {
     /// With --optimize-order: the reordered procedure may take at most this many times as long.
     #[arg(long, value_name = "RATIO", default_value_t = 1.5, requires = "optimize_order")]
     pub max_time_ratio: f64,
-    /// On a table with fewer axes, who confirms each re-mount of the IMU in its cube: `stdin` prints the
-    /// instruction on stderr and reads Enter from stdin (each re-mount is checked against gravity); `fail`
-    /// (the default) refuses a procedure that needs one, before anything moves.
-    #[arg(long, value_name = "MODE")]
-    pub operator: Option<crate::engine::operator::OperatorMode>,
     #[command(flatten)]
     pub fit: crate::cli::fit::FitArgs,
     #[command(flatten)]
@@ -90,7 +85,7 @@ async fn run_procedure(args: RunArgs, cfg: Config, out: &mut crate::output::prog
         max_time_ratio: args.max_time_ratio,
         fit: &args.fit,
         production: &args.production,
-        operator: args.operator,
+        operator: args.production.operator_mode(),
     };
     let mut session = session::connect(&req, prepared, out).await?;
     let cancel = CancellationToken::new();

@@ -32,9 +32,13 @@ pub struct ProductionArgs {
     /// `<procedure>-<unit>`).
     #[arg(long, value_name = "SN")]
     pub serial: Option<String>,
-    /// Who runs the station, on records and certificates; default $USER.
-    #[arg(long, value_name = "NAME")]
-    pub operator: Option<String>,
+    /// Who runs the station, on records and certificates (default $USER); and, on a table with fewer axes,
+    /// how the re-mounts of the IMU in its cube are confirmed: `stdin` prints each instruction on stderr and
+    /// reads Enter from stdin (each re-mount is checked against gravity), `fail` (the default) refuses a
+    /// procedure that needs one before anything moves. Give it twice for both: `--operator kim --operator
+    /// stdin`.
+    #[arg(long, value_name = "NAME|stdin|fail", action = clap::ArgAction::Append)]
+    pub operator: Vec<String>,
     /// Store every completed calibration in this results database (sqlite://FILE or
     /// postgres://USER:PASSWORD@HOST/DB); default the config's `[results] database`, if any.
     #[arg(long, value_name = "URL")]
@@ -51,7 +55,40 @@ impl ProductionArgs {
         if let Some(p) = &self.spec {
             Spec::load(p)?;
         }
+        let names: Vec<&String> = self.operator.iter().filter(|o| Self::mode_of(o).is_none()).collect();
+        if names.len() > 1 {
+            bail!(
+                "--operator names two people ({} and {}): give one name",
+                names[0],
+                names[1]
+            );
+        }
+        let modes = self.operator.iter().filter(|o| Self::mode_of(o).is_some()).count();
+        if modes > 1 {
+            bail!("--operator gives `stdin` or `fail` more than once: give one");
+        }
         Ok(())
+    }
+
+    fn mode_of(value: &str) -> Option<crate::engine::operator::OperatorMode> {
+        match value {
+            "stdin" => Some(crate::engine::operator::OperatorMode::Stdin),
+            "fail" => Some(crate::engine::operator::OperatorMode::Fail),
+            _ => None,
+        }
+    }
+
+    /// Who runs the station: the `--operator` that is not `stdin` or `fail`.
+    pub fn operator_name(&self) -> Option<&str> {
+        self.operator
+            .iter()
+            .find(|o| Self::mode_of(o).is_none())
+            .map(String::as_str)
+    }
+
+    /// How re-mounts are confirmed: `--operator stdin` or `--operator fail`.
+    pub fn operator_mode(&self) -> Option<crate::engine::operator::OperatorMode> {
+        self.operator.iter().find_map(|o| Self::mode_of(o))
     }
 
     fn database_url(&self, cfg: &Config) -> Option<String> {
@@ -376,8 +413,8 @@ impl Conclusion<'_> {
             .unwrap_or_else(|| "unknown".into());
         let operator = self
             .production
-            .operator
-            .clone()
+            .operator_name()
+            .map(str::to_string)
             .or_else(|| std::env::var("USER").ok())
             .unwrap_or_else(|| "unknown".into());
         let time_utc = crate::output::report::utc_rfc3339(std::time::SystemTime::now());
@@ -612,5 +649,36 @@ impl FixtureDone {
         } else {
             0
         }))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::engine::operator::OperatorMode;
+
+    fn args(ops: &[&str]) -> ProductionArgs {
+        ProductionArgs {
+            operator: ops.iter().map(|s| s.to_string()).collect(),
+            ..Default::default()
+        }
+    }
+
+    /// `--operator` names the station's operator and, as `stdin` or `fail`, how re-mounts are confirmed: one
+    /// of each at most.
+    #[test]
+    fn operator_is_a_name_a_confirmation_mode_or_both() {
+        let a = args(&["kim", "stdin"]);
+        a.check().unwrap();
+        assert_eq!(
+            (a.operator_name(), a.operator_mode()),
+            (Some("kim"), Some(OperatorMode::Stdin))
+        );
+        let b = args(&["fail"]);
+        assert_eq!((b.operator_name(), b.operator_mode()), (None, Some(OperatorMode::Fail)));
+        let e = args(&["kim", "lee"]).check().unwrap_err().to_string();
+        assert!(e.contains("two people (kim and lee)"), "{e}");
+        let e = args(&["stdin", "fail"]).check().unwrap_err().to_string();
+        assert!(e.contains("more than once"), "{e}");
     }
 }

@@ -8,8 +8,9 @@
 use tokio::io::{AsyncBufReadExt, AsyncWrite, AsyncWriteExt};
 use tokio::sync::mpsc;
 
-/// How a run gets its re-mounts confirmed (`run --operator`).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+/// How a run gets its re-mounts confirmed (`run --operator stdin|fail`; another `--operator` value is the
+/// station operator's name, see `conclude::production::ProductionArgs`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum OperatorMode {
     /// Print each instruction on stderr and read the confirmation (Enter) from stdin.
     Stdin,

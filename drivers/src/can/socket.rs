@@ -10,19 +10,22 @@ use async_trait::async_trait;
 use socketcan::{
     CanAnyFrame, CanDataFrame, CanFdFrame, EmbeddedFrame, ExtendedId, Frame as _, Id, SocketOptions, StandardId,
 };
+use tokio::io::unix::AsyncFd;
+use tokio::io::Interest;
 
 use super::{Bus, CanId, CanRx, CanTx, Event, Filter, Frame};
 use crate::error::{Error, Result};
 
+// Linux's socket ABI numbers (linux/can.h, linux/can/raw.h, asm/socket.h).
+const AF_CAN: i32 = 29;
+const CAN_RAW: i32 = 1;
+const SOL_CAN_RAW: i32 = 101;
+const CAN_RAW_FD_FRAMES: i32 = 5;
 const SOL_SOCKET: i32 = 1;
 const SO_RCVBUF: i32 = 8;
 const SO_RCVBUFFORCE: i32 = 33;
 /// The receive buffer asked for: 8 MiB, some 16,000 frames (the kernel caps SO_RCVBUF at rmem_max).
 const RCVBUF_BYTES: i32 = 8 << 20;
-/// The most frames dropped from the queue once a filter is set: more than the moment between binding and
-/// filtering lets in, bounded so that a bus the filter passes in full cannot keep the drain going.
-const DRAIN_BEFORE_FILTER_MAX: usize = 10_000;
-
 /// Opens a raw socket on `iface` that sends and receives classical and FD frames and reports error frames.
 pub fn open(iface: &str) -> Result<Bus> {
     open_filtered(iface, &[])
@@ -43,24 +46,28 @@ pub fn socketcan_filters(filters: &[Filter]) -> Vec<socketcan::CanFilter> {
 
 /// As [`open`], receiving only the frames that pass one of `filters` (all frames when it is empty). The
 /// kernel does the filtering, so the frames of other nodes on a busy bus cost the reader nothing.
+///
+/// The socket is made by hand, its options set before it is bound to the interface: a socket bound first
+/// (as `socketcan`'s `open` does) queues whatever the bus carries until the filter is set, and no drain
+/// afterwards can tell those frames from the ones the kernel is still delivering.
 pub fn open_filtered(iface: &str, filters: &[Filter]) -> Result<Bus> {
     let open_err = |e: std::io::Error| Error::Open {
         uri: iface.to_string(),
         source: e,
     };
-    let sock = socketcan::tokio::CanFdSocket::open(iface).map_err(open_err)?;
+    let addr = socketcan::CanAddr::from_iface(iface).map_err(open_err)?;
+    let raw = socket2::Socket::new_raw(
+        socket2::Domain::from(AF_CAN),
+        socket2::Type::RAW,
+        Some(socket2::Protocol::from(CAN_RAW)),
+    )
+    .map_err(open_err)?;
+    let sock = socketcan::CanFdSocket::from(std::os::fd::OwnedFd::from(raw));
+    sock.set_socket_option_int(SOL_CAN_RAW, CAN_RAW_FD_FRAMES, 1)
+        .map_err(open_err)?;
     sock.set_error_filter_accept_all().map_err(open_err)?;
     if !filters.is_empty() {
         sock.set_filters(&socketcan_filters(filters)).map_err(open_err)?;
-        // `open` binds the socket before a filter can be set, so whatever the bus carried in between is
-        // queued unfiltered (on vcan, a few of the drives' frames): drop it. The filter holds from here on.
-        let mut dropped = 0usize;
-        while dropped < DRAIN_BEFORE_FILTER_MAX && sock.try_read_frame().is_ok() {
-            dropped += 1;
-        }
-        if dropped > 0 {
-            tracing::debug!(iface, dropped, "dropped the frames queued before the filter was set");
-        }
     }
     // An IMU at several thousand frames/s fills the default receive buffer (about 200 kB, some 400 frames
     // after the kernel's overhead per frame) in a tenth of a second of scheduling delay; a bigger one rides
@@ -73,28 +80,43 @@ pub fn open_filtered(iface: &str, filters: &[Filter]) -> Result<Bus> {
             tracing::warn!(iface, error = %e, "cannot enlarge the CAN receive buffer");
         }
     }
-    let sock = Arc::new(sock);
+    socketcan::Socket::as_raw_socket(&sock)
+        .bind(&socket2::SockAddr::from(addr))
+        .map_err(open_err)?;
+    socketcan::Socket::set_nonblocking(&sock, true).map_err(open_err)?;
+    // `AsyncFd::new` is deprecated because it cannot know that its value owns the descriptor it reports for
+    // as long as it lives; a `CanFdSocket` does (an `OwnedFd` inside, the same one every call), which is
+    // what `socketcan`'s own tokio socket relies on too.
+    #[allow(deprecated)]
+    let sock = Arc::new(AsyncFd::new(sock).map_err(open_err)?);
     Ok(Bus {
         tx: Arc::new(SocketTx(sock.clone())),
         rx: Box::new(SocketRx(sock)),
     })
 }
 
-struct SocketTx(Arc<socketcan::tokio::CanFdSocket>);
-struct SocketRx(Arc<socketcan::tokio::CanFdSocket>);
+struct SocketTx(Arc<AsyncFd<socketcan::CanFdSocket>>);
+struct SocketRx(Arc<AsyncFd<socketcan::CanFdSocket>>);
 
 #[async_trait]
 impl CanTx for SocketTx {
     async fn send(&self, frame: &Frame) -> Result<()> {
         let f = to_socketcan(frame);
-        self.0.write_frame(&f).await.map_err(Error::Io)
+        self.0
+            .async_io(Interest::WRITABLE, |s| socketcan::Socket::write_frame(s, &f))
+            .await
+            .map_err(Error::Io)
     }
 }
 
 #[async_trait]
 impl CanRx for SocketRx {
     async fn recv(&mut self) -> Result<Event> {
-        let f = self.0.read_frame().await.map_err(Error::Io)?;
+        let f = self
+            .0
+            .async_io(Interest::READABLE, socketcan::Socket::read_frame)
+            .await
+            .map_err(Error::Io)?;
         Ok(from_socketcan(f))
     }
 }
