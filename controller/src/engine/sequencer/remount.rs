@@ -34,9 +34,7 @@ impl Sequencer<'_> {
     /// Has the operator put the IMU into `mount` for `step`, and checks it (see the module).
     pub(super) async fn remount(&mut self, step: &Step, mount: Mount) -> Result<(), Stop> {
         let cube = self.config.cube.unwrap_or(Cube::NOMINAL);
-        let instruction = cube
-            .instruction(&mount)
-            .unwrap_or_else(|| format!("mount the IMU at roll, pitch, yaw {:?}°", mount.rpy_deg));
+        let instruction = crate::cli::procedure::instruction(&mount, self.config);
         let Some(mut op) = self.operator.take() else {
             return Err(anyhow!(
                 "step {}: the IMU must be re-mounted by hand ({instruction}), and this run has no operator \
