@@ -67,7 +67,9 @@ cargo check --release -p ratectl --no-default-features
 # that the binaries get the features the tests' dev-dependencies unify in (jsonschema's regex features, for one)
 # and `cargo test` then finds every crate built: built apart, each half rebuilds what the other built.
 cargo build --release --workspace --bins --tests
-cargo test --release --workspace
+# Every test binary, three at a time (most wait on the simulator's clock, not the CPU): what `cargo test
+# --release --workspace` runs, in about half the time. Each binary's output is printed whole as it ends.
+scripts/run-tests.py --jobs "${RATECTL_TEST_JOBS:-3}" --release --workspace
 
 # The CAN tests need a kernel with vcan: natively where this machine has one, else in a qemu VM (a few minutes;
 # installs qemu, busybox, cpio, can-utils and a Debian kernel on first use). See docs/src/development/vcan.md.

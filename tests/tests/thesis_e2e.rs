@@ -26,16 +26,27 @@ fn thesis_over_ptys_recovers_the_truth_within_the_thesis_errors_and_records_it()
         est.iter().map(|e| &e.0).collect::<Vec<_>>(),
         truth.iter().map(|e| &e.0).collect::<Vec<_>>()
     );
-    // Every parameter has its σ, in the same shape. This simulator runs as its own process, so the run has
-    // no noise model: it falls back to the thesis method (OLS) and says σ comes from the residuals; each
-    // error is still within a few σ.
+    // Every parameter has its σ, in the same shape. This simulator runs as its own process, so the run is
+    // given no noise model: it estimates one from its own dwells and step means, fits GLS under it and says
+    // so, with each channel's estimate; each error is within a few σ.
     let sigma = flatten(&doc["calibration"]["sigma"]);
     assert_eq!(
         sigma.iter().map(|e| &e.0).collect::<Vec<_>>(),
         truth.iter().map(|e| &e.0).collect::<Vec<_>>()
     );
-    assert_eq!(doc["fit"]["estimator"], "ols");
-    assert_eq!(doc["fit"]["sigma_source"]["kind"], "residuals");
+    assert_eq!(doc["fit"]["estimator"], "gls");
+    assert_eq!(doc["fit"]["sigma_source"]["kind"], "run");
+    let detail = doc["fit"]["sigma_source"]["detail"].as_str().unwrap_or_default();
+    assert!(detail.starts_with("estimated from this run"), "{detail}");
+    let channels = doc["fit"]["sigma_source"]["run_noise"]
+        .as_array()
+        .expect("the run's noise estimate");
+    let names: Vec<&str> = channels.iter().filter_map(|c| c["channel"].as_str()).collect();
+    assert_eq!(names, ["gx", "gy", "gz", "ax", "ay", "az"]);
+    for c in channels {
+        let w = c["noise"]["white_density"].as_f64().unwrap_or(0.0);
+        assert!(w > 0.0 && c["white_density_sigma"].as_f64().unwrap_or(0.0) > 0.0, "{c}");
+    }
     for ((name, e), ((_, t), (_, s))) in est.iter().zip(truth.iter().zip(&sigma)) {
         assert!(*s > 0.0 && (e - t).abs() < 5.0 * s, "{name}: {e} vs truth {t}, σ {s}");
     }

@@ -40,10 +40,12 @@ pub struct ExportArgs {
     /// kalibr: the noise from a simulator IMU profile (TOML): white density and Gauss-Markov σ, τ.
     #[arg(long, value_name = "FILE", conflicts_with_all = ["noise", "recording"])]
     pub imu_profile: Option<PathBuf>,
-    /// kalibr: the noise from `ratectl allan --json`, a noise run's `noise.json` or its `run --json` output.
+    /// kalibr: the noise from `ratectl allan --json`, a noise run's `noise.json` or its `run --json` output,
+    /// or the noise a fit estimated from its run (`fit --json` or `run --json` of a calibration).
     #[arg(long, value_name = "FILE", conflicts_with = "recording")]
     pub noise: Option<PathBuf>,
-    /// kalibr: the noise from a recording's `sim_profile.json` attachment, else its `noise.json`.
+    /// kalibr: the noise from a recording's `sim_profile.json` attachment, else its `noise.json`, else the
+    /// noise its fit estimated from the run itself.
     #[arg(long, value_name = "FILE.mcap")]
     pub recording: Option<PathBuf>,
     /// kalibr: the IMU topic.
@@ -99,7 +101,12 @@ fn kalibr_noise(args: &ExportArgs) -> Result<KalibrNoise> {
         ));
     }
     if let Some(p) = &args.noise {
-        return noise_from_json(&crate::cli::fit::read_json(p)?, &p.display().to_string());
+        let v = crate::cli::fit::read_json(p)?;
+        let name = p.display().to_string();
+        if let Some(n) = kalibr::noise_from_run(&v, &name) {
+            return Ok(n);
+        }
+        return noise_from_json(&v, &name);
     }
     if let Some(p) = &args.recording {
         let rec = ratectl_recordings::read(p)?;
@@ -112,7 +119,14 @@ fn kalibr_noise(args: &ExportArgs) -> Result<KalibrNoise> {
         if let Some(v) = rec.attachments.get("noise.json") {
             return noise_from_json(v, &format!("noise.json of {name}"));
         }
-        bail!("{name} has neither a sim_profile.json nor a noise.json attachment to take the noise from");
+        let run = rec.attachments.get("fit.json");
+        if let Some(n) = run.and_then(|v| kalibr::noise_from_run(v, &format!("fit.json of {name}"))) {
+            return Ok(n);
+        }
+        bail!(
+            "{name} has no sim_profile.json or noise.json attachment, nor a fit that estimated the noise from the \
+             run, to take the noise from"
+        );
     }
     bail!(
         "--format kalibr needs the IMU noise: give --imu-profile FILE.toml, --noise noise.json (from `ratectl allan \

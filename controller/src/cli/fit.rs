@@ -39,7 +39,7 @@ pub struct FitCommand {
 /// `ratectl fit`: fits, verifies and prints the calibration; `--output` writes its JSON too.
 pub fn fit_cmd(args: FitCommand, cfg: &crate::config::Config) -> Result<std::process::ExitCode> {
     let mut recs_read = Vec::new();
-    let (steps, truth, noise) = match (args.recordings.is_empty(), args.csv) {
+    let (steps, truth, noise, rate_hz) = match (args.recordings.is_empty(), args.csv) {
         (false, None) => {
             let (recs, steps) = crate::engine::resume::read_parts(&args.recordings)?;
             // The run's results are attached to the part that finished it.
@@ -59,17 +59,23 @@ pub fn fit_cmd(args: FitCommand, cfg: &crate::config::Config) -> Result<std::pro
             }
             let noise = noise_model(&args.fit, rec)?;
             recs_read = recs;
-            (steps, truth, noise)
+            (steps, truth, noise, rate_hz)
         }
         (true, Some(csv)) => {
             let name = args.procedure.unwrap_or_default();
             let p = Procedure::load(&name, &cfg.context())?;
             let noise = noise_model(&args.fit, None)?;
-            (ratectl_procedures::procedure::csv::read(&csv, &p)?, None, noise)
+            // A CSV carries no timing: its dwells are taken as the procedure's, at its sample rate.
+            (
+                ratectl_procedures::procedure::csv::read(&csv, &p)?,
+                None,
+                noise,
+                p.sample_rate_hz,
+            )
         }
         _ => bail!("give a recording, or --procedure P --csv FILE"),
     };
-    let mut opts = options(&args.fit, noise, cfg.site)?;
+    let mut opts = options(&args.fit, noise, cfg.site, rate_hz)?;
     if let [rec] = recs_read.as_slice() {
         opts.fixture = fixture_from_recording(rec)?;
     }
@@ -99,6 +105,31 @@ pub struct FitArgs {
     /// The noise model from a noise analysis (`ratectl allan --json` output).
     #[arg(long, value_name = "FILE")]
     pub noise: Option<PathBuf>,
+    /// Where the fit's noise model comes from: `run` (estimated from this run's own dwells and step means),
+    /// `profile` (the IMU profile: --imu-profile, or the simulator's), `none` (the thesis method, σ from the
+    /// residuals as if the step means were white), or a FILE (an IMU profile .toml or a noise analysis
+    /// .json). Default: --imu-profile or --noise when given, else the simulator's profile, else `run`.
+    #[arg(long, value_name = "none|run|profile|FILE", value_parser = parse_noise_choice)]
+    pub noise_model: Option<NoiseChoice>,
+}
+
+/// `--noise-model`.
+#[derive(Debug, Clone, PartialEq)]
+pub enum NoiseChoice {
+    None,
+    Run,
+    Profile,
+    File(PathBuf),
+}
+
+fn parse_noise_choice(s: &str) -> std::result::Result<NoiseChoice, String> {
+    Ok(match s {
+        "none" => NoiseChoice::None,
+        "run" => NoiseChoice::Run,
+        "profile" => NoiseChoice::Profile,
+        "" => return Err("give none, run, profile or a file".into()),
+        path => NoiseChoice::File(PathBuf::from(path)),
+    })
 }
 
 /// The `--terms` list.
@@ -224,6 +255,33 @@ pub fn read_json(path: &Path) -> Result<Value> {
 
 /// The noise model the arguments name, else the simulator profile a recording carries, else none.
 pub fn noise_model(args: &FitArgs, rec: Option<&Recording>) -> Result<Option<NoiseModel>> {
+    let explicit = args.imu_profile.is_some() || args.noise.is_some();
+    match &args.noise_model {
+        Some(c @ (NoiseChoice::None | NoiseChoice::Run | NoiseChoice::File(_))) if explicit => {
+            let name = match c {
+                NoiseChoice::None => "none".to_string(),
+                NoiseChoice::Run => "run".to_string(),
+                NoiseChoice::File(p) => p.display().to_string(),
+                NoiseChoice::Profile => unreachable!(),
+            };
+            bail!("--noise-model {name} and --imu-profile/--noise name two noise models: give one")
+        }
+        Some(NoiseChoice::None | NoiseChoice::Run) => return Ok(None),
+        Some(NoiseChoice::File(p)) => {
+            let is_toml = p.extension().is_some_and(|e| e.eq_ignore_ascii_case("toml"));
+            let as_args = FitArgs {
+                imu_profile: is_toml.then(|| p.clone()),
+                noise: (!is_toml).then(|| p.clone()),
+                noise_model: None,
+                ..args.clone()
+            };
+            return noise_model(&as_args, None);
+        }
+        Some(NoiseChoice::Profile) if args.noise.is_some() => {
+            bail!("--noise-model profile takes the IMU profile, not --noise: give --imu-profile FILE")
+        }
+        Some(NoiseChoice::Profile) | None => {}
+    }
     if let Some(p) = &args.imu_profile {
         let profile = ImuProfile::from_file(p)?;
         let source = format!("IMU profile {}", p.display());
@@ -280,10 +338,19 @@ pub fn fixture_from_recording(rec: &ratectl_recordings::Recording) -> Result<Opt
     }))
 }
 
-pub fn options(args: &FitArgs, noise: Option<NoiseModel>, site: Site) -> Result<FitOptions> {
-    if args.estimator == Estimator::Gls && noise.is_none() {
+/// The fit's options. `noise` is the model [`noise_model`] found (or the simulator's); without one, the
+/// noise is estimated from the run, whose samples come at `rate_hz`, unless `--noise-model none`.
+pub fn options(args: &FitArgs, noise: Option<NoiseModel>, site: Site, rate_hz: f64) -> Result<FitOptions> {
+    let estimate = noise.is_none() && args.noise_model != Some(NoiseChoice::None);
+    if noise.is_none() && args.noise_model == Some(NoiseChoice::Profile) {
+        bail!(
+            "--noise-model profile: there is no IMU profile: give --imu-profile FILE (the simulator's is taken \
+             when the run is on it or the recording carries it)"
+        );
+    }
+    if args.estimator == Estimator::Gls && noise.is_none() && !estimate {
         tracing::warn!(
-            "no noise model (--imu-profile or --noise): GLS cannot weigh the steps, so the fit is the thesis method (OLS) and σ comes from the residuals"
+            "--noise-model none: GLS cannot weigh the steps, so the fit is the thesis method (OLS) and σ comes from the residuals"
         );
     }
     let mut terms = args.terms.0.clone();
@@ -297,6 +364,7 @@ pub fn options(args: &FitArgs, noise: Option<NoiseModel>, site: Site) -> Result<
         terms,
         site,
         fixture: None,
+        estimate_noise_at_hz: estimate.then_some(rate_hz),
     })
 }
 
@@ -325,6 +393,49 @@ mod tests {
             })
             .collect();
         serde_json::json!({"source": "t", "rate_hz": 500.0, "samples": 10, "channels": channels})
+    }
+
+    fn args(choice: Option<&str>, imu_profile: Option<&str>) -> FitArgs {
+        FitArgs {
+            noise_model: choice.map(|c| parse_noise_choice(c).unwrap()),
+            imu_profile: imu_profile.map(PathBuf::from),
+            ..FitArgs::default()
+        }
+    }
+
+    #[test]
+    fn the_noise_model_switch_chooses_and_refuses_two_sources() {
+        let site = Site::default();
+        // Nothing given: the noise is estimated from the run, at its rate.
+        let o = options(&args(None, None), None, site, 250.0).unwrap();
+        assert_eq!((o.noise.is_none(), o.estimate_noise_at_hz), (true, Some(250.0)));
+        let o = options(&args(Some("run"), None), None, site, 250.0).unwrap();
+        assert_eq!(o.estimate_noise_at_hz, Some(250.0));
+        // `none`: the thesis method, σ from the residuals.
+        let o = options(&args(Some("none"), None), None, site, 250.0).unwrap();
+        assert_eq!(o.estimate_noise_at_hz, None);
+        // `profile` with no profile anywhere says what to give.
+        let e = options(&args(Some("profile"), None), None, site, 250.0)
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("--noise-model profile") && e.contains("--imu-profile"),
+            "{e}"
+        );
+        // Two sources named at once.
+        for c in ["run", "none", "n.json"] {
+            let e = noise_model(&args(Some(c), Some("p.toml")), None)
+                .unwrap_err()
+                .to_string();
+            assert!(
+                e.contains(&format!("--noise-model {c}")) && e.contains("give one"),
+                "{e}"
+            );
+        }
+        // A file by its extension: a TOML is an IMU profile, read (here: missing, so its error names it).
+        let e = noise_model(&args(Some("/nonexistent/imu.toml"), None), None).unwrap_err();
+        assert!(format!("{e:#}").contains("/nonexistent/imu.toml"), "{e:#}");
+        assert_eq!(parse_noise_choice("").unwrap_err(), "give none, run, profile or a file");
     }
 
     #[test]

@@ -72,7 +72,7 @@ pub fn plan_cmd(args: PlanArgs, cfg: &Config) -> Result<()> {
     }
     let noise = plan_noise(&args.fit)?;
     let source = noise.source.clone();
-    let mut opts = fitting::options(&args.fit, Some(noise), cfg.site)?;
+    let mut opts = fitting::options(&args.fit, Some(noise), cfg.site, p.sample_rate_hz)?;
     opts.fixture = fixture_tilt(&p, cfg);
     let t = table(cfg);
     let mut dwell_s = p

@@ -99,7 +99,7 @@ fn dry_run(args: &RunArgs, cfg: &Config, mut procedure: Procedure) -> Result<Exi
     let table = crate::cli::plan::table(cfg);
     if args.optimize_order {
         let noise = crate::cli::plan::plan_noise(&args.fit)?;
-        let opts = crate::cli::fit::options(&args.fit, Some(noise), cfg.site)?;
+        let opts = crate::cli::fit::options(&args.fit, Some(noise), cfg.site, procedure.sample_rate_hz)?;
         let best = ratectl_procedures::procedure::plan::optimize_order(&procedure, &table, &opts, args.max_time_ratio)?;
         procedure = ratectl_procedures::procedure::plan::reordered(&procedure, &best.order)?;
     }

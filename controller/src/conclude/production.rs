@@ -277,7 +277,8 @@ impl FixtureRun<'_> {
                     .as_ref()
                     .and_then(|p| crate::cli::fit::noise_from_profile(p, "the simulator's IMU profile"))
             });
-            let opts: FitOptions = crate::cli::fit::options(self.fit_args, noise, self.site)?;
+            let opts: FitOptions =
+                crate::cli::fit::options(self.fit_args, noise, self.site, self.procedure.sample_rate_hz)?;
             let mut failed = o.failed.clone();
             let fitted = if failed.is_none() {
                 match fit(&o.steps, &opts) {

@@ -225,7 +225,7 @@ pub async fn connect(req: &Request<'_>, prepared: Prepared, out: &mut RunOutput)
     };
     if req.optimize_order {
         let noise = noise.clone().unwrap_or_else(crate::cli::plan::default_noise);
-        let opts = crate::cli::fit::options(req.fit, Some(noise), ctx.site)?;
+        let opts = crate::cli::fit::options(req.fit, Some(noise), ctx.site, procedure.sample_rate_hz)?;
         let table = crate::cli::plan::table(&cfg);
         let best = ratectl_procedures::procedure::plan::optimize_order(&procedure, &table, &opts, req.max_time_ratio)?;
         procedure = ratectl_procedures::procedure::plan::reordered(&procedure, &best.order)?;
@@ -353,7 +353,7 @@ pub async fn connect(req: &Request<'_>, prepared: Prepared, out: &mut RunOutput)
         extra,
     };
     let fit_opts = if fitted {
-        let mut o = crate::cli::fit::options(req.fit, noise.clone(), ctx.site)?;
+        let mut o = crate::cli::fit::options(req.fit, noise.clone(), ctx.site, procedure.sample_rate_hz)?;
         o.fixture = crate::cli::plan::fixture_tilt(&procedure, &cfg);
         Some(o)
     } else {

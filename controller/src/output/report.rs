@@ -129,6 +129,28 @@ pub fn fit_text(r: &FitResult) -> String {
         },
         r.sigma_source.detail
     );
+    for c in r.sigma_source.run_noise.iter().flatten() {
+        let unit = if c.channel.starts_with('g') { "deg/s" } else { "g" };
+        let gm = match c.gm_tau_range_s {
+            Some([lo, hi]) if c.noise.gm_sigma > 0.0 => format!(
+                "Gauss-Markov σ {:.3e} {unit} (68 %: {:.3e}–{:.3e}), τ {:.3} s ({lo:.3}–{hi:.3} s{})",
+                c.noise.gm_sigma,
+                c.gm_sigma_range[0],
+                c.gm_sigma_range[1],
+                c.noise.gm_tau_s,
+                if c.tau_determined { "" } else { ", not determined" }
+            ),
+            _ => format!(
+                "no Gauss-Markov part needed (68 %: σ up to {:.3e} {unit})",
+                c.gm_sigma_range[1]
+            ),
+        };
+        let _ = writeln!(
+            s,
+            "  {}: white {:.4e} ± {:.1e} {unit}/√Hz; {gm}",
+            c.channel, c.noise.white_density, c.white_density_sigma
+        );
+    }
     if r.sigma_source.kind != "residuals" {
         let c = &r.chi2_per_dof;
         let _ = writeln!(

@@ -24,6 +24,7 @@
 //! which.
 
 use crate::estimate::dwell::{DwellStats, DWELL_BLOCKS};
+use crate::estimate::run_noise::{self, ChannelEstimate, Dwell};
 use crate::estimate::uncertainty::{assess, estimator, ChannelNoise, NoiseModel, Solution};
 use crate::geometry::site::{Site, EARTH_RATE_RADPS};
 use crate::model::{ErrorModel, Sigma};
@@ -153,8 +154,12 @@ impl Term {
 #[derive(Debug, Clone, PartialEq)]
 pub struct FitOptions {
     pub estimator: Estimator,
-    /// The noise model; without it the covariance is estimated from the residuals and GLS weighs equally.
+    /// The noise model; without it, see `estimate_noise_at_hz`.
     pub noise: Option<NoiseModel>,
+    /// Without a noise model: estimate one from the run itself, whose samples were taken at this rate (see
+    /// [`crate::estimate::run_noise`]), and fit GLS with it. `None` as well: the thesis method, σ from the
+    /// residuals as if the step means were white.
+    pub estimate_noise_at_hz: Option<f64>,
     /// The optional terms adopted into the model. The others are tested and offered when the data support
     /// them.
     pub terms: Vec<Term>,
@@ -208,6 +213,7 @@ impl Default for FitOptions {
             terms: Vec::new(),
             site: Site::default(),
             fixture: None,
+            estimate_noise_at_hz: None,
         }
     }
 }
@@ -256,9 +262,14 @@ pub struct Diagnostics {
 /// Where the covariance came from.
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct SigmaSource {
-    /// "noise-model" or "residuals".
+    /// "noise-model", "run" (estimated from this run) or "residuals".
     pub kind: &'static str,
     pub detail: String,
+    /// With "run": each channel's estimate, gx … az, and the sample rate it is at.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub run_noise: Option<Vec<ChannelEstimate>>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub sample_rate_hz: Option<f64>,
 }
 
 /// The fit.
@@ -779,6 +790,9 @@ pub fn fit(steps: &[StepData], opts: &FitOptions) -> Result<FitResult> {
     }
     let refs: Vec<StepRef> = steps.iter().map(StepData::reference).collect();
     check_steps(&refs)?;
+    if let (None, Some(rate_hz)) = (&opts.noise, opts.estimate_noise_at_hz) {
+        return fit_with_run_noise(steps, &refs, opts, rate_hz);
+    }
     let y = means(steps);
     let has_noise = opts.noise.is_some();
     let lever_adopted = opts.terms.contains(&Term::LeverArm);
@@ -850,12 +864,16 @@ pub fn fit(steps: &[StepData], opts: &FitOptions) -> Result<FitResult> {
             Some(n) => SigmaSource {
                 kind: "noise-model",
                 detail: n.source.clone(),
+                run_noise: None,
+                sample_rate_hz: None,
             },
             None => SigmaSource {
                 kind: "residuals",
                 detail: "no noise model: the thesis method, its step means taken as white with the residuals' \
                          variance"
                     .into(),
+                run_noise: None,
+                sample_rate_hz: None,
             },
         },
         chi2_per_dof: chi2,
@@ -866,6 +884,152 @@ pub fn fit(steps: &[StepData], opts: &FitOptions) -> Result<FitResult> {
         terms,
         diagnostics,
     })
+}
+
+/// What [`NoiseModel::source`] says of a model estimated from the run, and what the result's σ source says.
+pub const RUN_NOISE_SOURCE: &str = "estimated from this run";
+
+/// The fit without a given noise model: the noise estimated per channel from the run's own dwells and step
+/// means (see [`run_noise`]), then GLS under it, each parameter's σ the largest over the models the data
+/// allow at 1σ. Where a channel gives no estimate, the thesis method with σ from the residuals, saying why.
+fn fit_with_run_noise(steps: &[StepData], refs: &[StepRef], opts: &FitOptions, rate_hz: f64) -> Result<FitResult> {
+    if !(rate_hz.is_finite() && rate_hz > 0.0) {
+        return Err(Error::Fit(format!(
+            "the sample rate {rate_hz} Hz is not positive: the noise cannot be estimated from the run"
+        )));
+    }
+    let silent = ChannelNoise::default();
+    let model = |ch: [ChannelNoise; 6]| NoiseModel {
+        sample_rate_hz: rate_hz,
+        accel_g: [ch[0], ch[1], ch[2]],
+        gyro_dps: [ch[3], ch[4], ch[5]],
+        source: RUN_NOISE_SOURCE.to_string(),
+    };
+    // The covariance every model shares (turning parts, the fixture): the row's with a silent noise model.
+    let shared = FitOptions {
+        noise: Some(model([silent; 6])),
+        estimate_noise_at_hz: None,
+        ..opts.clone()
+    };
+    let turn = turnings(refs, &shared);
+    let zero = vec![Vector3::zeros(); refs.len()];
+    let y = means(steps);
+    let statics: Vec<usize> = (0..refs.len()).filter(|&i| refs[i].kind == StepKind::Static).collect();
+    let mut estimates: Vec<ChannelEstimate> = Vec::new();
+    let mut failures = Vec::new();
+    for row_k in 0..6 {
+        let row = if row_k < 3 {
+            accel_row(refs, row_k)
+        } else {
+            gyro_row(refs, &turn, &zero, row_k - 3, &gyro_terms(&opts.terms))
+        };
+        // DwellStats keeps gyro x y z, then accel x y z.
+        let stats_ch = if row_k < 3 { row_k + 3 } else { row_k - 3 };
+        let dwells: Vec<Dwell> = statics
+            .iter()
+            .map(|&i| Dwell {
+                samples: steps[i].samples(),
+                variance: steps[i].stats.variance(stats_ch),
+            })
+            .collect();
+        let blocks: Vec<(u64, u64)> = row.steps.iter().map(|&i| refs[i].block()).collect();
+        let base = row.covariance(refs, &shared, row_k);
+        let data = row_data(&row, &y, row_k);
+        let between = run_noise::Between {
+            a: &row.a,
+            y: &data,
+            blocks: &blocks,
+            base: &base,
+        };
+        let name = crate::noise::Channel::ACCEL_FIRST[row_k].name();
+        match run_noise::estimate_channel(name, rate_hz, &dwells, &between) {
+            Ok(e) => estimates.push(e),
+            Err(why) => failures.push(why),
+        }
+    }
+    if !failures.is_empty() {
+        let mut r = fit(
+            steps,
+            &FitOptions {
+                estimate_noise_at_hz: None,
+                ..opts.clone()
+            },
+        )?;
+        r.sigma_source.detail = format!(
+            "the noise could not be estimated from this run ({}): the thesis method, its step means taken as              white with the residuals' variance, which understates the σ of an IMU whose bias wanders",
+            failures.join("; ")
+        );
+        return Ok(r);
+    }
+    let best = model(std::array::from_fn(|k| estimates[k].noise));
+    let with = |m: NoiseModel| FitOptions {
+        noise: Some(m),
+        estimate_noise_at_hz: None,
+        ..opts.clone()
+    };
+    let mut result = fit(steps, &with(best))?;
+    // Each parameter's σ widened by its row's factor: its variance averaged over the models the data allow.
+    let mut factor = std::collections::HashMap::new();
+    for (row_k, e) in estimates.iter().enumerate() {
+        let names = if row_k < 3 {
+            accel_names(row_k)
+        } else {
+            gyro_names(row_k - 3, &gyro_terms(&opts.terms))
+        };
+        factor.extend(names.into_iter().zip(e.sigma_factor.iter().copied()));
+    }
+    result.sigma = widened(&result.sigma, &factor)?;
+    let notes: Vec<String> = estimates.iter().flat_map(|e| e.notes.clone()).collect();
+    // gx … az, as the noise analyses list them.
+    estimates.rotate_left(3);
+    result.sigma_source = SigmaSource {
+        kind: "run",
+        detail: if notes.is_empty() {
+            format!("{RUN_NOISE_SOURCE}: white noise inside the dwells, Gauss-Markov bias between the steps (REML); σ the largest over the models within 1σ")
+        } else {
+            format!("{RUN_NOISE_SOURCE}; {}", notes.join("; "))
+        },
+        run_noise: Some(estimates),
+        sample_rate_hz: Some(rate_hz),
+    };
+    Ok(result)
+}
+
+/// `sigma` with each parameter named in `factor` (as the rows name them: `gyroscope.bias_dps.x`) multiplied
+/// by its factor.
+fn widened(sigma: &Sigma, factor: &std::collections::HashMap<String, f64>) -> Result<Sigma> {
+    use serde_json::Value;
+    fn walk(v: &mut Value, name: &str, factor: &std::collections::HashMap<String, f64>) {
+        match v {
+            Value::Number(n) => {
+                if let (Some(f), Some(x)) = (factor.get(name), n.as_f64()) {
+                    if let Some(m) = serde_json::Number::from_f64(x * f) {
+                        *n = m;
+                    }
+                }
+            }
+            Value::Array(xs) => {
+                for (k, x) in xs.iter_mut().enumerate() {
+                    walk(x, &format!("{name}.{}", XYZ[k.min(2)]), factor);
+                }
+            }
+            Value::Object(m) => {
+                for (key, x) in m.iter_mut() {
+                    let path = if name.is_empty() {
+                        key.clone()
+                    } else {
+                        format!("{name}.{key}")
+                    };
+                    walk(x, &path, factor);
+                }
+            }
+            _ => {}
+        }
+    }
+    let fail = |e: serde_json::Error| Error::Fit(format!("σ: {e}"));
+    let mut v = serde_json::to_value(sigma).map_err(fail)?;
+    walk(&mut v, "", factor);
+    serde_json::from_value(v).map_err(fail)
 }
 
 /// F-test and BIC of adding the term `t` to the adopted gyro terms (or, when adopted, of removing it).

@@ -4,6 +4,7 @@
 pub mod dwell;
 pub mod fit;
 pub mod mag;
+pub mod run_noise;
 pub mod thermal;
 pub mod uncertainty;
 pub mod verify;

@@ -43,6 +43,13 @@ pub struct AccuracyBench {
     /// Optional terms to fit (and, from the profile, to simulate): asymmetry, nonlinearity, lever-arm.
     #[arg(long, value_name = "LIST", default_value = "")]
     pub terms: String,
+    /// Where the fit under test takes its noise model: `profile` (the simulated IMU's own, beside OLS under
+    /// it) or `run` (estimated from each run, beside GLS under the true model).
+    #[arg(long, value_name = "SOURCE", default_value = "profile", value_parser = ["profile", "run"])]
+    pub noise_model: String,
+    /// Override every channel's Gauss-Markov time constant of the simulated IMU, s (`0`: white noise only).
+    #[arg(long, value_name = "S")]
+    pub gm_tau_s: Option<f64>,
     #[arg(long, default_value_t = 1)]
     pub seed: u64,
     /// Worker threads (default: all cores).
@@ -140,6 +147,9 @@ pub fn accuracy_bench(a: AccuracyBench, cfg: &Config) -> Result<()> {
         doc["duration_s"].as_f64().unwrap_or(f64::NAN),
         doc["elapsed_s"].as_f64().unwrap_or(f64::NAN),
     );
+    if a.noise_model == "run" {
+        println!("columns OLS: {}; columns GLS: {}", doc["ols_is"], doc["gls_is"]);
+    }
     println!(
         "{:<36} {:>11} {:>11} {:>11} {:>11} {:>9} {:>9} {:>9} {:>9}",
         "group", "OLS rms", "GLS rms", "OLS pred", "GLS pred", "GLS r/p", "OLS z", "GLS z", "quoted"
@@ -171,10 +181,24 @@ fn measure(a: &AccuracyBench, cfg: &Config) -> Result<(serde_json::Value, usize)
     }
     let ctx = cfg.context();
     let mut p = Procedure::load(&a.procedure, &ctx)?;
-    let profile = match &a.imu_profile {
+    let mut profile = match &a.imu_profile {
         Some(path) => ImuProfile::from_file(path)?,
         None => ImuProfile::default(),
     };
+    if let Some(tau) = a.gm_tau_s {
+        if !(tau.is_finite() && tau >= 0.0) {
+            anyhow::bail!("--gm-tau-s {tau}: a time constant is a non-negative number of seconds");
+        }
+        let st = &mut profile.stochastic;
+        for k in 0..3 {
+            st.gyro.time_constant_s[k] = tau;
+            st.accel.time_constant_s[k] = tau;
+            if tau == 0.0 {
+                st.gyro.bias_instability_dps[k] = 0.0;
+                st.accel.bias_instability_mg[k] = 0.0;
+            }
+        }
+    }
     let terms = Term::parse_list(&a.terms).map_err(anyhow::Error::msg)?;
     let noise = noise_from_profile(&profile, "the simulated IMU's profile")
         .context("the IMU profile has a channel without noise: there is nothing to Monte Carlo")?;
@@ -184,10 +208,27 @@ fn measure(a: &AccuracyBench, cfg: &Config) -> Result<(serde_json::Value, usize)
         terms,
         site: ctx.site,
         fixture: None,
+        estimate_noise_at_hz: None,
     };
-    let ols = FitOptions {
-        estimator: Estimator::Ols,
-        ..gls.clone()
+    let run_noise = a.noise_model == "run";
+    // The first fit is the reference, the second the one under test: OLS and GLS under the true model, or
+    // GLS under the true model and GLS under the run's own estimate.
+    let ols = if run_noise {
+        gls.clone()
+    } else {
+        FitOptions {
+            estimator: Estimator::Ols,
+            ..gls.clone()
+        }
+    };
+    let tested = if run_noise {
+        FitOptions {
+            noise: None,
+            estimate_noise_at_hz: Some(p.sample_rate_hz),
+            ..gls.clone()
+        }
+    } else {
+        gls.clone()
     };
     let table = planning::table(cfg);
     let given = plan::plan(&p, &table, &gls).context("planning the procedure")?;
@@ -212,7 +253,7 @@ fn measure(a: &AccuracyBench, cfg: &Config) -> Result<(serde_json::Value, usize)
     let results: Vec<Result<RunErrors>> = std::thread::scope(|scope| {
         let handles: Vec<_> = (0..threads)
             .map(|w| {
-                let (p, sched, profile, gls, ols, truth) = (&p, &planned.schedule, &profile, &gls, &ols, &truth);
+                let (p, sched, profile, gls, ols, truth) = (&p, &planned.schedule, &profile, &tested, &ols, &truth);
                 scope.spawn(move || {
                     (w..a.runs)
                         .step_by(threads)
@@ -279,6 +320,10 @@ fn measure(a: &AccuracyBench, cfg: &Config) -> Result<(serde_json::Value, usize)
     }
     let doc = serde_json::json!({
         "runs": runs.len(),
+        "noise_model": a.noise_model,
+        // What the `ols_*` and `gls_*` figures are of.
+        "ols_is": if run_noise { "GLS under the true noise model" } else { "OLS under the true noise model" },
+        "gls_is": if run_noise { "GLS under the noise estimated from the run" } else { "GLS under the true noise model" },
         "procedure": p.name,
         "optimized_order": a.optimize_order,
         "order": p.steps.iter().map(|s| s.index).collect::<Vec<_>>(),
@@ -304,6 +349,7 @@ mod tests {
             terms: terms.to_vec(),
             site: cfg.site,
             fixture: None,
+            estimate_noise_at_hz: None,
         };
         let sched = plan::plan(&p, &planning::table(&cfg), &opts).unwrap().schedule;
         fit(&simulate(&p, &sched, profile, &cfg, seed), &opts).unwrap()
@@ -383,6 +429,8 @@ mod tests {
             max_time_ratio: 1.5,
             imu_profile: None,
             terms: String::new(),
+            noise_model: "profile".into(),
+            gm_tau_s: None,
             seed: 7,
             threads: None,
             json: true,
@@ -399,5 +447,32 @@ mod tests {
         // GLS beats the thesis method where the correlated gyro bias matters.
         let sf = &groups["gyroscope.scale_factor_ppm"];
         assert!(sf["gls_predicted_sigma"].as_f64().unwrap() < 0.8 * sf["ols_predicted_sigma"].as_f64().unwrap());
+    }
+
+    /// With no noise model given, the fit estimates one from each run: its σ stay honest (the old fallback,
+    /// step means taken as white, had an RMS of normalised errors of 1.56), and its errors stay near those of
+    /// GLS under the true model. The bench does 200 runs per IMU.
+    #[test]
+    fn with_the_noise_estimated_from_the_run_sigma_is_honest_over_a_short_monte_carlo() {
+        let a = AccuracyBench {
+            runs: 30,
+            procedure: "thesis".into(),
+            optimize_order: false,
+            max_time_ratio: 1.5,
+            imu_profile: None,
+            terms: String::new(),
+            noise_model: "run".into(),
+            gm_tau_s: None,
+            seed: 9,
+            threads: None,
+            json: true,
+        };
+        let (doc, _) = measure(&a, &Config::default()).unwrap();
+        for (g, v) in doc["groups"].as_object().unwrap() {
+            let z = v["gls_normalised_rms"].as_f64().unwrap();
+            assert!((0.7..1.35).contains(&z), "{g}: RMS of the normalised errors {z}");
+            let ratio = v["gls_rms_error"].as_f64().unwrap() / v["ols_rms_error"].as_f64().unwrap();
+            assert!(ratio < 1.2, "{g}: RMS error {ratio} × that under the true model");
+        }
     }
 }

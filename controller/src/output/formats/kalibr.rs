@@ -31,7 +31,6 @@ pub struct KalibrNoise {
 pub fn noise_from_profile(p: &ratectl_procedures::model::profile::ImuProfile, source: &str) -> KalibrNoise {
     let g = &p.stochastic.gyro;
     let a = &p.stochastic.accel;
-    let drive = |sigma: f64, tau_s: f64| if sigma > 0.0 { sigma * (2.0 / tau_s).sqrt() } else { 0.0 };
     let max3 = |f: &dyn Fn(usize) -> f64| (0..3).map(f).fold(0.0, f64::max);
     let deg = std::f64::consts::PI / 180.0;
     KalibrNoise {
@@ -41,6 +40,54 @@ pub fn noise_from_profile(p: &ratectl_procedures::model::profile::ImuProfile, so
         gyroscope_random_walk: max3(&|i| drive(g.bias_instability_dps[i], g.time_constant_s[i])) * deg,
         update_rate_hz: p.sample_rate_hz,
         source: format!("{source}: white noise density; random walk σ·√(2/τ) of the Gauss-Markov bias"),
+    }
+}
+
+/// The kalibr numbers of the noise a fit estimated from its own run (`sigma_source.run_noise` of `fit
+/// --json`, of `run --json` under `fit`, or of a recording's `fit.json`), the same way as from a profile.
+/// `None` when `v` holds no such estimate; the file's comment says it is one run's estimate.
+pub fn noise_from_run(v: &serde_json::Value, source: &str) -> Option<KalibrNoise> {
+    let ss = v.get("fit").unwrap_or(v).get("sigma_source")?;
+    let rate_hz = ss.get("sample_rate_hz")?.as_f64()?;
+    if ss.get("kind")?.as_str()? != "run" {
+        return None;
+    }
+    let chans = ss.get("run_noise")?.as_array()?;
+    let get = |name: &str, key: &str| -> Option<f64> {
+        let c = chans.iter().find(|c| c["channel"] == name)?;
+        c["noise"][key].as_f64()
+    };
+    let sensor = |names: [&str; 3]| -> Option<(f64, f64)> {
+        let mut white: f64 = 0.0;
+        let mut walk: f64 = 0.0;
+        for n in names {
+            white = white.max(get(n, "white_density")?);
+            walk = walk.max(drive(get(n, "gm_sigma")?, get(n, "gm_tau_s")?));
+        }
+        Some((white, walk))
+    };
+    let (gw, gr) = sensor(["gx", "gy", "gz"])?;
+    let (aw, ar) = sensor(["ax", "ay", "az"])?;
+    let deg = std::f64::consts::PI / 180.0;
+    Some(KalibrNoise {
+        accelerometer_noise_density: aw * G0_MPS2,
+        accelerometer_random_walk: ar * G0_MPS2,
+        gyroscope_noise_density: gw * deg,
+        gyroscope_random_walk: gr * deg,
+        update_rate_hz: rate_hz,
+        source: format!(
+            "{source}: the noise the fit estimated from this run itself (white inside the dwells, Gauss-Markov \
+             between the steps), not a noise analysis: white noise density; random walk σ·√(2/τ)"
+        ),
+    })
+}
+
+/// The density of the white noise that drives a Gauss-Markov bias of σ and τ: σ·√(2/τ); 0 without one.
+fn drive(sigma: f64, tau_s: f64) -> f64 {
+    if sigma > 0.0 && tau_s > 0.0 {
+        sigma * (2.0 / tau_s).sqrt()
+    } else {
+        0.0
     }
 }
 
