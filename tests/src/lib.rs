@@ -168,7 +168,10 @@ pub fn assert_same_numbers(a: &serde_json::Value, b: &serde_json::Value) {
     assert_eq!(a.len(), b.len());
     for ((na, va), (nb, vb)) in a.iter().zip(&b) {
         assert_eq!(na, nb);
-        assert!((va - vb).abs() <= 1e-9 * va.abs().max(1e-3), "{na}: {va} vs {vb}");
+        // 1e-6: a noise model the fit estimates from its run has long-τ models whose nearly singular
+        // covariance carries the input's last digits (the recording's deg→rad→deg) up to ~1e-8; still a
+        // millionth of any σ, where a different fit differs by a good part of one.
+        assert!((va - vb).abs() <= 1e-6 * va.abs().max(1e-3), "{na}: {va} vs {vb}");
     }
 }
 

@@ -77,8 +77,10 @@ fn thesis_over_ptys_recovers_the_truth_within_the_thesis_errors_and_records_it()
         r.imu.windows(2).all(|w| w[1].counter == w[0].counter + 1),
         "the recorded stream has gaps"
     );
+    // Every step's dwell, and one more for each step the fit flagged and the run measured again.
     let ends = r.events.iter().filter(|(_, e)| e.event == "dwell_end").count();
-    assert_eq!(ends, 87);
+    let again = doc["remeasured"].as_array().map_or(0, Vec::len);
+    assert_eq!(ends, 87 + again, "remeasured: {}", doc["remeasured"]);
     assert!(r.events.iter().any(|(_, e)| e.event == "run_end"));
     assert!(r.table_states.len() > 87);
     assert_eq!(r.attachments["calibration.json"], doc["calibration"]);
