@@ -5,7 +5,8 @@ Why: most end-to-end tests wait on the simulator's paced clock, not on the CPU (
 a core), so `cargo test`, which runs one binary at a time, leaves the machine mostly idle. Each binary still
 runs its own tests on `--test-threads` threads as under cargo.
 
-Usage: scripts/run-tests.py [--jobs N] [CARGO TEST ARGS...] [-- TEST BINARY ARGS...]
+Usage: scripts/run-tests.py [--jobs N] [--alone NAME,...] [CARGO TEST ARGS...] [-- TEST BINARY ARGS...]
+  --alone: test binaries (by name, e.g. `iio`) run after the others, one at a time.
   The cargo arguments select what to build (default `--release --workspace`); the binary arguments go to every
   test binary, as after `cargo test ... --`. Each binary's output is printed whole when it ends, the slowest
   binaries of the last run start first (their times are kept in target/test-times.json), and the exit status
@@ -22,10 +23,17 @@ from concurrent.futures import ThreadPoolExecutor, as_completed
 
 def main(argv):
     jobs = int(os.environ.get("RATECTL_TEST_JOBS", "3"))
-    if argv[:1] == ["--jobs"]:
-        if len(argv) < 2 or not argv[1].isdigit() or int(argv[1]) < 1:
-            sys.exit("run-tests: --jobs takes a whole number of at least 1")
-        jobs, argv = int(argv[1]), argv[2:]
+    alone = set()
+    while argv[:1] in (["--jobs"], ["--alone"]):
+        if len(argv) < 2:
+            sys.exit(f"run-tests: {argv[0]} takes a value")
+        if argv[0] == "--jobs":
+            if not argv[1].isdigit() or int(argv[1]) < 1:
+                sys.exit("run-tests: --jobs takes a whole number of at least 1")
+            jobs = int(argv[1])
+        else:
+            alone |= set(argv[1].split(","))
+        argv = argv[2:]
     cargo_args, bin_args = argv, []
     if "--" in argv:
         i = argv.index("--")
@@ -70,15 +78,24 @@ def main(argv):
 
     failed, times = [], {}
     t_start = time.monotonic()
+
+    def report(result):
+        label, rc, out, secs = result
+        times[label] = secs
+        status = "ok" if rc == 0 else f"FAILED (status {rc})"
+        sys.stdout.write(f"\n     Running {label}: {status} in {secs:.1f} s\n{out}")
+        sys.stdout.flush()
+        if rc != 0:
+            failed.append(label)
+
+    by_name = lambda b: b[0].split(" ")[0] in alone
     with ThreadPoolExecutor(max_workers=jobs) as pool:
-        for fut in as_completed([pool.submit(run, b) for b in binaries]):
-            label, rc, out, secs = fut.result()
-            times[label] = secs
-            status = "ok" if rc == 0 else f"FAILED (status {rc})"
-            sys.stdout.write(f"\n     Running {label}: {status} in {secs:.1f} s\n{out}")
-            sys.stdout.flush()
-            if rc != 0:
-                failed.append(label)
+        for fut in as_completed([pool.submit(run, b) for b in binaries if not by_name(b)]):
+            report(fut.result())
+    # The binaries named by --alone, one at a time on an otherwise idle machine.
+    for b in binaries:
+        if by_name(b):
+            report(run(b))
     with open(times_path, "w") as f:
         json.dump({**last, **times}, f, indent=1, sort_keys=True)
     print(f"\nrun-tests: {len(binaries)} test binaries, {jobs} at a time, in {time.monotonic() - t_start:.0f} s")

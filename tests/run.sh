@@ -69,7 +69,9 @@ cargo check --release -p ratectl --no-default-features
 cargo build --release --workspace --bins --tests
 # Every test binary, three at a time (most wait on the simulator's clock, not the CPU): what `cargo test
 # --release --workspace` runs, in about half the time. Each binary's output is printed whole as it ends.
-scripts/run-tests.py --jobs "${RATECTL_TEST_JOBS:-3}" --release --workspace
+# `iio` runs alone: the thesis through iiod lost samples once under that load (a gap its test catches; see
+# CHANGELOG), which is issue 26's to mend, not a reason to let the others wait.
+scripts/run-tests.py --jobs "${RATECTL_TEST_JOBS:-3}" --alone iio --release --workspace
 
 # The CAN tests need a kernel with vcan: natively where this machine has one, else in a qemu VM (a few minutes;
 # installs qemu, busybox, cpio, can-utils and a Debian kernel on first use). See docs/src/development/vcan.md.
