@@ -920,7 +920,15 @@ struct Remeasured {
 /// flagged, or a tenth of the steps are set aside (more than that is a model that does not fit, which
 /// re-measuring does not mend; the final fit reports them). A fit that fails here fails again, with its
 /// message, after the run; nothing more is re-measured.
+///
+/// It runs between steps while the IMU streams, so its fits must be cheap: without a noise model it flags
+/// with the residuals' σ, not with a model estimated from the run (a grid of REML fits per channel, which on
+/// a slow machine starved the IMU reader); the final fit after the run estimates it.
 fn flagged_by_fit(steps: &[StepData], opts: &FitOptions) -> Vec<(u32, String)> {
+    let opts = &FitOptions {
+        estimate_noise_at_hz: None,
+        ..opts.clone()
+    };
     let cap = (steps.len() / 10).max(1);
     let mut kept = steps.to_vec();
     let mut out = Vec::new();
