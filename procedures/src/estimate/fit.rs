@@ -890,8 +890,8 @@ pub fn fit(steps: &[StepData], opts: &FitOptions) -> Result<FitResult> {
 pub const RUN_NOISE_SOURCE: &str = "estimated from this run";
 
 /// The fit without a given noise model: the noise estimated per channel from the run's own dwells and step
-/// means (see [`run_noise`]), then GLS under it, each parameter's σ the largest over the models the data
-/// allow at 1σ. Where a channel gives no estimate, the thesis method with σ from the residuals, saying why.
+/// means (see [`run_noise`]), then GLS under the best model, each parameter's σ widened by its
+/// likelihood-weighted mean over the models of the 68 % region. Where a channel gives no estimate, the thesis method with σ from the residuals, saying why.
 fn fit_with_run_noise(steps: &[StepData], refs: &[StepRef], opts: &FitOptions, rate_hz: f64) -> Result<FitResult> {
     if !(rate_hz.is_finite() && rate_hz > 0.0) {
         return Err(Error::Fit(format!(
@@ -956,7 +956,8 @@ fn fit_with_run_noise(steps: &[StepData], refs: &[StepRef], opts: &FitOptions, r
             },
         )?;
         r.sigma_source.detail = format!(
-            "the noise could not be estimated from this run ({}): the thesis method, its step means taken as              white with the residuals' variance, which understates the σ of an IMU whose bias wanders",
+            "the noise could not be estimated from this run ({}): the thesis method, its step means taken as \
+             white with the residuals' variance, which understates the σ of an IMU whose bias wanders",
             failures.join("; ")
         );
         return Ok(r);
@@ -985,7 +986,7 @@ fn fit_with_run_noise(steps: &[StepData], refs: &[StepRef], opts: &FitOptions, r
     result.sigma_source = SigmaSource {
         kind: "run",
         detail: if notes.is_empty() {
-            format!("{RUN_NOISE_SOURCE}: white noise inside the dwells, Gauss-Markov bias between the steps (REML); σ the largest over the models within 1σ")
+            format!("{RUN_NOISE_SOURCE}: white noise inside the dwells, Gauss-Markov bias between the steps (REML); σ widened by their mean over the models within 1σ")
         } else {
             format!("{RUN_NOISE_SOURCE}; {}", notes.join("; "))
         },

@@ -419,9 +419,8 @@ mod tests {
         }
     }
 
-    /// A short Monte Carlo: GLS errors match the predicted σ and each fit's own σ (the bench does 200 runs).
-    #[test]
-    fn sigma_is_honest_over_a_short_monte_carlo() {
+    /// 30 runs of the thesis with the noise model taken from `noise_model`, the bench's report.
+    fn short_monte_carlo(noise_model: &str, seed: u64) -> serde_json::Value {
         let a = AccuracyBench {
             runs: 30,
             procedure: "thesis".into(),
@@ -429,13 +428,19 @@ mod tests {
             max_time_ratio: 1.5,
             imu_profile: None,
             terms: String::new(),
-            noise_model: "profile".into(),
+            noise_model: noise_model.into(),
             gm_tau_s: None,
-            seed: 7,
+            seed,
             threads: None,
             json: true,
         };
-        let (doc, _) = measure(&a, &Config::default()).unwrap();
+        measure(&a, &Config::default()).unwrap().0
+    }
+
+    /// A short Monte Carlo: GLS errors match the predicted σ and each fit's own σ (the bench does 200 runs).
+    #[test]
+    fn sigma_is_honest_over_a_short_monte_carlo() {
+        let doc = short_monte_carlo("profile", 7);
         let groups = doc["groups"].as_object().unwrap();
         assert_eq!(groups.len(), 7);
         for (g, v) in groups {
@@ -454,20 +459,7 @@ mod tests {
     /// GLS under the true model. The bench does 200 runs per IMU.
     #[test]
     fn with_the_noise_estimated_from_the_run_sigma_is_honest_over_a_short_monte_carlo() {
-        let a = AccuracyBench {
-            runs: 30,
-            procedure: "thesis".into(),
-            optimize_order: false,
-            max_time_ratio: 1.5,
-            imu_profile: None,
-            terms: String::new(),
-            noise_model: "run".into(),
-            gm_tau_s: None,
-            seed: 9,
-            threads: None,
-            json: true,
-        };
-        let (doc, _) = measure(&a, &Config::default()).unwrap();
+        let doc = short_monte_carlo("run", 9);
         for (g, v) in doc["groups"].as_object().unwrap() {
             let z = v["gls_normalised_rms"].as_f64().unwrap();
             assert!((0.7..1.35).contains(&z), "{g}: RMS of the normalised errors {z}");
