@@ -587,14 +587,35 @@ fn health_alarms_reach_the_events_and_the_report() {
         "alarms on a clean run: {:?}",
         named(&clean, "alarm")
     );
-    let step3 = named(&clean, "step_done")
-        .into_iter()
-        .find(|e| e["k"] == 3)
-        .cloned()
-        .unwrap();
-    let start = step3["first_sample"].as_u64().unwrap() + step3["dwell_samples"].as_u64().unwrap() / 2;
-    let bump = format!("{start},300,50,0.5");
-    let (ev, rec) = run("knock", &["--sim-bump", &bump]);
+    // The samples a step's dwell spans shift a little from run to run with the host's load (the
+    // sequencer reads the table in wall time). So the knock is placed from the clean run, and
+    // placed again from the knock run itself in the rare case it fell outside that run's dwell.
+    let dwell_of_step3 = |events: &[Value]| {
+        let step3 = named(events, "step_done")
+            .into_iter()
+            .find(|e| e["k"] == 3)
+            .cloned()
+            .expect("a step_done for step 3");
+        let first = step3["first_sample"].as_u64().unwrap();
+        (first, first + step3["dwell_samples"].as_u64().unwrap())
+    };
+    const KNOCK_SAMPLES: u64 = 300;
+    let mut dwell = dwell_of_step3(&clean);
+    let mut attempt = 0;
+    let (ev, rec, start) = loop {
+        attempt += 1;
+        let start = (dwell.0 + dwell.1) / 2 - KNOCK_SAMPLES / 2;
+        let bump = format!("{start},{KNOCK_SAMPLES},50,0.5");
+        let (ev, rec) = run("knock", &["--sim-bump", &bump]);
+        dwell = dwell_of_step3(&ev);
+        if dwell.0 <= start && start + KNOCK_SAMPLES <= dwell.1 {
+            break (ev, rec, start);
+        }
+        assert!(
+            attempt < 3,
+            "the knock at samples {start}.. fell outside step 3's dwell {dwell:?} three times"
+        );
+    };
     assert_well_formed(&ev, &step_indices(&["six-position"]), true);
     let alarms = named(&ev, "alarm");
     assert!(!alarms.is_empty(), "no alarm for a knock at sample {start}");
