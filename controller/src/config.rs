@@ -28,6 +28,27 @@ pub struct Config {
     /// `[links]`: the table and IMU URIs, as `ratectl discover --write` records them; `--table` and `--imu`
     /// take their place when given.
     pub links: LinksConfig,
+    /// `[recording]`: how recordings are written.
+    pub recording: RecordingConfig,
+}
+
+/// `[recording]` of a station file.
+#[derive(Debug, Clone, Default, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct RecordingConfig {
+    /// When the recording is forced onto the disk (`fsync`): `flush` (the default: at every chunk the
+    /// recorder closes, at least once a second, and at the end), `finish` (at the end only) or `never`.
+    pub fsync: ratectl_recordings::Fsync,
+}
+
+impl RecordingConfig {
+    /// The recorder's options for a run on this station.
+    pub fn options(&self) -> crate::engine::recorder::RecordOptions {
+        crate::engine::recorder::RecordOptions {
+            fsync: self.fsync,
+            stall_after: None,
+        }
+    }
 }
 
 /// `[links]` of a station file.

@@ -77,6 +77,13 @@ pub enum Error {
         #[source]
         source: mcap::McapError,
     },
+    /// `fsync` of the file or its directory failed: what was written may not survive a power cut.
+    #[error("cannot make recording {} durable (fsync)", path.display())]
+    Sync {
+        path: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
     /// The file is not MCAP, is corrupt, or lacks what a ratectl recording must have.
     #[error("{} is not a valid ratectl recording: {reason}", path.display())]
     Format { path: PathBuf, reason: String },
@@ -260,10 +267,56 @@ struct AxisJson<'a> {
     interlock: String,
 }
 
+/// When a [`Recorder`] asks the operating system to put what it wrote on the disk (`fsync`). Whatever the
+/// policy, every flush hands the data to the operating system, so a killed process loses nothing flushed;
+/// the policy is about a power cut or a kernel crash.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Fsync {
+    /// At every flush (a chunk closed, at least once a second while recording) and at the end: a power cut
+    /// loses at most the last flush interval.
+    #[default]
+    Flush,
+    /// At the end only: a finished recording is durable, one cut short may lose anything the operating
+    /// system had not yet written back (often 30 s).
+    Finish,
+    /// Never: the operating system writes back when it will.
+    Never,
+}
+
+impl std::str::FromStr for Fsync {
+    type Err = String;
+    fn from_str(s: &str) -> std::result::Result<Fsync, String> {
+        match s {
+            "flush" => Ok(Fsync::Flush),
+            "finish" => Ok(Fsync::Finish),
+            "never" => Ok(Fsync::Never),
+            _ => Err(format!("fsync policy `{s}`: expected flush, finish or never")),
+        }
+    }
+}
+
+/// `fsync` of the directory holding `path`, so that a new file's name is as durable as its data.
+fn sync_parent_dir(path: &Path) -> Result<()> {
+    let dir = match path.parent() {
+        Some(d) if !d.as_os_str().is_empty() => d,
+        _ => Path::new("."),
+    };
+    File::open(dir)
+        .and_then(|d| d.sync_all())
+        .map_err(|source| Error::Sync {
+            path: path.to_path_buf(),
+            source,
+        })
+}
+
 /// Writes one run to one MCAP file.
 pub struct Recorder {
     path: PathBuf,
     writer: Option<mcap::Writer<BufWriter<File>>>,
+    /// The same open file, for `fsync` (the MCAP writer does not lend its file out).
+    sync_file: File,
+    fsync: Fsync,
     sample_rate_hz: f64,
     /// The IMU streams: index 0 is `/imu` (with `/imu/status`, `/imu/mag`); a fixture's units follow, each on
     /// `/imu/<name>` (with `/imu/<name>/status`, `/imu/<name>/mag`), added with the unit's first sample.
@@ -356,6 +409,10 @@ impl Recorder {
             source,
         };
         let mut writer = create_writer(path)?;
+        let sync_file = File::options().write(true).open(path).map_err(|source| Error::Create {
+            path: path.to_path_buf(),
+            source,
+        })?;
 
         let mut run = meta.extra.clone();
         run.insert("procedure".into(), meta.procedure.clone());
@@ -407,6 +464,8 @@ impl Recorder {
         Ok(Recorder {
             path: path.to_path_buf(),
             writer: Some(writer),
+            sync_file,
+            fsync: Fsync::default(),
             sample_rate_hz: meta.sample_rate_hz,
             streams: vec![ImuStream {
                 unit: String::new(),
@@ -425,6 +484,19 @@ impl Recorder {
 
     pub fn path(&self) -> &Path {
         &self.path
+    }
+
+    /// When the recording is made durable; [`Fsync::Flush`] unless set.
+    pub fn with_fsync(mut self, fsync: Fsync) -> Recorder {
+        self.fsync = fsync;
+        self
+    }
+
+    fn sync(&self) -> Result<()> {
+        self.sync_file.sync_data().map_err(|source| Error::Sync {
+            path: self.path.clone(),
+            source,
+        })
     }
 
     /// IMU time of a sample counter, in ns.
@@ -708,13 +780,18 @@ impl Recorder {
     }
 
     /// Closes the current chunk and hands everything to the operating system: what is written survives the
-    /// process being killed ([`recover`] reads it back).
+    /// process being killed ([`recover`] reads it back), and with [`Fsync::Flush`] a power cut too.
     pub fn flush(&mut self) -> Result<()> {
         let result = self.writer()?.flush();
-        result.map_err(self.wr())
+        result.map_err(self.wr())?;
+        if self.fsync == Fsync::Flush {
+            self.sync()?;
+        }
+        Ok(())
     }
 
-    /// Writes the summary and footer and flushes the file.
+    /// Writes the summary and footer, flushes the file and (unless [`Fsync::Never`]) makes it and its
+    /// directory entry durable: a caller may refer to the file once this returns.
     pub fn finish(mut self) -> Result<()> {
         self.finish_inner()
     }
@@ -729,6 +806,10 @@ impl Recorder {
             path: self.path.clone(),
             source: source.into(),
         })?;
+        if self.fsync != Fsync::Never {
+            self.sync()?;
+            sync_parent_dir(&self.path)?;
+        }
         Ok(())
     }
 
@@ -1122,6 +1203,10 @@ pub struct Recovered {
     pub attachments: u64,
     /// Where the readable part ended and why; `None` when the file was whole.
     pub damage: Option<String>,
+    /// The damaged file's size, and the bytes at its end that are not whole records (0 when it was whole):
+    /// what was lost. A chunk that is whole but fails its CRC is counted as kept here, and said in `damage`.
+    pub file_bytes: u64,
+    pub lost_bytes: u64,
 }
 
 /// Writes to `dst` a well-formed copy of the recording `src` with everything readable in it: a run killed
@@ -1149,9 +1234,37 @@ pub fn recover(src: &Path, dst: &Path) -> Result<Recovered> {
         });
     }
     let mut writer = create_writer(dst)?;
-    let out = copy_records(&bytes, src, &mut writer, dst, true)?;
+    let mut out = copy_records(&bytes, src, &mut writer, dst, true)?;
     finish_writer(writer, dst)?;
+    out.file_bytes = bytes.len() as u64;
+    let end = whole_records_end(&bytes);
+    let footer_magic = bytes.len() as u64 == end + mcap::MAGIC.len() as u64 && bytes.ends_with(mcap::MAGIC);
+    out.lost_bytes = if footer_magic { 0 } else { bytes.len() as u64 - end };
+    if !footer_magic && out.damage.is_none() {
+        out.damage = Some(if out.lost_bytes > 0 {
+            format!("a record cut short at byte {end}")
+        } else {
+            "it ends after a whole record, with no summary or footer: the recording was never finished".into()
+        });
+    }
     Ok(out)
+}
+
+/// Where the file's last whole top-level record ends: the MCAP magic, then records of an opcode byte, a
+/// u64 LE length and that many bytes (the MCAP specification's record framing). What follows is a record
+/// cut short: the bytes a killed or stalled recorder never finished writing.
+fn whole_records_end(bytes: &[u8]) -> u64 {
+    let mut at = mcap::MAGIC.len();
+    while let Some(len) = bytes
+        .get(at + 1..at + 9)
+        .map(|b| u64::from_le_bytes(b.try_into().expect("eight bytes")))
+    {
+        match (at as u64 + 9).checked_add(len) {
+            Some(end) if end <= bytes.len() as u64 => at = end as usize,
+            _ => break,
+        }
+    }
+    at as u64
 }
 
 fn finish_writer(mut writer: mcap::Writer<BufWriter<File>>, dst: &Path) -> Result<()> {
@@ -1160,7 +1273,12 @@ fn finish_writer(mut writer: mcap::Writer<BufWriter<File>>, dst: &Path) -> Resul
         source,
     };
     writer.finish().map_err(wr)?;
-    writer.into_inner().flush().map_err(|e| wr(e.into()))
+    let file = writer.into_inner().into_inner().map_err(|e| wr(e.into_error().into()))?;
+    file.sync_all().map_err(|source| Error::Sync {
+        path: dst.to_path_buf(),
+        source,
+    })?;
+    sync_parent_dir(dst)
 }
 
 /// Copies the recording `src` to `dst` (every message, metadata record and attachment) and adds `rows` as

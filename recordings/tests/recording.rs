@@ -200,6 +200,44 @@ fn dropped_recorder_still_leaves_a_readable_file() {
     assert_eq!(rec.events.len(), 2);
 }
 
+/// A file cut inside a chunk (a recorder killed or stalled while writing it): `recover` keeps the chunks
+/// flushed before, and counts as lost exactly the bytes after the last whole record. The flush boundaries
+/// come from the file's size on disk after each flush.
+#[test]
+fn recover_keeps_the_flushed_chunks_and_says_how_many_bytes_were_lost() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("flushed.mcap");
+    let meta = RunMeta {
+        procedure: "six-position".into(),
+        sample_rate_hz: RATE_HZ,
+        extra: BTreeMap::new(),
+    };
+    let mut rec = Recorder::create(&path, meta).unwrap();
+    let mut boundaries = Vec::new();
+    for i in 0..1000 {
+        rec.write_imu(&sample(i)).unwrap();
+        if (i + 1) % 200 == 0 {
+            rec.flush().unwrap();
+            boundaries.push((i + 1, std::fs::metadata(&path).unwrap().len()));
+        }
+    }
+    rec.finish().unwrap();
+    let bytes = std::fs::read(&path).unwrap();
+    let (kept_samples, at) = boundaries[2];
+    let next = boundaries[3].1;
+    for lost in [1, 9, (next - at) / 2] {
+        let cut = dir.path().join(format!("cut{lost}.mcap"));
+        std::fs::write(&cut, &bytes[..(at + lost) as usize]).unwrap();
+        let out = dir.path().join(format!("rec{lost}.mcap"));
+        let r = ratectl_recordings::recover(&cut, &out).unwrap();
+        assert!(r.damage.is_some(), "{r:?}");
+        assert_eq!((r.file_bytes, r.lost_bytes), (at + lost, lost), "{r:?}");
+        assert_eq!(read(&out).unwrap().imu.len() as u64, kept_samples);
+    }
+    let whole = ratectl_recordings::recover(&path, &dir.path().join("whole.mcap")).unwrap();
+    assert_eq!((whole.damage, whole.lost_bytes), (None, 0));
+}
+
 #[test]
 fn truncated_and_foreign_files_are_errors_naming_the_file() {
     let dir = tempfile::tempdir().unwrap();

@@ -76,3 +76,97 @@ fn ten_times_the_dwell_stays_within_a_fifth_more_memory() {
         "the run with 10× the dwell peaked at {long_kb} kB, the short one at {short_kb} kB"
     );
 }
+
+/// A disk that stalls mid-run (`--sim-disk-stall-s 3`: three seconds in, the recorder thread stops writing
+/// and never resumes). The samples waiting for it are bounded, so the run stops once the bound is reached,
+/// with the table brought to rest (read from the simulator's own ACL while ratectl waits on the recorder),
+/// within the memory of a clean run plus the bound's samples. The file holds the chunks flushed before the
+/// stall: `recover` copies them out as a gapless stream that the official readers open.
+///
+/// Without the bound the queue grows for the whole run (two minutes, about 5 MB a second here) and the run
+/// goes on; without the finish timeout ratectl never exits.
+#[test]
+fn a_stalled_disk_stops_the_run_with_the_table_at_rest_in_bounded_memory() {
+    let (clean_kb, _) = peak_rss_kb("10");
+    let dir = tempfile::tempdir().unwrap();
+    let rec = dir.path().join("stalled.mcap");
+    let log = dir.path().join("stderr.log");
+    let mut child = Ratectl::new([
+        "run",
+        "six-position",
+        "--sim",
+        "--time-scale",
+        "50",
+        "--dwell-s",
+        "1000",
+        "--sim-acl-tcp",
+        "127.0.0.1:0",
+        "--sim-disk-stall-s",
+        "3",
+        "--record",
+        rec.to_str().unwrap(),
+    ])
+    .command()
+    .stdout(Stdio::null())
+    .stderr(std::fs::File::create(&log).unwrap())
+    .spawn()
+    .expect("spawn ratectl");
+    let pid = child.id();
+    let acl = ratectl_tests::logged_address(&log, "simulator ACL also on acl+tcp://");
+    let (mut peak, deadline) = (0, Instant::now() + Duration::from_secs(300));
+    let mut stopped: Option<Instant> = None;
+    let mut at_rest = false;
+    while child.try_wait().unwrap().is_none() {
+        assert!(Instant::now() < deadline, "the run with a stalled disk did not end in 5 min");
+        if let Some(kb) = status_kb(pid, "VmHWM:") {
+            peak = peak.max(kb);
+        }
+        let text = std::fs::read_to_string(&log).unwrap_or_default();
+        // Logged the moment the recorder refuses the samples.
+        if stopped.is_none() && text.contains("keeping up with the recording: the run stops") {
+            stopped = Some(Instant::now());
+        }
+        if let (Some(t), false) = (stopped, at_rest) {
+            // ratectl waits on the recorder for 15 s before it gives up: the simulator still answers.
+            ratectl_tests::at_rest_within(&acl, t, Duration::from_secs(10));
+            at_rest = true;
+        }
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    let status = child.wait().unwrap();
+    let text = std::fs::read_to_string(&log).unwrap();
+    assert!(!status.success(), "{text}");
+    assert!(at_rest, "the run ended before the test saw it stop:\n{text}");
+    for needle in [
+        "the IMU samples cannot be recorded",
+        "samples behind (its bound is 524288)",
+        "the table is at rest",
+        "the recorder wrote nothing for 15 s",
+        rec.to_str().unwrap(),
+    ] {
+        assert!(text.contains(needle), "`{needle}` not in:\n{text}");
+    }
+    // The recorder's bound (`engine::recorder::BACKLOG_SAMPLES`), in the samples' own size.
+    let bound_kb = (524_288 * std::mem::size_of::<ratectl_drivers::bridge::ImuSample>() / 1024) as u64;
+    eprintln!("peak resident memory: clean run {clean_kb} kB, stalled run {peak} kB, backlog bound {bound_kb} kB");
+    assert!(
+        peak <= clean_kb + 2 * bound_kb,
+        "the stalled run peaked at {peak} kB: more than a clean run ({clean_kb} kB) and twice the bound"
+    );
+
+    let recovered = dir.path().join("recovered.mcap");
+    let out = ratectl_tests::ratectl(&[
+        "recover",
+        rec.to_str().unwrap(),
+        "-o",
+        recovered.to_str().unwrap(),
+        "--json",
+    ]);
+    let r = ratectl_tests::json_stdout(&out);
+    assert!(r["damage"].as_str().unwrap().contains("never finished"), "{r}");
+    let py = ratectl_tests::read_mcap_py(&recovered);
+    assert_eq!(py["imu_count"], r["imu_samples"], "{py}");
+    assert_eq!(py["gaps"], 0, "{py}");
+    // At least the first flush's second: 50 000 samples at 50× real time.
+    assert!(r["imu_samples"].as_u64().unwrap() >= 50_000, "{r}");
+}

@@ -39,6 +39,8 @@ pub fn recover_cmd(args: RecoverArgs) -> Result<()> {
             "metadata": r.metadata,
             "attachments": r.attachments,
             "damage": r.damage,
+            "file_bytes": r.file_bytes,
+            "lost_bytes": r.lost_bytes,
             "imu_samples": rec.imu.len(),
             "complete_steps": steps,
         });
@@ -46,7 +48,12 @@ pub fn recover_cmd(args: RecoverArgs) -> Result<()> {
         return Ok(());
     }
     match &r.damage {
-        Some(why) => println!("{}: the readable part ends there ({why})", args.recording.display()),
+        Some(why) => println!(
+            "{}: the readable part ends there ({why}); lost: the last {} of its {} bytes",
+            args.recording.display(),
+            r.lost_bytes,
+            r.file_bytes
+        ),
         None => println!("{}: the file was whole", args.recording.display()),
     }
     println!(

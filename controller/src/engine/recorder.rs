@@ -3,6 +3,14 @@
 //! Everything reaches it through one channel; the IMU task sends every sample straight here, so the
 //! recording holds the whole stream, transitions included, not only the dwells. A 9-axis sample's
 //! magnetometer goes to `/imu/mag` beside its `/imu` message (`Recorder::write_imu` writes both).
+//!
+//! **The bound.** The IMU links cannot wait for the disk (a live unit's kernel buffer overflows), so sending
+//! never blocks; instead the samples waiting for the recorder are counted, and once [`BACKLOG_SAMPLES`]
+//! wait (a disk that stalls: full, a slow share, an fsync storm), or once a write has failed, the IMU
+//! sends are refused with a message that says so. The IMU task then stops the run the way a lost link
+//! does: the table brought to rest, the recording closed with what it holds. Memory stays bounded, and no
+//! sample is dropped silently: everything before the refusal is in the queue, and reaches the file if the
+//! disk comes back.
 
 use anyhow::{anyhow, Context as _, Result};
 use ratectl_drivers::bridge::ImuSample;
@@ -10,15 +18,32 @@ use ratectl_drivers::table::AxisState;
 use ratectl_procedures::estimate::fit::{fit, FitOptions, FitResult, StepData};
 use ratectl_procedures::estimate::verify::{verify, Verification};
 use ratectl_procedures::model::Calibration;
-use ratectl_recordings::{ProcedureEvent, Recorder, RunMeta};
+use ratectl_recordings::{Fsync, ProcedureEvent, Recorder, RunMeta};
 use std::path::{Path, PathBuf};
-use std::sync::mpsc;
+use std::sync::atomic::{AtomicU64, AtomicUsize, Ordering};
+use std::sync::{mpsc, Arc, OnceLock};
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
 /// The longest a recorded message waits in memory: every interval the current chunk is closed and written
 /// out, so a controller killed outright loses at most this much of its recording (`ratectl recover`).
 pub const FLUSH_INTERVAL: Duration = Duration::from_secs(1);
+
+/// The most samples (and CAN frames) that may wait for the recorder: about 64 MiB of samples, 8.7 minutes
+/// of one IMU at 1 kHz, a minute of a fixture of eight. Beyond it the disk has stopped keeping up.
+pub const BACKLOG_SAMPLES: usize = 1 << 19;
+
+/// How long [`RecorderThread::finish`] waits on a recorder that makes no progress before it gives up on it.
+pub const STALL_TIMEOUT: Duration = Duration::from_secs(15);
+
+/// How a recording is written.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct RecordOptions {
+    pub fsync: Fsync,
+    /// Fault injection (`--sim-disk-stall-s`): the recorder stops writing this long after it started, as on
+    /// a disk that stalls, and never resumes.
+    pub stall_after: Option<Duration>,
+}
 
 enum Msg {
     Imu(Vec<ImuSample>),
@@ -33,10 +58,33 @@ enum Msg {
     Flush(mpsc::Sender<Result<(), String>>),
 }
 
+impl Msg {
+    /// What the message counts against [`BACKLOG_SAMPLES`].
+    fn weight(&self) -> usize {
+        match self {
+            Msg::Imu(v) | Msg::UnitImu(_, v) => v.len(),
+            Msg::CanFrames(_, f) => f.len(),
+            _ => 1,
+        }
+    }
+}
+
+/// What the recorder thread and its handles share.
+#[derive(Default)]
+struct Shared {
+    /// Samples (and frames, and other messages, one each) sent and not yet written.
+    backlog: AtomicUsize,
+    /// Messages written: moves while the recorder makes progress.
+    written: AtomicU64,
+    /// The first write error, in words.
+    failed: OnceLock<String>,
+}
+
 /// A cheap, clonable handle; sending never blocks.
 #[derive(Clone)]
 pub struct RecorderHandle {
     tx: mpsc::Sender<Msg>,
+    shared: Arc<Shared>,
 }
 
 pub struct RecorderThread {
@@ -46,20 +94,39 @@ pub struct RecorderThread {
 }
 
 impl RecorderThread {
-    pub fn start(path: &Path, meta: RunMeta) -> Result<RecorderThread> {
-        let mut rec =
-            Recorder::create(path, meta).with_context(|| format!("cannot create recording {}", path.display()))?;
+    pub fn start(path: &Path, meta: RunMeta, opts: RecordOptions) -> Result<RecorderThread> {
+        let mut rec = Recorder::create(path, meta)
+            .with_context(|| format!("cannot create recording {}", path.display()))?
+            .with_fsync(opts.fsync);
         let (tx, rx) = mpsc::channel::<Msg>();
+        let shared = Arc::new(Shared::default());
+        let stall_at = opts.stall_after.map(|d| Instant::now() + d);
+        let thread_shared = shared.clone();
         let join = std::thread::Builder::new()
             .name("recorder".into())
             .spawn(move || -> Result<()> {
+                let shared = thread_shared;
                 // Keep draining after a write error so that senders never see a closed channel mid-run;
-                // the first error is reported when the recording is finished.
+                // the first error is reported when the recording is finished (and refuses IMU sends now).
                 let mut first_err: Option<anyhow::Error> = None;
+                let note = |e: ratectl_recordings::Error, first_err: &mut Option<anyhow::Error>| {
+                    if first_err.is_none() {
+                        let _ = shared.failed.set(ratectl_drivers::chain(&e));
+                        *first_err = Some(anyhow!(e));
+                    }
+                };
                 let mut next_flush = Instant::now() + FLUSH_INTERVAL;
                 loop {
+                    if stall_at.is_some_and(|at| Instant::now() >= at) {
+                        tracing::warn!("--sim-disk-stall-s: the recorder stops writing, as on a stalled disk");
+                        loop {
+                            std::thread::park();
+                        }
+                    }
                     let wait = next_flush.saturating_duration_since(Instant::now());
-                    let r = match rx.recv_timeout(wait) {
+                    let msg = rx.recv_timeout(wait);
+                    let weight = msg.as_ref().map_or(0, Msg::weight);
+                    let r = match msg {
                         Ok(Msg::Imu(v)) => v.iter().try_for_each(|s| rec.write_imu(s)),
                         Ok(Msg::UnitImu(unit, v)) => v.iter().try_for_each(|s| rec.write_unit_imu(&unit, s)),
                         Ok(Msg::CanFrames(counter, f)) => rec.write_can_frames(rec.imu_time_ns(counter), &f),
@@ -68,7 +135,7 @@ impl RecorderThread {
                         Ok(Msg::Json(name, v)) => rec.attach_json(&name, &v),
                         Ok(Msg::Flush(done)) => {
                             let r = rec.flush();
-                            let _ = done.send(r.as_ref().map(|_| ()).map_err(|e| e.to_string()));
+                            let _ = done.send(r.as_ref().map(|_| ()).map_err(|e| ratectl_drivers::chain(e)));
                             r
                         }
                         Err(mpsc::RecvTimeoutError::Timeout) => {
@@ -77,14 +144,16 @@ impl RecorderThread {
                         }
                         Err(mpsc::RecvTimeoutError::Disconnected) => break,
                     };
+                    shared.backlog.fetch_sub(weight, Ordering::Relaxed);
+                    shared.written.fetch_add(1, Ordering::Relaxed);
                     if Instant::now() >= next_flush {
                         next_flush = Instant::now() + FLUSH_INTERVAL;
-                        if let (Err(e), None) = (rec.flush(), &first_err) {
-                            first_err = Some(anyhow!(e));
+                        if let Err(e) = rec.flush() {
+                            note(e, &mut first_err);
                         }
                     }
-                    if let (Err(e), None) = (r, &first_err) {
-                        first_err = Some(anyhow!(e));
+                    if let Err(e) = r {
+                        note(e, &mut first_err);
                     }
                 }
                 let fin = rec.finish().map_err(|e| anyhow!(e));
@@ -94,7 +163,7 @@ impl RecorderThread {
                 }
             })?;
         Ok(RecorderThread {
-            handle: RecorderHandle { tx },
+            handle: RecorderHandle { tx, shared },
             join,
             path: path.to_path_buf(),
         })
@@ -104,9 +173,28 @@ impl RecorderThread {
         self.handle.clone()
     }
 
-    /// Closes the channel (every handle must be dropped too) and waits for the file to be finished.
+    /// Closes the channel (every handle must be dropped too) and waits for the file to be finished and
+    /// durable. A recorder that makes no progress for [`STALL_TIMEOUT`] is given up on (its thread is left
+    /// behind, blocked in the disk): the error says so, and what the file holds is what it flushed before.
     pub fn finish(self) -> Result<PathBuf> {
+        let shared = self.handle.shared.clone();
         drop(self.handle);
+        let mut seen = (shared.written.load(Ordering::Relaxed), Instant::now());
+        while !self.join.is_finished() {
+            std::thread::sleep(Duration::from_millis(20));
+            let written = shared.written.load(Ordering::Relaxed);
+            if written != seen.0 {
+                seen = (written, Instant::now());
+            } else if seen.1.elapsed() >= STALL_TIMEOUT {
+                return Err(anyhow!(
+                    "the recorder wrote nothing for {} s with {} samples still to write: the disk has stalled; \
+                     {} holds what was flushed before (`ratectl recover` copies it out)",
+                    STALL_TIMEOUT.as_secs(),
+                    shared.backlog.load(Ordering::Relaxed),
+                    self.path.display()
+                ));
+            }
+        }
         self.join
             .join()
             .map_err(|_| anyhow!("the recorder thread panicked"))?
@@ -120,6 +208,7 @@ impl RecorderHandle {
     /// [`ratectl_recordings::read_unfinished`]. Blocks the calling thread (the recorder has its own).
     pub fn flush(&self) -> Result<()> {
         let (tx, rx) = mpsc::channel();
+        self.shared.backlog.fetch_add(1, Ordering::Relaxed);
         self.tx
             .send(Msg::Flush(tx))
             .map_err(|_| anyhow!("the recorder has stopped"))?;
@@ -129,24 +218,46 @@ impl RecorderHandle {
         }
     }
 
-    // A send fails only after the recorder thread has ended, which `finish` then reports.
-    pub fn imu(&self, v: Vec<ImuSample>) {
-        let _ = self.tx.send(Msg::Imu(v));
+    /// Queues a message. A send fails only after the recorder thread has ended, which `finish` reports.
+    fn send(&self, m: Msg) {
+        self.shared.backlog.fetch_add(m.weight(), Ordering::Relaxed);
+        let _ = self.tx.send(m);
     }
-    pub fn unit_imu(&self, unit: &str, v: Vec<ImuSample>) {
-        let _ = self.tx.send(Msg::UnitImu(unit.to_string(), v));
+
+    /// Queues IMU-rate data, unless the recorder has failed or fallen [`BACKLOG_SAMPLES`] behind: then
+    /// nothing is queued and the error says why, for the caller to stop the run.
+    fn send_bounded(&self, m: Msg) -> Result<(), String> {
+        if let Some(e) = self.shared.failed.get() {
+            return Err(format!("the recording failed: {e}"));
+        }
+        let backlog = self.shared.backlog.load(Ordering::Relaxed);
+        if backlog + m.weight() > BACKLOG_SAMPLES {
+            return Err(format!(
+                "the recorder is {backlog} samples behind (its bound is {BACKLOG_SAMPLES}): the disk is not \
+                 keeping up with the recording"
+            ));
+        }
+        self.send(m);
+        Ok(())
     }
-    pub fn can_frames(&self, counter: u64, frames: Vec<ratectl_drivers::can::Frame>) {
-        let _ = self.tx.send(Msg::CanFrames(counter, frames));
+
+    pub fn imu(&self, v: Vec<ImuSample>) -> Result<(), String> {
+        self.send_bounded(Msg::Imu(v))
+    }
+    pub fn unit_imu(&self, unit: &str, v: Vec<ImuSample>) -> Result<(), String> {
+        self.send_bounded(Msg::UnitImu(unit.to_string(), v))
+    }
+    pub fn can_frames(&self, counter: u64, frames: Vec<ratectl_drivers::can::Frame>) -> Result<(), String> {
+        self.send_bounded(Msg::CanFrames(counter, frames))
     }
     pub fn table_state(&self, time_ns: u64, st: [AxisState; 3]) {
-        let _ = self.tx.send(Msg::Table(time_ns, st));
+        self.send(Msg::Table(time_ns, st));
     }
     pub fn event(&self, time_ns: u64, e: ProcedureEvent) {
-        let _ = self.tx.send(Msg::Event(time_ns, e));
+        self.send(Msg::Event(time_ns, e));
     }
     pub fn attach_json(&self, name: &str, v: serde_json::Value) {
-        let _ = self.tx.send(Msg::Json(name.to_string(), v));
+        self.send(Msg::Json(name.to_string(), v));
     }
 
     fn attach_value(&self, name: &str, v: serde_json::Result<serde_json::Value>) {

@@ -359,7 +359,11 @@ pub async fn connect(req: &Request<'_>, prepared: Prepared, out: &mut RunOutput)
     } else {
         None
     };
-    let recorder = RecorderThread::start(&record_path, meta)?;
+    let record_opts = crate::engine::recorder::RecordOptions {
+        stall_after: req.links.sim.disk_stall()?,
+        ..cfg.recording.options()
+    };
+    let recorder = RecorderThread::start(&record_path, meta, record_opts)?;
     let rec = recorder.handle();
     // Last: nothing has moved the table or locked its panel out before this (the sequencer's prepare does).
     let guardian = pending_guardian.map(|g| g.spawn(&cfg.limits)).transpose()?;
@@ -882,14 +886,21 @@ pub(crate) async fn imu_task(
                 if let (Some(s), Some(l)) = (batch.last(), &last_seen) {
                     l.store(s.counter, Ordering::Relaxed);
                 }
-                match &channel {
+                let mut recorded = match &channel {
                     Some(unit) => rec.unit_imu(unit, batch.clone()),
                     None => rec.imu(batch.clone()),
-                }
+                };
                 let mut raw = Vec::new();
                 imu.take_raw_frames(&mut raw);
-                if let (false, Some(s), None) = (raw.is_empty(), batch.last(), &channel) {
-                    rec.can_frames(s.counter, raw);
+                if let (Ok(()), false, Some(s), None) = (&recorded, raw.is_empty(), batch.last(), &channel) {
+                    recorded = rec.can_frames(s.counter, raw);
+                }
+                // A recorder that cannot keep up (or has failed) fails the link: the run stops with the
+                // table at rest rather than go on with samples that cannot be kept.
+                if let Err(e) = recorded {
+                    tracing::error!("{e}: the run stops");
+                    let _ = tx.send(ImuMsg::Unrecorded(e));
+                    break;
                 }
                 if tx.send(ImuMsg::Samples(k, batch)).is_err() {
                     break;

@@ -112,12 +112,26 @@ mod with_sim {
         /// simulator's sample rate (the profile's `sample_rate_hz`) must be one the unit can output.
         #[arg(long, value_name = "PROTOCOL", requires = "sim", default_value = "spibridge")]
         pub sim_imu_protocol: sim_table::imu_protocol::ImuProtocol,
+        /// Fault injection for the recorder's bound: S seconds (wall time) into the run the recorder stops
+        /// writing and never resumes, as on a disk that stalls. The run must stop with the table at rest.
+        #[arg(long, value_name = "S", requires = "sim")]
+        pub sim_disk_stall_s: Option<f64>,
         /// How many axes the simulated table has, 1 to 3 (the outermost; default 3, and 1 for aerosmith).
         #[arg(long, value_name = "N", requires = "sim", conflicts_with = "sim_can", value_parser = clap::value_parser!(u8).range(1..=3))]
         pub sim_axes: Option<u8>,
     }
 
     impl SimArgs {
+        /// `--sim-disk-stall-s`, checked.
+        pub fn disk_stall(&self) -> Result<Option<std::time::Duration>> {
+            match self.sim_disk_stall_s {
+                Some(s) if !(s.is_finite() && s >= 0.0) => {
+                    bail!("--sim-disk-stall-s must be a number of seconds, 0 or more, got {s}")
+                }
+                s => Ok(s.map(std::time::Duration::from_secs_f64)),
+            }
+        }
+
         /// Starts the simulator (with a chamber when `chamber`) with the fixture asked for, and names its
         /// links. Its IMU samples at its profile's rate, which the run then takes for its own.
         pub fn start(&self, cfg: &Config, fixture: Option<Fixture>, chamber: bool) -> Result<Links> {

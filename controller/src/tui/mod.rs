@@ -133,7 +133,7 @@ async fn run_procedure(
         sample_rate_hz: p.sample_rate_hz,
         extra: setup.meta_extra.clone(),
     };
-    let recorder = match RecorderThread::start(&path, meta) {
+    let recorder = match RecorderThread::start(&path, meta, setup.cfg.recording.options()) {
         Ok(r) => r,
         Err(e) => return finished(Err((false, format!("{e:#}"))), None),
     };
@@ -353,8 +353,15 @@ pub async fn run(mut args: TuiArgs, cfg: Config) -> Result<ExitCode> {
                     }
                     let batch = std::mem::take(&mut buf);
                     if let Some(f) = &feed {
-                        f.rec.imu(batch.clone());
-                        if f.tx.send(ImuMsg::Samples(0, batch.clone())).is_err() {
+                        // A recorder that cannot keep up fails the link, which stops the run.
+                        let fed = match f.rec.imu(batch.clone()) {
+                            Ok(()) => f.tx.send(ImuMsg::Samples(0, batch.clone())).is_ok(),
+                            Err(e) => {
+                                let _ = f.tx.send(ImuMsg::Unrecorded(e));
+                                false
+                            }
+                        };
+                        if !fed {
                             feed = None;
                         }
                     }

@@ -90,7 +90,7 @@ pub fn can_record_bench(a: CanRecordBench) -> Result<()> {
         sample_rate_hz: a.sample_rate_hz,
         extra: [("imu_uri".to_string(), a.imu.clone())].into(),
     };
-    let recorder = crate::engine::recorder::RecorderThread::start(&a.record, meta)?;
+    let recorder = crate::engine::recorder::RecorderThread::start(&a.record, meta, Default::default())?;
     let rec = recorder.handle();
     let rt = tokio::runtime::Runtime::new()?;
     let (frames_rx, elapsed_s, stats) = rt.block_on(async {
@@ -116,9 +116,9 @@ pub fn can_record_bench(a: CanRecordBench) -> Result<()> {
             imu.take_raw_frames(&mut raw);
             frames += raw.len() as u64;
             if let (false, Some(s)) = (raw.is_empty(), batch.last()) {
-                rec.can_frames(s.counter, std::mem::take(&mut raw));
+                rec.can_frames(s.counter, std::mem::take(&mut raw)).map_err(anyhow::Error::msg)?;
             }
-            rec.imu(batch);
+            rec.imu(batch).map_err(anyhow::Error::msg)?;
         }
         let elapsed = t0.map_or(0.0, |t| t.elapsed().as_secs_f64());
         anyhow::Ok((frames, elapsed, imu.stats()))

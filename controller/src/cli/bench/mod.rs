@@ -6,6 +6,7 @@ pub mod accuracy;
 pub mod can;
 #[cfg(feature = "sim")]
 pub mod decode;
+pub mod record;
 
 use anyhow::{bail, Context as _, Result};
 use clap::{Args, Subcommand};
@@ -33,6 +34,8 @@ pub enum BenchCommand {
     Decode(crate::cli::bench::decode::DecodeBench),
     /// A `candump -l` log's losses over a `bench can-record` recording's window, beside the recording's.
     CanCompare(crate::cli::bench::can::CanCompareBench),
+    /// The recorder's fsync policies on one disk: the same IMU stream recorded under each, beside `never`.
+    Record(crate::cli::bench::record::RecordBench),
 }
 
 #[derive(Args)]
@@ -83,6 +86,7 @@ pub fn run(cmd: BenchCommand, cfg: &crate::config::Config) -> Result<()> {
         BenchCommand::ProcedureTime(a) => procedure_time_bench(a, cfg),
         BenchCommand::CanRecord(a) => crate::cli::bench::can::can_record_bench(a),
         BenchCommand::CanCompare(a) => crate::cli::bench::can::can_compare_bench(a),
+        BenchCommand::Record(a) => crate::cli::bench::record::record_bench(a),
         #[cfg(feature = "sim")]
         BenchCommand::Decode(a) => crate::cli::bench::decode::decode_bench(a),
     }

@@ -47,6 +47,9 @@ use tokio_util::sync::CancellationToken;
 pub enum ImuMsg {
     Samples(usize, Vec<ImuSample>),
     Failed(usize, String),
+    /// The recorder cannot take the samples (it has failed, or the disk has fallen behind its bound): the
+    /// run stops, whichever unit it was.
+    Unrecorded(String),
 }
 
 /// The phase of a step, as reported to a progress observer.
@@ -446,6 +449,9 @@ impl<'a> Sequencer<'a> {
                     Err(_) => Some((self.lead, format!("IMU stream stalled: no sample for {} s", IMU_STALL.as_secs()))),
                     Ok(None) => return Err(anyhow!("IMU stream ended").into()),
                     Ok(Some(ImuMsg::Failed(k, why))) => Some((k, format!("IMU stream lost: {why}"))),
+                    Ok(Some(ImuMsg::Unrecorded(why))) => {
+                        return Err(anyhow!("the IMU samples cannot be recorded: {why}").into())
+                    }
                     Ok(Some(ImuMsg::Samples(k, v))) => {
                         if let Some(u) = self.units.get_mut(k) {
                             u.last_rx = std::time::Instant::now();

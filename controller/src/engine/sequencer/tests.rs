@@ -270,7 +270,7 @@ impl Rig {
             sample_rate_hz: self.procedure.sample_rate_hz,
             extra: Default::default(),
         };
-        let recorder = RecorderThread::start(&self.dir.path().join("run.mcap"), meta).unwrap();
+        let recorder = RecorderThread::start(&self.dir.path().join("run.mcap"), meta, Default::default()).unwrap();
         let rec = recorder.handle();
         let (tx, rx) = mpsc::unbounded_channel();
         let stop = CancellationToken::new();
