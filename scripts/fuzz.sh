@@ -32,7 +32,7 @@ else
 fi
 
 targets=(acl_reply sim_acl_command sim_vendor_command bridge_decoder stim300_decoder xsens_decoder vectornav_decoder
-    kvh_decoder epson_decoder procedure_toml csv_import)
+    kvh_decoder epson_decoder procedure_toml csv_import can_frames dbc_text)
 # FUZZ_TARGETS="a b" runs only those.
 [ -n "${FUZZ_TARGETS:-}" ] && read -r -a targets <<< "$FUZZ_TARGETS"
 "${fuzz[@]}" build -O >&2 || { echo "fuzz build failed" >&2; exit 2; }

@@ -41,16 +41,6 @@ pub struct RecordingConfig {
     pub fsync: ratectl_recordings::Fsync,
 }
 
-impl RecordingConfig {
-    /// The recorder's options for a run on this station.
-    pub fn options(&self) -> crate::engine::recorder::RecordOptions {
-        crate::engine::recorder::RecordOptions {
-            fsync: self.fsync,
-            stall_after: None,
-        }
-    }
-}
-
 /// `[links]` of a station file.
 #[derive(Debug, Clone, Default, Deserialize)]
 #[serde(default, deny_unknown_fields)]

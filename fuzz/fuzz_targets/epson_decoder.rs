@@ -79,8 +79,14 @@ fuzz_target!(|data: &[u8]| {
 
     let st = whole.stats();
     assert_eq!(st.frames, want.len() as u64);
-    assert!(st.frames * LEN as u64 + st.bytes_dropped <= stream.len() as u64, "{st:?}");
-    assert!(want.windows(2).all(|w| w[1].counter > w[0].counter), "counter went backwards");
+    assert!(
+        st.frames * LEN as u64 + st.bytes_dropped <= stream.len() as u64,
+        "{st:?}"
+    );
+    assert!(
+        want.windows(2).all(|w| w[1].counter > w[0].counter),
+        "counter went backwards"
+    );
 
     // Each sample is the decoding of a valid burst, in order.
     let mut from = 0;

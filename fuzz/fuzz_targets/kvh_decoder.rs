@@ -174,7 +174,11 @@ fuzz_target!(|data: &[u8]| {
 
     let st = whole.stats();
     let r = reference(stream);
-    assert_eq!(keys(&want), keys(&r.samples), "decoder and reference disagree on the samples");
+    assert_eq!(
+        keys(&want),
+        keys(&r.samples),
+        "decoder and reference disagree on the samples"
+    );
     assert_eq!(
         (st.frames, st.crc_errors, st.gaps, st.samples_missing),
         (r.frames, r.crc_errors, r.gaps, r.samples_missing),

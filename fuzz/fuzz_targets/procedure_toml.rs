@@ -11,8 +11,8 @@
 
 use libfuzzer_sys::fuzz_target;
 use nalgebra::Vector3;
-use ratectl_procedures::procedure::{AxisDemand, Context, Procedure, StepKind};
 use ratectl_procedures::procedure::timing::MotionLimits;
+use ratectl_procedures::procedure::{AxisDemand, Context, Procedure, StepKind};
 
 const ORIGIN: &str = "fuzz.toml";
 

@@ -50,7 +50,9 @@ fuzz_target!(|data: &[u8]| {
         if is_actidyn {
             let reply = actidyn_server.handle_line(&mut table, &line);
             if !reply.is_empty() {
-                let body = reply.strip_suffix('\n').unwrap_or_else(|| panic!("{line:?}: {reply:?} not LF-ended"));
+                let body = reply
+                    .strip_suffix('\n')
+                    .unwrap_or_else(|| panic!("{line:?}: {reply:?} not LF-ended"));
                 assert!(body.is_ascii() && !body.contains(['\r', '\n']), "{line:?}: {reply:?}");
                 if !body.starts_with("ALM ") {
                     let count: usize = body.split(',').next().unwrap().trim().parse().unwrap();
@@ -64,15 +66,34 @@ fuzz_target!(|data: &[u8]| {
             let body = reply
                 .strip_suffix("\r\n>\r\n")
                 .unwrap_or_else(|| panic!("{line:?}: {reply:?} without the prompt"));
-            assert!(body.is_ascii() && !body.contains(['\r', '\n', '>']), "{line:?}: {reply:?}");
-            assert_eq!(aerosmith::parse_reply(body).is_err(), body.starts_with('?'), "{line:?}: {reply:?}");
+            assert!(
+                body.is_ascii() && !body.contains(['\r', '\n', '>']),
+                "{line:?}: {reply:?}"
+            );
+            assert_eq!(
+                aerosmith::parse_reply(body).is_err(),
+                body.starts_with('?'),
+                "{line:?}: {reply:?}"
+            );
         }
         table.step(DT_S);
         for (a, s) in table.snapshot().iter().enumerate() {
             let abs = config.absolute[a];
-            assert!(s.position_deg > -180.0 && s.position_deg <= 180.0, "{line:?}: axis {a} at {} deg", s.position_deg);
-            assert!(s.rate_dps.abs() <= abs.rate_dps + SLACK, "{line:?}: axis {a} at {} deg/s", s.rate_dps);
-            assert!(s.accel_dps2.abs() <= abs.accel_dps2 + SLACK, "{line:?}: axis {a} at {} deg/s²", s.accel_dps2);
+            assert!(
+                s.position_deg > -180.0 && s.position_deg <= 180.0,
+                "{line:?}: axis {a} at {} deg",
+                s.position_deg
+            );
+            assert!(
+                s.rate_dps.abs() <= abs.rate_dps + SLACK,
+                "{line:?}: axis {a} at {} deg/s",
+                s.rate_dps
+            );
+            assert!(
+                s.accel_dps2.abs() <= abs.accel_dps2 + SLACK,
+                "{line:?}: axis {a} at {} deg/s²",
+                s.accel_dps2
+            );
         }
     }
 });

@@ -52,7 +52,10 @@ fuzz_target!(|data: &[u8]| {
     // 2^23 LSB at the coarsest scale: 2^-14 °/s (rate) or 2^-21 ° per sample at 125 Hz (increment).
     let gyro_max_dps = (1u64 << 23) as f64 * 2f64.powi(-14).max(2f64.powi(-21) * 2000.0);
     for s in &want {
-        assert!(s.gyro_dps.iter().all(|v| v.is_finite() && v.abs() <= gyro_max_dps), "{s:?}");
+        assert!(
+            s.gyro_dps.iter().all(|v| v.is_finite() && v.abs() <= gyro_max_dps),
+            "{s:?}"
+        );
         assert!(s.accel_g.iter().all(|v| v.is_finite()), "{s:?}");
         assert!(s.temp_c.is_finite(), "{s:?}");
     }

@@ -284,18 +284,6 @@ pub enum Fsync {
     Never,
 }
 
-impl std::str::FromStr for Fsync {
-    type Err = String;
-    fn from_str(s: &str) -> std::result::Result<Fsync, String> {
-        match s {
-            "flush" => Ok(Fsync::Flush),
-            "finish" => Ok(Fsync::Finish),
-            "never" => Ok(Fsync::Never),
-            _ => Err(format!("fsync policy `{s}`: expected flush, finish or never")),
-        }
-    }
-}
-
 /// `fsync` of the directory holding `path`, so that a new file's name is as durable as its data.
 fn sync_parent_dir(path: &Path) -> Result<()> {
     let dir = match path.parent() {
@@ -1257,7 +1245,8 @@ fn whole_records_end(bytes: &[u8]) -> u64 {
     let mut at = mcap::MAGIC.len();
     while let Some(len) = bytes
         .get(at + 1..at + 9)
-        .map(|b| u64::from_le_bytes(b.try_into().expect("eight bytes")))
+        .and_then(|b| <[u8; 8]>::try_from(b).ok())
+        .map(u64::from_le_bytes)
     {
         match (at as u64 + 9).checked_add(len) {
             Some(end) if end <= bytes.len() as u64 => at = end as usize,
@@ -1273,7 +1262,10 @@ fn finish_writer(mut writer: mcap::Writer<BufWriter<File>>, dst: &Path) -> Resul
         source,
     };
     writer.finish().map_err(wr)?;
-    let file = writer.into_inner().into_inner().map_err(|e| wr(e.into_error().into()))?;
+    let file = writer
+        .into_inner()
+        .into_inner()
+        .map_err(|e| wr(e.into_error().into()))?;
     file.sync_all().map_err(|source| Error::Sync {
         path: dst.to_path_buf(),
         source,

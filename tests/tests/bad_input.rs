@@ -113,6 +113,15 @@ fn bad_config_names_the_key() {
         &["--config", c.to_str().unwrap(), "run", "thesis", "--sim"],
         &["step 36", "exceeds the limit 100"],
     );
+    std::fs::write(&c, "[recording]\nfsync = \"sometimes\"\n").unwrap();
+    fails_with(
+        &["--config", c.to_str().unwrap(), "run", "six-position", "--sim"],
+        &["c.toml", "fsync", "sometimes", "flush", "finish", "never"],
+    );
+    fails_with(
+        &["run", "six-position", "--sim", "--sim-disk-stall-s", "-1"],
+        &["--sim-disk-stall-s", "-1"],
+    );
 }
 
 #[test]

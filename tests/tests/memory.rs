@@ -117,7 +117,10 @@ fn a_stalled_disk_stops_the_run_with_the_table_at_rest_in_bounded_memory() {
     let mut stopped: Option<Instant> = None;
     let mut at_rest = false;
     while child.try_wait().unwrap().is_none() {
-        assert!(Instant::now() < deadline, "the run with a stalled disk did not end in 5 min");
+        assert!(
+            Instant::now() < deadline,
+            "the run with a stalled disk did not end in 5 min"
+        );
         if let Some(kb) = status_kb(pid, "VmHWM:") {
             peak = peak.max(kb);
         }

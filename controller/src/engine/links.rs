@@ -136,6 +136,20 @@ impl LinkArgs {
     }
 
     /// The simulator's seed and time scale when the links are the in-process simulator (`--sim`).
+    /// How the run's recording is written: the station's `[recording]`, and `--sim-disk-stall-s`.
+    pub fn record_options(
+        &self,
+        cfg: &crate::config::RecordingConfig,
+    ) -> anyhow::Result<crate::engine::recorder::RecordOptions> {
+        Ok(crate::engine::recorder::RecordOptions {
+            fsync: cfg.fsync,
+            #[cfg(feature = "sim")]
+            stall_after: self.sim.disk_stall()?,
+            #[cfg(not(feature = "sim"))]
+            stall_after: None,
+        })
+    }
+
     pub fn simulated(&self) -> Option<(u64, f64)> {
         #[cfg(feature = "sim")]
         return self.sim.sim.then_some((self.sim.seed, self.sim.time_scale));

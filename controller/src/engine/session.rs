@@ -359,11 +359,7 @@ pub async fn connect(req: &Request<'_>, prepared: Prepared, out: &mut RunOutput)
     } else {
         None
     };
-    let record_opts = crate::engine::recorder::RecordOptions {
-        stall_after: req.links.sim.disk_stall()?,
-        ..cfg.recording.options()
-    };
-    let recorder = RecorderThread::start(&record_path, meta, record_opts)?;
+    let recorder = RecorderThread::start(&record_path, meta, req.links.record_options(&cfg.recording)?)?;
     let rec = recorder.handle();
     // Last: nothing has moved the table or locked its panel out before this (the sequencer's prepare does).
     let guardian = pending_guardian.map(|g| g.spawn(&cfg.limits)).transpose()?;

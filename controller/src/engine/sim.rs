@@ -114,7 +114,7 @@ mod with_sim {
         pub sim_imu_protocol: sim_table::imu_protocol::ImuProtocol,
         /// Fault injection for the recorder's bound: S seconds (wall time) into the run the recorder stops
         /// writing and never resumes, as on a disk that stalls. The run must stop with the table at rest.
-        #[arg(long, value_name = "S", requires = "sim")]
+        #[arg(long, value_name = "S", requires = "sim", allow_negative_numbers = true)]
         pub sim_disk_stall_s: Option<f64>,
         /// How many axes the simulated table has, 1 to 3 (the outermost; default 3, and 1 for aerosmith).
         #[arg(long, value_name = "N", requires = "sim", conflicts_with = "sim_can", value_parser = clap::value_parser!(u8).range(1..=3))]

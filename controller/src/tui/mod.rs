@@ -93,6 +93,7 @@ struct ProcSetup {
     procedure: Procedure,
     cfg: Config,
     record: Option<PathBuf>,
+    record_opts: crate::engine::recorder::RecordOptions,
     meta_extra: BTreeMap<String, String>,
     truth: Option<Calibration>,
     /// How the run's data are fitted: on the simulator its IMU profile is the noise model.
@@ -133,7 +134,7 @@ async fn run_procedure(
         sample_rate_hz: p.sample_rate_hz,
         extra: setup.meta_extra.clone(),
     };
-    let recorder = match RecorderThread::start(&path, meta, setup.cfg.recording.options()) {
+    let recorder = match RecorderThread::start(&path, meta, setup.record_opts) {
         Ok(r) => r,
         Err(e) => return finished(Err((false, format!("{e:#}"))), None),
     };
@@ -381,6 +382,7 @@ pub async fn run(mut args: TuiArgs, cfg: Config) -> Result<ExitCode> {
         }
     });
     let truth = sim.as_ref().map(|h| h.truth());
+    let record_opts = args.links.record_options(&cfg.recording)?;
     let setup = procedure.map(|procedure| {
         let mut extra = BTreeMap::from([
             ("table".to_string(), table_uri.clone()),
@@ -397,6 +399,7 @@ pub async fn run(mut args: TuiArgs, cfg: Config) -> Result<ExitCode> {
             procedure,
             cfg: cfg.clone(),
             record: args.record.clone(),
+            record_opts,
             meta_extra: extra,
             truth,
             fit: ratectl_procedures::estimate::fit::FitOptions { fixture, ..fit.clone() },

@@ -116,7 +116,8 @@ pub fn can_record_bench(a: CanRecordBench) -> Result<()> {
             imu.take_raw_frames(&mut raw);
             frames += raw.len() as u64;
             if let (false, Some(s)) = (raw.is_empty(), batch.last()) {
-                rec.can_frames(s.counter, std::mem::take(&mut raw)).map_err(anyhow::Error::msg)?;
+                rec.can_frames(s.counter, std::mem::take(&mut raw))
+                    .map_err(anyhow::Error::msg)?;
             }
             rec.imu(batch).map_err(anyhow::Error::msg)?;
         }

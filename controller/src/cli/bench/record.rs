@@ -5,10 +5,10 @@
 use crate::engine::recorder::{RecordOptions, RecorderThread};
 use anyhow::{bail, Context as _, Result};
 use clap::Args;
-use ratectl_drivers::bridge::ImuSample;
-use ratectl_recordings::{Fsync, RunMeta};
 use rand::{Rng as _, SeedableRng as _};
 use rand_chacha::ChaCha8Rng;
+use ratectl_drivers::bridge::ImuSample;
+use ratectl_recordings::{Fsync, RunMeta};
 use std::path::PathBuf;
 use std::time::Instant;
 
@@ -50,7 +50,9 @@ fn samples(rng: &mut ChaCha8Rng, first: u64, n: u64) -> Vec<ImuSample> {
 type Row = (&'static str, f64, f64, f64, u64);
 
 fn record_once(a: &RecordBench, name: &'static str, fsync: Fsync) -> Result<Row> {
-    let path = a.dir.join(format!("ratectl-bench-record-{name}-{}.mcap", std::process::id()));
+    let path = a
+        .dir
+        .join(format!("ratectl-bench-record-{name}-{}.mcap", std::process::id()));
     let meta = RunMeta {
         procedure: "bench record".into(),
         sample_rate_hz: a.rate_hz as f64,
@@ -70,7 +72,8 @@ fn record_once(a: &RecordBench, name: &'static str, fsync: Fsync) -> Result<Row>
         let mut sent = 0;
         while sent < a.rate_hz {
             let n = batch.min(a.rate_hz - sent);
-            rec.imu(samples(&mut rng, s * a.rate_hz + sent, n)).map_err(anyhow::Error::msg)?;
+            rec.imu(samples(&mut rng, s * a.rate_hz + sent, n))
+                .map_err(anyhow::Error::msg)?;
             sent += n;
         }
         let t = Instant::now();
@@ -80,7 +83,9 @@ fn record_once(a: &RecordBench, name: &'static str, fsync: Fsync) -> Result<Row>
     drop(rec);
     recorder.finish()?;
     let total_s = start.elapsed().as_secs_f64();
-    let bytes = std::fs::metadata(&path).with_context(|| path.display().to_string())?.len();
+    let bytes = std::fs::metadata(&path)
+        .with_context(|| path.display().to_string())?
+        .len();
     std::fs::remove_file(&path).with_context(|| format!("cannot remove {}", path.display()))?;
     flush_s.sort_by(f64::total_cmp);
     let mean = flush_s.iter().sum::<f64>() / flush_s.len() as f64;
@@ -95,7 +100,11 @@ pub fn record_bench(a: RecordBench) -> Result<()> {
     if a.repeat == 0 {
         bail!("--repeat must be at least 1");
     }
-    let policies = [("never", Fsync::Never), ("finish", Fsync::Finish), ("flush", Fsync::Flush)];
+    let policies = [
+        ("never", Fsync::Never),
+        ("finish", Fsync::Finish),
+        ("flush", Fsync::Flush),
+    ];
     let mut rows: Vec<Option<Row>> = vec![None; policies.len()];
     // Interleaved, so that a disk's slow moment does not fall on one policy only.
     for _ in 0..a.repeat {
