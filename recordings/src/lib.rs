@@ -785,20 +785,10 @@ impl Recorder {
     }
 
     fn finish_inner(&mut self) -> Result<()> {
-        let Some(mut writer) = self.writer.take() else {
+        let Some(writer) = self.writer.take() else {
             return Ok(());
         };
-        writer.finish().map_err(self.wr())?;
-        let mut file = writer.into_inner();
-        file.flush().map_err(|source| Error::Write {
-            path: self.path.clone(),
-            source: source.into(),
-        })?;
-        if self.fsync != Fsync::Never {
-            self.sync()?;
-            sync_parent_dir(&self.path)?;
-        }
-        Ok(())
+        finish_writer(writer, &self.path, self.fsync != Fsync::Never)
     }
 
     fn to_json<T: Serialize>(&self, what: &str, v: &T) -> Result<Vec<u8>> {
@@ -1223,7 +1213,7 @@ pub fn recover(src: &Path, dst: &Path) -> Result<Recovered> {
     }
     let mut writer = create_writer(dst)?;
     let mut out = copy_records(&bytes, src, &mut writer, dst, true)?;
-    finish_writer(writer, dst)?;
+    finish_writer(writer, dst, true)?;
     out.file_bytes = bytes.len() as u64;
     let end = whole_records_end(&bytes);
     let footer_magic = bytes.len() as u64 == end + mcap::MAGIC.len() as u64 && bytes.ends_with(mcap::MAGIC);
@@ -1256,7 +1246,9 @@ fn whole_records_end(bytes: &[u8]) -> u64 {
     at as u64
 }
 
-fn finish_writer(mut writer: mcap::Writer<BufWriter<File>>, dst: &Path) -> Result<()> {
+/// Writes the summary and footer, flushes the file and, when `durable`, makes it and its directory entry
+/// durable (`fsync`), so that a caller may refer to the file once this returns.
+fn finish_writer(mut writer: mcap::Writer<BufWriter<File>>, dst: &Path, durable: bool) -> Result<()> {
     let wr = |source| Error::Write {
         path: dst.to_path_buf(),
         source,
@@ -1266,11 +1258,14 @@ fn finish_writer(mut writer: mcap::Writer<BufWriter<File>>, dst: &Path) -> Resul
         .into_inner()
         .into_inner()
         .map_err(|e| wr(e.into_error().into()))?;
-    file.sync_all().map_err(|source| Error::Sync {
-        path: dst.to_path_buf(),
-        source,
-    })?;
-    sync_parent_dir(dst)
+    if durable {
+        file.sync_all().map_err(|source| Error::Sync {
+            path: dst.to_path_buf(),
+            source,
+        })?;
+        sync_parent_dir(dst)?;
+    }
+    Ok(())
 }
 
 /// Copies the recording `src` to `dst` (every message, metadata record and attachment) and adds `rows` as
@@ -1314,7 +1309,7 @@ pub fn copy_with_json_channel(
         };
         writer.write_to_known_channel(&header, &data).map_err(wr)?;
     }
-    finish_writer(writer, dst)
+    finish_writer(writer, dst, true)
 }
 
 #[cfg(test)]

@@ -3,7 +3,7 @@
 //! recording. Kept samples (48 bytes each) would add about 29 MB to the long run and 3 MB to the short.
 
 use ratectl_tests::Ratectl;
-use std::process::Stdio;
+use std::process::{Child, ExitStatus, Stdio};
 use std::time::{Duration, Instant};
 
 /// A field of `/proc/<pid>/status`, kB; `None` once the process is gone.
@@ -11,6 +11,22 @@ fn status_kb(pid: u32, field: &str) -> Option<u64> {
     let text = std::fs::read_to_string(format!("/proc/{pid}/status")).ok()?;
     let line = text.lines().find(|l| l.starts_with(field))?;
     line.split_whitespace().nth(1)?.parse().ok()
+}
+
+/// Waits for `child` to exit (failing after `limit`), calling `tick` every 10 ms meanwhile; returns its peak
+/// resident memory (kB) and its exit status. The high-water mark is monotonic: its last reading before the
+/// exit is the run's peak, to within the sampling interval.
+fn peak_until_exit(child: &mut Child, limit: Duration, mut tick: impl FnMut()) -> (u64, ExitStatus) {
+    let (pid, deadline, mut peak) = (child.id(), Instant::now() + limit, 0);
+    while child.try_wait().unwrap().is_none() {
+        assert!(Instant::now() < deadline, "the run did not end in {limit:?}");
+        if let Some(kb) = status_kb(pid, "VmHWM:") {
+            peak = peak.max(kb);
+        }
+        tick();
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    (peak, child.wait().unwrap())
 }
 
 /// Runs the six-position procedure on the simulator with `dwell_s` per step; returns the peak resident
@@ -35,7 +51,6 @@ fn peak_rss_kb(dwell_s: &str) -> (u64, serde_json::Value) {
     .stderr(Stdio::null())
     .spawn()
     .expect("spawn ratectl");
-    let pid = child.id();
     // The stdout pipe is drained on its own thread, so that a full pipe never stalls the run.
     let mut stdout = child.stdout.take().unwrap();
     let reader = std::thread::spawn(move || {
@@ -43,17 +58,7 @@ fn peak_rss_kb(dwell_s: &str) -> (u64, serde_json::Value) {
         std::io::Read::read_to_string(&mut stdout, &mut s).unwrap();
         s
     });
-    // The high-water mark is monotonic: its last reading before the exit is the run's peak, to within the
-    // sampling interval.
-    let (mut peak, deadline) = (0, Instant::now() + Duration::from_secs(600));
-    while child.try_wait().unwrap().is_none() {
-        assert!(Instant::now() < deadline, "the run did not end in 10 min");
-        if let Some(kb) = status_kb(pid, "VmHWM:") {
-            peak = peak.max(kb);
-        }
-        std::thread::sleep(Duration::from_millis(10));
-    }
-    let status = child.wait().unwrap();
+    let (peak, status) = peak_until_exit(&mut child, Duration::from_secs(600), || {});
     let out = reader.join().unwrap();
     assert!(status.success(), "the {dwell_s} s run failed: {status}");
     (peak, serde_json::from_str(&out).expect("run --json output"))
@@ -111,32 +116,17 @@ fn a_stalled_disk_stops_the_run_with_the_table_at_rest_in_bounded_memory() {
     .stderr(std::fs::File::create(&log).unwrap())
     .spawn()
     .expect("spawn ratectl");
-    let pid = child.id();
     let acl = ratectl_tests::logged_address(&log, "simulator ACL also on acl+tcp://");
-    let (mut peak, deadline) = (0, Instant::now() + Duration::from_secs(300));
-    let mut stopped: Option<Instant> = None;
     let mut at_rest = false;
-    while child.try_wait().unwrap().is_none() {
-        assert!(
-            Instant::now() < deadline,
-            "the run with a stalled disk did not end in 5 min"
-        );
-        if let Some(kb) = status_kb(pid, "VmHWM:") {
-            peak = peak.max(kb);
-        }
+    let (peak, status) = peak_until_exit(&mut child, Duration::from_secs(300), || {
         let text = std::fs::read_to_string(&log).unwrap_or_default();
         // Logged the moment the recorder refuses the samples.
-        if stopped.is_none() && text.contains("keeping up with the recording: the run stops") {
-            stopped = Some(Instant::now());
-        }
-        if let (Some(t), false) = (stopped, at_rest) {
+        if !at_rest && text.contains("keeping up with the recording: the run stops") {
             // ratectl waits on the recorder for 15 s before it gives up: the simulator still answers.
-            ratectl_tests::at_rest_within(&acl, t, Duration::from_secs(10));
+            ratectl_tests::at_rest_within(&acl, Instant::now(), Duration::from_secs(10));
             at_rest = true;
         }
-        std::thread::sleep(Duration::from_millis(10));
-    }
-    let status = child.wait().unwrap();
+    });
     let text = std::fs::read_to_string(&log).unwrap();
     assert!(!status.success(), "{text}");
     assert!(at_rest, "the run ended before the test saw it stop:\n{text}");

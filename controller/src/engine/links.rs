@@ -135,7 +135,6 @@ impl LinkArgs {
         }
     }
 
-    /// The simulator's seed and time scale when the links are the in-process simulator (`--sim`).
     /// How the run's recording is written: the station's `[recording]`, and `--sim-disk-stall-s`.
     pub fn record_options(
         &self,
@@ -150,6 +149,7 @@ impl LinkArgs {
         })
     }
 
+    /// The simulator's seed and time scale when the links are the in-process simulator (`--sim`).
     pub fn simulated(&self) -> Option<(u64, f64)> {
         #[cfg(feature = "sim")]
         return self.sim.sim.then_some((self.sim.seed, self.sim.time_scale));

@@ -107,13 +107,10 @@ impl RecorderThread {
             .spawn(move || -> Result<()> {
                 let shared = thread_shared;
                 // Keep draining after a write error so that senders never see a closed channel mid-run;
-                // the first error is reported when the recording is finished (and refuses IMU sends now).
-                let mut first_err: Option<anyhow::Error> = None;
-                let note = |e: ratectl_recordings::Error, first_err: &mut Option<anyhow::Error>| {
-                    if first_err.is_none() {
-                        let _ = shared.failed.set(ratectl_drivers::chain(&e));
-                        *first_err = Some(anyhow!(e));
-                    }
+                // the first error refuses IMU sends from now on, and is reported when the recording is
+                // finished.
+                let note = |e: ratectl_recordings::Error| {
+                    let _ = shared.failed.set(ratectl_drivers::chain(&e));
                 };
                 let mut next_flush = Instant::now() + FLUSH_INTERVAL;
                 loop {
@@ -149,16 +146,16 @@ impl RecorderThread {
                     if Instant::now() >= next_flush {
                         next_flush = Instant::now() + FLUSH_INTERVAL;
                         if let Err(e) = rec.flush() {
-                            note(e, &mut first_err);
+                            note(e);
                         }
                     }
                     if let Err(e) = r {
-                        note(e, &mut first_err);
+                        note(e);
                     }
                 }
                 let fin = rec.finish().map_err(|e| anyhow!(e));
-                match first_err {
-                    Some(e) => Err(e),
+                match shared.failed.get() {
+                    Some(e) => Err(anyhow!("{e}")),
                     None => fin,
                 }
             })?;
@@ -208,20 +205,19 @@ impl RecorderHandle {
     /// [`ratectl_recordings::read_unfinished`]. Blocks the calling thread (the recorder has its own).
     pub fn flush(&self) -> Result<()> {
         let (tx, rx) = mpsc::channel();
-        self.shared.backlog.fetch_add(1, Ordering::Relaxed);
-        self.tx
-            .send(Msg::Flush(tx))
-            .map_err(|_| anyhow!("the recorder has stopped"))?;
+        if !self.send(Msg::Flush(tx)) {
+            return Err(anyhow!("the recorder has stopped"));
+        }
         match rx.recv() {
             Ok(r) => r.map_err(|e| anyhow!("cannot flush the recording: {e}")),
             Err(_) => Err(anyhow!("the recorder has stopped")),
         }
     }
 
-    /// Queues a message. A send fails only after the recorder thread has ended, which `finish` reports.
-    fn send(&self, m: Msg) {
+    /// Queues a message; false once the recorder thread has ended (which `finish` reports).
+    fn send(&self, m: Msg) -> bool {
         self.shared.backlog.fetch_add(m.weight(), Ordering::Relaxed);
-        let _ = self.tx.send(m);
+        self.tx.send(m).is_ok()
     }
 
     /// Queues IMU-rate data, unless the recorder has failed or fallen [`BACKLOG_SAMPLES`] behind: then
@@ -237,7 +233,7 @@ impl RecorderHandle {
                  keeping up with the recording"
             ));
         }
-        self.send(m);
+        let _ = self.send(m);
         Ok(())
     }
 
@@ -251,13 +247,13 @@ impl RecorderHandle {
         self.send_bounded(Msg::CanFrames(counter, frames))
     }
     pub fn table_state(&self, time_ns: u64, st: [AxisState; 3]) {
-        self.send(Msg::Table(time_ns, st));
+        let _ = self.send(Msg::Table(time_ns, st));
     }
     pub fn event(&self, time_ns: u64, e: ProcedureEvent) {
-        self.send(Msg::Event(time_ns, e));
+        let _ = self.send(Msg::Event(time_ns, e));
     }
     pub fn attach_json(&self, name: &str, v: serde_json::Value) {
-        self.send(Msg::Json(name.to_string(), v));
+        let _ = self.send(Msg::Json(name.to_string(), v));
     }
 
     fn attach_value(&self, name: &str, v: serde_json::Result<serde_json::Value>) {
