@@ -30,6 +30,15 @@ if ! command -v iio_info >/dev/null || ! command -v iiod >/dev/null; then
     apt-get install -y libiio-utils iiod || { apt-get update && apt-get install -y libiio-utils iiod; }
 fi
 
+# Node.js and Foxglove's own client library (@foxglove/ws-protocol, @foxglove/cdr, pinned by
+# tests/foxglove/package-lock.json), which tests/tests/foxglove.rs reads the live view (`--foxglove`) with.
+if ! command -v node >/dev/null || ! command -v npm >/dev/null; then
+    apt-get install -y nodejs npm || { apt-get update && apt-get install -y nodejs npm; }
+fi
+if [ ! -d tests/foxglove/node_modules/@foxglove/ws-protocol ]; then
+    npm ci --prefix tests/foxglove --no-audit --no-fund
+fi
+
 # A TrueType font, which the plots' text is drawn with (ratectl looks for DejaVu Sans or $RATECTL_FONT).
 if [ ! -e /usr/share/fonts/truetype/dejavu/DejaVuSans.ttf ] && [ -z "${RATECTL_FONT:-}" ]; then
     apt-get install -y fonts-dejavu-core || { apt-get update && apt-get install -y fonts-dejavu-core; }

@@ -10,6 +10,7 @@ mod cli;
 mod conclude;
 mod config;
 mod engine;
+mod live;
 mod output;
 mod tui;
 

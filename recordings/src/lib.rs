@@ -11,6 +11,8 @@
 //! | Channel | `/procedure/events` | `json` | `ratectl.ProcedureEvent` (`jsonschema`) | sequencer events |
 //! | Channel | `/imu/status` | `json` | `ratectl.ImuStatus` (`jsonschema`) | temperature and DIAG_STAT, on change and at least once a second |
 //! | Channel | `/imu/mag` | `cdr` | `sensor_msgs/msg/MagneticField` (`ros2msg`) | the magnetometer of every 9-axis sample (only in recordings of a 9-axis IMU) |
+//! | Channel | `/procedure/steps` | `json` | `ratectl.StepResult` (`jsonschema`) | each step's means against its reference inputs as it ends; every step again, with its residual, once fitted |
+//! | Channel | `/calibration` | `json` | `ratectl.Calibration` (`jsonschema`) | the fitted calibration, when it is made |
 //! | Channel | `/can/frames` | `cdr` | `ratectl_msgs/msg/CanFrame` (`ros2msg`) | the raw frames of an IMU on CAN (only in recordings of one) |
 //! | Attachment | e.g. `calibration.json` | | | results, media type `application/json` |
 //! | Metadata | any | | | further string maps from [`Recorder::write_metadata`] |
@@ -24,6 +26,9 @@
 //! the same `header.stamp`, `sequence`, times and `frame_id` as the `/imu` message of its sample: the raw
 //! field in tesla (1 µT = 1e-6 T), `magnetic_field_covariance` all zero (unknown, as the message defines).
 //!
+//! A [`Tap`] given to [`Recorder::with_tap`] sees every channel and every message as written: the live view
+//! (`--foxglove`) serves the recording's own bytes.
+//!
 //! Chunks are zstd-compressed. A [`Recorder`] dropped without [`Recorder::finish`] still writes the
 //! summary and footer, so a run cut short by Ctrl-C leaves a readable file.
 
@@ -32,6 +37,9 @@
 
 pub mod ros2;
 pub mod schemas;
+mod tap;
+
+pub use tap::{ChannelInfo, Tap};
 
 use std::collections::BTreeMap;
 use std::fs::File;
@@ -51,6 +59,10 @@ pub const IMU_STATUS_TOPIC: &str = "/imu/status";
 pub const CAN_FRAMES_TOPIC: &str = "/can/frames";
 /// The magnetometer of a 9-axis IMU, one message per sample beside its `/imu` message.
 pub const MAG_TOPIC: &str = "/imu/mag";
+/// Each step's result as it ends (means against reference inputs), and again with its residual once fitted.
+pub const STEPS_TOPIC: &str = "/procedure/steps";
+/// The fitted calibration, when it is made (the same document as the `calibration.json` attachment).
+pub const CALIBRATION_TOPIC: &str = "/calibration";
 pub const RUN_METADATA_NAME: &str = "ratectl.run";
 pub const IMU_FRAME_ID: &str = "imu";
 /// Standard gravity, used to turn g into m/s².
@@ -251,6 +263,35 @@ pub struct ProcedureEvent {
     pub message: Option<String>,
 }
 
+/// One step's result on `/procedure/steps`: the dwell's means against the step's reference inputs. A step's
+/// last message is the one to read: once the calibration is fitted every step is written again with its
+/// residual.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct StepResult {
+    pub step: u32,
+    /// The fixture unit; absent for a single IMU.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub unit: Option<String>,
+    /// `static` or `rate`.
+    pub kind: String,
+    /// Unwrapped IMU sample counter of the dwell's first sample.
+    pub sample: u64,
+    /// Samples in the dwell.
+    pub samples: u64,
+    pub specific_force_g: [f64; 3],
+    pub angular_rate_dps: [f64; 3],
+    pub mean_accel_g: [f64; 3],
+    pub mean_gyro_dps: [f64; 3],
+    /// The raw mean less the reference.
+    pub error_accel_mg: [f64; 3],
+    pub error_gyro_dps: [f64; 3],
+    /// The compensated mean less the reference, once a calibration is fitted.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub residual_accel_mg: Option<[f64; 3]>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub residual_gyro_dps: Option<[f64; 3]>,
+}
+
 #[derive(Serialize)]
 struct TableStateJson<'a> {
     axes: Vec<AxisJson<'a>>,
@@ -311,6 +352,12 @@ pub struct Recorder {
     streams: Vec<ImuStream>,
     table_channel: u16,
     events_channel: u16,
+    steps_channel: u16,
+    calibration_channel: u16,
+    /// Every channel added so far, for a [`Tap`] installed later.
+    channels: Vec<ChannelInfo>,
+    /// Sees every channel and message as it is written (the live view).
+    tap: Option<Box<dyn Tap>>,
     /// Latest message time, used as the log time of attachments.
     last_time_ns: u64,
     /// `/can/frames`, added with the first raw frame so recordings of other links do not have it.
@@ -412,62 +459,51 @@ impl Recorder {
             })
             .map_err(wr)?;
 
-        let none = BTreeMap::new();
-        let imu_schema = writer
-            .add_schema(ros2::IMU_SCHEMA_NAME, "ros2msg", ros2::IMU_SCHEMA.as_bytes())
-            .map_err(wr)?;
-        let imu_channel = writer.add_channel(imu_schema, IMU_TOPIC, "cdr", &none).map_err(wr)?;
-        let table_schema = writer
-            .add_schema(
-                schemas::TABLE_STATE_SCHEMA_NAME,
-                "jsonschema",
-                schemas::TABLE_STATE_SCHEMA.as_bytes(),
-            )
-            .map_err(wr)?;
-        let table_channel = writer
-            .add_channel(table_schema, TABLE_STATE_TOPIC, "json", &none)
-            .map_err(wr)?;
-        let events_schema = writer
-            .add_schema(
-                schemas::PROCEDURE_EVENT_SCHEMA_NAME,
-                "jsonschema",
-                schemas::PROCEDURE_EVENT_SCHEMA.as_bytes(),
-            )
-            .map_err(wr)?;
-        let events_channel = writer
-            .add_channel(events_schema, EVENTS_TOPIC, "json", &none)
-            .map_err(wr)?;
-
-        let status_schema = writer
-            .add_schema(
-                schemas::IMU_STATUS_SCHEMA_NAME,
-                "jsonschema",
-                schemas::IMU_STATUS_SCHEMA.as_bytes(),
-            )
-            .map_err(wr)?;
-        let status_channel = writer
-            .add_channel(status_schema, IMU_STATUS_TOPIC, "json", &none)
-            .map_err(wr)?;
-
-        Ok(Recorder {
+        let mut rec = Recorder {
             path: path.to_path_buf(),
             writer: Some(writer),
             sync_file,
             fsync: Fsync::default(),
             sample_rate_hz: meta.sample_rate_hz,
-            streams: vec![ImuStream {
-                unit: String::new(),
-                imu_channel,
-                status_channel,
-                last_status: None,
-                mag_channel: None,
-            }],
-            table_channel,
-            events_channel,
+            streams: Vec::new(),
+            table_channel: 0,
+            events_channel: 0,
+            steps_channel: 0,
+            calibration_channel: 0,
+            channels: Vec::new(),
+            tap: None,
             last_time_ns: 0,
             can_channel: None,
             can_sequence: 0,
-        })
+        };
+        let imu_channel = rec.add_ros2_channel(ros2::IMU_SCHEMA_NAME, ros2::IMU_SCHEMA, IMU_TOPIC)?;
+        rec.table_channel = rec.add_json_channel(
+            schemas::TABLE_STATE_SCHEMA_NAME,
+            schemas::TABLE_STATE_SCHEMA,
+            TABLE_STATE_TOPIC,
+        )?;
+        rec.events_channel = rec.add_json_channel(
+            schemas::PROCEDURE_EVENT_SCHEMA_NAME,
+            schemas::PROCEDURE_EVENT_SCHEMA,
+            EVENTS_TOPIC,
+        )?;
+        let status_channel =
+            rec.add_json_channel(schemas::IMU_STATUS_SCHEMA_NAME, schemas::IMU_STATUS_SCHEMA, IMU_STATUS_TOPIC)?;
+        rec.steps_channel =
+            rec.add_json_channel(schemas::STEP_RESULT_SCHEMA_NAME, schemas::STEP_RESULT_SCHEMA, STEPS_TOPIC)?;
+        rec.calibration_channel = rec.add_json_channel(
+            schemas::CALIBRATION_SCHEMA_NAME,
+            schemas::CALIBRATION_SCHEMA,
+            CALIBRATION_TOPIC,
+        )?;
+        rec.streams.push(ImuStream {
+            unit: String::new(),
+            imu_channel,
+            status_channel,
+            last_status: None,
+            mag_channel: None,
+        });
+        Ok(rec)
     }
 
     pub fn path(&self) -> &Path {
@@ -485,6 +521,11 @@ impl Recorder {
             path: self.path.clone(),
             source,
         })
+    }
+
+    /// The latest log time written, in ns: the time of what belongs to no sample (attachments, the fit).
+    pub fn latest_time_ns(&self) -> u64 {
+        self.last_time_ns
     }
 
     /// IMU time of a sample counter, in ns.
@@ -515,7 +556,11 @@ impl Recorder {
             publish_time: time_ns,
         };
         let result = self.writer()?.write_to_known_channel(&header, data);
-        result.map_err(self.wr())
+        result.map_err(self.wr())?;
+        if let Some(t) = self.tap.as_mut() {
+            t.message(channel_id, time_ns, data);
+        }
+        Ok(())
     }
 
     /// Writes one raw sample to `/imu` as `sensor_msgs/msg/Imu`, and its magnetometer, if it has one, to
@@ -543,22 +588,11 @@ impl Recorder {
         }
         let topic = unit_topic(unit);
         let imu_channel = self.add_ros2_channel(ros2::IMU_SCHEMA_NAME, ros2::IMU_SCHEMA, &topic)?;
-        let path = self.path.clone();
-        let w = self.writer()?;
-        let wr = |source| Error::Write { path, source };
-        let schema = w
-            .add_schema(
-                schemas::IMU_STATUS_SCHEMA_NAME,
-                "jsonschema",
-                schemas::IMU_STATUS_SCHEMA.as_bytes(),
-            )
-            .map_err(wr)?;
-        let status_channel = w
-            .add_channel(schema, &format!("{topic}/status"), "json", &BTreeMap::new())
-            .map_err(|source| Error::Write {
-                path: self.path.clone(),
-                source,
-            })?;
+        let status_channel = self.add_json_channel(
+            schemas::IMU_STATUS_SCHEMA_NAME,
+            schemas::IMU_STATUS_SCHEMA,
+            &format!("{topic}/status"),
+        )?;
         self.streams.push(ImuStream {
             unit: unit.to_string(),
             imu_channel,
@@ -612,16 +646,56 @@ impl Recorder {
         self.write_status_if_due(k, s, time_ns)
     }
 
-    /// Adds a CDR channel of a ros2msg schema: for the channels added with their first message.
-    fn add_ros2_channel(&mut self, schema_name: &str, schema: &str, topic: &str) -> Result<u16> {
+    /// Adds a CDR channel of a ros2msg schema.
+    fn add_ros2_channel(&mut self, schema_name: &str, schema: &'static str, topic: &str) -> Result<u16> {
+        self.add_channel(schema_name, "ros2msg", schema, topic, "cdr")
+    }
+
+    /// Adds a JSON channel of a JSON Schema.
+    fn add_json_channel(&mut self, schema_name: &str, schema: &'static str, topic: &str) -> Result<u16> {
+        self.add_channel(schema_name, "jsonschema", schema, topic, "json")
+    }
+
+    /// The one place a channel is added: to the file, and to the tap.
+    fn add_channel(
+        &mut self,
+        schema_name: &str,
+        schema_encoding: &'static str,
+        schema: &'static str,
+        topic: &str,
+        encoding: &'static str,
+    ) -> Result<u16> {
         let path = self.path.clone();
         let wr = |source| Error::Write {
             path: path.clone(),
             source,
         };
         let w = self.writer()?;
-        let id = w.add_schema(schema_name, "ros2msg", schema.as_bytes()).map_err(wr)?;
-        w.add_channel(id, topic, "cdr", &BTreeMap::new()).map_err(wr)
+        let schema_id = w.add_schema(schema_name, schema_encoding, schema.as_bytes()).map_err(wr)?;
+        let id = w.add_channel(schema_id, topic, encoding, &BTreeMap::new()).map_err(wr)?;
+        let info = ChannelInfo {
+            id,
+            topic: topic.to_string(),
+            encoding,
+            schema_name: schema_name.to_string(),
+            schema_encoding,
+            schema,
+        };
+        if let Some(t) = self.tap.as_mut() {
+            t.channel(&info);
+        }
+        self.channels.push(info);
+        Ok(id)
+    }
+
+    /// Hands every channel, and every message from now on, to `tap` as well as to the file: the live view
+    /// shows the recording's own bytes. The tap must not block (the recorder thread calls it).
+    pub fn with_tap(mut self, mut tap: Box<dyn Tap>) -> Recorder {
+        for c in &self.channels {
+            tap.channel(c);
+        }
+        self.tap = Some(tap);
+        self
     }
 
     /// `/imu/mag` (of stream `k`): one sample's field, µT in, tesla out. The channel is added with the first one.
@@ -737,6 +811,18 @@ impl Recorder {
     pub fn write_event(&mut self, time_ns: u64, e: &ProcedureEvent) -> Result<()> {
         let data = self.to_json("procedure event", e)?;
         self.write_message(self.events_channel, 0, time_ns, &data)
+    }
+
+    /// Writes one step's result to `/procedure/steps`.
+    pub fn write_step_result(&mut self, time_ns: u64, r: &StepResult) -> Result<()> {
+        let data = self.to_json("step result", r)?;
+        self.write_message(self.steps_channel, r.step, time_ns, &data)
+    }
+
+    /// Writes the fitted calibration to `/calibration` (as in `calibration.json`).
+    pub fn write_calibration(&mut self, time_ns: u64, calibration: &serde_json::Value) -> Result<()> {
+        let data = self.to_json("calibration", calibration)?;
+        self.write_message(self.calibration_channel, 0, time_ns, &data)
     }
 
     /// Attaches a JSON document (e.g. `calibration.json`), media type `application/json`.

@@ -3,6 +3,39 @@
 pub const TABLE_STATE_SCHEMA_NAME: &str = "ratectl.TableState";
 pub const PROCEDURE_EVENT_SCHEMA_NAME: &str = "ratectl.ProcedureEvent";
 pub const IMU_STATUS_SCHEMA_NAME: &str = "ratectl.ImuStatus";
+pub const STEP_RESULT_SCHEMA_NAME: &str = "ratectl.StepResult";
+pub const CALIBRATION_SCHEMA_NAME: &str = "ratectl.Calibration";
+
+pub const STEP_RESULT_SCHEMA: &str = r#"{
+  "$schema": "https://json-schema.org/draft/2020-12/schema",
+  "title": "ratectl.StepResult",
+  "description": "A step's dwell means against its reference inputs; written as the step ends, and again with the residual once the calibration is fitted (a step's last message is the one to read)",
+  "type": "object",
+  "properties": {
+    "step": { "type": "integer", "minimum": 0 },
+    "unit": { "type": "string", "description": "the fixture unit; absent for a single IMU" },
+    "kind": { "type": "string", "enum": ["static", "rate"] },
+    "sample": { "type": "integer", "minimum": 0, "description": "unwrapped IMU sample counter of the dwell's first sample" },
+    "samples": { "type": "integer", "minimum": 0 },
+    "specific_force_g": { "type": "array", "items": { "type": "number" }, "minItems": 3, "maxItems": 3 },
+    "angular_rate_dps": { "type": "array", "items": { "type": "number" }, "minItems": 3, "maxItems": 3 },
+    "mean_accel_g": { "type": "array", "items": { "type": "number" }, "minItems": 3, "maxItems": 3 },
+    "mean_gyro_dps": { "type": "array", "items": { "type": "number" }, "minItems": 3, "maxItems": 3 },
+    "error_accel_mg": { "type": "array", "items": { "type": "number" }, "minItems": 3, "maxItems": 3, "description": "raw mean less the reference" },
+    "error_gyro_dps": { "type": "array", "items": { "type": "number" }, "minItems": 3, "maxItems": 3, "description": "raw mean less the reference" },
+    "residual_accel_mg": { "type": "array", "items": { "type": "number" }, "minItems": 3, "maxItems": 3, "description": "compensated mean less the reference" },
+    "residual_gyro_dps": { "type": "array", "items": { "type": "number" }, "minItems": 3, "maxItems": 3, "description": "compensated mean less the reference" }
+  },
+  "required": ["step", "kind", "sample", "samples", "specific_force_g", "angular_rate_dps", "mean_accel_g",
+    "mean_gyro_dps", "error_accel_mg", "error_gyro_dps"]
+}"#;
+
+pub const CALIBRATION_SCHEMA: &str = r#"{
+  "$schema": "https://json-schema.org/draft/2020-12/schema",
+  "title": "ratectl.Calibration",
+  "description": "The fitted calibration, with its σ: the same document as the calibration.json attachment",
+  "type": "object"
+}"#;
 
 pub const IMU_STATUS_SCHEMA: &str = r#"{
   "$schema": "https://json-schema.org/draft/2020-12/schema",
@@ -107,6 +140,8 @@ mod tests {
             (TABLE_STATE_SCHEMA_NAME, TABLE_STATE_SCHEMA),
             (PROCEDURE_EVENT_SCHEMA_NAME, PROCEDURE_EVENT_SCHEMA),
             (IMU_STATUS_SCHEMA_NAME, IMU_STATUS_SCHEMA),
+            (STEP_RESULT_SCHEMA_NAME, STEP_RESULT_SCHEMA),
+            (CALIBRATION_SCHEMA_NAME, CALIBRATION_SCHEMA),
         ] {
             let v: serde_json::Value = serde_json::from_str(schema).unwrap();
             assert_eq!(v["title"], name);

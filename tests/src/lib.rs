@@ -440,6 +440,11 @@ impl Running {
 
     /// Waits (up to 60 s) for a stderr line containing `needle`.
     pub fn wait_for(&self, needle: &str) {
+        self.wait_for_line(needle);
+    }
+
+    /// [`Running::wait_for`], returning the line.
+    pub fn wait_for_line(&self, needle: &str) -> String {
         let deadline = Instant::now() + Duration::from_secs(60);
         loop {
             let left = deadline.saturating_duration_since(Instant::now());
@@ -448,7 +453,7 @@ impl Running {
                 .recv_timeout(left)
                 .unwrap_or_else(|_| panic!("ratectl never logged {needle:?}"));
             if line.contains(needle) {
-                return;
+                return line;
             }
         }
     }

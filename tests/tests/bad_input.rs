@@ -187,3 +187,18 @@ fn a_missing_file_is_named_once_with_its_reason_once() {
         );
     }
 }
+
+#[test]
+fn a_live_view_address_that_cannot_serve_is_named_before_anything_moves() {
+    fails_with(
+        &["run", "thesis", "--sim", "--foxglove", "nonsense"],
+        &["--foxglove `nonsense`: not an address to listen on (HOST:PORT"],
+    );
+    // A port another program holds.
+    let held = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
+    let addr = held.local_addr().unwrap().to_string();
+    fails_with(
+        &["run", "thesis", "--sim", "--foxglove", &addr],
+        &[&format!("--foxglove {addr}: cannot listen"), "in use"],
+    );
+}

@@ -31,6 +31,9 @@ pub struct LinkArgs {
     #[cfg(feature = "sim")]
     #[command(flatten)]
     pub sim: crate::engine::sim::SimArgs,
+    /// The live view of the recording (`--foxglove`).
+    #[command(flatten)]
+    pub live: crate::live::LiveArgs,
 }
 
 /// The URIs to open, and the simulator behind them (kept alive as long as this lives).
@@ -135,7 +138,8 @@ impl LinkArgs {
         }
     }
 
-    /// How the run's recording is written: the station's `[recording]`, and `--sim-disk-stall-s`.
+    /// How the run's recording is written: the station's `[recording]`, and `--sim-disk-stall-s`; with
+    /// `--foxglove`, the live view is started here and shown every recording made with these options.
     pub fn record_options(
         &self,
         cfg: &crate::config::RecordingConfig,
@@ -146,6 +150,7 @@ impl LinkArgs {
             stall_after: self.sim.disk_stall()?,
             #[cfg(not(feature = "sim"))]
             stall_after: None,
+            live: self.live.start()?.map(std::sync::Arc::new),
         })
     }
 

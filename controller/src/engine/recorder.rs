@@ -18,7 +18,10 @@ use ratectl_drivers::table::AxisState;
 use ratectl_procedures::estimate::fit::{fit, FitOptions, FitResult, StepData};
 use ratectl_procedures::estimate::verify::{verify, Verification};
 use ratectl_procedures::model::Calibration;
-use ratectl_recordings::{Fsync, ProcedureEvent, Recorder, RunMeta};
+use ratectl_procedures::model::ErrorModel;
+use ratectl_procedures::procedure::StepKind;
+use crate::live::LiveView;
+use ratectl_recordings::{Fsync, ProcedureEvent, Recorder, RunMeta, StepResult};
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicU64, AtomicUsize, Ordering};
 use std::sync::{mpsc, Arc, OnceLock};
@@ -36,13 +39,18 @@ pub const BACKLOG_SAMPLES: usize = 1 << 19;
 /// How long [`RecorderThread::finish`] waits on a recorder that makes no progress before it gives up on it.
 pub const STALL_TIMEOUT: Duration = Duration::from_secs(15);
 
+/// How long the end of a recording waits for the live view's viewers to be sent what is queued for them.
+const LIVE_DRAIN: Duration = Duration::from_secs(2);
+
 /// How a recording is written.
-#[derive(Debug, Clone, Copy, Default)]
+#[derive(Clone, Default)]
 pub struct RecordOptions {
     pub fsync: Fsync,
     /// Fault injection (`--sim-disk-stall-s`): the recorder stops writing this long after it started, as on
     /// a disk that stalls, and never resumes.
     pub stall_after: Option<Duration>,
+    /// The live view (`--foxglove`), shown every message once it is in the file.
+    pub live: Option<Arc<LiveView>>,
 }
 
 enum Msg {
@@ -53,6 +61,10 @@ enum Msg {
     CanFrames(u64, Vec<ratectl_drivers::can::Frame>),
     Table(u64, [AxisState; 3]),
     Event(u64, ProcedureEvent),
+    /// A step's result, at a time, or (`None`) at the latest time written: the residuals of a fit.
+    Step(Option<u64>, StepResult),
+    /// The fitted calibration, at the latest time written.
+    Calibration(serde_json::Value),
     Json(String, serde_json::Value),
     /// Close the current chunk and flush the file, then say so (and how it went).
     Flush(mpsc::Sender<Result<(), String>>),
@@ -91,6 +103,7 @@ pub struct RecorderThread {
     handle: RecorderHandle,
     join: JoinHandle<Result<()>>,
     path: PathBuf,
+    live: Option<Arc<LiveView>>,
 }
 
 impl RecorderThread {
@@ -98,6 +111,9 @@ impl RecorderThread {
         let mut rec = Recorder::create(path, meta)
             .with_context(|| format!("cannot create recording {}", path.display()))?
             .with_fsync(opts.fsync);
+        if let Some(live) = &opts.live {
+            rec = rec.with_tap(Box::new(live.tap()));
+        }
         let (tx, rx) = mpsc::channel::<Msg>();
         let shared = Arc::new(Shared::default());
         let stall_at = opts.stall_after.map(|d| Instant::now() + d);
@@ -129,6 +145,8 @@ impl RecorderThread {
                         Ok(Msg::CanFrames(counter, f)) => rec.write_can_frames(rec.imu_time_ns(counter), &f),
                         Ok(Msg::Table(t, st)) => rec.write_table_state(t, &st),
                         Ok(Msg::Event(t, e)) => rec.write_event(t, &e),
+                        Ok(Msg::Step(t, r)) => rec.write_step_result(t.unwrap_or(rec.latest_time_ns()), &r),
+                        Ok(Msg::Calibration(v)) => rec.write_calibration(rec.latest_time_ns(), &v),
                         Ok(Msg::Json(name, v)) => rec.attach_json(&name, &v),
                         Ok(Msg::Flush(done)) => {
                             let r = rec.flush();
@@ -163,6 +181,7 @@ impl RecorderThread {
             handle: RecorderHandle { tx, shared },
             join,
             path: path.to_path_buf(),
+            live: opts.live,
         })
     }
 
@@ -173,7 +192,17 @@ impl RecorderThread {
     /// Closes the channel (every handle must be dropped too) and waits for the file to be finished and
     /// durable. A recorder that makes no progress for [`STALL_TIMEOUT`] is given up on (its thread is left
     /// behind, blocked in the disk): the error says so, and what the file holds is what it flushed before.
-    pub fn finish(self) -> Result<PathBuf> {
+    pub fn finish(mut self) -> Result<PathBuf> {
+        let live = self.live.take();
+        let r = self.finish_file();
+        if let Some(l) = live {
+            l.drain(LIVE_DRAIN);
+            tracing::info!("{}", l.summary());
+        }
+        r
+    }
+
+    fn finish_file(self) -> Result<PathBuf> {
         let shared = self.handle.shared.clone();
         drop(self.handle);
         let mut seen = (shared.written.load(Ordering::Relaxed), Instant::now());
@@ -252,6 +281,10 @@ impl RecorderHandle {
     pub fn event(&self, time_ns: u64, e: ProcedureEvent) {
         let _ = self.send(Msg::Event(time_ns, e));
     }
+    /// A step just measured, on `/procedure/steps` (`unit` for a fixture's units).
+    pub fn step_result(&self, time_ns: u64, data: &StepData, unit: Option<&str>) {
+        let _ = self.send(Msg::Step(Some(time_ns), step_result(data, unit, None)));
+    }
     pub fn attach_json(&self, name: &str, v: serde_json::Value) {
         let _ = self.send(Msg::Json(name.to_string(), v));
     }
@@ -280,9 +313,49 @@ impl RecorderHandle {
     ) -> ratectl_procedures::Result<(FitResult, Verification)> {
         let r = fit(steps, opts)?;
         let ver = verify(steps, &r.model);
+        for d in steps {
+            let _ = self.send(Msg::Step(None, step_result(d, None, Some(&r.model))));
+        }
+        match serde_json::to_value(r.calibration()) {
+            Ok(v) => {
+                let _ = self.send(Msg::Calibration(v));
+            }
+            Err(e) => tracing::warn!("cannot write /calibration: {e}"),
+        }
         self.attach_value("calibration.json", serde_json::to_value(r.calibration()));
         self.attach_value("verification.json", serde_json::to_value(ver));
         self.attach_json("fit.json", crate::output::report::fit_json(&r));
         Ok((r, ver))
+    }
+}
+
+/// A step's `/procedure/steps` message: its means against its references, and with a model its residuals
+/// (compensated − reference, as report.rs's residual figures plot them).
+pub fn step_result(d: &StepData, unit: Option<&str>, model: Option<&ErrorModel>) -> StepResult {
+    let (w, f) = (d.mean_gyro_dps(), d.mean_accel_g());
+    let mg = |v: nalgebra::Vector3<f64>| (v * 1e3).into();
+    let residual = model.map(|m| {
+        let fc = m.compensate_accel_g(&f);
+        let wc = m.compensate_gyro_dps(&w, &fc);
+        (mg(fc - d.specific_force_g), (wc - d.angular_rate_dps).into())
+    });
+    StepResult {
+        step: d.index,
+        unit: unit.map(str::to_string),
+        kind: match d.kind {
+            StepKind::Static => "static",
+            StepKind::Rate => "rate",
+        }
+        .to_string(),
+        sample: d.first_sample,
+        samples: d.samples(),
+        specific_force_g: d.specific_force_g.into(),
+        angular_rate_dps: d.angular_rate_dps.into(),
+        mean_accel_g: f.into(),
+        mean_gyro_dps: w.into(),
+        error_accel_mg: mg(f - d.specific_force_g),
+        error_gyro_dps: (w - d.angular_rate_dps).into(),
+        residual_accel_mg: residual.map(|r| r.0),
+        residual_gyro_dps: residual.map(|r| r.1),
     }
 }

@@ -134,7 +134,7 @@ async fn run_procedure(
         sample_rate_hz: p.sample_rate_hz,
         extra: setup.meta_extra.clone(),
     };
-    let recorder = match RecorderThread::start(&path, meta, setup.record_opts) {
+    let recorder = match RecorderThread::start(&path, meta, setup.record_opts.clone()) {
         Ok(r) => r,
         Err(e) => return finished(Err((false, format!("{e:#}"))), None),
     };

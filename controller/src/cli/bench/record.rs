@@ -60,7 +60,7 @@ fn record_once(a: &RecordBench, name: &'static str, fsync: Fsync) -> Result<Row>
     };
     let opts = RecordOptions {
         fsync,
-        stall_after: None,
+        ..Default::default()
     };
     let start = Instant::now();
     let recorder = RecorderThread::start(&path, meta, opts)?;

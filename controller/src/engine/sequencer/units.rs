@@ -299,6 +299,7 @@ impl<'a> Sequencer<'a> {
         self.units[self.lead].outcome.steps.push(lead_data.clone());
         self.units[self.lead].baseline = self.baseline;
         if self.units.len() < 2 {
+            self.recorder.step_result(self.time_ns(), lead_data, None);
             return Ok(());
         }
         let allowance = (PIPELINE_ALLOWANCE_S * self.procedure.sample_rate_hz) as u64;
@@ -351,6 +352,9 @@ impl<'a> Sequencer<'a> {
         }
         for u in &self.units {
             if let (Some(d), true) = (u.outcome.steps.last(), u.alive()) {
+                if d.index == step.index {
+                    self.recorder.step_result(self.time_ns(), d, Some(&u.outcome.name));
+                }
                 self.event_at(
                     EventKind::UnitDwell,
                     Some(step),
