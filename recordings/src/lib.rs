@@ -487,10 +487,16 @@ impl Recorder {
             schemas::PROCEDURE_EVENT_SCHEMA,
             EVENTS_TOPIC,
         )?;
-        let status_channel =
-            rec.add_json_channel(schemas::IMU_STATUS_SCHEMA_NAME, schemas::IMU_STATUS_SCHEMA, IMU_STATUS_TOPIC)?;
-        rec.steps_channel =
-            rec.add_json_channel(schemas::STEP_RESULT_SCHEMA_NAME, schemas::STEP_RESULT_SCHEMA, STEPS_TOPIC)?;
+        let status_channel = rec.add_json_channel(
+            schemas::IMU_STATUS_SCHEMA_NAME,
+            schemas::IMU_STATUS_SCHEMA,
+            IMU_STATUS_TOPIC,
+        )?;
+        rec.steps_channel = rec.add_json_channel(
+            schemas::STEP_RESULT_SCHEMA_NAME,
+            schemas::STEP_RESULT_SCHEMA,
+            STEPS_TOPIC,
+        )?;
         rec.calibration_channel = rec.add_json_channel(
             schemas::CALIBRATION_SCHEMA_NAME,
             schemas::CALIBRATION_SCHEMA,
@@ -671,8 +677,12 @@ impl Recorder {
             source,
         };
         let w = self.writer()?;
-        let schema_id = w.add_schema(schema_name, schema_encoding, schema.as_bytes()).map_err(wr)?;
-        let id = w.add_channel(schema_id, topic, encoding, &BTreeMap::new()).map_err(wr)?;
+        let schema_id = w
+            .add_schema(schema_name, schema_encoding, schema.as_bytes())
+            .map_err(wr)?;
+        let id = w
+            .add_channel(schema_id, topic, encoding, &BTreeMap::new())
+            .map_err(wr)?;
         let info = ChannelInfo {
             id,
             topic: topic.to_string(),

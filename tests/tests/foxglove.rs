@@ -34,7 +34,8 @@ fn same_json(a: &Value, b: &Value) -> bool {
 fn non_loopback_ip() -> IpAddr {
     let s = UdpSocket::bind("0.0.0.0:0").unwrap();
     // A UDP connect sends nothing: it only picks the route, and with it the source address.
-    s.connect("192.0.2.1:9").expect("this machine has no route off loopback to test with");
+    s.connect("192.0.2.1:9")
+        .expect("this machine has no route off loopback to test with");
     let ip = s.local_addr().unwrap().ip();
     assert!(!ip.is_loopback() && !ip.is_unspecified(), "{ip}");
     ip
@@ -51,7 +52,9 @@ fn stalled_viewer(url: &str) -> tungstenite::WebSocket<TcpStream> {
     assert_eq!(resp.headers()["Sec-WebSocket-Protocol"], "foxglove.websocket.v1");
     loop {
         let m = ws.read().expect("the live view's first messages");
-        let Ok(v) = serde_json::from_str::<Value>(m.to_text().unwrap_or("")) else { continue };
+        let Ok(v) = serde_json::from_str::<Value>(m.to_text().unwrap_or("")) else {
+            continue;
+        };
         if v["op"] == "advertise" {
             let subs: Vec<Value> = v["channels"]
                 .as_array()
@@ -125,7 +128,11 @@ fn foxglove_client_reads_the_run_as_recorded_while_a_stalled_viewer_costs_the_re
     ])
     .spawn();
     let line = run.wait_for_line("live view (Foxglove WebSocket) on ws://");
-    let url = line.split_whitespace().find(|w| w.starts_with("ws://")).unwrap().to_string();
+    let url = line
+        .split_whitespace()
+        .find(|w| w.starts_with("ws://"))
+        .unwrap()
+        .to_string();
     let port: u16 = url.rsplit(':').next().unwrap().parse().unwrap();
     assert!(line.contains("this machine only"), "{line}");
 
@@ -140,7 +147,14 @@ fn foxglove_client_reads_the_run_as_recorded_while_a_stalled_viewer_costs_the_re
     let out = dir.path().join("client.jsonl");
     let mut node = Command::new("node")
         .arg(client_dir().join("live-client.mjs"))
-        .args([url.as_str(), out.to_str().unwrap(), "/imu", "/table/state", "/procedure/steps", "/calibration"])
+        .args([
+            url.as_str(),
+            out.to_str().unwrap(),
+            "/imu",
+            "/table/state",
+            "/procedure/steps",
+            "/calibration",
+        ])
         .spawn()
         .expect("node (tests/run.sh installs it)");
     let (status, log) = run.finish();
@@ -170,7 +184,11 @@ fn foxglove_client_reads_the_run_as_recorded_while_a_stalled_viewer_costs_the_re
         .filter(|s| s["level"] == 2)
         .map(|s| s["message"].as_str().unwrap())
         .collect();
-    for refused in ["`advertise` is refused", "`setParameters` is refused", "takes no client messages"] {
+    for refused in [
+        "`advertise` is refused",
+        "`setParameters` is refused",
+        "takes no client messages",
+    ] {
         assert!(statuses.iter().any(|s| s.contains(refused)), "{refused}: {statuses:?}");
     }
     let local_port = of("local_port").next().expect("local port")["port"].as_u64().unwrap();
@@ -189,7 +207,10 @@ fn foxglove_client_reads_the_run_as_recorded_while_a_stalled_viewer_costs_the_re
     };
     let client_line = viewer_line(local_port);
     let client_dropped = figure(&client_line, " dropped");
-    let summary = log.lines().find(|l| l.contains("viewer(s),")).expect("the live view's summary");
+    let summary = log
+        .lines()
+        .find(|l| l.contains("viewer(s),"))
+        .expect("the live view's summary");
     assert!(summary.contains("2 viewer(s)"), "{summary}");
     let total_dropped = figure(summary, " dropped");
     assert!(
@@ -209,11 +230,22 @@ fn foxglove_client_reads_the_run_as_recorded_while_a_stalled_viewer_costs_the_re
     // client's window, it got every recorded message but those counted as dropped for it.
     let imu = msgs("/imu");
     let rec_imu = &recorded["/imu"];
-    assert!(imu.len() >= rec_imu.len() / 2, "{} of {} /imu messages", imu.len(), rec_imu.len());
+    assert!(
+        imu.len() >= rec_imu.len() / 2,
+        "{} of {} /imu messages",
+        imu.len(),
+        rec_imu.len()
+    );
     let by_time: BTreeMap<u64, &Vec<u8>> = rec_imu.iter().map(|(t, d)| (*t, d)).collect();
     for (t, v) in &imu {
-        let data = by_time.get(t).unwrap_or_else(|| panic!("/imu at {t} ns is not in the recording"));
-        assert!(same_json(v, &imu_json(data)), "/imu at {t} ns: client {v} vs recorded {}", imu_json(data));
+        let data = by_time
+            .get(t)
+            .unwrap_or_else(|| panic!("/imu at {t} ns is not in the recording"));
+        assert!(
+            same_json(v, &imu_json(data)),
+            "/imu at {t} ns: client {v} vs recorded {}",
+            imu_json(data)
+        );
     }
     let (first, last) = (imu[0].0, imu[imu.len() - 1].0);
     let in_window = rec_imu.iter().filter(|(t, _)| (first..=last).contains(t)).count() as u64;
@@ -222,7 +254,10 @@ fn foxglove_client_reads_the_run_as_recorded_while_a_stalled_viewer_costs_the_re
         got <= in_window && in_window - got <= client_dropped,
         "/imu over the client's window: {got} received, {in_window} recorded, {client_dropped} dropped for it"
     );
-    assert!(imu.windows(2).all(|w| w[0].0 < w[1].0), "the client's /imu is out of order");
+    assert!(
+        imu.windows(2).all(|w| w[0].0 < w[1].0),
+        "the client's /imu is out of order"
+    );
 
     // /table/state, each step's result, and the fit: the recorded documents.
     for topic in ["/table/state", "/procedure/steps", "/calibration"] {
@@ -239,11 +274,77 @@ fn foxglove_client_reads_the_run_as_recorded_while_a_stalled_viewer_costs_the_re
     }
     // The fit arrived, and with it each step's residual.
     let steps = msgs("/procedure/steps");
-    let with_residual = steps.iter().filter(|(_, v)| v.get("residual_gyro_dps").is_some()).count();
+    let with_residual = steps
+        .iter()
+        .filter(|(_, v)| v.get("residual_gyro_dps").is_some())
+        .count();
     assert!(with_residual >= 87, "{with_residual} steps with their residual");
     let cal = msgs("/calibration");
     assert!(
         same_json(cal[cal.len() - 1].1, &r.attachments["calibration.json"]),
         "/calibration is not calibration.json"
     );
+}
+
+/// Every message path of the shipped Foxglove layout (docs/foxglove/ratectl-live.json) names a channel of the
+/// recording and a field its schema has: a renamed field would leave a panel silently empty.
+#[test]
+fn the_shipped_layout_plots_fields_the_channels_have() {
+    use ratectl_recordings::{schemas, *};
+    let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../docs/foxglove/ratectl-live.json");
+    let layout: Value = serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
+    let json_schemas = [
+        (TABLE_STATE_TOPIC, schemas::TABLE_STATE_SCHEMA),
+        (EVENTS_TOPIC, schemas::PROCEDURE_EVENT_SCHEMA),
+        (STEPS_TOPIC, schemas::STEP_RESULT_SCHEMA),
+        (CALIBRATION_TOPIC, schemas::CALIBRATION_SCHEMA),
+    ];
+    let mut paths = Vec::new();
+    fn collect(v: &Value, out: &mut Vec<String>) {
+        match v {
+            Value::Object(m) => {
+                for (k, x) in m {
+                    match (k.as_str(), x) {
+                        ("value" | "topicPath", Value::String(s)) if s.starts_with('/') => out.push(s.clone()),
+                        _ => collect(x, out),
+                    }
+                }
+            }
+            Value::Array(a) => a.iter().for_each(|x| collect(x, out)),
+            _ => {}
+        }
+    }
+    collect(&layout["configById"], &mut paths);
+    assert!(paths.len() >= 20, "{paths:?}");
+    for p in &paths {
+        let (topic, fields) = p.split_once('.').unwrap_or((p, ""));
+        let fields: Vec<&str> = fields.split('.').filter(|f| !f.is_empty()).collect();
+        if topic == IMU_TOPIC {
+            // sensor_msgs/msg/Imu: a Vector3 field, then x, y or z.
+            assert!(
+                fields.len() == 2
+                    && ros2::IMU_SCHEMA.contains(&format!("Vector3 {}", fields[0]))
+                    && ["x", "y", "z"].contains(&fields[1]),
+                "{p}"
+            );
+            continue;
+        }
+        let (_, schema) = json_schemas
+            .iter()
+            .find(|(t, _)| *t == topic)
+            .unwrap_or_else(|| panic!("{p}: {topic} is not a channel of the recording"));
+        let mut node: Value = serde_json::from_str(schema).unwrap();
+        for f in fields {
+            let (name, index) = match f.split_once('[') {
+                Some((n, _)) => (n, true),
+                None => (f, false),
+            };
+            node = node["properties"][name].clone();
+            assert!(!node.is_null(), "{p}: {topic}'s schema has no field {name}");
+            if index {
+                node = node["items"].clone();
+                assert!(!node.is_null(), "{p}: {name} is not an array");
+            }
+        }
+    }
 }

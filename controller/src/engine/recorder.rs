@@ -12,6 +12,7 @@
 //! sample is dropped silently: everything before the refusal is in the queue, and reaches the file if the
 //! disk comes back.
 
+use crate::live::LiveView;
 use anyhow::{anyhow, Context as _, Result};
 use ratectl_drivers::bridge::ImuSample;
 use ratectl_drivers::table::AxisState;
@@ -20,7 +21,6 @@ use ratectl_procedures::estimate::verify::{verify, Verification};
 use ratectl_procedures::model::Calibration;
 use ratectl_procedures::model::ErrorModel;
 use ratectl_procedures::procedure::StepKind;
-use crate::live::LiveView;
 use ratectl_recordings::{Fsync, ProcedureEvent, Recorder, RunMeta, StepResult};
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicU64, AtomicUsize, Ordering};

@@ -93,9 +93,13 @@ pub fn parse_request(text: &str) -> Result<Request, String> {
     #[derive(Deserialize)]
     #[serde(tag = "op", rename_all = "camelCase")]
     enum Op {
-        Subscribe { subscriptions: Vec<Subscription> },
+        Subscribe {
+            subscriptions: Vec<Subscription>,
+        },
         #[serde(rename_all = "camelCase")]
-        Unsubscribe { subscription_ids: Vec<u32> },
+        Unsubscribe {
+            subscription_ids: Vec<u32>,
+        },
     }
     let v: serde_json::Value = serde_json::from_str(text).map_err(|e| format!("not JSON: {e}"))?;
     let op = v

@@ -237,7 +237,10 @@ impl Tap for LiveTap {
             if v.untold > 0 {
                 let text = protocol::status(
                     Level::Warning,
-                    &format!("{} live messages dropped: this viewer did not keep up (the recording has them)", v.untold),
+                    &format!(
+                        "{} live messages dropped: this viewer did not keep up (the recording has them)",
+                        v.untold
+                    ),
                 );
                 if v.try_send(Message::text(text)).is_ok() {
                     v.untold = 0;
@@ -385,8 +388,10 @@ fn select_subprotocol(req: &HttpRequest, mut resp: Response) -> Result<Response,
         *e.status_mut() = StatusCode::BAD_REQUEST;
         return Err(e);
     }
-    resp.headers_mut()
-        .insert("Sec-WebSocket-Protocol", HeaderValue::from_static(protocol::SUBPROTOCOL));
+    resp.headers_mut().insert(
+        "Sec-WebSocket-Protocol",
+        HeaderValue::from_static(protocol::SUBPROTOCOL),
+    );
     Ok(resp)
 }
 
@@ -408,10 +413,10 @@ fn handle_request(shared: &Shared, viewer: u64, text: &str) -> Option<String> {
                     refused.push(format!("channel {} is not advertised", s.channel_id));
                 } else if v.subscriptions.values().any(|&id| id == s.id) {
                     refused.push(format!("subscription id {} is in use", s.id));
-                } else if v.subscriptions.contains_key(&s.channel_id) {
-                    refused.push(format!("channel {} is subscribed already", s.channel_id));
+                } else if let std::collections::hash_map::Entry::Vacant(e) = v.subscriptions.entry(s.channel_id) {
+                    e.insert(s.id);
                 } else {
-                    v.subscriptions.insert(s.channel_id, s.id);
+                    refused.push(format!("channel {} is subscribed already", s.channel_id));
                 }
             }
             (!refused.is_empty()).then(|| protocol::status(Level::Error, &refused.join("; ")))
