@@ -14,6 +14,12 @@ if ! python3 -c 'import pymodbus' 2>/dev/null; then
     python3 -m pip install --quiet 'pymodbus>=3.6'
 fi
 
+# Eclipse Cyclone DDS (its Python package, with the C library in its wheel), the independent DDS publisher that
+# tests/tests/ros2.rs feeds `--imu ros2:///…` from; ratectl itself reads DDS with RustDDS (pure Rust).
+if ! python3 -c 'import cyclonedds.domain' 2>/dev/null; then
+    python3 -m pip install --quiet 'cyclonedds>=0.10'
+fi
+
 # PyYAML, a YAML 1.1 reader as kalibr's own, which the kalibr imu.yaml test loads ratectl's files with.
 if ! python3 -c 'import yaml' 2>/dev/null; then
     python3 -m pip install --quiet 'PyYAML>=5.1'

@@ -142,7 +142,9 @@ fn main() -> ExitCode {
 fn init_stderr_logging() {
     tracing_subscriber::fmt()
         .with_writer(progress::log_writer)
-        .with_env_filter(tracing_subscriber::EnvFilter::try_from_env("RATECTL_LOG").unwrap_or_else(|_| "info".into()))
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_env("RATECTL_LOG").unwrap_or_else(|_| "info,rustdds=warn".into()),
+        )
         .with_target(false)
         .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
         .init();

@@ -46,6 +46,9 @@ pub enum Error {
     /// A URI that cannot be used: unknown scheme, missing host/port/path, bad parameter.
     #[error("bad URI `{uri}`: {reason}")]
     Uri { uri: String, reason: String },
+    /// A ROS 2 topic that does not give what an IMU source needs.
+    #[error("ROS 2 topic `{topic}` (domain {domain}): {reason}")]
+    Ros2 { topic: String, domain: u16, reason: String },
     /// A well-formed URI whose port or host could not be opened.
     #[error("cannot open `{uri}`")]
     Open {

@@ -8,6 +8,10 @@ use tokio::io::{AsyncRead, AsyncReadExt};
 use crate::bridge::{BridgeStats, Decoder, ImuSample};
 use crate::error::{io_error, Error, Result};
 
+/// Standard gravity, m/s² per g: every conversion between g (ratectl's unit) and m/s² (the links' and ROS's)
+/// uses this one.
+pub const STANDARD_GRAVITY_MPS2: f64 = 9.80665;
+
 /// A stream of IMU samples.
 #[async_trait]
 pub trait ImuSource: Send {

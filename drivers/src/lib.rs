@@ -10,6 +10,7 @@
 //! - [`chamber`]: the temperature chamber over Modbus TCP/RTU ([`chamber::open_chamber`], `modbus+tcp://…`).
 //! - [`discover`]: the read-only probes of `ratectl discover`, for every protocol above.
 //! - [`iio`]: IMUs through Linux IIO, on this machine (`iio:///NAME`) or through iiod (`iio+tcp://HOST/NAME`).
+//! - [`ros2`]: an IMU's `sensor_msgs/msg/Imu` topic under ROS 2, over DDS (`ros2:///TOPIC?domain=D`).
 //! - [`serial_imu`]: IMUs streaming their own protocol on a serial line (the STIM300's datagrams).
 //! - [`spi`]: the IMU on SPI directly through Linux spidev ([`spi::open_spidev`]), sharing the bridge's decoding.
 //! - [`transport`]: URI parsing and opening serial ports / TCP connections; [`open_table`] and
@@ -31,6 +32,7 @@ mod error;
 pub mod iio;
 pub mod imu;
 pub mod line;
+pub mod ros2;
 pub mod serial_imu;
 pub mod spi;
 pub mod table;

@@ -411,6 +411,9 @@ pub async fn open_imu(uri: &str) -> Result<Box<dyn ImuSource>> {
     if uri.starts_with("iio:") || uri.starts_with("iio+") {
         return crate::iio::open(uri).await;
     }
+    if uri.starts_with("ros2:") {
+        return crate::ros2::open(uri).await;
+    }
     let target = parse_for(
         uri,
         &[Service::SpiBridge, Service::J1939, Service::Dbc]

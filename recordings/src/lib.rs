@@ -66,7 +66,7 @@ pub const CALIBRATION_TOPIC: &str = "/calibration";
 pub const RUN_METADATA_NAME: &str = "ratectl.run";
 pub const IMU_FRAME_ID: &str = "imu";
 /// Standard gravity, used to turn g into m/s².
-pub const STANDARD_GRAVITY_MPS2: f64 = 9.80665;
+pub use ratectl_drivers::imu::STANDARD_GRAVITY_MPS2;
 
 /// Errors of writing or reading a recording; each names the file, and the I/O or MCAP error is the source.
 #[derive(Debug, thiserror::Error)]

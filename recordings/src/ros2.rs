@@ -74,56 +74,8 @@ float64[9] magnetic_field_covariance
     vector3_definition!()
 );
 
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct Time {
-    pub sec: i32,
-    pub nanosec: u32,
-}
-
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct Header {
-    pub stamp: Time,
-    pub frame_id: String,
-}
-
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct Quaternion {
-    pub x: f64,
-    pub y: f64,
-    pub z: f64,
-    pub w: f64,
-}
-
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct Vector3 {
-    pub x: f64,
-    pub y: f64,
-    pub z: f64,
-}
-
-impl From<[f64; 3]> for Vector3 {
-    fn from([x, y, z]: [f64; 3]) -> Self {
-        Vector3 { x, y, z }
-    }
-}
-
-impl From<&Vector3> for [f64; 3] {
-    fn from(v: &Vector3) -> Self {
-        [v.x, v.y, v.z]
-    }
-}
-
-/// Field order matters: CDR has no field names, it is the order of the .msg file.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct Imu {
-    pub header: Header,
-    pub orientation: Quaternion,
-    pub orientation_covariance: [f64; 9],
-    pub angular_velocity: Vector3,
-    pub angular_velocity_covariance: [f64; 9],
-    pub linear_acceleration: Vector3,
-    pub linear_acceleration_covariance: [f64; 9],
-}
+// The messages an IMU source reads too (a ROS 2 topic), defined once beside that driver.
+pub use ratectl_drivers::ros2::msg::{Header, Imu, Quaternion, Time, Vector3};
 
 /// Field order as in the .msg file.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]

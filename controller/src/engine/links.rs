@@ -13,7 +13,8 @@ pub struct LinkArgs {
     pub table: Option<String>,
     /// IMU link: spibridge+serial:///dev/ttyACM0?baud=921600 or spibridge+tcp://HOST:PORT; spidev:///dev/spidev0.0;
     /// j1939+can://can0?sa=0x80 or dbc+can://can0; Linux IIO: iio:///adis16505-2 (this machine) or
-    /// iio+tcp://HOST[:30431]/adis16505-2 (through iiod). For a fixture of
+    /// iio+tcp://HOST[:30431]/adis16505-2 (through iiod); a ROS 2 driver's sensor_msgs/msg/Imu topic:
+    /// ros2:///imu?domain=0 (docs/src/hardware/ros2.md). For a fixture of
     /// several units, repeat it as 'NAME=URI [mount=ROLL,PITCH,YAW | mount=R11,…,R33] [serial=SN]' (one
     /// quoted value per unit).
     #[arg(long, value_name = "URI")]

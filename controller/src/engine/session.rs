@@ -507,6 +507,12 @@ impl Session {
                 s.gaps,
                 s.samples_missing
             );
+            if s.bad_frames > 0 {
+                tracing::info!(
+                    "IMU link: {} frames dropped as unusable (a wrong length or field, a stamp that went back, a NaN)",
+                    s.bad_frames
+                );
+            }
         }
 
         let at_rest = match &rest {

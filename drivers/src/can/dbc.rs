@@ -46,7 +46,7 @@ pub const SHIPPED_MAP: &str = include_str!("../../dbc/ratectl-imu.toml");
 /// The mapping of the shipped DBC's CAN FD frame.
 pub const SHIPPED_MAP_FD: &str = include_str!("../../dbc/ratectl-imu-fd.toml");
 
-const STANDARD_GRAVITY_MPS2: f64 = 9.80665;
+use crate::imu::STANDARD_GRAVITY_MPS2;
 
 /// How a signal's raw bits are interpreted.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]

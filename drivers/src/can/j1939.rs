@@ -165,7 +165,7 @@ pub const ACCS_OFFSET_MPS2: f64 = -320.0;
 /// Measurement latency resolution, ms per bit.
 pub const LATENCY_LSB_MS: f64 = 0.5;
 /// Standard gravity, for m/s² → g.
-pub const STANDARD_GRAVITY_MPS2: f64 = 9.80665;
+pub use crate::imu::STANDARD_GRAVITY_MPS2;
 /// The default priority of ARI and ACCS (as the example frames in the TARS manual carry).
 pub const DEFAULT_PRIORITY: u8 = 3;
 
