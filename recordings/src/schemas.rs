@@ -33,7 +33,7 @@ pub const STEP_RESULT_SCHEMA: &str = r#"{
 pub const CALIBRATION_SCHEMA: &str = r#"{
   "$schema": "https://json-schema.org/draft/2020-12/schema",
   "title": "ratectl.Calibration",
-  "description": "The fitted calibration, with its σ: the same document as the calibration.json attachment",
+  "description": "The fitted calibration, with its σ: the same document as the calibration.json attachment (with `unit` for a fixture's unit)",
   "type": "object"
 }"#;
 

@@ -112,14 +112,19 @@ fn foxglove_client_reads_the_run_as_recorded_while_a_stalled_viewer_costs_the_re
     );
     let dir = tempfile::tempdir().unwrap();
     let rec = dir.path().join("live.mcap");
+    // A 250 Hz IMU at 20 times real time: the thesis in about 17 s, 5000 IMU messages a second.
+    let profile = dir.path().join("imu-250hz.toml");
+    std::fs::write(&profile, "sample_rate_hz = 250\n").unwrap();
     let run = Ratectl::new([
         "run",
         "thesis",
         "--sim",
+        "--sim-profile",
+        profile.to_str().unwrap(),
         "--seed",
         "5",
         "--time-scale",
-        "10",
+        "20",
         "--foxglove",
         "127.0.0.1:0",
         "--record",
@@ -164,7 +169,7 @@ fn foxglove_client_reads_the_run_as_recorded_while_a_stalled_viewer_costs_the_re
 
     // The recording is whole: every sample, the stalled viewer notwithstanding.
     let r = read_recording(&rec).unwrap();
-    assert!(r.imu.len() >= 87 * 3000, "{} IMU samples", r.imu.len());
+    assert!(r.imu.len() >= 87 * 3 * 250, "{} IMU samples", r.imu.len());
     assert!(
         r.imu.windows(2).all(|w| w[1].counter == w[0].counter + 1),
         "the recording has gaps"

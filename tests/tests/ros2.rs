@@ -9,7 +9,9 @@ use serde_json::Value;
 use std::path::Path;
 use std::process::{Child, Command};
 
-const RATE_HZ: f64 = 1000.0;
+/// The simulated IMU's rate: a quarter of the thesis IMU's, so that a Python publisher keeps up with the
+/// simulator at ten times real time on a loaded machine.
+const RATE_HZ: f64 = 250.0;
 
 fn relay_script() -> std::path::PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("ros2/relay.py")
@@ -20,10 +22,14 @@ fn domain(k: u32) -> u32 {
     20 + (std::process::id() % 50) * 4 + k
 }
 
-fn sim(time_scale: &str) -> Sim {
+fn sim(dir: &Path, time_scale: &str) -> Sim {
+    let profile = dir.join("imu-250hz.toml");
+    std::fs::write(&profile, format!("sample_rate_hz = {RATE_HZ}\n")).unwrap();
     Sim::start(&[
         "--seed",
         "3",
+        "--profile",
+        profile.to_str().unwrap(),
         "--time-scale",
         time_scale,
         "--acl-tcp",
@@ -78,7 +84,7 @@ fn published(log: &Path) -> Vec<(i64, [f64; 3], [f64; 3])> {
 #[test]
 fn thesis_from_a_cyclone_dds_publisher_recovers_the_truth_and_records_every_message() {
     let dir = tempfile::tempdir().unwrap();
-    let sim = sim("5");
+    let sim = sim(dir.path(), "10");
     let d = domain(0);
     let log = dir.path().join("published.jsonl");
     let mut relay = relay(&sim, d, &log, &[]);
@@ -108,7 +114,7 @@ fn thesis_from_a_cyclone_dds_publisher_recovers_the_truth_and_records_every_mess
             w.map(f64::to_degrees) == first.gyro_dps && a.map(|x| x / 9.80665) == first.accel_g
         })
         .expect("the first recorded sample is none of the published ones");
-    assert!(r.imu.len() >= 87 * 3000, "{} samples", r.imu.len());
+    assert!(r.imu.len() as f64 >= 87.0 * 3.0 * RATE_HZ, "{} samples", r.imu.len());
     assert!(k0 + r.imu.len() <= published.len(), "more recorded than published");
     let t0 = published[k0].0;
     for (k, s) in r.imu.iter().enumerate() {
@@ -125,16 +131,22 @@ fn thesis_from_a_cyclone_dds_publisher_recovers_the_truth_and_records_every_mess
     }
     // Those published after ratectl stopped listening are the only ones missing.
     let after = published.len() - k0 - r.imu.len();
-    assert!(after < 20_000, "{after} published messages after the run's last");
+    assert!(
+        (after as f64) < 20.0 * RATE_HZ,
+        "{after} published messages after the run's last"
+    );
 }
 
 #[test]
 fn what_a_publisher_gets_wrong_is_named_or_counted() {
     let dir = tempfile::tempdir().unwrap();
-    let sim = sim("5");
+    let sim = sim(dir.path(), "5");
     let table = table(&sim);
+    let rec = dir.path().join("run.mcap");
     let run = |imu: &str, procedure: &str| {
-        Ratectl::new(["run", procedure, "--table", &table, "--imu", imu, "--no-progress"]).output()
+        Ratectl::new(["run", procedure, "--table", &table, "--imu", imu, "--no-progress"])
+            .args(["--record", rec.to_str().unwrap()])
+            .output()
     };
     let fails = |out: &std::process::Output, needles: &[&str]| {
         let stderr = String::from_utf8_lossy(&out.stderr);
@@ -167,7 +179,7 @@ fn what_a_publisher_gets_wrong_is_named_or_counted() {
     // Stamps that go back and NaN rates: dropped, counted, and the run goes on.
     let d = domain(2);
     let log = dir.path().join("faulty.jsonl");
-    let mut faulty = relay(&sim, d, &log, &["--swap-every", "5000", "--nan-every", "7001"]);
+    let mut faulty = relay(&sim, d, &log, &["--swap-every", "1500", "--nan-every", "2101"]);
     let out = run(&format!("ros2:///imu?domain={d}&rate_hz={RATE_HZ}"), "six-position");
     let stderr = String::from_utf8_lossy(&out.stderr).into_owned();
     assert!(out.status.success(), "{stderr}");
@@ -190,7 +202,7 @@ fn what_a_publisher_gets_wrong_is_named_or_counted() {
     // The publisher goes away mid-run: a lost link, the table brought to rest.
     let d = domain(3);
     let log = dir.path().join("stops.jsonl");
-    let mut stops = relay(&sim, d, &log, &["--stop-after", "30000"]);
+    let mut stops = relay(&sim, d, &log, &["--stop-after", "10000"]);
     let out = run(&format!("ros2:///imu?domain={d}&rate_hz={RATE_HZ}"), "thesis");
     let _ = stops.wait();
     fails(&out, &["the table is at rest", "IMU"]);

@@ -284,6 +284,7 @@ impl FixtureRun<'_> {
                 match fit(&o.steps, &opts) {
                     Ok(r) => {
                         let ver = verify(&o.steps, &r.model);
+                        rec.fitted(&o.steps, Some(&u.link.name), &r);
                         Some((r, ver))
                     }
                     Err(e) => {

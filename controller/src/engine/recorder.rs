@@ -296,6 +296,23 @@ impl RecorderHandle {
         }
     }
 
+    /// A fit just made (of fixture unit `unit`): every step again on `/procedure/steps` with its residual, and
+    /// the calibration on `/calibration` (with `unit` for a fixture's).
+    pub fn fitted(&self, steps: &[StepData], unit: Option<&str>, r: &FitResult) {
+        for d in steps {
+            let _ = self.send(Msg::Step(None, step_result(d, unit, Some(&r.model))));
+        }
+        match serde_json::to_value(r.calibration()) {
+            Ok(mut v) => {
+                if let (Some(u), Some(doc)) = (unit, v.as_object_mut()) {
+                    doc.insert("unit".into(), u.into());
+                }
+                let _ = self.send(Msg::Calibration(v));
+            }
+            Err(e) => tracing::warn!("cannot write /calibration: {e}"),
+        }
+    }
+
     /// On the simulator: attaches its truth as `truth.json`, for comparison offline.
     pub fn attach_truth(&self, truth: Option<&Calibration>) {
         if let Some(t) = truth {
@@ -313,15 +330,7 @@ impl RecorderHandle {
     ) -> ratectl_procedures::Result<(FitResult, Verification)> {
         let r = fit(steps, opts)?;
         let ver = verify(steps, &r.model);
-        for d in steps {
-            let _ = self.send(Msg::Step(None, step_result(d, None, Some(&r.model))));
-        }
-        match serde_json::to_value(r.calibration()) {
-            Ok(v) => {
-                let _ = self.send(Msg::Calibration(v));
-            }
-            Err(e) => tracing::warn!("cannot write /calibration: {e}"),
-        }
+        self.fitted(steps, None, &r);
         self.attach_value("calibration.json", serde_json::to_value(r.calibration()));
         self.attach_value("verification.json", serde_json::to_value(ver));
         self.attach_json("fit.json", crate::output::report::fit_json(&r));
