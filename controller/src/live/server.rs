@@ -200,11 +200,16 @@ impl Drop for LiveView {
     }
 }
 
+/// Queues `m` for a viewer without waiting, counting it as pending until its writer has sent it.
+fn queue(tx: &mpsc::Sender<Message>, counts: &ViewerCounts, m: Message) -> Result<(), TrySendError<Message>> {
+    tx.try_send(m)?;
+    counts.pending.fetch_add(1, Ordering::Relaxed);
+    Ok(())
+}
+
 impl Viewer {
     fn try_send(&self, m: Message) -> Result<(), TrySendError<Message>> {
-        self.tx.try_send(m)?;
-        self.counts.pending.fetch_add(1, Ordering::Relaxed);
-        Ok(())
+        queue(&self.tx, &self.counts, m)
     }
 }
 
@@ -298,7 +303,8 @@ async fn serve(stream: tokio::net::TcpStream, peer: SocketAddr, shared: Arc<Shar
     let (mut sink, mut source) = ws.split();
     let (tx, mut rx) = mpsc::channel::<Message>(QUEUE_MESSAGES);
     let counts = Arc::new(ViewerCounts::default());
-    let (id, replies) = {
+    let replies = tx.clone();
+    let id = {
         let mut st = shared.state();
         if st.viewers.len() >= MAX_VIEWERS {
             drop(st);
@@ -319,16 +325,10 @@ async fn serve(stream: tokio::net::TcpStream, peer: SocketAddr, shared: Arc<Shar
         if !st.channels.is_empty() {
             let _ = v.try_send(Message::text(protocol::advertise(&st.channels)));
         }
-        let replies = Viewer {
-            tx: v.tx.clone(),
-            counts: counts.clone(),
-            subscriptions: HashMap::new(),
-            untold: 0,
-        };
         let id = st.next_viewer;
         st.next_viewer += 1;
         st.viewers.insert(id, v);
-        (id, replies)
+        id
     };
     shared
         .seen
@@ -358,7 +358,7 @@ async fn serve(stream: tokio::net::TcpStream, peer: SocketAddr, shared: Arc<Shar
                 _ => None,
             };
             if let Some(text) = reply {
-                let _ = replies.try_send(Message::text(text));
+                let _ = queue(&replies, &counts, Message::text(text));
             }
         }
     };
